@@ -1,0 +1,1 @@
+"""dp_bringup package."""

@@ -1,0 +1,1 @@
+"""dp_hardware_bridge package."""

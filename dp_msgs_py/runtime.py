@@ -1,0 +1,145 @@
+"""Node plumbing shared by every node: config dataclasses as ROS parameters, and ``run_nodes``.
+
+``run_nodes`` is the one way a node process runs: init, one events executor always spun with
+a finite timeout (rclpy 7.1.6's EventsExecutor hangs otherwise), clean shutdown on Ctrl-C,
+SIGTERM and ExternalShutdownException, with each node's ``on_shutdown()`` called while the
+context is still valid (so a torque-owning node can publish zero first).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import typing
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
+
+C = TypeVar("C")
+
+
+def _param_type(tp: Any, default: Any) -> Parameter.Type:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is bool or isinstance(default, bool):
+        return Parameter.Type.BOOL
+    if tp is int:
+        return Parameter.Type.INTEGER
+    if tp is float:
+        return Parameter.Type.DOUBLE
+    if tp is str:
+        return Parameter.Type.STRING
+    if origin in (list, tuple, Sequence) and args:
+        inner = args[0]
+        return {float: Parameter.Type.DOUBLE_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
+                str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}[inner]
+    raise TypeError(f"unsupported parameter type {tp!r}")
+
+
+def declare_dataclass(node: Node, cls: type[C], prefix: str = "", **overrides: Any) -> C:
+    """Declare one ROS parameter per dataclass field (default = field default) and read them.
+
+    So ``--ros-args -p name:=value`` and ``--params-file`` configure any node's config.
+    ``overrides`` replace defaults (e.g. values read from the package's YAML file).
+    """
+    hints = typing.get_type_hints(cls)
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            default = f.default_factory()  # type: ignore[misc]
+        else:
+            raise TypeError(f"{cls.__name__}.{f.name} needs a default to become a ROS parameter")
+        default = overrides.get(f.name, default)
+        ptype = _param_type(hints[f.name], default)
+        if isinstance(default, tuple):
+            default = list(default)
+        if ptype == Parameter.Type.DOUBLE and isinstance(default, int):
+            default = float(default)
+        if ptype == Parameter.Type.DOUBLE_ARRAY:
+            default = [float(v) for v in default]
+        name = prefix + f.name
+        if node.has_parameter(name):
+            param = node.get_parameter(name)
+        else:
+            param = node.declare_parameter(name, Parameter(name, ptype, default).value)
+        v = param.value
+        if isinstance(hints[f.name], type) and hints[f.name] is float and isinstance(v, int):
+            v = float(v)
+        if typing.get_origin(hints[f.name]) is tuple:
+            v = tuple(v)
+        elif typing.get_origin(hints[f.name]) is list:
+            v = list(v)
+        values[f.name] = v
+    return cls(**values)
+
+
+def isolated_env_defaults() -> None:
+    """Keep DDS discovery on this machine unless the caller chose otherwise."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def make_executor(context: Context | None = None):
+    from rclpy.experimental import EventsExecutor
+
+    return EventsExecutor(context=context) if context is not None else EventsExecutor()
+
+
+def spin_until(executor, predicate: Callable[[], bool], timeout_s: float,
+               step_s: float = 0.01) -> bool:
+    """Spin with a finite timeout until ``predicate()`` or ``timeout_s`` (wall). Returns it."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > end:
+            return False
+        executor.spin_once(timeout_sec=step_s)
+    return True
+
+
+def run_nodes(factories: Sequence[Callable[..., Node]], args: list[str] | None = None,
+              spin_timeout_s: float = 0.05) -> int:
+    """Run nodes in this process on one events executor until Ctrl-C, SIGTERM or a node is done.
+
+    A node may define ``done`` (bool attribute: stop the process) and ``on_shutdown()``.
+    """
+    isolated_env_defaults()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+
+    def _term(signum, frame):  # SIGTERM behaves like Ctrl-C: zero torque, close files, exit
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    nodes: list[Node] = []
+    code = 0
+    try:
+        nodes = [f() for f in factories]
+        executor = make_executor()
+        for n in nodes:
+            executor.add_node(n)
+        while rclpy.ok() and not any(getattr(n, "done", False) for n in nodes):
+            executor.spin_once(timeout_sec=spin_timeout_s)
+        code = max([int(getattr(n, "exit_code", 0)) for n in nodes] or [0])
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for n in nodes:
+            hook = getattr(n, "on_shutdown", None)
+            if hook is not None:
+                try:
+                    hook()
+                except Exception as e:  # noqa: BLE001 - shutting down: report, keep going
+                    print(f"[{n.get_name()}] on_shutdown failed: {e}")
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown()
+    return code
