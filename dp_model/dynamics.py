@@ -32,12 +32,16 @@ def mass_matrix_expr(q2: Any, p: Any) -> tuple[Any, Any, Any]:
     return p[0] + 2 * p[1] * c2, p[2] + p[1] * c2, p[5]
 
 
-def friction_expr(dq: Any, b: Any, cf: Any, d: Any) -> Any:
-    """Viscous + smoothed Coulomb + sqrt-drag friction torque of one joint, N m."""
-    return b * dq + cf * ca.tanh(dq / EPS_RAD_S) + d * dq * ca.sqrt(dq**2 + V0_RAD_S**2)
+def friction_expr(dq: Any, b: Any, cf: Any, d: Any, eps: float = EPS_RAD_S) -> Any:
+    """Viscous + smoothed Coulomb + sqrt-drag friction torque of one joint, N m.
+
+    ``eps`` is the spec's fixed 0.05 rad/s; only a controller's internal prediction model
+    may ask for a wider smoothing (see dp_nmpc), never the plant or the identification.
+    """
+    return b * dq + cf * ca.tanh(dq / eps) + d * dq * ca.sqrt(dq**2 + V0_RAD_S**2)
 
 
-def xdot_expr(x: Any, tau: Any, p: Any) -> Any:
+def xdot_expr(x: Any, tau: Any, p: Any, eps: float = EPS_RAD_S) -> Any:
     """Symbolic forward dynamics M(q) ddq + h + G + tau_f = tau, solved for ddq."""
     q1, q2, dq1, dq2 = x[0], x[1], x[2], x[3]
     m11, m12, m22 = mass_matrix_expr(q2, p)
@@ -47,8 +51,8 @@ def xdot_expr(x: Any, tau: Any, p: Any) -> Any:
     s12 = ca.sin(q1 + q2)
     g1 = p[3] * ca.sin(q1) + p[4] * s12
     g2 = p[4] * s12
-    f1 = friction_expr(dq1, p[6], p[8], p[10])
-    f2 = friction_expr(dq2, p[7], p[9], p[11])
+    f1 = friction_expr(dq1, p[6], p[8], p[10], eps)
+    f2 = friction_expr(dq2, p[7], p[9], p[11], eps)
     r1 = tau[0] - h1 - g1 - f1
     r2 = tau[1] - h2 - g2 - f2
     det = m11 * m22 - m12**2
@@ -57,12 +61,12 @@ def xdot_expr(x: Any, tau: Any, p: Any) -> Any:
     return ca.vertcat(dq1, dq2, ddq1, ddq2)
 
 
-def rk4_expr(x: Any, tau: Any, dt: Any, p: Any) -> Any:
+def rk4_expr(x: Any, tau: Any, dt: Any, p: Any, eps: float = EPS_RAD_S) -> Any:
     """One classic four-stage Runge-Kutta step of length ``dt`` with ``tau`` held."""
-    k1 = xdot_expr(x, tau, p)
-    k2 = xdot_expr(x + dt / 2 * k1, tau, p)
-    k3 = xdot_expr(x + dt / 2 * k2, tau, p)
-    k4 = xdot_expr(x + dt * k3, tau, p)
+    k1 = xdot_expr(x, tau, p, eps)
+    k2 = xdot_expr(x + dt / 2 * k1, tau, p, eps)
+    k3 = xdot_expr(x + dt / 2 * k2, tau, p, eps)
+    k4 = xdot_expr(x + dt * k3, tau, p, eps)
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
@@ -143,10 +147,11 @@ def rk4_step(x: Any, tau: Any, dt: Any, p: Any) -> Any:
 
 
 def energy(x: Any, p: Any) -> Any:
-    """Total mechanical energy of the base-parameter model, J (x (4,) or (n, 4))."""
+    """Total mechanical energy of the base-parameter model, J: a float for x (4,), (n,) for (n, 4)."""
     if _is_symbolic(x, p):
         return _functions()["energy"](x, as_param_vector(p))
-    return _call_numeric(_functions()["energy"], x, [], p)
+    out = _call_numeric(_functions()["energy"], x, [], p)
+    return float(out[0]) if np.ndim(x) == 1 else out
 
 
 def rollout(x0: Any, taus: Any, dts: Any, p: BaseParams | Any, substeps: int = 1) -> np.ndarray:

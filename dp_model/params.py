@@ -95,7 +95,7 @@ class BaseParams:
 
 def validate_values(values: dict[str, Any], source: str = "parameters") -> dict[str, float]:
     """Check names, finiteness and physical sense; return floats. Errors name ``source`` and field."""
-    unknown = sorted(set(values) - set(PARAM_NAMES))
+    unknown = sorted(str(k) for k in set(values) - set(PARAM_NAMES))
     if unknown:
         raise ParamsError(f"{source}: unknown parameter field(s) {unknown}; expected {PARAM_NAMES}")
     missing = [n for n in PARAM_NAMES if n not in values]
@@ -143,15 +143,26 @@ def load_params(path: str | Path) -> BaseParams:
     if not isinstance(doc, dict) or not isinstance(doc.get("parameters"), dict):
         raise ParamsError(f"{path}: field 'parameters' (a mapping of the 12 values) is missing")
     values = validate_values(doc["parameters"], str(path))
-    fixed = doc.get("fixed", {}) or {}
+    fixed = doc.get("fixed") or {}
+    if not isinstance(fixed, dict):
+        raise ParamsError(f"{path}: field 'fixed' must be a mapping (eps, v0), got {fixed!r}")
     for name, expected in (("eps", EPS_RAD_S), ("v0", V0_RAD_S)):
-        if name in fixed and not math.isclose(float(fixed[name]), expected):
-            raise ParamsError(f"{path}: field 'fixed.{name}' = {fixed[name]} but the model fixes "
+        if name not in fixed:
+            continue
+        try:
+            same = math.isclose(float(fixed[name]), expected)
+        except (TypeError, ValueError):
+            same = False
+        if not same:
+            raise ParamsError(f"{path}: field 'fixed.{name}' = {fixed[name]!r} but the model fixes "
                               f"{name} = {expected}")
-    params = BaseParams(**values, provenance=dict(doc.get("provenance") or {}))
+    provenance = doc.get("provenance") or {}
+    if not isinstance(provenance, dict):
+        raise ParamsError(f"{path}: field 'provenance' must be a mapping, got {type(provenance).__name__}")
+    params = BaseParams(**values, provenance=dict(provenance))
     stored = doc.get("sha256")
-    if stored is not None and stored != params.sha256():
-        raise ParamsError(f"{path}: field 'sha256' ({stored[:12]}...) does not match the values "
+    if stored is not None and str(stored) != params.sha256():
+        raise ParamsError(f"{path}: field 'sha256' ({str(stored)[:12]}...) does not match the values "
                           f"({params.sha256()[:12]}...): the file was edited by hand?")
     return params
 

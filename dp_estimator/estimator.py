@@ -1,0 +1,323 @@
+"""Continuous angles and filtered joint velocity from raw CloudPendulum samples (no ROS).
+
+Two methods, chosen by ``EstimatorConfig.method``:
+
+``"kalman"`` (default)
+    An extended Kalman filter on the ``dp_model`` dynamics. Prediction: RK4 of the base-parameter
+    model over the *measured* step with the applied torque (``dp_model.multi_step_function``),
+    plus white-acceleration process noise; correction: the unwrapped position and the hardware
+    velocity, the latter modelled as lagging the true velocity by ``hw_lag_s``
+    (dq_hw = dq - hw_lag_s * ddq). Prediction, Jacobian and correction are one CasADi call.
+``"seed"``
+    The spec's filter: wrapped position difference over the measured step fused with the
+    hardware velocity (complementary weight ``w_pos``), a ``median_window``-sample median, then
+    an EMA with ``ema_alpha``.
+
+Chosen by measurement (``python benchmarks/estimator_real.py``: 16 cell-202 free swings and
+chirps, ~170 Hz with network-jittered steps, reference = zero-phase derivative of the recorded
+positions, model = shipped cell-203 parameters): mean per-recording velocity error p95 of the
+Kalman filter 0.94 rad/s, raw hardware velocity 1.25 rad/s, ``seed`` 2.29 rad/s (its median and
+EMA add lag); the Kalman filter is the best of the three on every recording.
+
+Robustness (both methods): a step ``dt <= 0`` (repeated or out-of-order sample) returns the last
+estimate unchanged; a gap longer than ``gap_s`` re-initialises the velocity from the hardware
+value instead of differentiating across it; a sample with a non-finite or out-of-range position
+or velocity is rejected (``rejected`` is set, the last good estimate is returned). Unwrapping
+adds the wrapped difference of consecutive raw angles, so any number of turns is followed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from dp_model import (
+    NX,
+    BaseParams,
+    BufferedFunction,
+    load_params,
+    load_shipped,
+    multi_step_function,
+    xdot_function,
+)
+
+METHODS = ("kalman", "seed")
+_IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Estimator settings (SI units). Defaults are the measured best on cell-202 recordings."""
+
+    method: str = "kalman"            # "kalman" (default) or "seed" (the spec's filter)
+    # -- seed
+    w_pos: float = 0.70               # complementary weight of the position difference
+    median_window: int = 3            # samples
+    ema_alpha: float = 0.55           # weight of the newest value
+    # -- kalman
+    params: str = "cell203"           # shipped parameter set name or a YAML path
+    sigma_acc_rad_s2: tuple[float, float] = (10.0, 30.0)   # model error as white acceleration
+    sigma_q_rad: float = 0.002        # position measurement noise
+    sigma_dq_hw_rad_s: float = 1.2    # hardware velocity measurement noise
+    hw_lag_s: float = 0.003           # lag of the hardware velocity behind the true one
+    max_substep_s: float = 0.005      # RK4 substep bound of the prediction
+    reset_innovation_rad: float = 0.5  # a larger position innovation re-initialises the filter
+    gate_sigma: float = 8.0           # position innovations beyond this many SDs are not trusted
+    max_gated: int = 3                # more untrusted steps in a row re-initialise the filter
+    # -- robustness (both)
+    gap_s: float = 0.05               # longer steps re-initialise the velocity from the hardware
+    max_abs_position_rad: float = 1.0e4   # |q_raw| above this: sample rejected
+    max_abs_velocity_rad_s: float = 100.0  # |dq_hw| above this: sample rejected
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"EstimatorConfig.method '{self.method}': expected one of {METHODS}")
+        if self.median_window < 1:
+            raise ValueError("EstimatorConfig.median_window must be >= 1")
+        if not 0.0 < self.ema_alpha <= 1.0:
+            raise ValueError("EstimatorConfig.ema_alpha must be in (0, 1]")
+        if len(self.sigma_acc_rad_s2) != 2:
+            raise ValueError("EstimatorConfig.sigma_acc_rad_s2 needs 2 values (shoulder, elbow)")
+
+
+@cache
+def _ekf_function(substeps: int) -> ca.Function:
+    """One EKF step: (x, P, tau, h, z, qn, rn, lag, p) -> (x+, P+, innovation, normalised innovation).
+
+    x (4,), P (4, 4), tau (2,) N m, h substep s (``substeps`` RK4 steps of h), z = [q, dq_hw],
+    qn (2,) acceleration noise SD rad/s^2, rn (4,) measurement noise SD, lag s, p (12,).
+    """
+    x = ca.SX.sym("x", NX)
+    P = ca.SX.sym("P", NX, NX)
+    tau = ca.SX.sym("tau", 2)
+    h = ca.SX.sym("h")
+    z = ca.SX.sym("z", NX)
+    qn = ca.SX.sym("qn", 2)
+    rn = ca.SX.sym("rn", NX)
+    lag = ca.SX.sym("lag")
+    p = ca.SX.sym("p", 12)
+    x_pred = multi_step_function(substeps)(x, tau, h, p)
+    F = ca.jacobian(x_pred, x)
+    dt = substeps * h
+    Q = ca.SX.zeros(NX, NX)
+    for j in range(2):           # continuous white acceleration on joint j, integrated over dt
+        s2 = qn[j] ** 2
+        Q[j, j] = s2 * dt**3 / 3
+        Q[j, j + 2] = Q[j + 2, j] = s2 * dt**2 / 2
+        Q[j + 2, j + 2] = s2 * dt
+    P_pred = F @ P @ F.T + Q
+    xs = ca.SX.sym("xs", NX)      # measurement model z = [q, dq - lag * ddq], linearised at x_pred
+    zs = ca.vertcat(xs[0:2], xs[2:4] - lag * xdot_function()(xs, tau, p)[2:4])
+    meas = ca.Function("meas", [xs, tau, lag, p], [zs, ca.jacobian(zs, xs)])
+    z_pred, H = meas(x_pred, tau, lag, p)
+    S = H @ P_pred @ H.T + ca.diag(rn**2)
+    K = ca.solve(S, H @ P_pred).T
+    innov = z - z_pred
+    x_post = x_pred + K @ innov
+    IKH = ca.SX.eye(NX) - K @ H
+    P_post = IKH @ P_pred @ IKH.T + K @ ca.diag(rn**2) @ K.T
+    P_post = 0.5 * (P_post + P_post.T)
+    nis = innov / ca.sqrt(ca.diag(S))   # normalised innovation per component
+    return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p],
+                       [x_post, P_post, innov, nis])
+
+
+def _load_model(spec: str | BaseParams) -> BaseParams:
+    if isinstance(spec, BaseParams):
+        return spec
+    if spec.endswith((".yaml", ".yml")) or Path(spec).is_file():
+        return load_params(spec)
+    return load_shipped(spec)
+
+
+@dataclass
+class _Counters:
+    samples: int = 0
+    rejected: int = 0
+    repeats: int = 0
+    gaps: int = 0
+    resets: int = 0
+    gated: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class VelocityEstimator:
+    """Continuous angles and filtered velocity from raw CloudPendulum samples.
+
+    ``update(t [s], q_raw (2,) rad (wrapped or not), dq_hw (2,) rad/s, tau (2,) N m or None)
+    -> (q (2,) rad continuous, dq (2,) rad/s)``; ``tau`` is the torque applied since the
+    previous sample (None: the last one given, initially zero). After each call ``rejected``
+    tells whether the sample was refused and ``status`` is one of ``init``, ``ok``, ``repeat``,
+    ``gap``, ``reset``, ``rejected``.
+
+    Parameters
+    ----------
+    config : EstimatorConfig, optional
+        Method and tuning; default ``EstimatorConfig()`` (Kalman filter).
+    params : BaseParams, optional
+        Model of the Kalman prediction; default from ``config.params``.
+    """
+
+    def __init__(self, config: EstimatorConfig | None = None, params: BaseParams | None = None) -> None:
+        self.config = config or EstimatorConfig()
+        self.counters = _Counters()
+        self.rejected = False
+        self.status = "init"
+        self._p = None
+        if self.config.method == "kalman":
+            self._p = _load_model(params if params is not None else self.config.params).to_vector()
+        self._fns: dict[int, BufferedFunction] = {}
+        c = self.config
+        self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
+        self._gated = 0
+        self._tau = np.zeros(2)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Forget the history; the next sample initialises the estimate."""
+        self._t: float | None = None
+        self._q_raw = np.zeros(2)
+        self._q = np.zeros(2)           # continuous measured angle
+        self._x = np.zeros(NX)          # estimate [q, dq]
+        self._P = np.eye(NX)
+        self._hist: deque[np.ndarray] = deque(maxlen=self.config.median_window)
+        self._ema = np.zeros(2)
+
+    @property
+    def initialised(self) -> bool:
+        return self._t is not None
+
+    @property
+    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """Last good (q (2,) rad, dq (2,) rad/s) (copies)."""
+        return self._x[0:2].copy(), self._x[2:4].copy()
+
+    # ------------------------------------------------------------------ update
+
+    def update(self, t: float, q_raw: Any, dq_hw: Any, tau: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """Process one raw sample; see the class docstring."""
+        cfg = self.config
+        self.counters.samples += 1
+        if tau is not None:
+            tau_a = np.asarray(tau, dtype=float).reshape(2)
+            if np.all(np.isfinite(tau_a)):
+                self._tau = tau_a
+        qr = np.asarray(q_raw, dtype=float).reshape(2)
+        dqh = np.asarray(dq_hw, dtype=float).reshape(2) if dq_hw is not None else np.full(2, np.nan)
+        if (not math.isfinite(t) or not np.all(np.isfinite(qr)) or not np.all(np.isfinite(dqh))
+                or np.any(np.abs(qr) > cfg.max_abs_position_rad)
+                or np.any(np.abs(dqh) > cfg.max_abs_velocity_rad_s)):
+            return self._reject()
+        if self._t is None:
+            self._init(t, qr, qr.copy(), dqh)
+            self.status = "init"
+            return self.estimate
+        dt = t - self._t
+        if dt <= 0.0:
+            self.counters.repeats += 1
+            self.rejected = False
+            self.status = "repeat"
+            return self.estimate
+        q = self._q + _wrap(qr - self._q_raw)
+        if dt > cfg.gap_s:
+            self.counters.gaps += 1
+            self._init(t, qr, q, dqh)
+            self.status = "gap"
+            return self.estimate
+        if cfg.method == "seed":
+            self._seed_step(dt, q, dqh)
+            self.status = "ok"
+        else:
+            self.status = "reset" if self._kalman_step(dt, q, dqh) else "ok"
+        self._t, self._q_raw, self._q = t, qr, q
+        self.rejected = False
+        return self.estimate
+
+    def _reject(self) -> tuple[np.ndarray, np.ndarray]:
+        self.counters.rejected += 1
+        self.rejected = True
+        self.status = "rejected"
+        return self.estimate
+
+    def _init(self, t: float, qr: np.ndarray, q: np.ndarray, dqh: np.ndarray) -> None:
+        self._t, self._q_raw, self._q = t, qr, q
+        self._x = np.concatenate([q, dqh])
+        cfg = self.config
+        self._P = np.diag([cfg.sigma_q_rad**2] * 2 + [cfg.sigma_dq_hw_rad_s**2] * 2)
+        self._hist.clear()
+        self._hist.append(dqh.copy())
+        self._ema = dqh.copy()
+        self._gated = 0
+        self.rejected = False
+
+    def _seed_step(self, dt: float, q: np.ndarray, dqh: np.ndarray) -> None:
+        cfg = self.config
+        fused = cfg.w_pos * (q - self._q) / dt + (1.0 - cfg.w_pos) * dqh
+        self._hist.append(fused)
+        med = np.median(np.asarray(self._hist), axis=0)
+        self._ema = cfg.ema_alpha * med + (1.0 - cfg.ema_alpha) * self._ema
+        self._x[0:2] = q
+        self._x[2:4] = self._ema
+
+    def _kalman_step(self, dt: float, q: np.ndarray, dqh: np.ndarray) -> bool:
+        """One EKF step; True if the filter had to be re-initialised from the measurement.
+
+        A position innovation beyond ``gate_sigma`` standard deviations (a stale position behind a
+        late stamp, as after CloudPendulum network gaps) is not trusted: that step is corrected by
+        the hardware velocity only. A huge one, or ``max_gated`` gated steps in a row, re-initialise.
+        """
+        cfg = self.config
+        n = max(1, math.ceil(dt / cfg.max_substep_s - 1e-9))
+        fn = self._fns.get(n)
+        if fn is None:
+            fn = self._fns[n] = BufferedFunction(_ekf_function(n))
+            fn.inputs[5][...] = cfg.sigma_acc_rad_s2
+            fn.inputs[7][...] = cfg.hw_lag_s
+            fn.inputs[8][...] = self._p
+        ins, out = fn.inputs, fn.outputs
+        ins[0][...] = self._x
+        ins[1][...] = self._P.reshape(-1, order="F")
+        ins[2][...] = self._tau
+        ins[3][...] = dt / n
+        ins[4][0:2] = q
+        ins[4][2:4] = dqh
+        ins[6][...] = self._rn
+        fn()
+        if np.any(np.abs(out[2][0:2]) > cfg.reset_innovation_rad) or not np.all(np.isfinite(out[0])):
+            return self._reinit(q, dqh)
+        if np.any(np.abs(out[3][0:2]) > cfg.gate_sigma):
+            self._gated += 1
+            self.counters.gated += 1
+            if self._gated > cfg.max_gated:
+                return self._reinit(q, dqh)
+            ins[6][0:2] = _IGNORE_SD
+            fn()
+        else:
+            self._gated = 0
+        self._x[...] = out[0]
+        self._P[...] = out[1].reshape(NX, NX, order="F")
+        return False
+
+    def _reinit(self, q: np.ndarray, dqh: np.ndarray) -> bool:
+        self.counters.resets += 1
+        self._init(self._t if self._t is not None else 0.0, self._q_raw, q, dqh)
+        return True
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    """Wrap to [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+__all__ = ["EstimatorConfig", "VelocityEstimator", "METHODS"]

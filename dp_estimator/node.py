@@ -1,0 +1,69 @@
+"""``dp-estimator``: /joint_states (+ /command torque) -> VelocityEstimator -> /state.
+
+/state carries the continuous angles, the filtered velocity and, as effort, the last applied
+torque, stamped with the *input* sample's stamp (the lock-step contract: the plant advances when a
+/command with that stamp comes back). A rejected sample (NaN, out of range) publishes nothing, so
+the supervisor's freshness rule zeroes the torque if rejections persist.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from dp_msgs_py import arrays_to_joint_state, joint_state_to_arrays, qos, topics
+from dp_msgs_py.runtime import declare_dataclass, run_nodes
+
+from .estimator import EstimatorConfig, VelocityEstimator
+
+
+class EstimatorNode(Node):
+    """Thin shell around ``VelocityEstimator``; parameters = ``EstimatorConfig`` + ``params_file``."""
+
+    def __init__(self, **kw) -> None:
+        super().__init__("estimator", **kw)
+        cfg = declare_dataclass(self, EstimatorConfig)
+        params_file = str(self.declare_parameter("params_file", "").value)
+        if params_file:
+            cfg = replace(cfg, params=params_file)
+        self.estimator = VelocityEstimator(cfg)
+        self._tau = np.zeros(2)
+        self._pub = self.create_publisher(JointState, topics.STATE, qos.CONTROL)
+        self.create_subscription(JointState, topics.JOINT_STATES, self._on_sample, qos.CONTROL)
+        self.create_subscription(JointState, topics.COMMAND, self._on_command, qos.CONTROL)
+        self.get_logger().info(f"estimator method '{cfg.method}', model '{cfg.params}'")
+
+    def _on_command(self, msg: JointState) -> None:
+        try:
+            tau = joint_state_to_arrays(msg)[3]
+        except ValueError:
+            return
+        if tau is not None and np.all(np.isfinite(tau)):
+            self._tau = tau
+
+    def _on_sample(self, msg: JointState) -> None:
+        try:
+            t, q_raw, dq_hw, _ = joint_state_to_arrays(msg)
+        except ValueError as e:
+            self.get_logger().warning(f"bad /joint_states: {e}", throttle_duration_sec=1.0)
+            return
+        if q_raw is None:
+            q_raw = np.full(2, np.nan)
+        q, dq = self.estimator.update(t, q_raw, dq_hw, self._tau)
+        if self.estimator.rejected:
+            self.get_logger().warning(
+                f"rejected sample at t={t:.4f} ({self.estimator.counters.rejected} so far)",
+                throttle_duration_sec=1.0)
+            return
+        self._pub.publish(arrays_to_joint_state(msg.header.stamp, q, dq, self._tau))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_nodes([EstimatorNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,409 @@
+"""SQP-RTI NMPC (one Gauss-Newton QP per update) tracking an offline swing-up reference.
+
+Per update: ``feedback(t, x)`` (state in -> command out: one compiled call that sets up the QP
+from the measurement, one DAQP solve) and then ``prepare()`` (iterate update, shift, one
+compiled call that linearises all stages and condenses).  ``step`` does both.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from dp_model import BaseParams, BufferedFunction, load_params, multi_step_function
+
+from .codegen import compiled
+from .condensing import QpLayout, build_feedback_setup, build_preparation, qp_structure
+from .config import NmpcConfig, load_config
+from .terminal import hold_start_index, upright_lqr_cost
+
+STATUS_OK = 0
+STATUS_QP_FAILED = 1
+STATUS_NAN_STATE = 2
+
+
+class RtiController:
+    """SQP-RTI tracking controller.
+
+    Parameters
+    ----------
+    params : BaseParams
+        Controller model.
+    X_ref : (4, n) reference states on the ``dt`` grid, U_ref : (2, n-1) reference torques.
+    config : NmpcConfig
+        Horizon, weights, bounds, solver options (``dt`` must equal ``config.node_dt_s``).
+    """
+
+    def __init__(self, params: BaseParams, X_ref: np.ndarray, U_ref: np.ndarray, dt: float,
+                 config: NmpcConfig) -> None:
+        if not math.isclose(dt, config.node_dt_s, rel_tol=1e-9):
+            raise ValueError(f"reference dt {dt} s differs from the NMPC node_dt_s "
+                             f"{config.node_dt_s} s")
+        X_ref = np.asarray(X_ref, dtype=float)
+        U_ref = np.asarray(U_ref, dtype=float)
+        if X_ref.shape[0] != 4 or U_ref.shape != (2, X_ref.shape[1] - 1):
+            raise ValueError(f"reference shapes X {X_ref.shape}, U {U_ref.shape}: "
+                             "expected (4, n) and (2, n-1)")
+        if not (np.isfinite(X_ref).all() and np.isfinite(U_ref).all()):
+            raise ValueError("reference contains non-finite values")
+        self.config = config
+        self.params = params
+        N = config.horizon
+        self.N = N
+        self.active = config.active_joints
+        nu = len(self.active)
+        self.nu = nu
+
+        eps = config.model_coulomb_eps_rad_s
+        m = min(int(config.soft_rows), 2 * N)
+        prep, layout = build_preparation(N, self.active, config.rk4_substeps, eps,
+                                         config.shooting == "single", m)
+        fb = build_feedback_setup(N, self.active, eps, m)
+        self.layout: QpLayout = layout
+        if config.codegen:
+            tag = f"rti_N{N}_s{config.rk4_substeps}_m{m}_{'_'.join(map(str, self.active))}"
+            prep, fb = compiled([prep, fb], list(config.codegen_flags), name=tag)
+        Hs, As, self._H_const, self._A_const = qp_structure(layout, config.slack_Z)
+        opts: dict[str, Any] = {"error_on_fail": False}
+        if config.qp_solver == "qpoases":
+            opts.update({"printLevel": "none"})
+        self._qp_fn = ca.conic("rti_qp", config.qp_solver, {"h": Hs, "a": As}, opts)
+        self._prep = BufferedFunction(prep)
+        self._fb = BufferedFunction(fb)
+        self._qp = BufferedFunction(self._qp_fn)
+        self._single = config.shooting == "single"
+        self._wire_buffers()
+
+        # Padded reference (hold the last node) so any window is one slice.
+        n = X_ref.shape[1]
+        self.n_ref = n
+        Ua = U_ref[self.active, :]
+        self._Xpad = np.concatenate([X_ref, np.repeat(X_ref[:, -1:], N + 2, axis=1)], axis=1)
+        self._Upad = np.concatenate([Ua, np.zeros((nu, N + 2))], axis=1)
+        self.X_ref, self.U_ref, self.dt = X_ref, U_ref, dt
+
+        ub = np.asarray(config.torque_upper())[self.active]
+        self._ubu, self._lbu = ub, -ub
+        slew = np.asarray(config.slew_rate_nm_s, dtype=float) if config.slew_rate_nm_s else None
+        self._slew = (slew[self.active] * config.control_period_s if slew is not None
+                      else np.full(nu, 1e20))
+        R_a = np.asarray(config.R, dtype=float)[self.active]
+        tail = [config.slack_Z, config.slack_z, config.velocity_max_rad_s, dt]
+        Qf_diag = np.diag(np.asarray(config.Qf, dtype=float))
+        self._w_track = np.concatenate([config.Q, Qf_diag.ravel(order="F"), R_a, tail])
+        self.hold_start = hold_start_index(X_ref)
+        if config.terminal_cost_hold == "lqr":
+            P = upright_lqr_cost(params, self.active, np.asarray(config.Q, dtype=float), R_a, dt,
+                                 config.rk4_substeps)
+            self._w_hold = np.concatenate([config.Q, P.ravel(order="F"), R_a, tail])
+        else:
+            self._w_hold = self._w_track.copy()
+        self._prep.inputs[5][...] = self._w_track
+        self._hold_weights = False
+        pv = params.to_vector()
+        self._prep.inputs[4][...] = pv
+        fi = self._fb_in
+        self._fb.inputs[fi["p"]][...] = pv
+        self._fb.inputs[fi["vmax"]][...] = config.velocity_max_rad_s
+        self._fb.inputs[fi["z"]][...] = config.slack_z
+        self._fb.inputs[fi["lbu"]][...] = self._lbu
+        self._fb.inputs[fi["ubu"]][...] = self._ubu
+        self._fb.inputs[fi["slew"]][...] = self._slew
+        self._fb.inputs[fi["tau_lat"]][...] = config.latency_compensation_s
+        self._predict = BufferedFunction(multi_step_function(1))
+        self._predict.inputs[3][...] = pv
+        self.reset()
+
+    # ------------------------------------------------------------------ construction helpers
+
+    @classmethod
+    def from_files(cls, params_path: str | Path, reference_path: str | Path, robot: str,
+                   mode: str = "compliant", config: NmpcConfig | None = None) -> RtiController:
+        """Controller for ``robot``/``mode`` from a parameter YAML and a reference ``.npz``.
+
+        The reference must have been computed for exactly these parameters (sha256), this robot
+        and this mode; otherwise a ValueError names the file and the mismatching field.
+        """
+        from dp_reference.reference_file import load_reference
+
+        params = load_params(params_path)
+        ref = load_reference(reference_path, params=params, robot=robot, mode=mode)
+        cfg = config or load_config(robot, mode)
+        if cfg.robot != robot or cfg.mode != mode:
+            raise ValueError(f"config is for {cfg.robot}/{cfg.mode}, not {robot}/{mode}")
+        return cls(params, ref.X, ref.U, ref.dt, cfg)
+
+    def _wire_buffers(self) -> None:
+        """Share memory between producer outputs and consumer inputs (no copies in the loop)."""
+        P, Fb, Qp = self._prep, self._fb, self._qp
+        qp_in = {n: i for i, n in enumerate(self._qp_fn.name_in())}
+        fb_in = {n: i for i, n in enumerate(Fb.fn.name_in())}
+        prep_out = {n: i for i, n in enumerate(P.fn.name_out())}
+        fb_out = {n: i for i, n in enumerate(Fb.fn.name_out())}
+
+        def share(src: BufferedFunction, out_idx: int, dst: BufferedFunction, in_idx: int) -> None:
+            arr = src.outputs[out_idx]
+            dst.inputs[in_idx] = arr
+            dst._buf.set_arg(in_idx, memoryview(arr))
+
+        for name in ("g0", "F"):
+            share(P, prep_out[name], Fb, fb_in[name])
+        for name in ("g", "lba", "uba", "lbx", "ubx"):
+            share(Fb, fb_out[name], Qp, qp_in[name])
+        L = self.layout
+        # QP matrices: constant slack blocks once, torque blocks copied after each preparation.
+        self._qp_h = Qp.inputs[qp_in["h"]].reshape((L.nv, L.nv), order="F")
+        self._qp_a = Qp.inputs[qp_in["a"]].reshape((L.nc, L.nv), order="F")
+        self._qp_h[...] = self._H_const
+        self._qp_a[...] = self._A_const
+        self._Huu = P.outputs[prep_out["H"]].reshape((L.n_du, L.n_du), order="F")
+        self._Gv = P.outputs[prep_out["Gv"]].reshape((L.n_vel, L.n_du), order="F")
+        self._Vc = P.outputs[prep_out["Vc"]]
+        self._CV = P.outputs[prep_out["CV"]].reshape((L.n_vel, 4), order="F")
+        self._Vs = Fb.inputs[fb_in["Vs"]]
+        self._CVs = Fb.inputs[fb_in["CVs"]].reshape((L.m, 4), order="F")
+        self.soft_rows = np.arange(L.m)
+        self._fb_in = fb_in
+        self._qp_x = Qp.outputs[self._qp_fn.name_out().index("x")]
+        self._qp_cost = Qp.outputs[self._qp_fn.name_out().index("cost")]
+        self._d = Fb.outputs[fb_out["d"]]
+        self._x0 = Fb.outputs[fb_out["x0"]]
+        o = prep_out
+        self._Phi = P.outputs[o["Phi"]]
+        self._Gam = P.outputs[o["Gam"]]
+        self._c = P.outputs[o["c"]]
+        self._xbar_sim = P.outputs[o["xbar_sim"]].reshape((4, self.layout.N + 1), order="F")
+        self._Phi_m = self._Phi.reshape((4 * L.N, 4), order="F")
+        self._Gam_m = self._Gam.reshape((4 * L.N, L.n_du), order="F")
+        # Views of the preparation inputs (column-major (4, N+1) etc.).
+        N, nu = L.N, L.nu
+        self._xbar = P.inputs[0].reshape((4, N + 1), order="F")
+        self._ubar = P.inputs[1].reshape((nu, N), order="F")
+        self._xref = P.inputs[2].reshape((4, N + 1), order="F")
+        self._uref = P.inputs[3].reshape((nu, N), order="F")
+        # The feedback reads ubar and xbar0 straight from the preparation's inputs.
+        share_in = [("ubar", P.inputs[1])]
+        for name, arr in share_in:
+            Fb.inputs[fb_in[name]] = arr
+            Fb._buf.set_arg(fb_in[name], memoryview(arr))
+        self._fb_xmeas = Fb.inputs[fb_in["x_meas"]]
+        self._fb_uprev = Fb.inputs[fb_in["u_prev"]]
+        self._fb_xbar0 = Fb.inputs[fb_in["xbar0"]]
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Forget the start time and the iterate; the next ``step`` starts the reference clock."""
+        self.t0: float | None = None
+        self.ref_index = 0
+        self._tau_prep = math.nan   # reference time (s since t0) the current QP was prepared for
+        self.u_prev = np.zeros(2)
+        self.failures = 0
+        self.consecutive_failures = 0
+        self.late_preparations = 0
+        self.updates = 0
+        self._initialised = False
+        self._last_ok = False
+        self._last_t = 0.0
+
+    def reference_index(self, t: float) -> int:
+        """floor((t - t0) / dt), clipped to the last node (the hold)."""
+        if self.t0 is None:
+            return 0
+        return min(int(math.floor((t - self.t0) / self.dt + 1e-9)), self.n_ref - 1)
+
+    def _window_at(self, tau: float, out_x: np.ndarray, out_u: np.ndarray) -> None:
+        """Reference nodes for a horizon starting ``tau`` s after t0 (floor or interpolated)."""
+        N = self.N
+        f = max(tau, 0.0) / self.dt
+        i = min(int(math.floor(f + 1e-9)), self.n_ref - 1)
+        if self.config.reference_timing == "floor":
+            self._set_terminal_weight(i + N >= self.hold_start)
+            out_x[...] = self._Xpad[:, i:i + N + 1]
+            out_u[...] = self._Upad[:, i:i + N]
+            return
+        self._set_terminal_weight(f + N >= self.hold_start)
+        fr = min(max(f - i, 0.0), 1.0)
+        out_x[...] = self._Xpad[:, i:i + N + 1]
+        out_x += fr * (self._Xpad[:, i + 1:i + N + 2] - out_x)
+        out_u[...] = self._Upad[:, i:i + N]
+        out_u += fr * (self._Upad[:, i + 1:i + N + 1] - out_u)
+
+    def _set_terminal_weight(self, hold: bool) -> None:
+        """LQR terminal cost once the horizon ends inside the upright hold (see terminal.py)."""
+        if hold != self._hold_weights:
+            self._prep.inputs[5][...] = self._w_hold if hold else self._w_track
+            self._hold_weights = hold
+
+    def _init_iterate(self, tau: float) -> None:
+        self._window_at(tau, self._xref, self._uref)
+        self._xbar[...] = self._xref
+        self._ubar[...] = self._uref
+        self._tau_prep = tau
+
+    def _advance(self, tau: float) -> None:
+        """Move the iterate and the reference window from the prepared time to ``tau``.
+
+        The iterate is shifted by the elapsed fraction of a node (interpolated between nodes,
+        the tail following the reference), so a 400 Hz update on a 20 ms grid warm-starts
+        from a time-consistent guess.  In ``floor`` timing it moves by whole nodes only.
+        """
+        N = self.N
+        if self.config.reference_timing == "floor":
+            s = int(math.floor(max(tau, 0) / self.dt + 1e-9)) - int(
+                math.floor(max(self._tau_prep, 0) / self.dt + 1e-9))
+        else:
+            s = (tau - self._tau_prep) / self.dt
+        if s <= 0:
+            if s < 0:
+                self._init_iterate(tau)
+            self._tau_prep = tau
+            return
+        if s >= N:
+            self._init_iterate(tau)
+            return
+        old_tail_x = self._xref[:, N].copy()
+        old_tail_u = self._uref[:, N - 1].copy()
+        j = int(math.floor(s))
+        fr = s - j
+        if j:
+            self._xbar[:, :N + 1 - j] = self._xbar[:, j:].copy()
+            self._ubar[:, :N - j] = self._ubar[:, j:].copy()
+        self._window_at(tau, self._xref, self._uref)
+        if j:
+            self._xbar[:, N + 1 - j:] = self._xref[:, N + 1 - j:]
+            self._ubar[:, N - j:] = self._uref[:, N - j:]
+        if fr > 0:
+            xb, ub = self._xbar, self._ubar
+            last_x = xb[:, N] + (self._xref[:, N] - old_tail_x if not j else 0.0)
+            last_u = ub[:, N - 1] + (self._uref[:, N - 1] - old_tail_u if not j else 0.0)
+            xb[:, :N] += fr * (xb[:, 1:] - xb[:, :N])
+            ub[:, :N - 1] += fr * (ub[:, 1:] - ub[:, :N - 1])
+            xb[:, N] = last_x
+            ub[:, N - 1] = last_u
+        self._tau_prep = tau
+
+    def _run_preparation(self) -> None:
+        self._prep()
+        if self._single:
+            self._xbar[:, 1:] = self._xbar_sim[:, 1:]
+        self._fb_xbar0[...] = self._xbar[:, 0]
+        # QP assembly: torque block of H, and the m node velocities closest to the bound as
+        # soft rows (the rest are at least that far below it at the linearisation point).
+        L = self.layout
+        self._qp_h[:L.n_du, :L.n_du] = self._Huu
+        if L.m < L.n_vel:
+            rows = np.argpartition(-np.abs(self._Vc), L.m - 1)[:L.m]
+        else:
+            rows = self.soft_rows
+        self.soft_rows = rows
+        G = self._Gv[rows]
+        self._qp_a[:L.m, :L.n_du] = G
+        self._qp_a[L.m:, :L.n_du] = G
+        self._Vs[...] = self._Vc[rows]
+        self._CVs[...] = self._CV[rows]
+
+    # ------------------------------------------------------------------ the loop
+
+    def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """State in, command out: (u (2,) N m, info). Runs only the feedback QP when prepared."""
+        t_start = time.perf_counter()
+        x = np.asarray(x, dtype=float)
+        if x.shape != (4,) or not np.isfinite(x).all():
+            self.failures += 1
+            self._last_ok = False
+            return np.zeros(2), {"status": STATUS_NAN_STATE, "solve_time_s": 0.0,
+                                 "feedback_time_s": 0.0, "ref_index": self.ref_index,
+                                 "cost": float("nan"), "qp_iterations": 0}
+        if self.t0 is None:
+            self.t0 = t
+        tau = t - self.t0
+        late_prep = False
+        if not self._initialised:
+            self._init_iterate(tau)
+            self._xbar[:, 0] = x
+            self._run_preparation()
+            self._initialised = True
+            late_prep = True
+        elif abs(tau - self._tau_prep) > 0.25 * self.config.control_period_s:
+            # The update came at another time than the preparation assumed (jitter, a gap).
+            self._advance(tau)
+            self._run_preparation()
+            late_prep = True
+            self.late_preparations += 1
+        i = self.reference_index(t)
+        self.ref_index = i
+        self._fb_xmeas[...] = x
+        self._fb_uprev[...] = self.u_prev
+        self._fb()
+        self._qp()
+        du = self._qp_x
+        ok = bool(np.isfinite(du).all())
+        u = np.zeros(2)
+        if ok:
+            ua = self._ubar[:, 0] + du[:self.nu]
+            ok = bool(np.all(ua <= self._ubu + 1e-9) and np.all(ua >= self._lbu - 1e-9))
+            u[self.active] = np.clip(ua, self._lbu, self._ubu)
+        status = STATUS_OK
+        if not ok:
+            u[:] = 0.0
+            status = STATUS_QP_FAILED
+            self.failures += 1
+            self.consecutive_failures += 1
+        else:
+            self.consecutive_failures = 0
+        t_fb = time.perf_counter() - t_start
+        self._last_t = t
+        self._last_ok = ok
+        self.u_prev = u
+        self.updates += 1
+        info = {"status": status, "feedback_time_s": t_fb, "solve_time_s": t_fb,
+                "ref_index": i, "cost": float(self._qp_cost[0]), "qp_iterations": -1,
+                "late_preparation": late_prep}
+        return u, info
+
+    def prepare(self) -> float:
+        """Iterate update, shift to the expected next update time, linearise + condense.
+
+        Returns the preparation time in s.
+        """
+        t_start = time.perf_counter()
+        N, nu = self.N, self.nu
+        if self._last_ok:
+            du = self._qp_x[:self.layout.n_du]
+            dx = self._Phi_m @ self._d + self._Gam_m @ du + self._c
+            self._xbar[:, 1:] += dx.reshape((N, 4)).T
+            self._xbar[:, 0] = self._x0
+            self._ubar += du.reshape((N, nu)).T
+        if self.consecutive_failures >= self.config.max_consecutive_failures:
+            self._init_iterate(self._tau_prep)
+            self.consecutive_failures = 0
+        tau_next = self._last_t + self.config.control_period_s - (self.t0 or 0.0)
+        self._advance(tau_next)
+        # Linearise the first stage at the state expected at the next update.
+        pr = self._predict
+        pr.inputs[0][...] = self._x0
+        pr.inputs[1][...] = self.u_prev
+        pr.inputs[2][...] = self.config.control_period_s
+        pr()
+        self._xbar[:, 0] = pr.outputs[0]
+        self._run_preparation()
+        return time.perf_counter() - t_start
+
+    def step(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """One update: feedback (command) then preparation for the next one."""
+        t_start = time.perf_counter()
+        u, info = self.feedback(t, x)
+        if info["status"] != STATUS_NAN_STATE:
+            info["preparation_time_s"] = self.prepare()
+        info["solve_time_s"] = time.perf_counter() - t_start
+        return u, info
+
+    def predicted_trajectory(self) -> np.ndarray:
+        """The current iterate xbar (4, N+1) (node 0 = linearisation state)."""
+        return self._xbar.copy()

@@ -1,0 +1,196 @@
+"""``dp-sysid``: import archives to bags, design/run excitations, fit and validate parameters."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+from dp_model import ParamsError, load_params, load_shipped, save_params
+
+from .bags import read_trajectory, write_trajectory
+from .config import load_fit_config
+from .trajectory import SysidError
+
+
+def expand_bags(paths: list[str]) -> list[Path]:
+    """Bag folders; a folder of bag folders (no metadata.yaml of its own) expands, sorted."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir() and not (p / "metadata.yaml").exists():
+            subs = sorted(d for d in p.iterdir() if (d / "metadata.yaml").exists())
+            if not subs:
+                raise SysidError(f"{p}: neither a bag (metadata.yaml) nor a folder of bags")
+            out += subs
+        else:
+            out.append(p)
+    return out
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from .npz import load_archive
+
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    for f in args.files:
+        for tr in load_archive(f):
+            bag = write_trajectory(out / tr.name, tr, storage=args.storage)
+            flag = " (aborted)" if tr.aborted else ""
+            print(f"{bag}: {tr.n_samples} samples, {tr.duration_s:.2f} s{flag}")
+    return 0
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from .fit import fit
+    from .validate import pooled_one_step, validate_trajectory
+
+    cfg = load_fit_config(args.config, window_steps=args.window_steps, solver=args.solver,
+                          starts=args.starts, max_iter=args.max_iter,
+                          print_level=0 if args.quiet else None)
+    train_bags = expand_bags(args.bags)
+    valid_bags = expand_bags(args.valid or [])
+    train = [read_trajectory(b, min_transitions=1) for b in train_bags]
+    valid = [read_trajectory(b, min_transitions=1) for b in valid_bags]
+    init = load_params(args.params_init) if args.params_init else load_shipped("cell203")
+    print(f"fitting {len(train)} bags ({sum(t.n_transitions for t in train)} transitions), "
+          f"initial parameters {args.params_init or 'cell203 (shipped)'}", file=sys.stderr)
+    res = fit(train, init, cfg, progress=not args.quiet)
+    prov: dict = {
+        "method": f"{cfg.window_steps}-step re-anchored RK4 simulation-error minimisation, "
+                  f"measured dt ({cfg.substeps} RK4 substep(s) per step)",
+        "solver": res.solver, "solver_status": res.status, "iterations": res.iterations,
+        "fit_time_s": round(res.fit_time_s, 3), "cost": res.cost, "cost_init": res.cost_init,
+        "n_transitions_fitted": res.n_transitions,
+        "split": {"train": [t.name for t in train], "valid": [t.name for t in valid]},
+        "bags": [str(b) for b in train_bags], "transitions": res.counts,
+        "aborted_bags": [t.name for t in train if t.aborted],
+        "init": {"source": str(args.params_init or "cell203"), "sha256": init.sha256()},
+        "fisher": res.fisher, "config": asdict(cfg), "history": res.history,
+    }
+    if args.cell is not None:
+        prov["cell"] = args.cell
+    if valid:
+        prov["validation"] = {v.name: {k: val for k, val in validate_trajectory(v, res.params)
+                                       .to_json().items() if k != "bag"} for v in valid}
+    prov["one_step_train"] = pooled_one_step(train, res.params)
+    save_params(args.output, res.params, prov)
+    print(f"wrote {args.output}: cost {res.cost_init:.4g} -> {res.cost:.4g}, {res.solver} "
+          f"({res.status}), {res.fit_time_s:.1f} s")
+    for n, v in res.params.values().items():
+        print(f"  {n:4s} = {v: .4e}")
+    fi = res.fisher
+    print(f"normalised Fisher condition number {fi['normalized_condition_number']:.3g}; weakly "
+          f"identifiable: {', '.join(fi['weak_parameters']) or 'none'}")
+    for name, m in prov.get("validation", {}).items():
+        q1, q2 = m["rollout_rmse_deg"]
+        print(f"  valid {name}: rollout RMSE q1 {q1:.3f} deg, q2 {q2:.3f} deg")
+    return 0
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from .validate import plot_validation, pooled_one_step, validate_trajectory
+
+    params = load_params(args.params)
+    bags = expand_bags(args.bags)
+    trajs = [read_trajectory(b) for b in bags]
+    results = [validate_trajectory(t, params) for t in trajs]
+    if args.json:
+        for r in results:
+            print(json.dumps(r.to_json()))
+    else:
+        hz = list(results[0].horizon_angle_p95_deg) if results else []
+        print(f"{'bag':34s} {'n':>5s} {'1-step med/p95 deg':>19s} {'dq p95':>7s} "
+              + " ".join(f"p95@{h}s" for h in hz) + "   rollout RMSE q1/q2 deg")
+        for r in results:
+            print(f"{r.name:34s} {r.n_transitions:5d} {r.one_step_angle_median_deg:9.3f}/"
+                  f"{r.one_step_angle_p95_deg:<9.3f} {r.one_step_velocity_p95_rad_s:7.3f} "
+                  + " ".join(f"{r.horizon_angle_p95_deg[h]:9.2f}" for h in hz)
+                  + f"   {r.rollout_rmse_deg[0]:7.3f} / {r.rollout_rmse_deg[1]:7.3f}")
+        pooled = pooled_one_step(trajs, params)
+        print(f"pooled one-step ({pooled['n_transitions']} transitions): angle median "
+              f"{pooled['angle_median_deg']:.3f} deg, p95 {pooled['angle_p95_deg']:.3f} deg, "
+              f"velocity p95 {pooled['velocity_p95_rad_s']:.3f} rad/s")
+    if args.plot:
+        plot_validation(trajs, results, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0
+
+
+def _cmd_excite(args: argparse.Namespace) -> int:
+    from .excite import ExciteConfig, run_excitation
+
+    cfg = ExciteConfig(kind=args.kind, duration_s=args.duration, torque_limit_nm=args.torque_limit,
+                       velocity_limit_rad_s=args.velocity_limit, q1_0=args.q1,
+                       period_s=args.period, seed=args.seed)
+    params = load_params(args.params) if args.params else load_shipped("cell203")
+    traj = run_excitation(cfg, params)
+    write_trajectory(args.bag, traj)
+    flag = f" (aborted at {traj.meta['abort_t']:.2f} s)" if traj.aborted else ""
+    print(f"wrote {args.bag}: {traj.meta['label']}, {traj.n_samples} samples, peak |dq| "
+          f"{abs(traj.dq).max():.1f} rad/s{flag}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="dp-sysid", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("import-npz", help="CloudPendulum .npz archive(s) -> one bag per trajectory")
+    p.add_argument("files", nargs="+")
+    p.add_argument("-o", "--output", required=True, help="folder for the bags")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    p.set_defaults(func=_cmd_import)
+
+    p = sub.add_parser("fit", help="fit the 12 base parameters to bags")
+    p.add_argument("bags", nargs="+", help="training bags (or folders of bags)")
+    p.add_argument("--valid", nargs="+", help="validation bags, reported in the provenance")
+    p.add_argument("--params-init", help="initial parameter YAML (default: shipped cell203)")
+    p.add_argument("--config", help="fit config YAML (default: dp_sysid/config/fit.yaml)")
+    p.add_argument("--window-steps", type=int)
+    p.add_argument("--solver", choices=("ipopt", "trf"))
+    p.add_argument("--starts", type=int)
+    p.add_argument("--max-iter", type=int)
+    p.add_argument("--cell", type=int, help="cell number for the provenance")
+    p.add_argument("-q", "--quiet", action="store_true", help="no solver log")
+    p.add_argument("-o", "--output", required=True, help="output parameter YAML")
+    p.set_defaults(func=_cmd_fit)
+
+    p = sub.add_parser("validate", help="prediction and rollout errors of parameters on bags")
+    p.add_argument("params")
+    p.add_argument("bags", nargs="+")
+    p.add_argument("--json", action="store_true", help="one JSON object per bag")
+    p.add_argument("--plot", help="figure of measured vs simulated angles (PNG)")
+    p.set_defaults(func=_cmd_validate)
+
+    p = sub.add_parser("excite", help="run an excitation on the simulated plant into a bag")
+    p.add_argument("--kind", choices=("free-swing", "multisine", "chirp"), required=True)
+    p.add_argument("--duration", type=float, default=None, help="s (default per kind)")
+    p.add_argument("--q1", type=float, default=1.0, help="free swing: release angle q1(0), rad")
+    p.add_argument("--torque-limit", type=float, default=0.06, help="N m")
+    p.add_argument("--velocity-limit", type=float, default=20.0, help="rad/s guard / bound")
+    p.add_argument("--period", type=float, default=0.005, help="control period, s")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--params", help="plant parameters (default: shipped cell203)")
+    p.add_argument("--bag", required=True, help="output bag folder")
+    p.set_defaults(func=_cmd_excite)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (SysidError, ParamsError) as e:
+        print(f"dp-sysid: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+__all__ = ["main", "build_parser", "expand_bags"]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

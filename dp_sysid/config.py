@@ -1,0 +1,69 @@
+"""Configuration dataclasses of dp_sysid, with defaults in ``dp_sysid/config/*.yaml``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .trajectory import SysidError
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Settings of the re-anchored window fit (see config/fit.yaml for the meaning of each)."""
+
+    window_steps: int = 80
+    min_tail_steps: int = 10
+    substeps: int = 1
+    extra_window_steps: tuple[int, ...] = ()
+    refine_window_steps: int = 300
+    rest_velocity_rad_s: float = 0.5
+    angle_scale_deg: float = 1.0
+    velocity_scale_rad_s: float = 1.0
+    solver: str = "ipopt"
+    fallback: bool = True
+    max_iter: int = 40
+    tol: float = 1e-9
+    lower_factor: float = 0.2
+    upper_factor: float = 5.0
+    friction_upper: tuple[float, ...] = (5e-3, 5e-3, 2e-2, 2e-2, 1e-4, 1e-4)
+    starts: int = 1
+    start_spread: float = 0.2
+    seed: int = 0
+    weak_vif: float = 50.0
+    print_level: int = 5
+
+    def __post_init__(self) -> None:
+        if self.window_steps < 1 or self.min_tail_steps < 1:
+            raise SysidError("fit config: field 'window_steps' and 'min_tail_steps' must be >= 1")
+        if self.solver not in ("ipopt", "trf"):
+            raise SysidError(f"fit config: field 'solver' is {self.solver!r}, expected ipopt or trf")
+        if len(self.friction_upper) != 6:
+            raise SysidError("fit config: field 'friction_upper' needs 6 values (b1 b2 cf1 cf2 d1 d2)")
+        if not 0 < self.lower_factor < 1 < self.upper_factor:
+            raise SysidError("fit config: need 0 < lower_factor < 1 < upper_factor")
+
+    def with_overrides(self, **kw: Any) -> FitConfig:
+        return replace(self, **{k: v for k, v in kw.items() if v is not None})
+
+
+def load_fit_config(path: str | Path | None = None, **overrides: Any) -> FitConfig:
+    """FitConfig from ``path`` (default: the shipped config/fit.yaml) plus overrides."""
+    src = Path(path) if path else Path(str(resources.files("dp_sysid") / "config" / "fit.yaml"))
+    try:
+        doc = yaml.safe_load(src.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise SysidError(f"{src}: cannot read fit config: {e}") from None
+    names = {f.name for f in fields(FitConfig)}
+    unknown = sorted(set(doc) - names)
+    if unknown:
+        raise SysidError(f"{src}: unknown fit config field(s) {unknown}")
+    if "extra_window_steps" in doc:
+        doc["extra_window_steps"] = tuple(int(v) for v in doc["extra_window_steps"] or ())
+    if "friction_upper" in doc:
+        doc["friction_upper"] = tuple(float(v) for v in doc["friction_upper"])
+    return FitConfig(**doc).with_overrides(**overrides)

@@ -1,0 +1,122 @@
+"""Unit tests of dp_estimator.VelocityEstimator on synthetic samples (no ROS)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dp_estimator import EstimatorConfig, VelocityEstimator
+from dp_model import load_shipped, rollout, wrap_angle
+
+METHODS = ("kalman", "seed")
+
+
+def _est(method: str) -> VelocityEstimator:
+    return VelocityEstimator(EstimatorConfig(method=method))
+
+
+@pytest.fixture(scope="module")
+def spinning():
+    """3 s of the model at 400 Hz spinning over the top ~10 times: t (n,), x (n, 4), tau (2,)."""
+    dt = 0.0025
+    n = 1200
+    tau = np.array([0.01, 0.0])
+    x = rollout([0.0, 0.0, 25.0, 0.0], np.tile(tau, (n - 1, 1)), dt, load_shipped(), substeps=2)
+    return np.arange(n) * dt, x, tau
+
+
+def test_default_is_kalman():
+    assert EstimatorConfig().method == "kalman"
+    assert VelocityEstimator().config.method == "kalman"
+    with pytest.raises(ValueError):
+        EstimatorConfig(method="magic")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_unwraps_many_turns(method, spinning):
+    t, x, tau = spinning
+    turns = np.abs(x[-1, 0:2] - x[0, 0:2]) / (2 * math.pi)
+    assert turns.max() > 5, turns
+    est = _est(method)
+    q_out = np.empty((t.size, 2))
+    dq_out = np.empty((t.size, 2))
+    for k in range(t.size):
+        q_out[k], dq_out[k] = est.update(t[k], wrap_angle(x[k, 0:2]), x[k, 2:4], tau)
+        assert not est.rejected
+    assert np.abs(q_out - x[:, 0:2]).max() < 0.01
+    assert np.all(np.abs(np.diff(q_out, axis=0)) < 0.2)        # no 2 pi jumps
+    tol = 1.0 if method == "kalman" else 3.0    # kalman assumes a 3 ms hardware lag; seed lags
+    assert np.abs(dq_out[5:] - x[5:, 2:4]).max() < tol
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_repeated_and_backward_samples(method):
+    est = _est(method)
+    est.update(0.0, [0.1, 0.2], [1.0, -1.0])
+    q1, dq1 = est.update(0.005, [0.105, 0.195], [1.0, -1.0])
+    q2, dq2 = est.update(0.005, [0.106, 0.190], [1.2, -1.3])    # dt = 0
+    assert est.status == "repeat" and not est.rejected
+    np.testing.assert_array_equal(q1, q2)
+    np.testing.assert_array_equal(dq1, dq2)
+    q3, dq3 = est.update(0.004, [0.2, 0.1], [5.0, 5.0])         # dt < 0
+    assert np.all(np.isfinite(dq3))
+    np.testing.assert_array_equal(dq1, dq3)
+    q4, dq4 = est.update(0.010, [0.110, 0.190], [1.0, -1.0])    # continues normally
+    assert est.status == "ok" and np.all(np.abs(dq4 - [1.0, -1.0]) < 0.5)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_gap_does_not_spike(method):
+    est = _est(method)
+    w = np.array([2.0, -3.0])
+    t = 0.0
+    for _ in range(40):
+        est.update(t, wrap_angle(w * t), w)
+        t += 0.005
+    t += 0.100                                       # 100 ms gap; position moved a lot meanwhile
+    _, dq = est.update(t, wrap_angle(w * t + np.array([0.8, -0.9])), w)
+    assert est.status == "gap"
+    np.testing.assert_allclose(dq, w)                # re-initialised from the hardware velocity
+    t += 0.005
+    _, dq = est.update(t, wrap_angle(w * t + np.array([0.8, -0.9])), w)
+    assert np.all(np.abs(dq - w) < 1.0)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("bad", [
+    ([math.nan, 0.0], [0.0, 0.0]),
+    ([0.0, 0.0], [0.0, math.inf]),
+    ([1e9, 0.0], [0.0, 0.0]),
+    ([0.0, 0.0], [500.0, 0.0]),
+])
+def test_bad_sample_rejected_last_good_kept(method, bad):
+    est = _est(method)
+    for k in range(10):
+        q_good, dq_good = est.update(0.005 * k, [0.01 * k, 0.0], [2.0, 0.0])
+    q, dq = est.update(0.050, *bad)
+    assert est.rejected and est.status == "rejected"
+    np.testing.assert_array_equal(q, q_good)
+    np.testing.assert_array_equal(dq, dq_good)
+    q, dq = est.update(0.055, [0.11, 0.0], [2.0, 0.0])
+    assert not est.rejected and np.all(np.isfinite(dq)) and abs(dq[0] - 2.0) < 1.0
+    assert est.counters.rejected == 1
+
+
+def test_nan_torque_ignored():
+    est = _est("kalman")
+    est.update(0.0, [0.0, 0.0], [0.0, 0.0], [0.0, 0.01])
+    _, dq = est.update(0.005, [0.0, 0.0], [0.0, 0.0], [math.nan, math.nan])
+    assert not est.rejected and np.all(np.isfinite(dq))
+
+
+def test_kalman_uses_applied_torque():
+    """Same samples, different torque: the model prediction must see the torque."""
+    outs = []
+    for tau in ([0.0, 0.0], [0.0, 0.1]):
+        est = _est("kalman")
+        for k in range(4):
+            _, dq = est.update(0.005 * k, [0.0, 0.0], [0.0, 0.0], tau)
+        outs.append(dq)
+    assert outs[1][1] > outs[0][1] + 1e-3
