@@ -59,7 +59,7 @@ class NmpcConfig:
             raise ValueError("NmpcConfig.slew_rate_nm_s: expected [] or 2 entries (N m/s)")
         if self.reference_timing not in ("interpolate", "floor"):
             raise ValueError(f"NmpcConfig.reference_timing: unknown '{self.reference_timing}'")
-        if self.terminal_cost_hold not in ("lqr", "diagonal"):
+        if self.terminal_cost_hold not in ("lqr", "lqr_always", "diagonal"):
             raise ValueError(f"NmpcConfig.terminal_cost_hold: unknown '{self.terminal_cost_hold}'")
         if self.shooting not in ("single", "multiple"):
             raise ValueError(f"NmpcConfig.shooting: unknown '{self.shooting}'")

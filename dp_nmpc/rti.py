@@ -97,7 +97,7 @@ class RtiController:
         Qf_diag = np.diag(np.asarray(config.Qf, dtype=float))
         self._w_track = np.concatenate([config.Q, Qf_diag.ravel(order="F"), R_a, tail])
         self.hold_start = hold_start_index(X_ref)
-        if config.terminal_cost_hold == "lqr":
+        if config.terminal_cost_hold in ("lqr", "lqr_always"):
             P = upright_lqr_cost(params, self.active, np.asarray(config.Q, dtype=float), R_a, dt,
                                  config.rk4_substeps)
             self._w_hold = np.concatenate([config.Q, P.ravel(order="F"), R_a, tail])
@@ -236,6 +236,8 @@ class RtiController:
 
     def _set_terminal_weight(self, hold: bool) -> None:
         """LQR terminal cost once the horizon ends inside the upright hold (see terminal.py)."""
+        if self.config.terminal_cost_hold == "lqr_always":
+            hold = True
         if hold != self._hold_weights:
             self._prep.inputs[5][...] = self._w_hold if hold else self._w_track
             self._hold_weights = hold

@@ -1,4 +1,5 @@
-# Acrobot (elbow driven) NMPC weights: spec, section "Online NMPC Formulation".
+# Acrobot (elbow driven) NMPC. Weights, bounds and slack penalty: spec, section "Online NMPC
+# Formulation". The prediction-model settings below are ours (see dp_nmpc/README.md).
 nmpc:
   horizon: 18
   node_dt_s: 0.02
@@ -10,3 +11,9 @@ nmpc:
   velocity_max_rad_s: 20.0
   main_torque_limit_nm: 0.13
   slew_rate_nm_s: []
+  model_coulomb_eps_rad_s: 0.05
+  rk4_substeps: 8
+  terminal_cost_hold: lqr_always
+  reference_timing: interpolate
+  shooting: single
+  soft_rows: 6

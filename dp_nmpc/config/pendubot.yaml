@@ -1,4 +1,6 @@
-# Pendubot (shoulder driven) NMPC weights: spec, section "Online NMPC Formulation".
+# Pendubot (shoulder driven) NMPC. Weights, bounds, slack penalty and slew limit: spec, section
+# "Online NMPC Formulation". The prediction-model settings below are ours, chosen by closed-loop
+# measurement against SimPlant (see dp_nmpc/README.md).
 nmpc:
   horizon: 18
   node_dt_s: 0.02
@@ -10,3 +12,12 @@ nmpc:
   velocity_max_rad_s: 20.0
   main_torque_limit_nm: 0.13
   slew_rate_nm_s: [20.0, 100.0]
+  # Prediction model: Coulomb smoothing 0.5 rad/s (the plant keeps 0.05) so the Gauss-Newton
+  # linearisation does not see the passive joint as locked; 2 RK4 substeps per 20 ms node are
+  # then stable.  LQR cost-to-go as terminal weight once the horizon ends in the upright hold.
+  model_coulomb_eps_rad_s: 0.5
+  rk4_substeps: 2
+  terminal_cost_hold: lqr
+  reference_timing: interpolate
+  shooting: single
+  soft_rows: 6

@@ -1,0 +1,167 @@
+"""``dp-bringup``: start the whole simulated graph (in place of a launch file) and report runs.
+
+``dp-bringup sim --robot {acrobot,pendubot} [--mode compliant|assisted] [--duration S]
+[--params FILE] [--plant-params FILE] [--reference FILE] [--disturbance jump@5 ...]
+[--lockstep | --realtime] [--rate HZ] [--processes | --in-process] [--run-dir DIR] [--bag DIR]
+[--no-report] [--no-plot] [--domain-id N] [--seed N]``
+
+Writes ``runs/<time>_<robot>_<mode>/`` (or ``--run-dir``): ``bag/`` (rosbag2, mcap),
+``params.yaml`` (every node's parameters), ``report.txt``, ``report.json``, ``figure.png``,
+``logs/`` (``--processes``), and prints where they are. Defaults: compliant, lock-step,
+in-process, 400 Hz, duration = reference length + 1 s. Exit code 0 for a completed run
+(even one that did not swing up: read the report), 1 for an abort, crash or interruption.
+
+``dp-bringup report BAG [--json] [--plot FIG.png] [--params FILE]``: Table IV/V of a bag.
+Disturbance presets: see ``dp_bringup.graph``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from .graph import SimOptions, default_domain_id, node_specs, params_yaml
+
+
+def _sim_parser(sub) -> None:
+    p = sub.add_parser("sim", help="simulated plant + estimator + reference + NMPC + supervisor")
+    p.add_argument("--robot", choices=("acrobot", "pendubot"), required=True)
+    p.add_argument("--mode", choices=("compliant", "assisted"), default="compliant")
+    p.add_argument("--duration", type=float, default=0.0, help="simulated s (0: reference + 1 s)")
+    p.add_argument("--params", default="", help="controller model YAML (default: shipped cell203)")
+    p.add_argument("--plant-params", default="", help="plant model YAML (default: the controller's)")
+    p.add_argument("--reference", default="", help="reference .npz (default: shipped for robot/mode)")
+    p.add_argument("--disturbance", action="append", default=[],
+                   help="jump@T, pulse@T[:mNm], pulses, jump, or a JSON object (repeatable)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", dest="lockstep", action="store_true", default=True)
+    g.add_argument("--realtime", dest="lockstep", action="store_false")
+    g2 = p.add_mutually_exclusive_group()
+    g2.add_argument("--in-process", dest="in_process", action="store_true", default=True)
+    g2.add_argument("--processes", dest="in_process", action="store_false")
+    p.add_argument("--rate", type=float, default=400.0, help="control rate, Hz (plant period)")
+    p.add_argument("--run-dir", default="", help="output folder (default runs/<time>_<robot>_<mode>)")
+    p.add_argument("--bag", default="", help="bag directory (default <run-dir>/bag)")
+    p.add_argument("--no-record", dest="record", action="store_false", help="no bag (and no report)")
+    p.add_argument("--report", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: unique)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timeout", type=float, default=0.0, help="wall-clock limit, s (0: none)")
+
+
+def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    tag = "_".join([a.robot, a.mode] + (["dist"] if a.disturbance else []))
+    run_dir = Path(a.run_dir) if a.run_dir else Path("runs") / f"{stamp}_{tag}"
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise SystemExit(f"dp-bringup: {run_dir} exists and is not empty")
+    bag = Path(a.bag) if a.bag else run_dir / "bag"
+    opts = SimOptions(robot=a.robot, mode=a.mode, duration_s=a.duration, params_file=a.params,
+                      plant_params_file=a.plant_params, reference_file=a.reference,
+                      disturbances=list(a.disturbance), lockstep=a.lockstep, rate_hz=a.rate,
+                      in_process=a.in_process, bag_dir=bag if a.record else None, record=a.record,
+                      domain_id=a.domain_id if a.domain_id is not None else default_domain_id(),
+                      seed=a.seed)
+    return opts, run_dir
+
+
+def run_sim(opts: SimOptions, run_dir: Path, report: bool = True, plot: bool = True,
+            wall_timeout_s: float = 0.0, quiet: bool = False, on_started=None) -> dict[str, Any]:
+    """Run one simulation (the API behind ``dp-bringup sim``); returns paths and the result."""
+    from tqdm import tqdm
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    specs = node_specs(opts)
+    (run_dir / "params.yaml").write_text(params_yaml(specs))
+    meta = opts.summary()
+    duration = meta["duration_s"]
+    bar = tqdm(total=round(duration, 2), unit="sim s", desc=f"{opts.robot} {opts.mode}",
+               disable=quiet or None, bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s [{elapsed}]")
+
+    def progress(t: float) -> None:
+        bar.n = round(min(t, duration), 2)
+        bar.refresh()
+
+    try:
+        if opts.in_process:
+            from .inprocess import run_in_process
+
+            result = run_in_process(opts, specs, meta, progress, wall_timeout_s)
+        else:
+            from .processes import run_processes
+
+            result = run_processes(opts, specs, run_dir, meta, progress, wall_timeout_s, on_started)
+        progress(result.sim_time_s)
+    finally:
+        bar.close()
+    out: dict[str, Any] = {"run_dir": run_dir, "result": result, "bag": result.bag_dir}
+    if result.bag_dir is not None and report:
+        from .report import write_report_files
+
+        out.update(write_report_files(result.bag_dir, run_dir, plot=plot,
+                                      params_file=opts.params_file or None))
+    return out
+
+
+def _report_main(a: argparse.Namespace) -> int:
+    from .bagdata import BagError, read_run
+    from .report import compute_report, format_report
+
+    try:
+        run = read_run(a.bag, progress=True)
+    except BagError as e:
+        print(f"dp-bringup report: {e}", file=sys.stderr)
+        return 1
+    import dp_model
+
+    rep = compute_report(run, dp_model.load_params(a.params) if a.params else None)
+    print(json.dumps(rep, indent=2, sort_keys=True, default=str) if a.json else format_report(rep))
+    if a.plot:
+        from .figure import plot_run
+
+        print(f"figure: {plot_run(run, a.plot, rep)}", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="dp-bringup", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    _sim_parser(sub)
+    r = sub.add_parser("report", help="Table IV/V and Fig. 2 of a recorded run")
+    r.add_argument("bag")
+    r.add_argument("--json", action="store_true")
+    r.add_argument("--plot", default="", metavar="FIG.png")
+    r.add_argument("--params", default="", help="controller model YAML (default: the run's)")
+    a = p.parse_args(argv)
+    if a.cmd == "report":
+        return _report_main(a)
+    opts, run_dir = options_from_args(a)
+    print(f"[dp-bringup] {opts.robot} {opts.mode}, {'lock-step' if opts.lockstep else 'real-time'} "
+          f"{opts.rate_hz:g} Hz, {'in-process' if opts.in_process else 'one process per node'}, "
+          f"ROS_DOMAIN_ID={opts.domain_id}, {opts.resolved_duration_s():.2f} s -> {run_dir}", flush=True)
+    out = run_sim(opts, run_dir, report=a.report and a.record, plot=a.plot,
+                  wall_timeout_s=a.timeout)
+    res = out["result"]
+    print(f"[dp-bringup] run ended ({res.reason}) after {res.sim_time_s:.2f} sim s in "
+          f"{res.wall_time_s:.1f} s wall" + (f": {res.error}" if res.error else ""))
+    if "report_txt" in out:
+        print(Path(out["report_txt"]).read_text())
+    print(f"[dp-bringup] run folder: {run_dir}")
+    for k in ("bag", "report_txt", "report_json", "figure"):
+        if out.get(k) is not None:
+            print(f"  {k:<12} {out[k]}")
+    if not opts.in_process:
+        print(f"  {'logs':<12} {run_dir / 'logs'}")
+    aborted = False
+    if "report_json" in out:
+        aborted = json.loads(Path(out["report_json"]).read_text()).get("aborted", False)
+    return 0 if res.reason == "duration" and not aborted else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

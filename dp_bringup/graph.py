@@ -1,0 +1,206 @@
+"""The node graph of a simulated run, as a launch file would describe it (no rclpy at import).
+
+``SimOptions`` is what ``dp-bringup sim`` parses; ``node_specs`` turns it into one ``NodeSpec``
+per node (name, console script, parameters) in start order; the in-process and the
+multi-process runners both start exactly these.
+
+Disturbance presets (``--disturbance``, spec "Disturbance Tests"):
+
+``jump@T``   position jump to [pi - 0.25, 0.25] rad at T s, velocities set to 0 (the spec gives
+             positions only);
+``pulse@T``  a 0.1-s, 15 mN m torque pulse on the passive joint (the elbow of the pendubot, the
+             shoulder of the acrobot) from T s; bare pulses alternate in sign in the order given
+             (+, -, +, ...), so ``pulse@7 pulse@9`` is the spec's +15 / -15 mN m pair;
+``pulse@T:MNM`` the same with an explicit signed torque in mN m;
+``pulses``   = ``pulse@7 pulse@9``; ``jump`` = ``jump@5``;
+a JSON object is passed through as one ``disturbances`` entry of the plant.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dp_model.robots import ASSIST_LIMIT_NM, get_robot
+
+PULSE_NM = 0.015
+PULSE_S = 0.1
+JUMP_STATE = (math.pi - 0.25, 0.25, 0.0, 0.0)
+#: Node names, in start order.
+NODE_ORDER = ("sim_plant", "estimator", "safety_supervisor", "reference_server", "nmpc")
+EXECUTABLES = {"sim_plant": "dp-sim-plant", "estimator": "dp-estimator",
+               "safety_supervisor": "dp-safety-supervisor", "reference_server": "dp-reference-server",
+               "nmpc": "dp-nmpc", "recorder": "dp-record"}
+
+
+def parse_disturbances(items: Sequence[str], robot: str) -> list[dict[str, Any]]:
+    """Preset strings (module docstring) -> the plant's ``disturbances`` list."""
+    passive = get_robot(robot).passive
+    out: list[dict[str, Any]] = []
+    sign = 1.0
+    expanded: list[str] = []
+    for it in items:
+        it = it.strip()
+        expanded.extend({"pulses": ["pulse@7", "pulse@9"], "jump": ["jump@5"]}.get(it, [it]))
+    for it in expanded:
+        if it.startswith("{"):
+            out.append(json.loads(it))
+            continue
+        kind, _, rest = it.partition("@")
+        if not rest:
+            raise ValueError(f"disturbance '{it}': expected jump@T, pulse@T[:mNm], pulses or JSON")
+        t_text, _, torque_text = rest.partition(":")
+        try:
+            t = float(t_text)
+        except ValueError:
+            raise ValueError(f"disturbance '{it}': time '{t_text}' is not a number (s)") from None
+        if kind == "jump":
+            out.append({"kind": "jump", "t": t, "state": list(JUMP_STATE)})
+        elif kind == "pulse":
+            if torque_text:
+                torque = float(torque_text) * 1e-3
+            else:
+                torque, sign = sign * PULSE_NM, -sign
+            out.append({"kind": "pulse", "t": t, "joint": passive, "duration_s": PULSE_S,
+                        "torque_nm": torque})
+        else:
+            raise ValueError(f"disturbance '{it}': unknown kind '{kind}' (jump, pulse)")
+    return sorted(out, key=lambda d: float(d["t"]))
+
+
+@dataclass
+class SimOptions:
+    """One simulated run (``dp-bringup sim``)."""
+
+    robot: str = "pendubot"
+    mode: str = "compliant"
+    duration_s: float = 0.0            # 0: reference length + 1 s (later disturbances: + 3 s)
+    params_file: str = ""              # controller (estimator, reference, NMPC) model
+    plant_params_file: str = ""        # plant model ("" = the controller's)
+    reference_file: str = ""           # "" = the shipped reference of robot/mode
+    disturbances: list[str] = field(default_factory=list)
+    lockstep: bool = True
+    rate_hz: float = 400.0
+    in_process: bool = True
+    bag_dir: Path | None = None
+    record: bool = True
+    domain_id: int | None = None
+    seed: int = 0
+    lockstep_timeout_s: float = 0.5
+    plant_overrides: dict[str, Any] = field(default_factory=dict)
+    nmpc_overrides: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def disturbance_list(self) -> list[dict[str, Any]]:
+        return parse_disturbances(self.disturbances, self.robot)
+
+    def resolved_duration_s(self) -> float:
+        """``duration_s`` or the reference length + 1 s (+ 3 s after the last disturbance)."""
+        if self.duration_s > 0:
+            return self.duration_s
+        from dp_reference.reference_file import load_reference, shipped_reference_path
+
+        path = self.reference_file or shipped_reference_path(self.robot, self.mode)
+        d = load_reference(path).duration_s + 1.0
+        dist = self.disturbance_list()
+        if dist:
+            d = max(d, max(float(x["t"]) + float(x.get("duration_s", 0.0)) for x in dist) + 3.0)
+        return d
+
+    def summary(self) -> dict[str, Any]:
+        return {"robot": self.robot, "mode": self.mode, "duration_s": self.resolved_duration_s(),
+                "params_file": self.params_file, "plant_params_file": self.plant_params_file,
+                "reference_file": self.reference_file, "disturbances": self.disturbance_list(),
+                "disturbance_presets": list(self.disturbances), "lockstep": self.lockstep,
+                "rate_hz": self.rate_hz, "in_process": self.in_process, "seed": self.seed}
+
+
+@dataclass
+class NodeSpec:
+    """One node: its name, its console script and its ROS parameters."""
+
+    name: str
+    executable: str
+    params: dict[str, Any]
+
+    def factory(self):
+        """The node class (imported lazily: rclpy only when a runner needs it)."""
+        if self.name == "sim_plant":
+            from dp_hardware_bridge.sim_node import SimPlantNode as cls
+        elif self.name == "estimator":
+            from dp_estimator.node import EstimatorNode as cls
+        elif self.name == "safety_supervisor":
+            from dp_hardware_bridge.supervisor_node import SupervisorNode as cls
+        elif self.name == "reference_server":
+            from dp_reference.node import ReferenceServer as cls
+        elif self.name == "nmpc":
+            from dp_nmpc.node import NmpcNode as cls
+        else:
+            raise KeyError(self.name)
+        return cls
+
+    def ros_args(self) -> list[str]:
+        """``--ros-args -r __node:=name -p k:=v ...`` (values as YAML, as ``ros2 run`` takes them)."""
+        args = ["--ros-args", "-r", f"__node:={self.name}"]
+        for k, v in self.params.items():
+            args += ["-p", f"{k}:={yaml_value(v)}"]
+        return args
+
+
+def yaml_value(v: Any) -> str:
+    """A parameter value in the YAML form ``-p name:=value`` parses back to the same type."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return "'" + v.replace("'", "''") + "'"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(yaml_value(x) for x in v) + "]"
+    raise TypeError(f"parameter value {v!r} has no YAML form")
+
+
+def node_specs(opts: SimOptions) -> list[NodeSpec]:
+    """The graph of ``opts`` in start order (plant first, NMPC last)."""
+    sim_time = {"use_sim_time": True} if opts.lockstep else {}
+    assisted = opts.mode == "assisted"
+    plant = {"robot": opts.robot, "period_s": opts.period_s, "lockstep": opts.lockstep,
+             "duration_s": opts.resolved_duration_s(), "seed": int(opts.seed),
+             "params_file": opts.plant_params_file or opts.params_file,
+             "passive_assist_nm": ASSIST_LIMIT_NM if assisted else 0.0,
+             "disturbances": json.dumps(opts.disturbance_list()),
+             "lockstep_timeout_s": opts.lockstep_timeout_s, **opts.plant_overrides}
+    estimator = {**sim_time}
+    if opts.params_file:
+        estimator["params_file"] = opts.params_file
+    supervisor = {"robot": opts.robot, "control_period_s": opts.period_s,
+                  "allow_passive_assist": assisted, **sim_time}
+    reference = {"robot": opts.robot, "mode": opts.mode, "reference_file": opts.reference_file,
+                 "params_file": opts.params_file, **sim_time}
+    nmpc = {"robot": opts.robot, "mode": opts.mode, "params_file": opts.params_file,
+            "control_period_s": opts.period_s, **sim_time}
+    if opts.nmpc_overrides:
+        nmpc["config_overrides"] = json.dumps(opts.nmpc_overrides)
+    params = {"sim_plant": plant, "estimator": estimator, "safety_supervisor": supervisor,
+              "reference_server": reference, "nmpc": nmpc}
+    return [NodeSpec(n, EXECUTABLES[n], params[n]) for n in NODE_ORDER]
+
+
+def params_yaml(specs: Sequence[NodeSpec]) -> str:
+    """All parameters as one ROS params file (saved with each run)."""
+    import yaml
+
+    return yaml.safe_dump({s.name: {"ros__parameters": dict(s.params)} for s in specs}, sort_keys=False)
+
+
+def default_domain_id() -> int:
+    """A ROS_DOMAIN_ID unlikely to be shared with a parallel run: 1..100 from the pid."""
+    return 1 + os.getpid() % 100

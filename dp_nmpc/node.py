@@ -1,0 +1,248 @@
+"""``dp-nmpc``: /state + latched /reference -> RtiController -> /nmpc/command, /nmpc/diagnostics.
+
+Node ``nmpc``. Parameters (``NmpcNodeConfig``): ``robot``, ``mode``, ``params_file`` ("" = the
+shipped cell-203 model), ``config_file`` ("" = ``dp_nmpc/config/{robot}.yaml``),
+``control_period_s`` (0 = the config's), ``config_overrides`` (JSON object of ``NmpcConfig``
+fields), ``start_on_first_state``.
+
+Reference: ``/reference`` (JointTrajectory) and ``/reference/info`` (String JSON with robot,
+mode, params_sha256), both transient-local. When both have arrived, the info is checked against
+this node's robot, mode and the sha256 of its parameters; a mismatch is refused with an error
+log line naming the field, and the node then publishes nothing at all. An accepted reference
+builds the ``RtiController`` once (compiling or loading the cached .so; seconds the first time).
+
+Per /state (lock-step contract: every output carries the /state stamp):
+``feedback`` -> publish ``/nmpc/command`` -> publish ``/nmpc/diagnostics`` -> ``prepare``.
+The reference clock starts on the first /state after the controller is ready
+(``start_on_first_state``) or on the ``~/start`` service (std_srvs/Trigger); until then each
+/state is answered with a zero command and no diagnostics. A nonzero solver status gives a zero
+command (the controller's rule) and is counted; any exception in the callback gives a zero
+command and an error log line, never a dead node.
+
+Diagnostics (``DIAGNOSTICS_FIELDS``): ``preparation_time_s`` is the preparation that set up the
+QP this feedback solved (run after the previous update), so ``solve_time_s`` = that preparation
++ this feedback = one full RTI iteration. ``mode`` is 0 while tracking the swing-up, 1 once the
+reference index is in the upright hold.
+
+Garbage collection: automatic GC is disabled and the heap frozen once the controller is built
+(GC pauses are 7-10 ms on this machine); generation 0 is collected after ``prepare`` when it has
+grown, which is off the measurement-to-command path.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+import dp_model
+from dp_msgs_py import (
+    command_to_joint_state,
+    diagnostics_to_msg,
+    joint_state_to_arrays,
+    qos,
+    time_to_seconds,
+    topics,
+    trajectory_to_reference,
+)
+from dp_msgs_py.runtime import declare_dataclass, run_nodes
+
+from .config import NmpcConfig, load_config
+from .rti import RtiController
+
+#: Collect GC generation 0 after ``prepare`` once it holds this many objects.
+GC_GEN0_THRESHOLD = 2000
+
+
+@dataclass(frozen=True)
+class NmpcNodeConfig:
+    robot: str = "pendubot"
+    mode: str = "compliant"
+    params_file: str = ""            # "" = dp_model/params/cell203.yaml
+    config_file: str = ""            # "" = dp_nmpc/config/{robot}.yaml
+    control_period_s: float = 0.0    # 0 = the config's control_period_s
+    config_overrides: str = "{}"     # JSON object of NmpcConfig fields
+    start_on_first_state: bool = True
+
+
+class NmpcNode(Node):
+    """Thin shell around ``RtiController``. Counters: ``updates``, ``failures``, ``errors``."""
+
+    def __init__(self, **kw: Any) -> None:
+        super().__init__("nmpc", **kw)
+        self.node_config = cfg = declare_dataclass(self, NmpcNodeConfig)
+        self.params = dp_model.load_params(cfg.params_file or dp_model.shipped_params_path())
+        overrides = json.loads(cfg.config_overrides or "{}")
+        if not isinstance(overrides, dict):
+            raise ValueError("nmpc: parameter 'config_overrides' must be a JSON object")
+        if cfg.control_period_s > 0:
+            overrides["control_period_s"] = cfg.control_period_s
+        self.nmpc_config: NmpcConfig = load_config(cfg.robot, cfg.mode, cfg.config_file or None,
+                                                   **overrides)
+        self.controller: RtiController | None = None
+        self.refused: str | None = None          # reason, once a reference was refused
+        self.started = False
+        self.updates = 0
+        self.failures = 0
+        self.errors = 0
+        self._traj: JointTrajectory | None = None
+        self._info: dict[str, Any] | None = None
+        self._prep_time_s = 0.0
+        self._gc_was_enabled = gc.isenabled()
+        self._cmd_pub = self.create_publisher(JointState, topics.NMPC_COMMAND, qos.CONTROL)
+        self._diag_pub = self.create_publisher(Float64MultiArray, topics.NMPC_DIAGNOSTICS, qos.RELIABLE)
+        self.create_subscription(JointState, topics.STATE, self._on_state, qos.CONTROL)
+        self.create_subscription(JointTrajectory, topics.REFERENCE, self._on_reference, qos.LATCHED)
+        self.create_subscription(String, topics.REFERENCE_INFO, self._on_reference_info, qos.LATCHED)
+        self.create_service(Trigger, "~/start", self._on_start)
+        self.get_logger().info(
+            f"{cfg.robot}/{cfg.mode}, params sha256 {self.params.sha256()[:12]}, "
+            f"period {self.nmpc_config.control_period_s * 1e3:.2f} ms; waiting for /reference")
+
+    # -------------------------------------------------------- reference
+
+    def _on_reference(self, msg: JointTrajectory) -> None:
+        self._traj = msg
+        self._try_build()
+
+    def _on_reference_info(self, msg: String) -> None:
+        try:
+            info = json.loads(msg.data)
+            if not isinstance(info, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as e:
+            self._refuse(f"/reference/info is not a JSON object ({e})")
+            return
+        self._info = info
+        self._try_build()
+
+    def _refuse(self, reason: str) -> None:
+        self.refused = reason
+        self.get_logger().error(f"refusing the reference: {reason}; publishing nothing")
+
+    def check_reference_info(self, info: dict[str, Any]) -> str | None:
+        """None if ``info`` belongs to this node's robot, mode and parameters, else the reason."""
+        cfg = self.node_config
+        own = {"robot": cfg.robot, "mode": cfg.mode, "params_sha256": self.params.sha256()}
+        for field, mine in own.items():
+            theirs = info.get(field)
+            if theirs != mine:
+                if field == "params_sha256":
+                    return (f"field 'params_sha256' of /reference/info is {str(theirs)[:12]}..., "
+                            f"but this NMPC's parameters ({cfg.params_file or 'shipped cell203'}) "
+                            f"have sha256 {mine[:12]}...: the reference was computed for another model")
+                return f"field '{field}' of /reference/info is {theirs!r}, but this NMPC is {mine!r}"
+        return None
+
+    def _try_build(self) -> None:
+        if self._traj is None or self._info is None:
+            return
+        if self.controller is not None:
+            self.get_logger().warning("a new /reference arrived while running: ignored (restart the node)")
+            return
+        reason = self.check_reference_info(self._info)
+        if reason is None:
+            try:
+                X, U, dt = trajectory_to_reference(self._traj)
+            except ValueError as e:
+                reason = f"/reference is malformed: {e}"
+        if reason is not None:
+            self._refuse(reason)
+            self.controller = None
+            return
+        self.refused = None
+        t0 = time.perf_counter()
+        try:
+            self.controller = RtiController(self.params, X, U, dt, self.nmpc_config)
+        except Exception as e:  # noqa: BLE001 - a bad reference must not kill the node
+            self._refuse(f"controller construction failed: {type(e).__name__}: {e}")
+            return
+        self.get_logger().info(f"controller ready in {time.perf_counter() - t0:.2f} s: "
+                               f"{X.shape[1]} nodes of {dt * 1e3:.0f} ms, hold from node "
+                               f"{self.controller.hold_start}")
+        self.started = bool(self.node_config.start_on_first_state)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+
+    def _on_start(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self.controller is None:
+            response.success = False
+            response.message = f"no controller: {self.refused or 'no reference yet'}"
+        else:
+            self.controller.reset()
+            self.started = True
+            response.success = True
+            response.message = "reference clock starts on the next /state"
+        return response
+
+    # -------------------------------------------------------- control loop
+
+    def _on_state(self, msg: JointState) -> None:
+        ctrl = self.controller
+        if ctrl is None:
+            return                                  # no (or a refused) reference: publish nothing
+        stamp = msg.header.stamp
+        if not self.started:
+            self._cmd_pub.publish(command_to_joint_state(stamp, (0.0, 0.0)))
+            return
+        t = time_to_seconds(stamp)
+        u = np.zeros(2)
+        info: dict[str, Any] = {}
+        try:
+            _, q, dq, _ = joint_state_to_arrays(msg)
+            x = np.concatenate([q, dq]) if q is not None and dq is not None else np.full(4, np.nan)
+            u, info = ctrl.feedback(t, x)
+        except Exception as e:  # noqa: BLE001 - zero torque, keep the node alive
+            self.errors += 1
+            u = np.zeros(2)
+            info = {"status": -1}
+            self.get_logger().error(f"feedback failed at t = {t:.4f} s: {type(e).__name__}: {e}",
+                                    throttle_duration_sec=1.0)
+        self._cmd_pub.publish(command_to_joint_state(stamp, u))
+        self.updates += 1
+        status = int(info.get("status", -1))
+        if status != 0:
+            self.failures += 1
+        fb = float(info.get("feedback_time_s", math.nan))
+        ref_index = int(info.get("ref_index", -1))
+        self._diag_pub.publish(diagnostics_to_msg({
+            "state_stamp_s": t, "feedback_time_s": fb, "preparation_time_s": self._prep_time_s,
+            "solve_time_s": fb + self._prep_time_s, "status": status,
+            "qp_iterations": info.get("qp_iterations", math.nan), "ref_index": ref_index,
+            "cost": info.get("cost", math.nan), "tau1_nm": u[0], "tau2_nm": u[1],
+            "mode": float(ref_index >= ctrl.hold_start)}))
+        try:
+            self._prep_time_s = ctrl.prepare() if status != 2 else 0.0
+        except Exception as e:  # noqa: BLE001
+            self.errors += 1
+            self._prep_time_s = 0.0
+            self.get_logger().error(f"preparation failed at t = {t:.4f} s: {type(e).__name__}: {e}",
+                                    throttle_duration_sec=1.0)
+        if gc.get_count()[0] > GC_GEN0_THRESHOLD:
+            gc.collect(0)
+
+    def on_shutdown(self) -> None:
+        """Called by ``run_nodes``: log the counters, give GC back."""
+        self.get_logger().info(f"nmpc stopped: {self.updates} updates, {self.failures} failed, "
+                               f"{self.errors} errors")
+        if self._gc_was_enabled:
+            gc.enable()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_nodes([NmpcNode], args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,178 @@
+"""CloudPendulum session and loop (no ROS) against the fake client on SimPlant, in real time."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from dp_hardware_bridge.cloudpendulum import (
+    BridgeConfig,
+    BridgeLoop,
+    ClientMissingError,
+    CloudPendulumSession,
+    Secret,
+    TokenError,
+    import_client_class,
+    mask,
+    read_token,
+)
+from dp_hardware_bridge.fake_client import VALID_TOKEN, FakeClient
+from dp_hardware_bridge.sim_plant import SimPlantConfig
+
+TOKEN = Secret(VALID_TOKEN)
+
+
+def run_loop(client: FakeClient, command=None, watchdog: bool = False, **cfg) -> tuple[BridgeLoop, list]:
+    """One booking through BridgeLoop; ``command(reading) -> tau``; returns the loop and log lines."""
+    logs: list[tuple[str, str]] = []
+    config = BridgeConfig(**{"experiment_time_s": 0.5, "record": False, **cfg})
+    session = CloudPendulumSession(client, TOKEN, config, log=lambda lv, t: logs.append((lv, t)))
+
+    def source(r, deadline):
+        return None if command is None else (command(r), r.stamp_ns)
+
+    loop = BridgeLoop(session, source)
+    th = threading.Thread(target=loop.run, daemon=True)
+    th.start()
+    while not loop.finished.wait(0.05):
+        if watchdog:
+            loop.check_stall()
+    th.join(5.0)
+    assert not th.is_alive()
+    return loop, logs
+
+
+def test_missing_client_gives_the_clear_message():
+    with pytest.raises(ClientMissingError) as e:
+        import_client_class()
+    text = str(e.value)
+    for word in ("cloudpendulumclient", "JupyterHub", "pip install", "not on PyPI", "docs/hardware.md"):
+        assert word in text
+
+
+def test_missing_client_console_script_exits_with_the_message(tmp_path):
+    env = {**os.environ, "CLOUDPENDULUM_TOKEN": "tok-" + "x" * 20, "ROS_AUTOMATIC_DISCOVERY_RANGE": "OFF"}
+    out = subprocess.run([sys.executable, "-m", "dp_hardware_bridge.cloudpendulum_node"], env=env,
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert "cloudpendulumclient" in out.stderr and "JupyterHub" in out.stderr
+    assert "tok-" + "x" * 20 not in out.stdout + out.stderr
+
+
+def test_token_from_env_or_file_and_masked(tmp_path):
+    s = read_token(env={"CLOUDPENDULUM_TOKEN": " abc-123-secret \n"})
+    assert s.reveal() == "abc-123-secret" and str(s) == "***" and "abc" not in repr(s) and "abc" not in f"{s}"
+    f = tmp_path / "token"
+    f.write_text("# my token\nfile-token-42\n")
+    assert read_token(str(f), env={"CLOUDPENDULUM_TOKEN": "other"}).reveal() == "file-token-42"
+    with pytest.raises(TokenError, match="CLOUDPENDULUM_TOKEN"):
+        read_token(env={})
+    with pytest.raises(TokenError, match="cannot read"):
+        read_token(str(tmp_path / "missing"))
+    assert mask("error for file-token-42 at x", Secret("file-token-42")) == "error for *** at x"
+
+
+def test_config_limits():
+    with pytest.raises(ValueError, match="60"):
+        BridgeConfig(experiment_time_s=90)
+    with pytest.raises(ValueError, match="torque_limit_nm"):
+        BridgeConfig(torque_limit_nm=0.2)
+    with pytest.raises(ValueError, match="experiment_type"):
+        BridgeConfig(experiment_type="Cartpole")
+
+
+def test_booking_pure_torque_clip_and_end_of_booking():
+    client = FakeClient(SimPlantConfig(), robot="pendubot")
+    k = iter(range(10**6))
+    loop, logs = run_loop(client, command=lambda r: [0.3 * (-1) ** next(k), 0.0], experiment_type="Pendubot",
+                          cell_id=202, initial_state=[0.1, 0.0])
+    assert loop.reason == "end_of_booking" and not loop.fault
+    assert client.booking["cell_id"] == 202 and client.booking["experiment_type"] == "Pendubot"
+    assert client.booking["initial_state"] == [0.1, 0.0]
+    assert client.kp == [0.0, 0.0] and client.kd == [0.0, 0.0]
+    taus = np.array([t[1:] for t in client.torque_log])
+    assert np.max(np.abs(taus)) == pytest.approx(0.15)          # clipped locally to the platform limit
+    assert tuple(taus[-1]) == (0.0, 0.0) and client.stopped_by_client
+    assert loop.session.video_url.endswith(".mp4")
+    assert loop.iterations > 0.4 * 0.5 / 0.0025                  # near 400 Hz (loaded CI: margin)
+    assert any("video https://fake" in t for _, t in logs)
+
+
+def test_stale_or_missing_command_sends_zero():
+    client = FakeClient(SimPlantConfig(), robot="acrobot")
+    logs: list = []
+    config = BridgeConfig(experiment_type="Acrobot", experiment_time_s=0.3, record=False)
+    session = CloudPendulumSession(client, TOKEN, config, log=lambda lv, t: logs.append(t))
+    old = {}
+
+    def source(r, deadline):       # always answers the first sample only: stale from then on
+        old.setdefault("stamp", r.stamp_ns)
+        return [0.0, 0.1], old["stamp"]
+
+    loop = BridgeLoop(session, source)
+    assert loop.run() == "end_of_booking"
+    taus = np.array([t[1:] for t in client.torque_log])
+    assert loop.stale >= loop.iterations - 4
+    assert np.count_nonzero(taus[:, 1]) <= 4
+
+
+def test_server_runtime_error_mid_run_zero_torque_and_clean_stop():
+    client = FakeClient(SimPlantConfig(), robot="acrobot", fail_at={"get_velocity": 0.2})
+    loop, logs = run_loop(client, command=lambda r: [0.0, 0.05], experiment_type="Acrobot",
+                          experiment_time_s=2.0)
+    assert loop.reason == "server_error" and loop.fault
+    assert "get_velocity failed: get_velocity: internal server error" in loop.detail
+    assert client.torque_log[-1][1:] == (0.0, 0.0) and client.stopped_by_client
+    assert loop.session.video_url and not loop.session.stop_errors
+    assert client.torque_log[-1][0] < 0.5                        # stopped at once, not at the end
+    assert any(lv == "error" and "server_error" in t for lv, t in logs)
+
+
+def test_two_second_stall_is_detected_while_the_call_hangs():
+    client = FakeClient(SimPlantConfig(), robot="acrobot", stall_at={"get_torque": (0.2, 2.5)})
+    t0 = time.monotonic()
+    loop, logs = run_loop(client, command=lambda r: [0.0, 0.05], watchdog=True, experiment_type="Acrobot",
+                          experiment_time_s=5.0)
+    assert loop.reason == "stall" and loop.fault
+    assert "get_torque has not returned" in loop.detail
+    assert time.monotonic() - t0 < 4.0                           # not at the end of the booking
+    assert client.ended is not None and np.all(client.tau == 0.0)   # session dead, torque zero
+    assert client.calls.get("stop_experiment", 0) == 1           # a stop was attempted
+    assert loop.session.stop_errors                              # ... and the dead session said so
+
+
+def test_stall_detected_by_the_loop_itself_without_watchdog():
+    client = FakeClient(SimPlantConfig(), robot="acrobot", stall_at={"get_position": (0.1, 2.2)})
+    loop, _ = run_loop(client, command=lambda r: [0.0, 0.0], experiment_type="Acrobot", experiment_time_s=5.0)
+    assert loop.reason == "stall" and "get_position took" in loop.detail
+
+
+def test_velocity_abort():
+    client = FakeClient(SimPlantConfig(), robot="pendubot")
+    loop, _ = run_loop(client, command=lambda r: [0.05, 0.0], experiment_type="Pendubot",
+                       initial_state=[1.5, 0.0], velocity_abort_rad_s=2.0, experiment_time_s=3.0)
+    assert loop.reason == "velocity_abort" and loop.max_abs_velocity > 2.0
+    assert client.torque_log[-1][1:] == (0.0, 0.0) and client.stopped_by_client
+
+
+def test_stop_request_during_loop_and_rejected_token_masked():
+    client = FakeClient(SimPlantConfig(), robot="acrobot")
+    config = BridgeConfig(experiment_type="Acrobot", experiment_time_s=5.0, record=False)
+    session = CloudPendulumSession(client, TOKEN, config)
+    loop = BridgeLoop(session, lambda r, d: None)
+    threading.Timer(0.2, loop.request_stop, args=("shutdown",)).start()
+    assert loop.run() == "shutdown" and not loop.fault
+    assert client.torque_log[-1][1:] == (0.0, 0.0) and client.stopped_by_client
+
+    secret = Secret("tok-SECRET-abcdef")
+    client = FakeClient(SimPlantConfig(), echo_token_in_errors=True)
+    session = CloudPendulumSession(client, secret, config)
+    loop = BridgeLoop(session, lambda r, d: None)
+    assert loop.run() == "start_failed"
+    assert "invalid user token ***" in loop.detail and "tok-SECRET" not in str(loop.status())

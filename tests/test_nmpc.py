@@ -1,0 +1,146 @@
+"""SQP-RTI NMPC: QP correctness against independent computations, angle branches, bad input."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import dp_model
+from dp_nmpc import STATUS_NAN_STATE, STATUS_OK, RtiController, load_config
+from dp_nmpc.condensing import build_preparation, build_stage_linearisation
+from dp_reference.reference_file import ReferenceFileError, shipped_reference_path
+
+P = dp_model.load_shipped()
+
+
+def _upright_reference(n: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    X = np.tile(np.array([[np.pi, 0.0, 0.0, 0.0]]).T, (1, n))
+    return X, np.zeros((2, n - 1))
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_condensed_qp_equals_direct_linearised_problem(shooting):
+    """Condensed H, g, F and velocity rows reproduce the stage-wise linearised OCP exactly."""
+    N, active, sub = 5, [1], 2
+    prep, L = build_preparation(N, active, sub, 0.5, shooting == "single", m=2 * N)
+    stage = build_stage_linearisation(active, sub, 0.5)
+    rng = np.random.default_rng(3)
+    xbar = rng.normal(size=(4, N + 1))
+    ubar = rng.normal(size=(1, N)) * 0.05
+    xref = rng.normal(size=(4, N + 1)) * 3
+    uref = rng.normal(size=(1, N)) * 0.05
+    Q, Qf, R = np.array([120, 50, 2, 2.0]), rng.normal(size=(4, 4)), np.array([0.05])
+    Qf = Qf @ Qf.T + np.eye(4)
+    w = np.concatenate([Q, Qf.ravel(order="F"), R, [1e5, 1e3, 20.0, 0.02]])
+    out = dict(zip(prep.name_out(), [np.array(o) for o in prep(xbar, ubar, xref, uref,
+                                                                P.to_vector(), w)], strict=True))
+    xs = out["xbar_sim"]
+    d = rng.normal(size=4) * 0.01
+
+    def direct(du: np.ndarray) -> tuple[float, np.ndarray]:
+        dx = [d]
+        for k in range(N):
+            f, A, B = (np.array(v) for v in stage(xs[:, k], ubar[:, k], P.to_vector(), 0.02))
+            dx.append(A @ dx[k] + B @ du[k:k + 1] + f.ravel() - xs[:, k + 1])
+        cost = 0.0
+        for k in range(1, N + 1):
+            e = np.concatenate([_wrap(xs[:2, k] - xref[:2, k]), xs[2:, k] - xref[2:, k]]) + dx[k]
+            W = Qf if k == N else np.diag(Q)
+            cost += 0.5 * e @ W @ e
+        eu = ubar[0] + du - uref[0]
+        cost += 0.5 * R[0] * eu @ eu
+        vel = np.concatenate([(xs[:, k] + dx[k])[2:] for k in range(1, N + 1)])
+        return cost, vel
+
+    du = rng.normal(size=N) * 0.01
+    c1, vel = direct(du)
+    c0, vel0 = direct(np.zeros(N))
+    g = out["g0"].ravel() + out["F"] @ d
+    assert c1 - c0 == pytest.approx(0.5 * du @ out["H"] @ du + g @ du, rel=1e-9)
+    np.testing.assert_allclose(out["Vc"].ravel() + out["CV"] @ d + out["Gv"] @ du, vel,
+                               atol=1e-10)
+    if shooting == "single":  # no gaps: the linearisation trajectory is a model simulation
+        f_prev = xs[:, 0]
+        for k in range(N):
+            f_prev = np.array(stage(f_prev, ubar[:, k], P.to_vector(), 0.02)[0]).ravel()
+            np.testing.assert_allclose(xs[:, k + 1], f_prev, atol=1e-12)
+
+
+@pytest.mark.parametrize("robot", ["acrobot", "pendubot"])
+def test_feedback_qp_matches_reference_solver(robot):
+    """Each DAQP solution equals qpOASES on the same QP (solvers can fail silently)."""
+    X, U = _upright_reference()
+    c = RtiController(P, X, U, 0.02, load_config(robot))
+    L = c.layout
+    ref_solver = ca.conic("check", "qpoases", {"h": ca.Sparsity.dense(L.nv, L.nv),
+                                               "a": ca.Sparsity.dense(L.nc, L.nv)},
+                          {"printLevel": "none"})
+    rng = np.random.default_rng(0)
+    x = np.array([np.pi - 0.05, 0.05, 0.3, -0.4])
+    for k in range(20):
+        xk = x + rng.normal(size=4) * [0.02, 0.02, 0.5, 0.5]
+        u, info = c.feedback(0.0025 * k, xk)
+        qi = {nm: c._qp.inputs[i].copy() for i, nm in enumerate(c._qp_fn.name_in())}
+        sol = ref_solver(h=qi["h"].reshape(L.nv, L.nv, order="F"), g=qi["g"],
+                         a=qi["a"].reshape(L.nc, L.nv, order="F"), lba=qi["lba"], uba=qi["uba"],
+                         lbx=qi["lbx"], ubx=qi["ubx"])
+        np.testing.assert_allclose(c._qp_x, np.array(sol["x"]).ravel(), atol=1e-7)
+        assert info["status"] == STATUS_OK
+        c.prepare()
+
+
+def test_branch_cut_state_shifted_by_two_pi_gives_same_command():
+    """Continuous angles near q1 = +-pi: x and x + 2 pi k give identical commands."""
+    X, U = _upright_reference()
+    for robot in ("acrobot", "pendubot"):
+        cfg = load_config(robot)
+        base = np.array([np.pi - 0.02, 0.03, 0.1, -0.2])
+        commands = []
+        for shift in (0.0, 2 * np.pi, -2 * np.pi, 4 * np.pi):
+            c = RtiController(P, X, U, 0.02, cfg)
+            x = base.copy()
+            x[0] += shift
+            us = []
+            for k in range(5):
+                u, _ = c.step(0.0025 * k, x)
+                us.append(u)
+            commands.append(np.array(us))
+        for cmd in commands[1:]:
+            np.testing.assert_allclose(cmd, commands[0], atol=1e-9)
+        # The wrapped reading of the same physical state (q1 = -pi - 0.02 + 2 pi) as well.
+        c = RtiController(P, X, U, 0.02, cfg)
+        u_wrapped, _ = c.step(0.0, np.array([-np.pi - 0.02 + 2 * np.pi, 0.03, 0.1, -0.2]))
+        np.testing.assert_allclose(u_wrapped, commands[0][0], atol=1e-9)
+        # And -pi + 0.02 (just across the cut) is the mirror state, not a 2 pi error.
+        c = RtiController(P, X, U, 0.02, cfg)
+        u_cut, info = c.step(0.0, np.array([-np.pi + 0.02, 0.0, 0.0, 0.0]))
+        assert info["status"] == STATUS_OK
+        assert np.abs(u_cut).max() < cfg.main_torque_limit_nm + 1e-12
+
+
+def test_nan_state_gives_zero_command_and_status():
+    X, U = _upright_reference()
+    c = RtiController(P, X, U, 0.02, load_config("pendubot"))
+    u, info = c.step(0.0, np.array([np.nan, 0, 0, 0]))
+    assert np.array_equal(u, np.zeros(2)) and info["status"] == STATUS_NAN_STATE
+    assert c.failures == 1
+
+
+def test_from_files_refuses_reference_of_other_parameters(tmp_path):
+    other = P.scaled(P1=1.01)
+    path = dp_model.save_params(tmp_path / "other.yaml", other)
+    with pytest.raises(ReferenceFileError, match="sha256"):
+        RtiController.from_files(path, shipped_reference_path("pendubot", "compliant"),
+                                 "pendubot", "compliant")
+
+
+def test_config_rejects_unknown_fields(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("nmpc:\n  horizon: 18\n  Qx: [1, 2]\n")
+    with pytest.raises(ValueError, match="Qx"):
+        load_config("pendubot", path=bad)
