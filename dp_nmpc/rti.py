@@ -85,6 +85,8 @@ class RtiController:
         Ua = U_ref[self.active, :]
         self._Xpad = np.concatenate([X_ref, np.repeat(X_ref[:, -1:], N + 2, axis=1)], axis=1)
         self._Upad = np.concatenate([Ua, np.zeros((nu, N + 2))], axis=1)
+        self._Xdiff = np.diff(self._Xpad, axis=1)   # node-to-node increments (interpolation)
+        self._Udiff = np.diff(self._Upad, axis=1)
         self.X_ref, self.U_ref, self.dt = X_ref, U_ref, dt
 
         ub = np.asarray(config.torque_upper())[self.active]
@@ -229,10 +231,10 @@ class RtiController:
             return
         self._set_terminal_weight(f + N >= self.hold_start)
         fr = min(max(f - i, 0.0), 1.0)
-        out_x[...] = self._Xpad[:, i:i + N + 1]
-        out_x += fr * (self._Xpad[:, i + 1:i + N + 2] - out_x)
-        out_u[...] = self._Upad[:, i:i + N]
-        out_u += fr * (self._Upad[:, i + 1:i + N + 1] - out_u)
+        np.multiply(self._Xdiff[:, i:i + N + 1], fr, out=out_x)
+        out_x += self._Xpad[:, i:i + N + 1]
+        np.multiply(self._Udiff[:, i:i + N], fr, out=out_u)
+        out_u += self._Upad[:, i:i + N]
 
     def _set_terminal_weight(self, hold: bool) -> None:
         """LQR terminal cost once the horizon ends inside the upright hold (see terminal.py)."""

@@ -1,0 +1,278 @@
+"""Autonomous recovery around the swing-up NMPC: detect lost tracking, brake, restart (no rclpy).
+
+``RecoveringController`` wraps an ``RtiController`` and has its interface (``feedback(t, x)``,
+``prepare()``, ``step(t, x)``, ``reset()``, ``hold_start``), so the closed loop, the benchmark
+and the NMPC node use it in place of the bare controller.  A small state machine decides who
+computes the command:
+
+``SWING_UP`` (code 0)
+    The RTI tracks the stored swing-up reference, whose clock was (re)started when the mode was
+    entered.  Tracking is lost (-> ``BRAKE``) when the wrapped position error to the reference
+    (interpolated at the RTI's reference time) exceeds ``track_pos_tol_rad`` on either joint,
+    or the velocity error exceeds ``track_vel_tol_rad_s``.  Once the reference time reaches the
+    upright hold (``hold_start``) -> ``HOLD``.
+``HOLD`` (code 1)
+    The RTI stabilises the last reference node (upright).  Lost (-> ``BRAKE``) when the wrapped
+    |q1 - pi| > ``hold_q1_tol_rad`` or |q2| > ``hold_q2_tol_rad``.
+``BRAKE`` (code 2)
+    The RTI is idle; the main joint applies the energy-removing damping law
+    ``u_main = sat(-k dq_main, +-torque_limit_nm)`` (passivity: dE/dt = u_main dq_main - friction
+    <= 0, so no velocity can grow beyond what the energy at the start of braking allows).  When
+    the state has stayed near hanging at rest (wrapped |q1|, |q2| < ``settle_pos_rad``,
+    |dq| < ``settle_vel_rad_s``) for ``settle_time_s``, the RTI is ``reset()`` and -> ``SWING_UP``
+    from the start of the reference.  Hanging at q1 = 2 pi k is fine: the RTI moves measured
+    angles onto the branch of its iterate.
+
+In every RTI mode a velocity guard (|dq| > ``velocity_guard_rad_s``) and ``max_qp_failures``
+consecutive failed QPs also switch to ``BRAKE``.  A non-finite state gives a zero command and no
+transition.  The passive joint's command is always exactly 0.0 in compliant mode.
+
+``transitions`` lists every mode change as a dict ``{t, from, to, reason}`` (the node publishes
+them on ``/controller/mode``); ``info["mode"]`` (name) and ``info["mode_code"]`` (0/1/2) come with
+every command.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from dp_model.robots import get_robot
+
+from .rti import STATUS_NAN_STATE, STATUS_OK, RtiController
+
+SWING_UP = "SWING_UP"
+HOLD = "HOLD"
+BRAKE = "BRAKE"
+#: Numeric mode codes (the diagnostics' ``mode`` field: 0 swing-up, 1 hold, as without recovery).
+MODE_CODES: dict[str, int] = {SWING_UP: 0, HOLD: 1, BRAKE: 2}
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """Thresholds and gains of the recovery state machine (SI units: rad, rad/s, s, N m)."""
+
+    torque_limit_nm: float = 0.13        # brake torque bound (main joint), <= deployed bound
+    brake_gain_nm_s: float = 0.01        # k of u_main = -k dq_main
+    hold_q1_tol_rad: float = 0.5         # HOLD lost: wrapped |q1 - pi| beyond this
+    hold_q2_tol_rad: float = 0.6         # HOLD lost: wrapped |q2| beyond this
+    track_pos_tol_rad: float = 0.8       # SWING_UP lost: wrapped position error to the reference
+    track_vel_tol_rad_s: float = 12.0    # SWING_UP lost: velocity error to the reference
+    velocity_guard_rad_s: float = 40.0   # any RTI mode: |dq| beyond this -> BRAKE
+    max_qp_failures: int = 20            # consecutive failed QPs in an RTI mode -> BRAKE
+    settle_pos_rad: float = 0.1          # "hanging": wrapped |q1|, |q2| below this
+    settle_vel_rad_s: float = 0.3        # "at rest": |dq1|, |dq2| below this
+    settle_time_s: float = 0.3           # ... for this long, then SWING_UP
+    min_brake_s: float = 0.0             # stay in BRAKE at least this long
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"RecoveryConfig.{f.name} must be a finite number >= 0, got {v!r}")
+        if self.torque_limit_nm > 0.15:
+            raise ValueError("RecoveryConfig.torque_limit_nm above the platform's 0.15 N m")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> RecoveryConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"RecoveryConfig: unknown field(s) {unknown}")
+        return cls(**{k: float(v) if k != "max_qp_failures" else int(v) for k, v in values.items()})
+
+
+def _wrap(a: Any) -> Any:
+    return (np.asarray(a, dtype=float) + math.pi) % (2 * math.pi) - math.pi
+
+
+class RecoveringController:
+    """``RtiController`` + recovery state machine (see the module docstring).
+
+    Parameters
+    ----------
+    rti : RtiController
+        The swing-up/hold tracking controller; its reference must start hanging at rest.
+    robot : str
+        "acrobot" or "pendubot" (which joint the brake drives); default: the RTI config's.
+    config : RecoveryConfig
+    start_mode : str or None
+        Mode of the first update; None: SWING_UP if the first state is hanging at rest
+        (``settle_pos_rad``, ``settle_vel_rad_s``), else BRAKE.
+    """
+
+    def __init__(self, rti: RtiController, robot: str | None = None,
+                 config: RecoveryConfig | None = None, start_mode: str | None = None) -> None:
+        self.rti = rti
+        self.robot = get_robot(robot or rti.config.robot)
+        self.config = config or RecoveryConfig()
+        if start_mode not in (None, SWING_UP, BRAKE):
+            raise ValueError(f"start_mode must be None, {SWING_UP!r} or {BRAKE!r}, got {start_mode!r}")
+        self.start_mode = start_mode
+        self.hold_start = rti.hold_start
+        self._Xref = rti.X_ref
+        self._dt = rti.dt
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Back to the state before the first update (the start mode is decided again)."""
+        self.mode: str | None = None
+        self.transitions: list[dict[str, Any]] = []
+        self._settled_since: float | None = None
+        self._brake_since = -math.inf
+        self._qp_fail_run = 0
+        self._last_mode_rti = False
+        self.swing_ups = 0
+        self.rti.reset()
+
+    @property
+    def mode_code(self) -> int:
+        return MODE_CODES.get(self.mode or SWING_UP, 0)
+
+    def _enter(self, t: float, mode: str, reason: str) -> None:
+        self.transitions.append({"t": float(t), "from": self.mode, "to": mode, "reason": reason})
+        self.mode = mode
+        if mode == BRAKE:
+            self._brake_since = t
+            self._settled_since = None
+        elif mode == SWING_UP:
+            self.rti.reset()          # the reference clock restarts at this update
+            self.swing_ups += 1
+        self._qp_fail_run = 0
+
+    def _at_rest(self, x: np.ndarray) -> bool:
+        c = self.config
+        return bool(np.all(np.abs(_wrap(x[:2])) < c.settle_pos_rad)
+                    and np.all(np.abs(x[2:]) < c.settle_vel_rad_s))
+
+    def reference_state(self, t: float) -> np.ndarray:
+        """Reference state (4,) at the RTI's reference time ``t - t0`` (interpolated)."""
+        t0 = self.rti.t0
+        f = 0.0 if t0 is None else max(t - t0, 0.0) / self._dt
+        n = self._Xref.shape[1]
+        i = min(int(math.floor(f)), n - 1)
+        if i >= n - 1:
+            return self._Xref[:, -1].copy()
+        fr = f - i
+        return self._Xref[:, i] + fr * (self._Xref[:, i + 1] - self._Xref[:, i])
+
+    def _check(self, t: float, x: np.ndarray) -> None:
+        """Mode transitions for the state ``x`` measured at ``t`` (before the command)."""
+        c = self.config
+        if self.mode is None:
+            start = self.start_mode or (SWING_UP if self._at_rest(x) else BRAKE)
+            self._enter(t, start, "start")
+            return
+        if self.mode in (SWING_UP, HOLD):
+            vmax = float(np.max(np.abs(x[2:])))
+            if vmax > c.velocity_guard_rad_s:
+                self._enter(t, BRAKE, f"velocity guard |dq| = {vmax:.1f} rad/s")
+                return
+            if self._qp_fail_run >= c.max_qp_failures:
+                self._enter(t, BRAKE, f"{self._qp_fail_run} failed QPs in a row")
+                return
+        if self.mode == SWING_UP:
+            if self.rti.t0 is not None and self.rti.reference_index(t) >= self.hold_start:
+                self._enter(t, HOLD, "reference reached the upright hold")
+            else:
+                r = self.reference_state(t)
+                ep = np.abs(_wrap(x[:2] - r[:2]))
+                ev = np.abs(x[2:] - r[2:])
+                if ep.max() > c.track_pos_tol_rad or ev.max() > c.track_vel_tol_rad_s:
+                    self._enter(t, BRAKE, f"tracking lost: position error {ep.max():.2f} rad, "
+                                          f"velocity error {ev.max():.1f} rad/s")
+                    return
+        if self.mode == HOLD:
+            e1 = abs(float(_wrap(x[0] - math.pi)))
+            e2 = abs(float(_wrap(x[1])))
+            if e1 > c.hold_q1_tol_rad or e2 > c.hold_q2_tol_rad:
+                self._enter(t, BRAKE, f"upright lost: |q1 - pi| = {e1:.2f}, |q2| = {e2:.2f} rad")
+            return
+        if self.mode == BRAKE:
+            if self._at_rest(x):
+                if self._settled_since is None:
+                    self._settled_since = t
+                if (t - self._settled_since >= c.settle_time_s - 1e-9
+                        and t - self._brake_since >= c.min_brake_s - 1e-9):
+                    self._enter(t, SWING_UP, f"settled hanging at rest for {t - self._settled_since:.2f} s")
+            else:
+                self._settled_since = None
+
+    def brake_command(self, x: np.ndarray) -> np.ndarray:
+        """Damping of the main joint, saturated; passive component exactly 0."""
+        c = self.config
+        a = self.robot.active
+        u = np.zeros(2)
+        u[a] = min(max(-c.brake_gain_nm_s * float(x[2 + a]), -c.torque_limit_nm), c.torque_limit_nm)
+        return u
+
+    # ------------------------------------------------------------------ the loop
+
+    def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """State in, command out: (u (2,) N m, info with 'mode' and 'mode_code')."""
+        t_start = time.perf_counter()
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (4,) or not np.isfinite(x).all():
+            self._last_mode_rti = False
+            return np.zeros(2), {"status": STATUS_NAN_STATE, "solve_time_s": 0.0, "feedback_time_s": 0.0,
+                                 "ref_index": -1, "cost": math.nan, "qp_iterations": 0,
+                                 "mode": self.mode or BRAKE, "mode_code": MODE_CODES[self.mode or BRAKE]}
+        n_tr = len(self.transitions)
+        self._check(t, x)
+        if self.mode == BRAKE:
+            u = self.brake_command(x)
+            info: dict[str, Any] = {"status": STATUS_OK, "ref_index": -1, "cost": math.nan,
+                                    "qp_iterations": 0}
+            self._last_mode_rti = False
+        else:
+            u, info = self.rti.feedback(t, x)
+            u = np.array(u, dtype=float)
+            u[self.robot.passive] = 0.0 if self.rti.config.mode == "compliant" else u[self.robot.passive]
+            self._qp_fail_run = self._qp_fail_run + 1 if info.get("status", 0) != STATUS_OK else 0
+            self._last_mode_rti = info.get("status") != STATUS_NAN_STATE
+        fb = time.perf_counter() - t_start
+        info["feedback_time_s"] = fb
+        info["solve_time_s"] = fb
+        info["mode"] = self.mode
+        info["mode_code"] = MODE_CODES[self.mode]
+        info["transition"] = self.transitions[-1] if len(self.transitions) > n_tr else None
+        return u, info
+
+    def prepare(self) -> float:
+        """The RTI's preparation while it is in charge (s); 0 while braking."""
+        return self.rti.prepare() if self._last_mode_rti else 0.0
+
+    def step(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """One update: feedback then preparation (same contract as ``RtiController.step``)."""
+        t_start = time.perf_counter()
+        u, info = self.feedback(t, x)
+        info["preparation_time_s"] = self.prepare()
+        info["solve_time_s"] = time.perf_counter() - t_start
+        return u, info
+
+
+def build_recovering_controller(robot: str, mode: str = "compliant", params: Any = None,
+                                recovery: RecoveryConfig | dict[str, Any] | None = None,
+                                **nmpc_overrides: Any) -> RecoveringController:
+    """Shipped reference + per-robot NMPC config (+ overrides) wrapped in recovery."""
+    import dp_model
+    from dp_reference.reference_file import load_shipped_reference
+
+    from .config import load_config
+
+    params = params or dp_model.load_shipped()
+    ref = load_shipped_reference(robot, mode, params=params)
+    rti = RtiController(params, ref.X, ref.U, ref.dt, load_config(robot, mode, **nmpc_overrides))
+    if isinstance(recovery, dict):
+        recovery = RecoveryConfig.from_dict(recovery)
+    return RecoveringController(rti, robot, recovery)
+
+
+__all__ = ["BRAKE", "HOLD", "MODE_CODES", "SWING_UP", "RecoveringController", "RecoveryConfig",
+           "build_recovering_controller"]
