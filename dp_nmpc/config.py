@@ -43,6 +43,8 @@ class NmpcConfig:
     assist_limit_nm: float = ASSIST_LIMIT_NM
     slew_rate_nm_s: list[float] = field(default_factory=list)
     latency_compensation_s: float = 0.0025  # predict the state this far ahead (command latency)
+    hold_dither_nm: float = 0.0            # square-wave dither on the driven joint in the hold
+    hold_dither_hz: float = 50.0
     qp_solver: str = "daqp"
     codegen: bool = True                   # compile the preparation with the system C compiler
     codegen_flags: list[str] = field(default_factory=lambda: ["-O1", "-fPIC", "-shared"])

@@ -16,6 +16,7 @@ import casadi as ca
 import numpy as np
 
 from dp_model import BaseParams, BufferedFunction, load_params, multi_step_function
+from dp_model.robots import get_robot
 
 from .codegen import compiled
 from .condensing import QpLayout, build_feedback_setup, build_preparation, qp_structure
@@ -89,7 +90,8 @@ class RtiController:
         self._Udiff = np.diff(self._Upad, axis=1)
         self.X_ref, self.U_ref, self.dt = X_ref, U_ref, dt
 
-        ub = np.asarray(config.torque_upper())[self.active]
+        self._ub_full = np.asarray(config.torque_upper(), dtype=float)
+        ub = self._ub_full[self.active]
         self._ubu, self._lbu = ub, -ub
         slew = np.asarray(config.slew_rate_nm_s, dtype=float) if config.slew_rate_nm_s else None
         self._slew = (slew[self.active] * config.control_period_s if slew is not None
@@ -361,6 +363,16 @@ class RtiController:
             self.consecutive_failures += 1
         else:
             self.consecutive_failures = 0
+        in_hold = tau >= self.hold_start * self.dt
+        if ok and in_hold and self.config.hold_dither_nm > 0.0:
+            # Square-wave dither on the driven joint in the upright hold: keeps the passive
+            # joint's Coulomb friction from sticking it off upright (classic friction
+            # compensation, Armstrong-Helouvry et al. 1994), which the Gauss-Newton model,
+            # linearised at rest, cannot plan through.
+            phase = math.sin(2 * math.pi * self.config.hold_dither_hz * tau)
+            j = self.active[0] if self.nu == 1 else get_robot(self.config.robot).active
+            u[j] = min(max(u[j] + math.copysign(self.config.hold_dither_nm, phase),
+                           -self._ub_full[j]), self._ub_full[j])
         t_fb = time.perf_counter() - t_start
         self._last_t = t
         self._last_ok = ok
@@ -368,7 +380,7 @@ class RtiController:
         self.updates += 1
         info = {"status": status, "feedback_time_s": t_fb, "solve_time_s": t_fb,
                 "ref_index": i, "cost": float(self._qp_cost[0]), "qp_iterations": -1,
-                "late_preparation": late_prep}
+                "late_preparation": late_prep, "mode": "hold" if in_hold else "swing_up"}
         return u, info
 
     def prepare(self) -> float:

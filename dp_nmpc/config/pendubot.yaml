@@ -21,3 +21,7 @@ nmpc:
   reference_timing: interpolate
   shooting: single
   soft_rows: 6
+  # Dither in the upright hold against the passive elbow's Coulomb friction (measured: without
+  # it a +-5 % inertia/gravity mismatch leaves the pendulum stuck 0.02-0.04 rad off upright).
+  hold_dither_nm: 0.02
+  hold_dither_hz: 50.0
