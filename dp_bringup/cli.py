@@ -54,6 +54,31 @@ def _sim_parser(sub) -> None:
     p.add_argument("--timeout", type=float, default=0.0, help="wall-clock limit, s (0: none)")
 
 
+def _hardware_parser(sub) -> None:
+    p = sub.add_parser("hardware", help="the same graph on a real CloudPendulum cell (bridge in "
+                                        "place of the sim plant; real time, one process per node)")
+    p.add_argument("--robot", choices=("acrobot", "pendubot"), required=True)
+    p.add_argument("--mode", choices=("compliant", "assisted"), default="compliant")
+    p.add_argument("--cell", type=int, default=203, help="CloudPendulum cell id")
+    p.add_argument("--duration", type=float, default=0.0,
+                   help="booking length, s (0: reference + 1 s; development bookings <= 60 s)")
+    p.add_argument("--params", default="", help="controller model YAML (default: shipped cell203)")
+    p.add_argument("--reference", default="", help="reference .npz (default: shipped for robot/mode)")
+    p.add_argument("--rate", type=float, default=400.0, help="control rate, Hz")
+    p.add_argument("--token-file", default="", help="file holding the user token "
+                                                    "(default: $CLOUDPENDULUM_TOKEN)")
+    p.add_argument("--fake-client", action="store_true",
+                   help="dry run against dp_hardware_bridge.fake_client (SimPlant, wall clock)")
+    p.add_argument("--run-dir", default="", help="output folder (default runs/<time>_<robot>_<mode>)")
+    p.add_argument("--bag", default="", help="bag directory (default <run-dir>/bag)")
+    p.add_argument("--no-record", dest="record", action="store_false", help="no bag (and no report)")
+    p.add_argument("--report", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: unique)")
+    p.add_argument("--timeout", type=float, default=0.0, help="wall-clock limit, s (0: none)")
+    p.set_defaults(plant_params="", disturbance=[], lockstep=False, in_process=False, seed=0)
+
+
 def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     tag = "_".join([a.robot, a.mode] + (["dist"] if a.disturbance else []))
@@ -67,6 +92,13 @@ def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:
                       in_process=a.in_process, bag_dir=bag if a.record else None, record=a.record,
                       domain_id=a.domain_id if a.domain_id is not None else default_domain_id(),
                       seed=a.seed)
+    if getattr(a, "cmd", "") == "hardware":
+        opts.hardware = True
+        opts.cell_id = a.cell
+        if a.token_file:
+            opts.bridge_overrides["token_file"] = a.token_file
+        if a.fake_client:
+            opts.bridge_overrides["client_module"] = "dp_hardware_bridge.fake_client"
     return opts, run_dir
 
 
@@ -132,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dp-bringup", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     _sim_parser(sub)
+    _hardware_parser(sub)
     r = sub.add_parser("report", help="Table IV/V and Fig. 2 of a recorded run")
     r.add_argument("bag")
     r.add_argument("--json", action="store_true")

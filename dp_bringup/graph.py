@@ -94,6 +94,9 @@ class SimOptions:
     lockstep_timeout_s: float = 0.5
     plant_overrides: dict[str, Any] = field(default_factory=dict)
     nmpc_overrides: dict[str, Any] = field(default_factory=dict)
+    hardware: bool = False             # the CloudPendulum bridge in place of the sim plant
+    cell_id: int = 203
+    bridge_overrides: dict[str, Any] = field(default_factory=dict)
 
     @property
     def period_s(self) -> float:
@@ -143,6 +146,8 @@ class NodeSpec:
             from dp_reference.node import ReferenceServer as cls
         elif self.name == "nmpc":
             from dp_nmpc.node import NmpcNode as cls
+        elif self.name == "cloudpendulum_bridge":
+            from dp_hardware_bridge.cloudpendulum_node import CloudPendulumBridgeNode as cls
         else:
             raise KeyError(self.name)
         return cls
@@ -191,7 +196,16 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
         nmpc["config_overrides"] = json.dumps(opts.nmpc_overrides)
     params = {"sim_plant": plant, "estimator": estimator, "safety_supervisor": supervisor,
               "reference_server": reference, "nmpc": nmpc}
-    return [NodeSpec(n, EXECUTABLES[n], params[n]) for n in NODE_ORDER]
+    specs = [NodeSpec(n, EXECUTABLES[n], params[n]) for n in NODE_ORDER]
+    if opts.hardware:
+        # Real cell: real time, no /clock; the bridge books the cell and owns the torque path.
+        bridge = {"experiment_type": opts.robot.capitalize(), "cell_id": int(opts.cell_id),
+                  "experiment_time_s": opts.resolved_duration_s(), "record": True,
+                  "control_period_s": opts.period_s,
+                  "require_publishers": ["/command", "/nmpc/command"],
+                  "require_subscribers": ["/joint_states", "/state"], **opts.bridge_overrides}
+        specs[0] = NodeSpec("cloudpendulum_bridge", "dp-cloudpendulum-bridge", bridge)
+    return specs
 
 
 def params_yaml(specs: Sequence[NodeSpec]) -> str:

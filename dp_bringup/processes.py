@@ -164,7 +164,7 @@ def run_processes(opts: SimOptions, specs: list[NodeSpec], run_dir: Path,
                     raise RuntimeError("the recorder did not appear in the graph within 60 s")
             for s in specs:
                 if s.name == "nmpc":
-                    need = {topics.JOINT_STATES: "sim_plant", topics.STATE: "estimator",
+                    need = {topics.JOINT_STATES: specs[0].name, topics.STATE: "estimator",
                             topics.COMMAND: "safety_supervisor"}
                     spin_until(ex, lambda need=need: flag["stop"] or all(
                         n in nodes_of(t, pubs=True) for t, n in need.items()), 60.0)
@@ -176,11 +176,11 @@ def run_processes(opts: SimOptions, specs: list[NodeSpec], run_dir: Path,
                 if flag["stop"]:
                     reason = "interrupted"
                     break
-                plant = children["sim_plant"]
+                plant = children[specs[0].name]
                 if not plant.alive():
                     reason = "duration" if plant.proc.returncode == 0 else "crashed"
                     if reason == "crashed":
-                        error = f"sim_plant exited with {plant.proc.returncode}:\n{plant.tail()}"
+                        error = f"{plant.name} exited with {plant.proc.returncode}:\n{plant.tail()}"
                     break
                 dead = [c for c in children.values() if not c.alive()]
                 if dead:
@@ -209,7 +209,8 @@ def run_processes(opts: SimOptions, specs: list[NodeSpec], run_dir: Path,
 
 def stop_children(children: dict[str, Child]) -> dict[str, int]:
     """Supervisor first (zero torque), then the NMPC and the others, the recorder last."""
-    order = ["safety_supervisor", "nmpc", "sim_plant", "estimator", "reference_server"]
+    order = ["safety_supervisor", "nmpc", "cloudpendulum_bridge", "sim_plant", "estimator",
+             "reference_server"]
     order += [n for n in children if n not in order and n != "recorder"]
     codes: dict[str, int] = {}
     for i, name in enumerate(order):
