@@ -12,6 +12,8 @@ in-process, 400 Hz, duration = reference length + 1 s. Exit code 0 for a complet
 (even one that did not swing up: read the report), 1 for an abort, crash or interruption.
 
 ``dp-bringup report BAG [--json] [--plot FIG.png] [--params FILE]``: Table IV/V of a bag.
+``dp-bringup benchmark --robot R --cells 201,... --trials N --duration S [--protocol P] [--jobs N]
+[--seed S] -o DIR``: organizer-style disturbance benchmark, see ``dp_bringup.benchmark``.
 Disturbance presets: see ``dp_bringup.graph``.
 """
 
@@ -170,9 +172,16 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--json", action="store_true")
     r.add_argument("--plot", default="", metavar="FIG.png")
     r.add_argument("--params", default="", help="controller model YAML (default: the run's)")
+    from .benchmark import add_parser as _add_benchmark_parser
+
+    _add_benchmark_parser(sub)
     a = p.parse_args(argv)
     if a.cmd == "report":
         return _report_main(a)
+    if a.cmd == "benchmark":
+        from .benchmark import benchmark_main
+
+        return benchmark_main(a)
     opts, run_dir = options_from_args(a)
     print(f"[dp-bringup] {opts.robot} {opts.mode}, {'lock-step' if opts.lockstep else 'real-time'} "
           f"{opts.rate_hz:g} Hz, {'in-process' if opts.in_process else 'one process per node'}, "

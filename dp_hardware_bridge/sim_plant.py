@@ -78,6 +78,7 @@ class SimPlantConfig:
     substeps: int = 5
     quantisation_rad: float = 2 * math.pi / 65536
     velocity_noise_rad_s: float = 0.05
+    velocity_lag_s: float = 0.003      # hardware velocity lags the true one (<= one period)
     measurement_latency_steps: int = 0
     command_latency_steps: int = 1
     jitter_s: float = 0.0
@@ -96,8 +97,8 @@ class SimPlantConfig:
             raise ValueError(f"initial_state needs 4 values [q1, q2, dq1, dq2], got {self.initial_state}")
         if not self.period_s > 0 or self.substeps < 1:
             raise ValueError(f"period_s must be > 0 and substeps >= 1, got {self.period_s}, {self.substeps}")
-        for name in ("quantisation_rad", "velocity_noise_rad_s", "jitter_s", "measurement_latency_steps",
-                     "command_latency_steps"):
+        for name in ("quantisation_rad", "velocity_noise_rad_s", "velocity_lag_s", "jitter_s",
+                     "measurement_latency_steps", "command_latency_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         parse_disturbances(self.disturbances)
@@ -113,8 +114,8 @@ class SimPlantConfig:
     def ideal(cls, **overrides: Any) -> SimPlantConfig:
         """Realism off: no quantisation, noise, latency or jitter; positions not wrapped."""
         values: dict[str, Any] = dict(quantisation_rad=0.0, velocity_noise_rad_s=0.0,
-                                      measurement_latency_steps=0, command_latency_steps=0,
-                                      jitter_s=0.0, wrap_positions=False)
+                                      velocity_lag_s=0.0, measurement_latency_steps=0,
+                                      command_latency_steps=0, jitter_s=0.0, wrap_positions=False)
         values.update(overrides)
         return cls(**values)
 
@@ -235,6 +236,7 @@ class SimPlant:
         self.t = 0.0
         self.k = 0
         self._jitter_offset_s = 0.0
+        self._prev_true = None
         self.exception: str | None = None
         self.exception_info: dict[str, Any] | None = None
         self.events: list[dict[str, Any]] = []
@@ -341,6 +343,13 @@ class SimPlant:
         """Sample of the true state at ``t``; check the platform's safety limits."""
         c = self.config
         dq = self.x[2:4].copy()
+        prev = getattr(self, "_prev_true", None)
+        if c.velocity_lag_s > 0 and prev is not None and self.t - prev[0] > _TIME_TOL_S:
+            # A difference-based hardware velocity lags the true one (measured on cell-202
+            # recordings: about 3 ms); interpolate back between the last two true samples.
+            w = min(c.velocity_lag_s / (self.t - prev[0]), 1.0)
+            dq = (1.0 - w) * dq + w * prev[1]
+        self._prev_true = (self.t, self.x[2:4].copy())
         if c.velocity_noise_rad_s > 0:
             dq += c.velocity_noise_rad_s * self._noise_rng.standard_normal(2)
         q = self.x[0:2].copy()

@@ -49,6 +49,8 @@ class NmpcConfig:
     codegen: bool = True                   # compile the preparation with the system C compiler
     codegen_flags: list[str] = field(default_factory=lambda: ["-O1", "-fPIC", "-shared"])
     max_consecutive_failures: int = 3      # then the iterate is re-initialised from the reference
+    iterate_reset_velocity_rad_s: float = 50.0  # multiple shooting: an iterate node faster than
+                                           # this (platform limit) restarts nodes 1..N from the reference
 
     def __post_init__(self) -> None:
         get_robot(self.robot)

@@ -3,7 +3,9 @@
 Node ``nmpc``. Parameters (``NmpcNodeConfig``): ``robot``, ``mode``, ``params_file`` ("" = the
 shipped cell-203 model), ``config_file`` ("" = ``dp_nmpc/config/{robot}.yaml``),
 ``control_period_s`` (0 = the config's), ``config_overrides`` (JSON object of ``NmpcConfig``
-fields), ``start_on_first_state``.
+fields), ``start_on_first_state``, ``recovery`` (wrap the controller in ``recovery.RecoveringController``:
+swing-up / hold / brake-and-restart; transitions published on ``/controller/mode``, std_msgs/String
+JSON ``{t, from, to, reason}``), ``recovery_overrides`` (JSON object of ``RecoveryConfig`` fields).
 
 Reference: ``/reference`` (JointTrajectory) and ``/reference/info`` (String JSON with robot,
 mode, params_sha256), both transient-local. When both have arrived, the info is checked against
@@ -22,7 +24,7 @@ command and an error log line, never a dead node.
 Diagnostics (``DIAGNOSTICS_FIELDS``): ``preparation_time_s`` is the preparation that set up the
 QP this feedback solved (run after the previous update), so ``solve_time_s`` = that preparation
 + this feedback = one full RTI iteration. ``mode`` is 0 while tracking the swing-up, 1 once the
-reference index is in the upright hold.
+reference index is in the upright hold (with ``recovery``: the recovery mode code, 2 = braking).
 
 Garbage collection: automatic GC is disabled and the heap frozen once the controller is built
 (GC pauses are 7-10 ms on this machine); generation 0 is collected after ``prepare`` when it has
@@ -73,6 +75,8 @@ class NmpcNodeConfig:
     control_period_s: float = 0.0    # 0 = the config's control_period_s
     config_overrides: str = "{}"     # JSON object of NmpcConfig fields
     start_on_first_state: bool = True
+    recovery: bool = False           # wrap in RecoveringController (brake and restart on loss)
+    recovery_overrides: str = "{}"   # JSON object of RecoveryConfig fields
 
 
 class NmpcNode(Node):
@@ -101,6 +105,7 @@ class NmpcNode(Node):
         self._gc_was_enabled = gc.isenabled()
         self._cmd_pub = self.create_publisher(JointState, topics.NMPC_COMMAND, qos.CONTROL)
         self._diag_pub = self.create_publisher(Float64MultiArray, topics.NMPC_DIAGNOSTICS, qos.RELIABLE)
+        self._mode_pub = self.create_publisher(String, topics.CONTROLLER_MODE, qos.RELIABLE)
         self.create_subscription(JointState, topics.STATE, self._on_state, qos.CONTROL)
         self.create_subscription(JointTrajectory, topics.REFERENCE, self._on_reference, qos.LATCHED)
         self.create_subscription(String, topics.REFERENCE_INFO, self._on_reference_info, qos.LATCHED)
@@ -164,6 +169,11 @@ class NmpcNode(Node):
         t0 = time.perf_counter()
         try:
             self.controller = RtiController(self.params, X, U, dt, self.nmpc_config)
+            if self.node_config.recovery:
+                from .recovery import RecoveringController, RecoveryConfig
+
+                rec = RecoveryConfig.from_dict(json.loads(self.node_config.recovery_overrides or "{}"))
+                self.controller = RecoveringController(self.controller, self.node_config.robot, rec)
         except Exception as e:  # noqa: BLE001 - a bad reference must not kill the node
             self._refuse(f"controller construction failed: {type(e).__name__}: {e}")
             return
@@ -221,7 +231,10 @@ class NmpcNode(Node):
             "solve_time_s": fb + self._prep_time_s, "status": status,
             "qp_iterations": info.get("qp_iterations", math.nan), "ref_index": ref_index,
             "cost": info.get("cost", math.nan), "tau1_nm": u[0], "tau2_nm": u[1],
-            "mode": float(ref_index >= ctrl.hold_start)}))
+            "mode": float(info["mode_code"] if "mode_code" in info else ref_index >= ctrl.hold_start)}))
+        tr = info.get("transition")
+        if tr is not None:
+            self._mode_pub.publish(String(data=json.dumps(tr)))
         try:
             self._prep_time_s = ctrl.prepare() if status != 2 else 0.0
         except Exception as e:  # noqa: BLE001

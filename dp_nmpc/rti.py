@@ -210,6 +210,7 @@ class RtiController:
         self.failures = 0
         self.consecutive_failures = 0
         self.late_preparations = 0
+        self.iterate_resets = 0
         self.updates = 0
         self._initialised = False
         self._last_ok = False
@@ -295,6 +296,20 @@ class RtiController:
         self._tau_prep = tau
 
     def _run_preparation(self) -> None:
+        if not self._single:
+            # Multiple shooting: an iterate whose node velocities left the physical range (the
+            # linear prediction of the unstable upright followed past the platform limit) would
+            # be linearised far from anything reachable: restart nodes 1..N from the reference.
+            if np.abs(self._xbar[2:, 1:]).max() > self.config.iterate_reset_velocity_rad_s:
+                self._xbar[:, 1:] = self._xref[:, 1:]
+                self._ubar[...] = self._uref
+                self.iterate_resets += 1
+            # Multiple shooting: the gaps f(xbar_k) - xbar_{k+1} are ordinary differences, so
+            # nodes 1..N must be on the angle branch of node 0 (the measurement's): after a
+            # (re-)initialisation from the reference they may differ by whole turns.
+            turns = np.round((self._xbar[:2, 1] - self._xbar[:2, 0]) / (2 * np.pi))
+            if turns.any():
+                self._xbar[:2, 1:] -= 2 * np.pi * turns[:, None]
         self._prep()
         if self._single:
             self._xbar[:, 1:] = self._xbar_sim[:, 1:]

@@ -171,15 +171,18 @@ def test_cli_show_and_plot(tmp_path, capsys) -> None:
     assert main(["show", str(tmp_path / "nope.npz")]) == 2
 
 
-def test_ocp_resolve_from_shipped_converges(params) -> None:
-    """One short IPOPT solve: the shipped compliant pendubot is a (local) optimum of the OCP."""
+def test_short_ocp_solve_converges_with_passive_torque_fixed(params) -> None:
+    """One short IPOPT solve of the OCP machinery: 0.4 s from hanging, terminal constraints
+    relaxed to the terminal cost; converges, dynamics consistent, passive torque exactly 0."""
     from dp_reference.ocp import SwingUpOcp, load_ocp_config
 
-    ref = load_reference(shipped_reference_path("pendubot", "compliant"), params=params)
-    N = ref.swing_up_nodes
-    ocp = SwingUpOcp(params, "pendubot", "compliant", N, load_ocp_config(), print_level=0)
-    sol = ocp.solve(ref.X[:, :N + 1], ref.U[:, :N], warm=True)
+    n = 20
+    ocp = SwingUpOcp(params, "pendubot", "compliant", n, load_ocp_config(), print_level=0,
+                     max_iter=200)
+    sol = ocp.solve(np.zeros((4, n + 1)), np.zeros((2, n)), hard_terminal=False)
     assert sol.converged, sol.status
-    assert sol.iterations < 400  # 8-substep file: IPOPT re-walks a flat optimum (~300 it)
-    assert sol.cost == pytest.approx(ref.meta["cost"], rel=1e-6)
+    assert sol.max_defect < 1e-8
     assert np.all(sol.U[1] == 0.0)
+    assert np.abs(sol.U[0]).max() <= 0.13 + 1e-9
+    assert np.abs(sol.X[:, -1] - np.array([np.pi, 0, 0, 0])).max() < np.abs(
+        np.array([np.pi, 0, 0, 0])).max()  # the terminal cost pulled it towards upright

@@ -18,7 +18,7 @@ from dp_msgs_py import qos, topics
 from dp_msgs_py.conversions import command_to_joint_state, joint_state_to_arrays, time_to_ns
 from dp_msgs_py.runtime import make_executor, spin_until
 
-IDEAL = dict(quantisation_rad=0.0, velocity_noise_rad_s=0.0, measurement_latency_steps=0,
+IDEAL = dict(quantisation_rad=0.0, velocity_noise_rad_s=0.0, velocity_lag_s=0.0, measurement_latency_steps=0,
              command_latency_steps=0, jitter_s=0.0, wrap_positions=False)
 
 

@@ -12,6 +12,7 @@ sim_plant:
     substeps: 5                      # RK4 substeps per period
     quantisation_rad: 9.587379924285257e-05   # 2 pi / 65536 (encoder); 0 = off
     velocity_noise_rad_s: 0.05       # std of white noise on the hardware velocity
+    velocity_lag_s: 0.003            # lag of the hardware velocity (cell-202 data: ~3 ms)
     measurement_latency_steps: 0     # samples carry values this many periods old
     command_latency_steps: 1         # command answering sample k acts from period k+1
     jitter_s: 0.0                    # std of the actual period

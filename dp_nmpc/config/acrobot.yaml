@@ -11,9 +11,15 @@ nmpc:
   velocity_max_rad_s: 20.0
   main_torque_limit_nm: 0.13
   slew_rate_nm_s: []
-  model_coulomb_eps_rad_s: 0.05
+  # Prediction model and shooting, chosen by closed-loop measurement against SimPlant with the
+  # estimator in the loop (see dp_nmpc/README.md): single shooting re-simulates 0.36 s of the
+  # open-loop-unstable upright from the estimated state, so a 0.01 rad/s velocity error already
+  # makes the rolled-out tail (and its linearisation) diverge in the final approach; multiple
+  # shooting keeps the linearisation on the previous iterate. Coulomb smoothing 0.1 rad/s (plant
+  # 0.05) softens the friction kink the Gauss-Newton step sees when velocities cross zero.
+  model_coulomb_eps_rad_s: 0.1
   rk4_substeps: 8
   terminal_cost_hold: lqr_always
   reference_timing: interpolate
-  shooting: single
+  shooting: multiple
   soft_rows: 6

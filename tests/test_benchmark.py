@@ -1,0 +1,108 @@
+"""``dp-bringup benchmark``: protocols, cells, and a short run whose score is recomputed."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import dp_model
+from dp_bringup import benchmark as bm
+from dp_bringup.cli import main as cli_main
+from dp_hardware_bridge.sim_plant import parse_disturbances
+
+
+def test_default_protocol_schedule():
+    prot = bm.load_protocol("default")
+    for seed in range(20):
+        d = bm.make_disturbances(prot, 300.0, "pendubot", np.random.SeedSequence(seed))
+        parse_disturbances(json.dumps(d))                      # valid for the plant
+        t = np.array([e["t"] for e in d])
+        assert len(d) == 10 and np.all(np.diff(t) >= 15.0 - 1e-9) and t[0] >= 15.0 and t[-1] < 300.0
+        for e in d:
+            if e["kind"] == "reset":
+                assert all(-math.pi <= v < math.pi for v in e["state"][:2]) and e["state"][2:] == [0, 0]
+                assert e["hold_s"] == 1.0
+            elif e["kind"] == "push":
+                assert sum(v != 0 for v in e["dq"]) <= 1 and max(abs(v) for v in e["dq"]) <= 3.0
+            else:
+                assert e["joint"] == 1 and abs(e["torque_nm"]) == 0.015 and e["duration_s"] == 0.1
+    kinds = {e["kind"] for s in range(20) for e in bm.make_disturbances(prot, 300, "acrobot",
+                                                                           np.random.SeedSequence(s))}
+    assert kinds == {"reset", "push", "pulse"}
+    a = bm.make_disturbances(prot, 300.0, "pendubot", np.random.SeedSequence(3))
+    assert a == bm.make_disturbances(prot, 300.0, "pendubot", np.random.SeedSequence(3))
+    assert len(bm.make_disturbances(prot, 60.0, "pendubot", np.random.SeedSequence(3))) == 2
+
+
+def test_aio3_protocol_scaled():
+    prot = bm.load_protocol("aio3")
+    d60 = bm.make_disturbances(prot, 60.0, "acrobot", np.random.SeedSequence(0))
+    d300 = bm.make_disturbances(prot, 300.0, "acrobot", np.random.SeedSequence(0))
+    assert len(d60) == 15 and len(d300) == 75
+    assert all(e["kind"] == "reset" and e["hold_s"] == 0.2 for e in d300)
+    t = np.array([e["t"] for e in d60])
+    assert np.all(np.abs(t - 3.75 * np.arange(1, 16)) <= 1.0 + 1e-9)
+
+
+def test_cells():
+    cells = bm.load_cells()
+    assert sorted(cells) == [201, 202, 203, 204]
+    p203 = bm.cell_params(203, cells[203])
+    assert p203 == dp_model.load_shipped()
+    p201 = bm.cell_params(201, cells[201])
+    assert p201.P1 == pytest.approx(1.1 * p203.P1) and p201.P4 == pytest.approx(0.9 * p203.P4)
+    assert p201.cf2 == pytest.approx(2 * p203.cf2)
+    p204 = bm.cell_params(204, cells[204])
+    assert p204.P6 == pytest.approx(0.9 * p203.P6) and p204.P5 == pytest.approx(1.1 * p203.P5)
+
+
+def test_cell202_missing_is_skipped(monkeypatch, tmp_path):
+    monkeypatch.setattr(bm, "REPO_ROOT", tmp_path / "repo")
+    with pytest.raises(bm.CellUnavailable, match="not found"):
+        bm.cell_params(202, bm.load_cells()[202])
+
+
+def test_uptime_and_recovery_on_synthetic_data():
+    t = np.arange(0, 10, 0.01)
+    q = np.zeros((t.size, 2))
+    q[(t >= 2) & (t < 5), 0] = math.pi + 0.1
+    q[(t >= 7), 0] = -math.pi + 0.15        # wrapped: upright too
+    assert bm.uptime_s(t, q, 0.01) == pytest.approx(3.0 + 3.0, abs=1e-9)
+    up = bm.upright_mask(q)
+    ev = [{"kind": "disturbance", "type": "reset", "t": 5.0, "t_applied": 5.0, "hold_s": 1.0}]
+    r = bm.recovery_times(t, up, ev, 10.0)
+    assert r[0]["recovery_s"] == pytest.approx(1.0) and r[0]["was_upright"]
+
+
+def _independent_uptime(npz) -> float:
+    """Uptime recomputed from the recorded measured positions (no benchmark code)."""
+    t, q = npz["t"], npz["q_meas"]
+    dt = np.append(np.diff(t), float(npz["period_s"]))
+    d1 = np.angle(np.exp(1j * (q[:, 0] - np.pi)))
+    d2 = np.angle(np.exp(1j * q[:, 1]))
+    return float(dt[(np.abs(d1) < 0.2) & (np.abs(d2) < 0.2)].sum())
+
+
+def test_benchmark_cli_60s_one_trial(tmp_path):
+    out = tmp_path / "bench"
+    rc = cli_main(["benchmark", "--robot", "pendubot", "--cells", "203", "--trials", "1",
+                   "--duration", "60", "--jobs", "1", "--seed", "1", "-o", str(out), "--quiet"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    (trial,) = s["trials"]
+    with np.load(out / "trials" / "pendubot_203_0.npz") as z:
+        assert z["t"][-1] == pytest.approx(60.0 - 0.0025)
+        assert trial["uptime_s"] == pytest.approx(_independent_uptime(z), abs=1e-9)
+        # the controller's mode is recorded per sample: 0 swing-up, 1 hold, (2 brake)
+        assert set(np.unique(z["mode"])) <= {0, 1, 2} and z["mode"][0] == 0
+    assert trial["uptime_fraction"] == pytest.approx(trial["uptime_s"] / 60.0)
+    assert s["uptime_s_mean"] == pytest.approx(trial["uptime_s"])
+    assert trial["exception"] is None and trial["max_abs_u_passive_nm"] == 0.0
+    assert trial["uptime_s"] > 30.0
+    meta = json.loads((out / "trials" / "pendubot_203_0.json").read_text())
+    assert meta["transitions"][0]["to"] == "SWING_UP"
+    assert (out / "report.txt").read_text().startswith("Simulated benchmark")
+    assert (out / "figure.png").stat().st_size > 0

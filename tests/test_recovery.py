@@ -1,0 +1,140 @@
+"""Recovery state machine around the RTI: brake law, transitions, closed-loop recovery.
+
+Closed-loop cases (lock-step, no ROS, shipped cell-203 plant with the shipped sim realism):
+reset to hanging at rest, reset to an arbitrary state, push at upright.  Each must end upright
+(HOLD, final error < 0.1 rad) without a platform exception, with |u_main| <= 0.13 N m and the
+passive command exactly 0.  The acrobot NMPC does not swing up yet (being tuned): its cases
+are xfail(strict=False).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+
+import dp_model
+from dp_bringup.closed_loop import run_closed_loop
+from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig, disturbances_json
+from dp_nmpc.recovery import (
+    BRAKE,
+    HOLD,
+    MODE_CODES,
+    SWING_UP,
+    RecoveringController,
+    RecoveryConfig,
+    build_recovering_controller,
+)
+
+P = dp_model.load_shipped()
+
+
+@functools.cache
+def _rti(robot: str):
+    return build_recovering_controller(robot, params=P).rti
+
+
+def _controller(robot: str, **kw) -> RecoveringController:
+    return RecoveringController(_rti(robot), robot, RecoveryConfig(**kw))
+
+
+def _wrapped_error(x: np.ndarray) -> tuple[float, float]:
+    e1 = abs((x[0] - math.pi + math.pi) % (2 * math.pi) - math.pi)
+    e2 = abs((x[1] + math.pi) % (2 * math.pi) - math.pi)
+    return e1, e2
+
+
+def test_brake_command_saturates_and_leaves_passive_zero():
+    c = _controller("pendubot", brake_gain_nm_s=0.05)
+    u = c.brake_command(np.array([1.0, 2.0, 10.0, -30.0]))
+    assert u[0] == pytest.approx(-0.13) and u[1] == 0.0
+    assert c.brake_command(np.array([0, 0, 1.0, 5.0]))[0] == pytest.approx(-0.05)
+    a = _controller("acrobot", brake_gain_nm_s=0.01).brake_command(np.array([0, 0, 40.0, -2.0]))
+    assert a[0] == 0.0 and a[1] == pytest.approx(0.02)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="torque_limit_nm"):
+        RecoveryConfig(torque_limit_nm=0.2)
+    with pytest.raises(ValueError, match="unknown"):
+        RecoveryConfig.from_dict({"nope": 1})
+    with pytest.raises(ValueError, match=">= 0"):
+        RecoveryConfig(settle_time_s=-1)
+
+
+def test_start_mode_transitions_and_nan_state():
+    c = _controller("pendubot")
+    u, info = c.step(0.0, np.array([2.0, 1.0, 0.0, 0.0]))     # not hanging: brake first
+    assert info["mode"] == BRAKE and info["mode_code"] == MODE_CODES[BRAKE]
+    assert c.transitions[0]["to"] == BRAKE and info["transition"] is not None
+    u, info = c.step(0.0025, np.array([np.nan, 0, 0, 0]))
+    assert np.all(u == 0) and info["status"] == 2 and len(c.transitions) == 1
+    c.reset()
+    _, info = c.step(0.0, np.zeros(4))                          # hanging at rest: swing up
+    assert info["mode"] == SWING_UP and info["transition"]["reason"] == "start"
+    _, info = c.step(0.0025, np.zeros(4))
+    assert info["transition"] is None
+
+
+def test_hold_lost_and_settle_to_swing_up():
+    c = _controller("pendubot", settle_time_s=0.01)
+    c.step(0.0, np.zeros(4))
+    c.mode = HOLD                                               # as if the hold were reached
+    _, info = c.step(0.01, np.array([math.pi + 0.6, 0.0, 0.0, 0.0]))
+    assert info["mode"] == BRAKE and "upright lost" in info["transition"]["reason"]
+    # hanging at rest two turns away: settles and restarts the swing-up (RTI clock reset)
+    x = np.array([4 * math.pi + 0.01, -0.02, 0.05, 0.1])
+    c.step(0.02, x)
+    _, info = c.step(0.04, x)
+    assert info["mode"] == SWING_UP and c.rti.t0 == pytest.approx(0.04)
+
+
+def _run(robot: str, disturbance: dict, duration: float, start: list[float] | None = None):
+    plant = SimPlant(SimPlantConfig(robot=robot, disturbances=disturbances_json(disturbance),
+                                    initial_state=start or [0.0, 0.0, 0.0, 0.0]))
+    c = _controller(robot)
+    log = run_closed_loop(plant, c, duration)
+    return log, c
+
+
+def _check_recovered(robot: str, log, c: RecoveringController, expect_brake: bool = True) -> None:
+    active, passive = (0, 1) if robot == "pendubot" else (1, 0)
+    assert log.exception is None, log.exception
+    assert np.all(log.u[:, passive] == 0.0)
+    assert np.abs(log.u[:, active]).max() <= 0.13 + 1e-12
+    assert np.abs(log.x_true[:, 2:]).max() < 50.0
+    if expect_brake:
+        assert any(tr["to"] == BRAKE for tr in c.transitions), c.transitions
+    assert c.mode == HOLD, c.transitions
+    e1, e2 = _wrapped_error(log.x_true[-1])
+    assert e1 < 0.1 and e2 < 0.1, (e1, e2, c.transitions)
+
+
+ROBOTS = [
+    "pendubot",
+    pytest.param("acrobot", marks=pytest.mark.xfail(
+        reason="the acrobot compliant NMPC does not swing up in closed loop yet (being tuned)",
+        strict=False)),
+]
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_recovery_from_reset_to_hanging_at_rest(robot):
+    log, c = _run(robot, {"kind": "reset", "t": 4.0, "state": [0.0, 0.0, 0.0, 0.0], "hold_s": 1.0}, 11.0)
+    _check_recovered(robot, log, c)
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_recovery_from_reset_to_random_state(robot):
+    rng = np.random.default_rng(7)
+    state = [*rng.uniform(-math.pi, math.pi, 2), 0.0, 0.0]
+    log, c = _run(robot, {"kind": "reset", "t": 4.0, "state": state, "hold_s": 1.0}, 13.0)
+    _check_recovered(robot, log, c)
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_recovery_from_push_at_upright(robot):
+    log, c = _run(robot, {"kind": "push", "t": 4.0, "dq": [0.0, 3.0]}, 12.0)
+    _check_recovered(robot, log, c, expect_brake=False)
