@@ -180,7 +180,7 @@ def test_short_ocp_solve_converges_with_passive_torque_fixed(params) -> None:
     ocp = SwingUpOcp(params, "pendubot", "compliant", n, load_ocp_config(), print_level=0,
                      max_iter=200)
     sol = ocp.solve(np.zeros((4, n + 1)), np.zeros((2, n)), hard_terminal=False)
-    assert sol.converged, sol.status
+    assert sol.status == "Solve_Succeeded", sol.status   # (terminal error is a cost here)
     assert sol.max_defect < 1e-8
     assert np.all(sol.U[1] == 0.0)
     assert np.abs(sol.U[0]).max() <= 0.13 + 1e-9
