@@ -1,5 +1,11 @@
 """``dp-estimator``: /joint_states (+ /command torque) -> VelocityEstimator -> /state.
 
+The torque driving the model prediction over a step is, by default (``torque_source``
+"effort"), the measured effort of the sample that ends the step: the sim plant and the
+CloudPendulum report the torque applied over the period just finished. "command" uses the
+last /command instead (one period off with the platform's command latency); a sample without
+effort falls back to it.
+
 /state carries the continuous angles, the filtered velocity and, as effort, the last applied
 torque, stamped with the *input* sample's stamp (the lock-step contract: the plant advances when a
 /command with that stamp comes back). A rejected sample (NaN, out of range) publishes nothing, so
@@ -27,6 +33,10 @@ class EstimatorNode(Node):
         super().__init__("estimator", **kw)
         cfg = declare_dataclass(self, EstimatorConfig)
         params_file = str(self.declare_parameter("params_file", "").value)
+        self._torque_source = str(self.declare_parameter("torque_source", "effort").value)
+        if self._torque_source not in ("effort", "command"):
+            raise ValueError(f"estimator: parameter 'torque_source' must be 'effort' or "
+                             f"'command', got '{self._torque_source}'")
         if params_file:
             cfg = replace(cfg, params=params_file)
         self.estimator = VelocityEstimator(cfg)
@@ -46,13 +56,16 @@ class EstimatorNode(Node):
 
     def _on_sample(self, msg: JointState) -> None:
         try:
-            t, q_raw, dq_hw, _ = joint_state_to_arrays(msg)
+            t, q_raw, dq_hw, effort = joint_state_to_arrays(msg)
         except ValueError as e:
             self.get_logger().warning(f"bad /joint_states: {e}", throttle_duration_sec=1.0)
             return
         if q_raw is None:
             q_raw = np.full(2, np.nan)
-        q, dq = self.estimator.update(t, q_raw, dq_hw, self._tau)
+        tau = self._tau
+        if self._torque_source == "effort" and effort is not None and np.all(np.isfinite(effort)):
+            tau = effort
+        q, dq = self.estimator.update(t, q_raw, dq_hw, tau)
         if self.estimator.rejected:
             self.get_logger().warning(
                 f"rejected sample at t={t:.4f} ({self.estimator.counters.rejected} so far)",
