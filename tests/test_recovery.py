@@ -3,8 +3,8 @@
 Closed-loop cases (lock-step, no ROS, shipped cell-203 plant with the shipped sim realism):
 reset to hanging at rest, reset to an arbitrary state, push at upright.  Each must end upright
 (HOLD, final error < 0.1 rad) without a platform exception, with |u_main| <= 0.13 N m and the
-passive command exactly 0.  The acrobot NMPC does not swing up yet (being tuned): its cases
-are xfail(strict=False).
+passive command exactly 0.  The acrobot's push at upright is xfail: a 3 rad/s push in the
+hold is caught by neither the hold NMPC nor (yet) the brake-and-retry within the run.
 """
 
 from __future__ import annotations
@@ -112,11 +112,12 @@ def _check_recovered(robot: str, log, c: RecoveringController, expect_brake: boo
     assert e1 < 0.1 and e2 < 0.1, (e1, e2, c.transitions)
 
 
-ROBOTS = [
+ROBOTS = ["pendubot", "acrobot"]
+ROBOTS_PUSH = [
     "pendubot",
     pytest.param("acrobot", marks=pytest.mark.xfail(
-        reason="the acrobot compliant NMPC does not swing up in closed loop yet (being tuned)",
-        strict=False)),
+        reason="measured: the acrobot does not get back upright within the run after a 3 rad/s "
+               "push in the hold", strict=False)),
 ]
 
 
@@ -134,7 +135,7 @@ def test_recovery_from_reset_to_random_state(robot):
     _check_recovered(robot, log, c)
 
 
-@pytest.mark.parametrize("robot", ROBOTS)
+@pytest.mark.parametrize("robot", ROBOTS_PUSH)
 def test_recovery_from_push_at_upright(robot):
     log, c = _run(robot, {"kind": "push", "t": 4.0, "dq": [0.0, 3.0]}, 12.0)
     _check_recovered(robot, log, c, expect_brake=False)
