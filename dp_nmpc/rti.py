@@ -335,7 +335,8 @@ class RtiController:
         """State in, command out: (u (2,) N m, info). Runs only the feedback QP when prepared."""
         t_start = time.perf_counter()
         x = np.asarray(x, dtype=float)
-        if x.shape != (4,) or not np.isfinite(x).all():
+        # Scalar checks: numpy reductions on 4 numbers cost microseconds each in this path.
+        if x.shape != (4,) or not math.isfinite(x[0] + x[1] + x[2] + x[3]):
             self.failures += 1
             self._last_ok = False
             return np.zeros(2), {"status": STATUS_NAN_STATE, "solve_time_s": 0.0,
@@ -364,12 +365,15 @@ class RtiController:
         self._fb()
         self._qp()
         du = self._qp_x
-        ok = bool(np.isfinite(du).all())
         u = np.zeros(2)
+        ok = math.isfinite(float(du.sum()))
         if ok:
-            ua = self._ubar[:, 0] + du[:self.nu]
-            ok = bool(np.all(ua <= self._ubu + 1e-9) and np.all(ua >= self._lbu - 1e-9))
-            u[self.active] = np.clip(ua, self._lbu, self._ubu)
+            for c, j in enumerate(self.active):   # nu <= 2 scalars: cheaper than array ops
+                ua = float(self._ubar[c, 0] + du[c])
+                lo, hi = float(self._lbu[c]), float(self._ubu[c])
+                if not lo - 1e-9 <= ua <= hi + 1e-9:
+                    ok = False
+                u[j] = min(max(ua, lo), hi)
         status = STATUS_OK
         if not ok:
             u[:] = 0.0

@@ -30,6 +30,7 @@ import casadi as ca
 import numpy as np
 
 from dp_model import NP, NX, rk4_expr
+from dp_model.dynamics import BufferedFunction
 
 from .trajectory import SysidError, Trajectory
 
@@ -186,12 +187,44 @@ def step_functions() -> tuple[ca.Function, ca.Function, bool]:
     return ca.Function("sysid_cost_step", *fc), ca.Function("sysid_sens_step", *fs), False
 
 
-@cache
-def _window_maps(length: int, n_windows: int) -> tuple[ca.Function, ca.Function]:
-    fc, fs, _ = step_functions()
-    wc = fc.mapaccum("sysid_cost_win", length, [0, 1], [0, 1]).map(n_windows, "serial")
-    ws = fs.mapaccum("sysid_sens_win", length, [0, 1], [0, 1]).map(n_windows, "serial")
-    return wc, ws
+class _BatchEval:
+    """The cost and sensitivity functions of one batch, called on preallocated NumPy buffers."""
+
+    def __init__(self, b: Batch) -> None:
+        fc, fs, _ = step_functions()
+        L, nw = b.length, b.n_windows
+        x0 = ca.MX.sym("x0", NX)
+        d = ca.MX.sym("d", ND, L)
+        p = ca.MX.sym("p", NP)
+        s = ca.MX.sym("s", NX)
+        pr, sr = ca.repmat(p, 1, L), ca.repmat(s, 1, L)
+        _, c = fc.mapaccum("sysid_cost_acc", L, [0, 1], [0, 1])(x0, 0, d, pr, sr)
+        _, _, r, J = fs.mapaccum("sysid_sens_acc", L, [0, 1], [0, 1])(x0, ca.MX.zeros(NX, NP), d, pr, sr)
+        wc = ca.Function("sysid_cost_win", [x0, d, p, s], [c[:, -1]])
+        ws = ca.Function("sysid_sens_win", [x0, d, p, s], [r, J])
+        self.cost_fn = BufferedFunction(wc.map("sysid_cost_wins", "serial", nw, [2, 3], []))
+        self.sens_fn = BufferedFunction(ws.map("sysid_sens_wins", "serial", nw, [2, 3], []))
+        for f in (self.cost_fn, self.sens_fn):
+            f.inputs[0][...] = b.x0.ravel(order="F")
+            f.inputs[1][...] = b.data.ravel(order="F")
+        self.keep = b.data[7] > 0
+
+    def cost(self, p: np.ndarray, s: np.ndarray) -> float:
+        f = self.cost_fn
+        f.inputs[2][...] = p
+        f.inputs[3][...] = s
+        f()
+        return float(f.outputs[0].sum())
+
+    def sens(self, p: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r (m, 4), A (m, 12, 4)) at the kept steps: A[j, k, i] = d r_i(step j) / d p_k."""
+        f = self.sens_fn
+        f.inputs[2][...] = p
+        f.inputs[3][...] = s
+        f()
+        r = f.outputs[0].reshape(-1, NX)[self.keep]
+        A = f.outputs[1].reshape(-1, NP, NX)[self.keep]
+        return r, A
 
 
 class Objective:
@@ -205,35 +238,35 @@ class Objective:
         vs = 0.0 if math.isinf(velocity_scale) else 1.0 / velocity_scale
         self.s = np.array([1 / angle_scale_rad, 1 / angle_scale_rad, vs, vs]) / math.sqrt(
             max(ws.n_transitions, 1))
+        self._evals = [_BatchEval(b) for b in ws.batches]
         self.n_cost = 0
         self.n_jac = 0
 
     def cost(self, p: np.ndarray) -> float:
         self.n_cost += 1
-        tot = 0.0
-        for b in self.ws.batches:
-            wc, _ = _window_maps(b.length, b.n_windows)
-            _, c = wc(b.x0, np.zeros((1, b.n_windows)), b.data, p, self.s)
-            tot += float(np.sum(np.asarray(c)))
-        return 0.5 * tot
+        p = np.asarray(p, dtype=float)
+        return 0.5 * sum(e.cost(p, self.s) for e in self._evals)
+
+    def _sens(self, p: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        self.n_jac += 1
+        p = np.asarray(p, dtype=float)
+        return [e.sens(p, self.s) for e in self._evals]
 
     def residual_jacobian(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r (m,), J (m, 12)) over the compute steps that end a measured step."""
-        self.n_jac += 1
-        rs, js = [], []
-        for b in self.ws.batches:
-            _, wsens = _window_maps(b.length, b.n_windows)
-            _, _, r, J = wsens(b.x0, np.zeros((NX, NP * b.n_windows)), b.data, p, self.s)
-            keep = b.data[7] > 0
-            rs.append(np.asarray(r)[:, keep].T.reshape(-1))
-            J = np.asarray(J).reshape(NX, -1, NP, order="C")          # (4, steps, 12)
-            js.append(J[:, keep, :].transpose(1, 0, 2).reshape(-1, NP))
-        return np.concatenate(rs), np.vstack(js)
+        out = self._sens(p)
+        r = np.concatenate([o[0].reshape(-1) for o in out])
+        J = np.vstack([o[1].transpose(0, 2, 1).reshape(-1, NP) for o in out])
+        return r, J
 
     def gauss_newton(self, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """(cost, gradient J^T r (12,), Gauss-Newton Hessian J^T J (12, 12))."""
-        r, J = self.residual_jacobian(p)
-        return 0.5 * float(r @ r), J.T @ r, J.T @ J
+        cost, g, H = 0.0, np.zeros(NP), np.zeros((NP, NP))
+        for r, A in self._sens(p):
+            cost += 0.5 * float(np.sum(r * r))
+            g += np.einsum("jki,ji->k", A, r)
+            H += np.tensordot(A, A, axes=([0, 2], [0, 2]))
+        return cost, g, H
 
 
 __all__ = ["Batch", "WindowSet", "Objective", "build_windows", "step_functions", "substeps_for"]
