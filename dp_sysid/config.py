@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 from importlib import resources
 from pathlib import Path
@@ -18,28 +19,34 @@ class FitConfig:
 
     window_steps: int = 80
     min_tail_steps: int = 10
-    substeps: int = 1
-    extra_window_steps: tuple[int, ...] = ()
-    refine_window_steps: int = 300
+    max_substep_s: float = 0.0025
     rest_velocity_rad_s: float = 0.5
     angle_scale_deg: float = 1.0
     velocity_scale_rad_s: float = 1.0
+    refine_window_steps: int = 100000
+    refine_velocity_scale_rad_s: float = math.inf
+    refine_max_iter: int = 30
     solver: str = "ipopt"
     fallback: bool = True
-    max_iter: int = 40
-    tol: float = 1e-9
+    max_iter: int = 100
+    tol: float = 1e-8
     lower_factor: float = 0.2
     upper_factor: float = 5.0
     friction_upper: tuple[float, ...] = (5e-3, 5e-3, 2e-2, 2e-2, 1e-4, 1e-4)
     starts: int = 1
     start_spread: float = 0.2
     seed: int = 0
+    select: str = "train_rollout"
     weak_vif: float = 50.0
     print_level: int = 5
 
     def __post_init__(self) -> None:
         if self.window_steps < 1 or self.min_tail_steps < 1:
             raise SysidError("fit config: field 'window_steps' and 'min_tail_steps' must be >= 1")
+        if self.max_substep_s < 0 or self.refine_window_steps < 0:
+            raise SysidError("fit config: fields 'max_substep_s' and 'refine_window_steps' must be >= 0")
+        if self.select not in ("train_rollout", "cost"):
+            raise SysidError(f"fit config: field 'select' is {self.select!r}, expected train_rollout or cost")
         if self.solver not in ("ipopt", "trf"):
             raise SysidError(f"fit config: field 'solver' is {self.solver!r}, expected ipopt or trf")
         if len(self.friction_upper) != 6:
@@ -62,8 +69,9 @@ def load_fit_config(path: str | Path | None = None, **overrides: Any) -> FitConf
     unknown = sorted(set(doc) - names)
     if unknown:
         raise SysidError(f"{src}: unknown fit config field(s) {unknown}")
-    if "extra_window_steps" in doc:
-        doc["extra_window_steps"] = tuple(int(v) for v in doc["extra_window_steps"] or ())
+    for key in ("velocity_scale_rad_s", "refine_velocity_scale_rad_s"):
+        if isinstance(doc.get(key), str) and doc[key].strip().lower() in ("inf", ".inf"):
+            doc[key] = math.inf
     if "friction_upper" in doc:
         doc["friction_upper"] = tuple(float(v) for v in doc["friction_upper"])
     return FitConfig(**doc).with_overrides(**overrides)

@@ -1,11 +1,25 @@
 """The spec's identification: re-anchored RK4 simulation-error minimisation over measured steps.
 
-Each trajectory is cut into windows of ``window_steps`` measured steps. Every window starts at
-the measured state, is simulated with the measured step lengths and torques (one RK4 step per
-measured step, ``dp_model.rk4_expr``), and its wrapped angle and velocity errors, divided by
-the residual scales, are the least-squares residuals. All 12 parameters are fitted with IPOPT
-(Gauss-Newton Hessian, bounds, parameter scaling, mass-matrix positivity) and, when IPOPT
-fails, scipy ``least_squares(method='trf')``.
+Stage 1 (the spec's method): every training trajectory is cut into windows of
+``window_steps`` (80) measured steps; each window starts at the measured state and is
+simulated with the measured step lengths and torques (RK4, ``dp_model.rk4_expr``; measured
+steps longer than ``max_substep_s`` split into RK4 substeps, see ``objective``). The wrapped
+angle and velocity errors, divided by the residual scales, are the least-squares residuals.
+All 12 parameters are fitted by IPOPT with box bounds, parameter scaling, mass-matrix
+positivity constraints and the exact Gauss-Newton Hessian J^T J; when IPOPT fails (an error
+status or no decrease), scipy ``least_squares(method='trf')`` takes over.
+
+Stage 2 (``refine_window_steps`` > 0): the same minimisation from the stage-1 result with
+windows of ``refine_window_steps`` steps (the default is longer than any trajectory: one
+window per trajectory, i.e. full open-loop rollouts, angle residuals only), which weights the
+long-horizon error that the 80-step windows only see in pieces.
+
+Starts: the initial parameters, any ``extra_inits`` and ``starts - 1`` random perturbations.
+Every start gives a stage-1 and (if on) a stage-2 candidate. The candidate returned is the one
+with the lowest TRAINING score: the mean over the training trajectories and both joints of the
+full-rollout angle RMSE (``validate.rollout_rmse``, the validation metric applied to the
+training data) with ``select: train_rollout``, or the lowest stage-1 cost with ``select: cost``.
+Validation trajectories are never seen by the fit.
 """
 
 from __future__ import annotations
@@ -13,153 +27,26 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from functools import cache
 from typing import Any
 
 import casadi as ca
 import numpy as np
 from scipy.optimize import least_squares
 
-from dp_model import NP, NX, PARAM_NAMES, BaseParams, ParamsError, rk4_expr
+from dp_model import NP, PARAM_NAMES, BaseParams, ParamsError
 
 from .config import FitConfig
+from .objective import Objective, WindowSet, build_windows, step_functions
 from .trajectory import SysidError, Trajectory
 
 #: Floors of the parameter scales (SI units, PARAM_NAMES order) for values near zero.
 SCALE_FLOOR = np.array([1e-5, 1e-5, 1e-5, 1e-3, 1e-3, 1e-5, 1e-5, 1e-5, 1e-4, 1e-4, 1e-7, 1e-7])
 
-
-@dataclass
-class Windows:
-    """Windows stacked column-wise: x0 (4, nw); tau (2, nw L); h (1, nw L) s; y (4, nw L) measured
-    state after each step; w (1, nw L) 1 for real steps, 0 for padding of short tail windows."""
-
-    length: int
-    x0: np.ndarray
-    tau: np.ndarray
-    h: np.ndarray
-    y: np.ndarray
-    w: np.ndarray
-    counts: list[dict[str, Any]]
-
-    @property
-    def n_windows(self) -> int:
-        return int(self.x0.shape[1])
-
-    @property
-    def n_transitions(self) -> int:
-        return int(self.w.sum())
-
-
-def make_windows(trajs: list[Trajectory], length: int, min_tail: int = 10,
-                 rest_velocity: float = 0.0) -> Windows:
-    """Cut trajectories into consecutive windows of ``length`` steps (short tails padded).
-
-    Windows in which the measured shoulder speed stays below ``rest_velocity`` rad/s (the
-    pendulum at rest, elbow Coulomb friction stiff) are skipped and counted as ``at_rest``.
-    """
-    x0, tau, h, y, w, counts = [], [], [], [], [], []
-    for tr in trajs:
-        if tr.n_transitions < min(length, min_tail):
-            raise SysidError(f"{tr.meta.get('source', tr.name)}: trajectory '{tr.name}' has "
-                             f"{tr.n_transitions} transitions, too short for one window "
-                             f"(window_steps {length}, min_tail_steps {min_tail})")
-        xs, dt, n = tr.x, tr.dt, tr.n_transitions
-        used = nwin = rest = 0
-        for s in range(0, n, length):
-            m = min(length, n - s)
-            if m < min(length, min_tail):
-                break
-            if rest_velocity > 0 and np.abs(xs[s:s + m + 1, 2]).max() < rest_velocity:
-                rest += 1
-                continue
-            tw = np.zeros((2, length))
-            hw = np.zeros((1, length))
-            yw = np.repeat(xs[s + m][:, None], length, axis=1)
-            ww = np.zeros((1, length))
-            tw[:, :m] = tr.tau[s:s + m].T
-            hw[0, :m] = dt[s:s + m]
-            yw[:, :m] = xs[s + 1:s + 1 + m].T
-            ww[0, :m] = 1.0
-            x0.append(xs[s])
-            tau.append(tw)
-            h.append(hw)
-            y.append(yw)
-            w.append(ww)
-            used += m
-            nwin += 1
-        counts.append({"bag": tr.name, "transitions": n, "used": used, "windows": nwin,
-                       "at_rest_windows": rest, "aborted": tr.aborted})
-    return Windows(length, np.array(x0).T, np.hstack(tau), np.hstack(h), np.hstack(y),
-                   np.hstack(w), counts)
-
-
-def _wrap(e: Any) -> Any:
-    return ca.atan2(ca.sin(e), ca.cos(e))
-
-
-@cache
-def window_functions(length: int, substeps: int = 1) -> tuple[ca.Function, ca.Function]:
-    """SX functions of one window, inputs (x0, tau (2,L), h (1,L), y (4,L), w (1,L), p, s (4,)).
-
-    ``win_r`` -> scaled residual (4, L); ``win_gn`` -> (residual (4, L), J^T J (12, 12),
-    J^T r (12,), r^T r) with J the residual Jacobian in the parameters.
-    """
-    x0 = ca.SX.sym("x0", NX)
-    tau = ca.SX.sym("tau", 2, length)
-    h = ca.SX.sym("h", 1, length)
-    y = ca.SX.sym("y", NX, length)
-    w = ca.SX.sym("w", 1, length)
-    p = ca.SX.sym("p", NP)
-    s = ca.SX.sym("s", NX)
-    x = x0
-    cols = []
-    for j in range(length):
-        for _ in range(substeps):
-            x = rk4_expr(x, tau[:, j], h[j] / substeps, p)
-        e = x - y[:, j]
-        cols.append(ca.vertcat(_wrap(e[0]), _wrap(e[1]), e[2], e[3]) * s * w[j])
-    r = ca.horzcat(*cols)
-    rv = ca.vec(r)
-    jac = ca.jacobian(rv, p)
-    ins = [x0, tau, h, y, w, p, s]
-    names = ["x0", "tau", "h", "y", "w", "p", "s"]
-    f_r = ca.Function("win_r", ins, [r], names, ["r"])
-    f_gn = ca.Function("win_gn", ins, [r, ca.mtimes(jac.T, jac), ca.mtimes(jac.T, rv),
-                                       ca.sumsqr(rv)], names, ["r", "JtJ", "Jtr", "rtr"])
-    return f_r, f_gn
-
-
-class WindowProblem:
-    """Residuals of all windows as CasADi maps, cost 0.5 |r|^2 with r scaled by 1/sqrt(n)."""
-
-    def __init__(self, win: Windows, angle_scale_rad: float, velocity_scale: float,
-                 substeps: int = 1) -> None:
-        self.win = win
-        self.substeps = substeps
-        f_r, f_gn = window_functions(win.length, substeps)
-        nw = win.n_windows
-        self.f_r = f_r.map("wins_r", "serial", nw, [5, 6], [])
-        self.f_gn = f_gn.map("wins_gn", "serial", nw, [5, 6], [1, 2, 3])
-        n = max(win.n_transitions, 1)
-        self.s = np.array([1 / angle_scale_rad, 1 / angle_scale_rad,
-                           1 / velocity_scale, 1 / velocity_scale]) / math.sqrt(n)
-        self._data = [win.x0, win.tau, win.h, win.y, win.w]
-
-    def residual(self, p: np.ndarray) -> np.ndarray:
-        """Flat residual vector (4 nw L,)."""
-        return np.asarray(self.f_r(*self._data, p, self.s)).ravel(order="F")
-
-    def gauss_newton(self, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        """(cost 0.5 r^T r, gradient J^T r (12,), J^T J (12, 12)) in the SI parameters."""
-        _, jtj, jtr, rtr = self.f_gn(*self._data, p, self.s)
-        return 0.5 * float(rtr), np.asarray(jtr).ravel(), np.asarray(jtj)
-
-    def symbolic(self, p: Any) -> tuple[Any, Any]:
-        """(r, J^T J) as MX expressions of a symbolic p (separate maps: f needs no Jacobian)."""
-        r = self.f_r(*self._data, p, self.s)
-        jtj = self.f_gn(*self._data, p, self.s)[1]
-        return r, jtj
+#: IPOPT statuses treated as failure (trf fallback).
+_IPOPT_FAIL = ("Error_In_Step_Computation", "Restoration_Failed", "Invalid_Number_Detected",
+               "Not_Enough_Degrees_Of_Freedom", "Infeasible_Problem_Detected",
+               "Search_Direction_Becomes_Too_Small", "Internal_Error", "Unrecoverable_Exception",
+               "Invalid_Problem_Definition", "Invalid_Option", "Insufficient_Memory")
 
 
 @dataclass
@@ -177,6 +64,8 @@ class FitResult:
     counts: list[dict[str, Any]]
     fisher: dict[str, Any]
     history: list[dict[str, Any]] = field(default_factory=list)
+    selected: dict[str, Any] = field(default_factory=dict)
+    train_rollout_rmse_deg: dict[str, list[float]] = field(default_factory=dict)
 
 
 def param_bounds(init: np.ndarray, cfg: FitConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -199,87 +88,157 @@ def _pd_constraints(p: Any) -> Any:
     return ca.vertcat(*out)
 
 
-class MultiProblem:
-    """Sum of several window problems (e.g. 80-step and 400-step windows), same interface."""
+class _GNCache:
+    """Gauss-Newton terms at the last point asked for (IPOPT wants f, grad f, Hessian there)."""
 
-    def __init__(self, probs: list[WindowProblem]) -> None:
-        self.probs = probs
-        self.win = probs[0].win
+    def __init__(self, obj: Objective, sc: np.ndarray) -> None:
+        self.obj, self.sc = obj, sc
+        self._key: bytes | None = None
+        self._val: tuple[float, np.ndarray, np.ndarray] | None = None
+        self.iterates: list[np.ndarray] = []
 
-    def residual(self, p: np.ndarray) -> np.ndarray:
-        return np.concatenate([q.residual(p) for q in self.probs])
+    def gn(self, th: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        th = np.ascontiguousarray(th, dtype=float).ravel()
+        if th.tobytes() != self._key:
+            c, g, H = self.obj.gauss_newton(th * self.sc)
+            self._key, self._val = th.tobytes(), (c, g * self.sc, H * np.outer(self.sc, self.sc))
+            self.iterates.append(th * self.sc)
+        assert self._val is not None
+        return self._val
 
-    def gauss_newton(self, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        outs = [q.gauss_newton(p) for q in self.probs]
-        return (sum(o[0] for o in outs), sum(o[1] for o in outs), sum(o[2] for o in outs))
-
-    def symbolic(self, p: Any) -> tuple[Any, Any]:
-        outs = [q.symbolic(p) for q in self.probs]
-        return ca.vertcat(*[ca.vec(o[0]) for o in outs]), sum(o[1] for o in outs[1:]) + outs[0][1]
-
-    def jacobian(self, p: np.ndarray) -> np.ndarray:
-        return np.vstack([_jacobian_map(q)(p) for q in self.probs])
+    def cost(self, th: np.ndarray) -> float:
+        th = np.ascontiguousarray(th, dtype=float).ravel()
+        if th.tobytes() == self._key and self._val is not None:
+            return self._val[0]
+        return self.obj.cost(th * self.sc)
 
 
-def _solve_ipopt(prob: MultiProblem, p0: np.ndarray, sc: np.ndarray, lo: np.ndarray,
-                 hi: np.ndarray, cfg: FitConfig) -> tuple[np.ndarray, str, int, bool]:
-    th = ca.MX.sym("theta", NP)
-    p = th * sc
-    r, jtj = prob.symbolic(p)
-    f = 0.5 * ca.sumsqr(r)
-    g = _pd_constraints(p)
-    lam_f = ca.MX.sym("lam_f")
-    lam_g = ca.MX.sym("lam_g", g.shape[0])
-    hess = lam_f * (ca.diag(sc) @ jtj @ ca.diag(sc))
-    hess_lag = ca.Function("nlp_hess_l", [th, ca.MX.sym("p", 0), lam_f, lam_g], [ca.triu(hess)],
-                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+class _Callback(ca.Callback):
+    """A NumPy function as a CasADi Function (optionally with a Jacobian callback)."""
+
+    def __init__(self, name: str, fn: Any, ins: list[tuple[int, int]], outs: list[ca.Sparsity],
+                 jac: Any = None) -> None:
+        ca.Callback.__init__(self)
+        self._fn, self._ins, self._outs, self._jac_fn = fn, ins, outs, jac
+        self._jac_cb: _Callback | None = None
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return len(self._ins)
+
+    def get_n_out(self) -> int:
+        return len(self._outs)
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(*self._ins[i])
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self._outs[i]
+
+    def eval(self, args: list[Any]) -> list[Any]:
+        return self._fn(*[np.asarray(a) for a in args])
+
+    def has_jacobian(self) -> bool:
+        return self._jac_fn is not None
+
+    def get_jacobian(self, name: str, inames: Any, onames: Any, opts: Any) -> ca.Function:
+        n = self._ins[0][0]
+        jf = self._jac_fn
+        self._jac_cb = _Callback(name, lambda th, _f: [jf(th)], [(n, 1), (1, 1)],
+                                 [ca.Sparsity.dense(1, n)])
+        return self._jac_cb
+
+
+def _solve_ipopt(obj: Objective, p0: np.ndarray, sc: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 max_iter: int, cfg: FitConfig) -> tuple[np.ndarray, str, int, bool]:
+    """IPOPT on theta = p / sc with the Gauss-Newton Hessian (one J evaluation per iterate)."""
+    cache = _GNCache(obj, sc)
+    n, ng = NP, 4
+    f_cb = _Callback("sysid_f", lambda th: [cache.cost(th)], [(n, 1)], [ca.Sparsity.dense(1, 1)],
+                     jac=lambda th: cache.gn(th)[1][None, :])
+    grad_cb = _Callback("sysid_grad_f", lambda th, _p: [cache.gn(th)[0], cache.gn(th)[1][:, None]],
+                        [(n, 1), (0, 1)], [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(n, 1)])
+
+    def hess(th: np.ndarray, _p: Any, lam_f: np.ndarray, _lam_g: Any) -> list[np.ndarray]:
+        return [np.triu(float(np.asarray(lam_f).ravel()[0]) * cache.gn(th)[2])]
+
+    hess_cb = _Callback("sysid_hess_l", hess, [(n, 1), (0, 1), (1, 1), (ng, 1)],
+                        [ca.Sparsity.upper(n)])
+    th = ca.MX.sym("theta", n)
+    nlp = {"x": th, "f": f_cb(th), "g": _pd_constraints(th * sc)}
     opts = {"ipopt.print_level": int(cfg.print_level), "print_time": False,
-            "ipopt.max_iter": int(cfg.max_iter), "ipopt.tol": float(cfg.tol),
+            "ipopt.max_iter": int(max_iter), "ipopt.tol": float(cfg.tol),
             "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive",
-            "ipopt.nlp_scaling_method": "gradient-based", "hess_lag": hess_lag,
-            "ipopt.sb": "yes"}
-    solver = ca.nlpsol("sysid", "ipopt", {"x": th, "f": f, "g": g}, opts)
-    sol = solver(x0=p0 / sc, lbx=lo / sc, ubx=hi / sc, lbg=1e-3, ubg=np.inf)
-    st = solver.stats()
-    ok = bool(st.get("success", False)) or st.get("return_status") in (
-        "Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded")
-    return (np.asarray(sol["x"]).ravel() * sc, str(st.get("return_status")),
-            int(st.get("iter_count", 0)), ok)
+            "ipopt.nlp_scaling_method": "gradient-based", "ipopt.sb": "yes",
+            "grad_f": grad_cb, "hess_lag": hess_cb, "calc_lam_p": False}
+    solver = ca.nlpsol("sysid", "ipopt", nlp, opts)
+    try:
+        sol = solver(x0=np.clip(p0, lo, hi) / sc, lbx=lo / sc, ubx=hi / sc, lbg=1e-3, ubg=np.inf)
+        p_hat = np.asarray(sol["x"]).ravel() * sc
+        st = solver.stats()
+        status, iters = str(st.get("return_status")), int(st.get("iter_count", 0))
+    except RuntimeError as e:                                      # callback raised
+        p_hat, status, iters = p0.copy(), f"ipopt error: {e}".splitlines()[0][:200], 0
+    ok = status not in _IPOPT_FAIL and not status.startswith("ipopt error")
+    return np.clip(p_hat, lo, hi), status, iters, ok
 
 
-def _solve_trf(prob: MultiProblem, p0: np.ndarray, sc: np.ndarray, lo: np.ndarray,
-               hi: np.ndarray, cfg: FitConfig) -> tuple[np.ndarray, str, int, bool]:
-    jfun = prob.jacobian
+def _solve_trf(obj: Objective, p0: np.ndarray, sc: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               max_iter: int, cfg: FitConfig) -> tuple[np.ndarray, str, int, bool]:
+    memo: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
-    def fun(th: np.ndarray) -> np.ndarray:
-        return prob.residual(th * sc)
+    def rj(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k = th.tobytes()
+        if k not in memo:
+            memo.clear()
+            memo[k] = obj.residual_jacobian(th * sc)
+        return memo[k]
 
-    def jac(th: np.ndarray) -> np.ndarray:
-        return jfun(th * sc) * sc
-
-    res = least_squares(fun, p0 / sc, jac=jac, bounds=(lo / sc, hi / sc), method="trf",
-                        x_scale="jac", max_nfev=int(cfg.max_iter) * 2, ftol=1e-12, xtol=1e-10,
+    res = least_squares(lambda th: rj(th)[0], np.clip(p0, lo, hi) / sc,
+                        jac=lambda th: rj(th)[1] * sc, bounds=(lo / sc, hi / sc), method="trf",
+                        x_scale="jac", max_nfev=int(max_iter) * 2, ftol=1e-12, xtol=1e-10,
                         gtol=1e-10, verbose=1 if cfg.print_level else 0)
-    return res.x * sc, f"trf: {res.message}", int(res.nfev), bool(res.success)
+    return np.clip(res.x * sc, lo, hi), f"trf: {res.message}", int(res.nfev), bool(res.status > 0)
 
 
-def _jacobian_map(prob: WindowProblem) -> Any:
-    """Numeric residual Jacobian (m, 12) in the SI parameters."""
-    L = prob.win.length
-    x0 = ca.SX.sym("x0", NX)
-    syms = [x0, ca.SX.sym("tau", 2, L), ca.SX.sym("h", 1, L), ca.SX.sym("y", NX, L),
-            ca.SX.sym("w", 1, L), ca.SX.sym("p", NP), ca.SX.sym("s", NX)]
-    f_r, _ = window_functions(L, prob.substeps)
-    r = ca.vec(f_r(*syms))
-    f_j = ca.Function("win_j", syms, [ca.jacobian(r, syms[5])]).map(
-        "wins_j", "serial", prob.win.n_windows, [5, 6], [])
-    m = NX * L
+def _valid(p: np.ndarray) -> bool:
+    try:
+        BaseParams.from_vector(p)
+    except ParamsError:
+        return False
+    return True
 
-    def jac(p: np.ndarray) -> np.ndarray:
-        j = np.asarray(f_j(*prob._data, p, prob.s))          # (4L, 12 nw)
-        return j.reshape(m, NP, prob.win.n_windows, order="F").transpose(2, 0, 1).reshape(-1, NP)
 
-    return jac
+def _minimise(obj: Objective, p0: np.ndarray, sc: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              max_iter: int, cfg: FitConfig) -> tuple[np.ndarray, str, str, int, float]:
+    """IPOPT (or trf) with the trf fallback; returns (p, solver, status, iterations, cost)."""
+    c0 = obj.cost(np.clip(p0, lo, hi))
+    solver = cfg.solver
+    if solver == "ipopt":
+        p, status, iters, ok = _solve_ipopt(obj, p0, sc, lo, hi, max_iter, cfg)
+        cost = obj.cost(p) if _valid(p) else math.inf
+        if (not ok or not cost < c0) and cfg.fallback:
+            p2, st2, it2, _ = _solve_trf(obj, p if cost < c0 else p0, sc, lo, hi, max_iter, cfg)
+            c2 = obj.cost(p2) if _valid(p2) else math.inf
+            status = f"ipopt: {status}; fallback {st2}"
+            iters += it2
+            if c2 < cost:
+                p, cost, solver = p2, c2, "ipopt+trf"
+    else:
+        p, status, iters, _ = _solve_trf(obj, p0, sc, lo, hi, max_iter, cfg)
+        cost = obj.cost(p) if _valid(p) else math.inf
+    return p, solver, status, iters, cost
+
+
+def training_score(trajs: list[Trajectory], p: np.ndarray) -> tuple[float, dict[str, list[float]]]:
+    """Mean full-rollout angle RMSE (deg) over the training trajectories and both joints."""
+    from .validate import rollout_rmse
+
+    params = BaseParams.from_vector(p)
+    per = {t.name: [float(v) for v in rollout_rmse(t, params)[0]] for t in trajs}
+    vals = np.array(list(per.values()))
+    score = float(vals.mean()) if np.all(np.isfinite(vals)) else math.inf
+    return score, per
 
 
 def fisher_summary(jtj: np.ndarray, weak_vif: float = 10.0) -> dict[str, Any]:
@@ -302,85 +261,92 @@ def fisher_summary(jtj: np.ndarray, weak_vif: float = 10.0) -> dict[str, Any]:
     return {"normalized_condition_number": cond,
             "vif": {PARAM_NAMES[i]: float(vif[i]) for i in range(NP)},
             "weak_parameters": weak, "weak_vif_threshold": float(weak_vif),
-            "note": "normalised Fisher-information collinearity diagnostic; not a confidence interval"}
+            "note": "normalised Fisher-information collinearity diagnostic of the stage-1 (80-step) "
+                    "objective at the returned parameters; not a confidence interval"}
+
+
+def _objective(trajs: list[Trajectory], length: int, cfg: FitConfig, velocity_scale: float,
+               rest: float) -> tuple[WindowSet, Objective]:
+    ws = build_windows(trajs, length, cfg.min_tail_steps, rest, cfg.max_substep_s)
+    return ws, Objective(ws, math.radians(cfg.angle_scale_deg), velocity_scale)
 
 
 def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
-        progress: bool = True) -> FitResult:
-    """Fit all 12 parameters to ``trajs`` starting from ``init`` (e.g. the cell-203 values)."""
+        progress: bool = True, extra_inits: list[BaseParams] | None = None) -> FitResult:
+    """Fit all 12 parameters to ``trajs``; ``init`` sets the bounds and scales and is a start."""
     cfg = cfg or FitConfig()
     if not trajs:
         raise SysidError("fit: no training trajectories")
     t_start = time.perf_counter()
-    win = make_windows(trajs, cfg.window_steps, cfg.min_tail_steps, cfg.rest_velocity_rad_s)
-    probs = [WindowProblem(win, math.radians(cfg.angle_scale_deg), cfg.velocity_scale_rad_s,
-                           cfg.substeps)]
-    for length in cfg.extra_window_steps:       # optional longer windows, same weight per step
-        w2 = make_windows(trajs, int(length), cfg.min_tail_steps, cfg.rest_velocity_rad_s)
-        probs.append(WindowProblem(w2, math.radians(cfg.angle_scale_deg),
-                                   cfg.velocity_scale_rad_s, cfg.substeps))
-    prob = MultiProblem(probs)
+    _, _, compiled = step_functions()
+    ws1, obj1 = _objective(trajs, cfg.window_steps, cfg, cfg.velocity_scale_rad_s,
+                           cfg.rest_velocity_rad_s)
+    obj2 = None
+    if cfg.refine_window_steps > 0:
+        _, obj2 = _objective(trajs, cfg.refine_window_steps, cfg, cfg.refine_velocity_scale_rad_s, 0.0)
     p_init = init.to_vector()
     sc = np.maximum(np.abs(p_init), SCALE_FLOOR)
     lo, hi = param_bounds(p_init, cfg)
-    cost_init = prob.gauss_newton(p_init)[0]
+    cost_init = obj1.cost(np.clip(p_init, lo, hi))
+    starts: list[tuple[str, np.ndarray]] = [("init", np.clip(p_init, lo, hi))]
+    for k, extra in enumerate(extra_inits or []):
+        starts.append((f"extra_init_{k}", np.clip(extra.to_vector(), lo, hi)))
     rng = np.random.default_rng(cfg.seed)
-    starts = [np.clip(p_init, lo, hi)]
-    for _ in range(max(cfg.starts, 1) - 1):
+    for k in range(max(cfg.starts, 1) - 1):
         pert = p_init * np.exp(rng.normal(0.0, cfg.start_spread, NP))
-        starts.append(np.clip(pert, lo, hi))
+        starts.append((f"random_{k}", np.clip(pert, lo, hi)))
     history: list[dict[str, Any]] = []
-    best: tuple[float, np.ndarray, str, str, int] | None = None
-    iterator: Any = starts
-    if progress and len(starts) > 1:
+    cands: list[dict[str, Any]] = []
+    bar = None
+    if progress:
         from tqdm import tqdm
-        iterator = tqdm(starts, desc="fit starts", unit="start")
-    for k, p0 in enumerate(iterator):
-        solver = cfg.solver
-        if solver == "ipopt":
-            p_hat, status, iters, ok = _solve_ipopt(prob, p0, sc, lo, hi, cfg)
-            if not ok and cfg.fallback:
-                history.append({"start": k, "solver": "ipopt", "status": status, "iterations": iters})
-                solver = "trf"
-                p_hat, status, iters, ok = _solve_trf(prob, p0, sc, lo, hi, cfg)
+        bar = tqdm(total=len(starts) * (2 if obj2 else 1), desc="fit", unit="stage")
+    for name, p0 in starts:
+        p1, solver, status, iters, c1 = _minimise(obj1, p0, sc, lo, hi, cfg.max_iter, cfg)
+        rec: dict[str, Any] = {"start": name, "stage": 1, "window_steps": cfg.window_steps,
+                               "solver": solver, "status": status, "iterations": iters, "cost": c1}
+        if _valid(p1):
+            rec["train_rollout_score_deg"], per = training_score(trajs, p1)
+            cands.append({**rec, "p": p1, "per": per, "stage1_cost": c1})
         else:
-            p_hat, status, iters, ok = _solve_trf(prob, p0, sc, lo, hi, cfg)
-        p_hat = np.minimum(np.maximum(p_hat, lo), hi)
-        try:
-            BaseParams.from_vector(p_hat)
-        except ParamsError as e:
-            history.append({"start": k, "solver": solver, "status": f"invalid: {e}"})
-            continue
-        cost = prob.gauss_newton(p_hat)[0]
-        history.append({"start": k, "solver": solver, "status": status, "iterations": iters,
-                        "cost": cost, "success": ok})
-        if best is None or cost < best[0]:
-            best = (cost, p_hat, solver, status, iters)
-    if best is None:
+            rec["status"] += " (invalid parameters)"
+        history.append(rec)
+        if bar is not None:
+            bar.update(1)
+        if obj2 is not None and _valid(p1):
+            p2, solver2, st2, it2, c2 = _minimise(obj2, p1, sc, lo, hi, cfg.refine_max_iter, cfg)
+            rec2: dict[str, Any] = {"start": name, "stage": 2, "window_steps": cfg.refine_window_steps,
+                                    "solver": solver2, "status": st2, "iterations": it2,
+                                    "cost_stage2": c2}
+            if _valid(p2):
+                rec2["cost"] = obj1.cost(p2)
+                rec2["train_rollout_score_deg"], per2 = training_score(trajs, p2)
+                cands.append({**rec2, "p": p2, "per": per2, "stage1_cost": rec2["cost"],
+                              "iterations": iters + it2, "status": f"{status}; stage 2: {st2}"})
+            else:
+                rec2["status"] += " (invalid parameters)"
+            history.append(rec2)
+        if bar is not None:
+            bar.update(1 if obj2 is not None else 0)
+    if bar is not None:
+        bar.close()
+    if not cands:
         raise SysidError(f"fit: no start produced valid parameters: {history}")
-    cost, p_hat, solver, status, iters = best
-    if cfg.refine_window_steps > 0:               # stage 2: longer windows from the stage-1 fit
-        w2 = make_windows(trajs, cfg.refine_window_steps, cfg.min_tail_steps, cfg.rest_velocity_rad_s)
-        prob2 = MultiProblem([WindowProblem(w2, math.radians(cfg.angle_scale_deg),
-                                            cfg.velocity_scale_rad_s, cfg.substeps)])
-        p2, st2, it2, ok2 = _solve_ipopt(prob2, p_hat, sc, lo, hi, cfg)
-        p2 = np.minimum(np.maximum(p2, lo), hi)
-        try:
-            BaseParams.from_vector(p2)
-            valid2 = True
-        except ParamsError:
-            valid2 = False
-        history.append({"stage": 2, "window_steps": cfg.refine_window_steps, "solver": "ipopt",
-                        "status": st2, "iterations": it2, "success": ok2, "valid": valid2,
-                        "cost_stage2": prob2.gauss_newton(p2)[0]})
-        if valid2:
-            p_hat, status, iters = p2, f"{status}; stage 2: {st2}", iters + it2
-            cost = prob.gauss_newton(p_hat)[0]
-    _, _, jtj = prob.gauss_newton(p_hat)
+    key = "train_rollout_score_deg" if cfg.select == "train_rollout" else "stage1_cost"
+    best = min(cands, key=lambda c: c[key])
+    p_hat = best["p"]
+    _, _, jtj = obj1.gauss_newton(p_hat)
     rel = np.maximum(np.abs(p_hat), SCALE_FLOOR)
     fisher = fisher_summary(jtj * np.outer(rel, rel), cfg.weak_vif)
     elapsed = time.perf_counter() - t_start
-    return FitResult(params=BaseParams.from_vector(p_hat), cost=cost, cost_init=cost_init,
-                     solver=solver, status=status, iterations=iters, fit_time_s=elapsed,
-                     n_transitions=win.n_transitions, counts=win.counts, fisher=fisher,
-                     history=history)
+    selected = {"start": best["start"], "stage": best["stage"], "criterion": cfg.select,
+                "train_rollout_score_deg": best["train_rollout_score_deg"],
+                "n_candidates": len(cands), "compiled": compiled,
+                "rule": ("lowest mean full-rollout angle RMSE over the training trajectories and "
+                         "both joints" if cfg.select == "train_rollout"
+                         else "lowest stage-1 (80-step) cost") + "; validation data not used"}
+    return FitResult(params=BaseParams.from_vector(p_hat), cost=float(obj1.cost(p_hat)),
+                     cost_init=cost_init, solver=best["solver"], status=best["status"],
+                     iterations=int(best["iterations"]), fit_time_s=elapsed,
+                     n_transitions=ws1.n_transitions, counts=ws1.counts, fisher=fisher,
+                     history=history, selected=selected, train_rollout_rmse_deg=best["per"])
