@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import platform
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -119,7 +120,16 @@ def generate_defaults(params_file: str | Path | None = None, out_dir: str | Path
             path = shipped_reference_path(robot, mode)
             if out_dir is not None:
                 path = Path(out_dir) / path.name
-            ref = generate(robot, mode, params_file, None, config, path, print_level, log, seed)
+            cfg = config or load_ocp_config()
+            if seed is None and 0 < cfg.seed_substeps < cfg.rk4_substeps:
+                # The cheap coarse-step OCP converges from the cold-start chain; its solution
+                # seeds the fine one (measured: lower-cost optima than a cold fine solve).
+                coarse = replace(cfg, rk4_substeps=cfg.seed_substeps)
+                log(f"[dp-reference] {robot}/{mode}: seeding with {cfg.seed_substeps} RK4 substep(s)")
+                cref = generate(robot, mode, params_file, None, coarse, None, print_level, log)
+                n = cref.swing_up_nodes
+                seed = OcpSolution(cref.X[:, :n + 1], cref.U[:, :n], "", True, 0, 0.0, 0.0, 0.0, 0.0)
+            ref = generate(robot, mode, params_file, None, cfg, path, print_level, log, seed)
             N = ref.swing_up_nodes
             seed = OcpSolution(ref.X[:, :N + 1], ref.U[:, :N], "", True, 0, 0.0, 0.0, 0.0, 0.0)
             refs.append(ref)

@@ -65,6 +65,7 @@ class OcpConfig:
     r_ref_acrobot: tuple[float, float] = (5.0, 1.0)
     r_ref_pendubot: tuple[float, float] = (1.0, 1.0)
     rk4_substeps: int = 1
+    seed_substeps: int = 0          # >0: solve with this many substeps first, seed the full solve
     duration_grid_s: tuple[float, ...] = (3.0, 3.2, 3.4, 3.6, 3.8, 4.0, 4.5, 5.0, 5.5, 6.0)
     warm_starts: tuple[str, ...] = ("linear", "relaxed", "friction", "homotopy")
     relaxed_terminal_weight: float = 50.0

@@ -11,6 +11,7 @@ r_ref_acrobot: [5.0, 1.0]  # diag R_ref
 r_ref_pendubot: [1.0, 1.0]
 rk4_substeps: 8            # RK4 steps per 20 ms node: 1 (the spec) is unstable where the smoothed
                            # Coulomb term is stiff (|dq| < 0.1 rad/s); 8 keeps h*lambda > -2.79
+seed_substeps: 1           # generate-defaults: solve with 1 substep first and seed the 8-substep OCP
 duration_grid_s: [3.0, 3.2, 3.4, 3.6, 3.8, 4.0, 4.5, 5.0, 5.5, 6.0]   # multiples of dt
 # Warm starts tried in order at each T until one converges (see ocp.WARM_STARTS).
 warm_starts: [linear, relaxed, friction, homotopy]
