@@ -31,6 +31,7 @@ def main() -> None:
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--out", help="also write the fitted parameter YAML here")
     ap.add_argument("--authors-14", action="store_true", help="drop the aborted free_04 from training")
+    ap.add_argument("--stage1-only", action="store_true", help="the spec's 80-step fit alone (no stage 2)")
     args = ap.parse_args()
     data = Path(args.data)
     authors_doc = json.loads(next(data.glob("identified_params_202_fit_*.json")).read_text())
@@ -43,13 +44,21 @@ def main() -> None:
         skip = set(VALID) | ({ABORTED} if args.authors_14 else set())
         train = [read_trajectory(b) for b in bags if b.name not in skip]
         valid = [read_trajectory(b) for b in bags if b.name in VALID]
-    cfg = load_fit_config(print_level=0)
+    cfg = load_fit_config(print_level=0, **({"refine_window_steps": 0} if args.stage1_only else {}))
     t0 = time.perf_counter()
     res = fit(train, load_shipped("cell203"), cfg, progress=False)
     wall = time.perf_counter() - t0
     print(f"fit: {len(train)} bags, {res.n_transitions} transitions fitted, {wall:.1f} s wall "
           f"({res.solver}: {res.status}, {res.iterations} iterations), cost {res.cost_init:.4g} -> "
           f"{res.cost:.4g}")
+    sel = res.selected
+    print(f"selected: start '{sel['start']}', stage {sel['stage']} of {sel['n_candidates']} candidates by "
+          f"{sel['criterion']} (training score {sel['train_rollout_score_deg']:.3f} deg; "
+          f"compiled {sel['compiled']})")
+    for h in res.history:
+        print(f"  stage {h['stage']} from {h['start']}: {h['solver']} {h['status']}, "
+              f"{h['iterations']} it, 80-step cost {h.get('cost', float('nan')):.4f}, training score "
+              f"{h.get('train_rollout_score_deg', float('nan')):.3f} deg")
     print(f"normalised Fisher condition number {res.fisher['normalized_condition_number']:.3g}, weak: "
           f"{', '.join(res.fisher['weak_parameters']) or 'none'}")
     print("parameters: " + ", ".join(f"{n}={v:.4e}" for n, v in res.params.values().items()))
@@ -66,7 +75,8 @@ def main() -> None:
     if args.out:
         from dp_model import save_params
 
-        save_params(args.out, res.params, {"cell": 202, "fit_time_s": wall, "fisher": res.fisher})
+        save_params(args.out, res.params, {"cell": 202, "fit_time_s": wall, "fisher": res.fisher,
+                                           "selection": res.selected})
 
 
 if __name__ == "__main__":

@@ -8,7 +8,15 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from dp_model import ParamsError, load_params, load_shipped, save_params
+from dp_model import (
+    PARAM_NAMES,
+    BaseParams,
+    ParamsError,
+    load_params,
+    load_shipped,
+    save_params,
+    validate_values,
+)
 
 from .bags import read_trajectory, write_trajectory
 from .config import load_fit_config
@@ -42,6 +50,20 @@ def _cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_init(path: str) -> BaseParams:
+    """Initial parameters: a parameter YAML, or a JSON object with the 12 values at top level
+    (e.g. the CloudPendulum ``identified_params_*.json``)."""
+    if str(path).endswith(".json"):
+        try:
+            doc = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as e:
+            raise ParamsError(f"{path}: cannot read parameter JSON: {e}") from None
+        if not isinstance(doc, dict):
+            raise ParamsError(f"{path}: expected a JSON object with the 12 parameters")
+        return BaseParams(**validate_values({n: doc.get(n) for n in PARAM_NAMES if n in doc}, path))
+    return load_params(path)
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     from .fit import fit
     from .validate import pooled_one_step, validate_trajectory
@@ -53,20 +75,29 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     valid_bags = expand_bags(args.valid or [])
     train = [read_trajectory(b, min_transitions=1) for b in train_bags]
     valid = [read_trajectory(b, min_transitions=1) for b in valid_bags]
-    init = load_params(args.params_init) if args.params_init else load_shipped("cell203")
+    inits = [load_init(f) for f in args.params_init] if args.params_init else [load_shipped("cell203")]
+    init_src = list(args.params_init) if args.params_init else ["cell203 (shipped)"]
     print(f"fitting {len(train)} bags ({sum(t.n_transitions for t in train)} transitions), "
-          f"initial parameters {args.params_init or 'cell203 (shipped)'}", file=sys.stderr)
-    res = fit(train, init, cfg, progress=not args.quiet)
+          f"start(s) {', '.join(init_src)}", file=sys.stderr)
+    res = fit(train, inits[0], cfg, progress=not args.quiet, extra_inits=inits[1:])
     prov: dict = {
-        "method": f"{cfg.window_steps}-step re-anchored RK4 simulation-error minimisation, "
-                  f"measured dt ({cfg.substeps} RK4 substep(s) per step)",
+        "method": f"stage 1: {cfg.window_steps}-step re-anchored RK4 simulation-error minimisation "
+                  f"over the measured steps (steps > {cfg.max_substep_s * 1e3:g} ms split into RK4 "
+                  f"substeps), IPOPT with Gauss-Newton Hessian, trf fallback; stage 2: "
+                  + (f"{cfg.refine_window_steps}-step windows ({cfg.refine_objective}, "
+                     f"{cfg.refine_weighting} weighting) from the stage-1 result"
+                     if cfg.refine_window_steps else "off"),
+        "selection": res.selected,
         "solver": res.solver, "solver_status": res.status, "iterations": res.iterations,
         "fit_time_s": round(res.fit_time_s, 3), "cost": res.cost, "cost_init": res.cost_init,
         "n_transitions_fitted": res.n_transitions,
         "split": {"train": [t.name for t in train], "valid": [t.name for t in valid]},
         "bags": [str(b) for b in train_bags], "transitions": res.counts,
         "aborted_bags": [t.name for t in train if t.aborted],
-        "init": {"source": str(args.params_init or "cell203"), "sha256": init.sha256()},
+        "aborted_handling": "aborted trajectories are fitted with the samples recorded up to the "
+                            "abort (bags stop there or carry abort_t; later samples are dropped)",
+        "init": [{"source": src, "sha256": p.sha256()} for src, p in zip(init_src, inits, strict=True)],
+        "train_rollout_rmse_deg": res.train_rollout_rmse_deg,
         "fisher": res.fisher, "config": asdict(cfg), "history": res.history,
     }
     if args.cell is not None:
@@ -146,7 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="fit the 12 base parameters to bags")
     p.add_argument("bags", nargs="+", help="training bags (or folders of bags)")
     p.add_argument("--valid", nargs="+", help="validation bags, reported in the provenance")
-    p.add_argument("--params-init", help="initial parameter YAML (default: shipped cell203)")
+    p.add_argument("--params-init", nargs="+", metavar="FILE",
+                   help="initial parameters (YAML, or JSON with the 12 values): the first sets the "
+                        "bounds and scales, each is a start (default: shipped cell203)")
     p.add_argument("--config", help="fit config YAML (default: dp_sysid/config/fit.yaml)")
     p.add_argument("--window-steps", type=int)
     p.add_argument("--solver", choices=("ipopt", "trf"))
@@ -189,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-__all__ = ["main", "build_parser", "expand_bags"]
+__all__ = ["main", "build_parser", "expand_bags", "load_init"]
 
 
 if __name__ == "__main__":

@@ -20,16 +20,22 @@ class FitConfig:
     window_steps: int = 80
     min_tail_steps: int = 10
     max_substep_s: float = 0.0025
+    velocity_lag_s: float = 0.003
     rest_velocity_rad_s: float = 0.5
     angle_scale_deg: float = 1.0
     velocity_scale_rad_s: float = 1.0
     refine_window_steps: int = 100000
     refine_velocity_scale_rad_s: float = math.inf
     refine_max_iter: int = 30
+    refine_weighting: str = "trajectory"
+    refine_objective: str = "mse"
+    refine_rounds: int = 3
+    refine_max_substep_s: float = 0.0025
     solver: str = "ipopt"
     fallback: bool = True
     max_iter: int = 100
     tol: float = 1e-8
+    ftol_rel: float = 1e-6
     lower_factor: float = 0.2
     upper_factor: float = 5.0
     friction_upper: tuple[float, ...] = (5e-3, 5e-3, 2e-2, 2e-2, 1e-4, 1e-4)
@@ -43,10 +49,17 @@ class FitConfig:
     def __post_init__(self) -> None:
         if self.window_steps < 1 or self.min_tail_steps < 1:
             raise SysidError("fit config: field 'window_steps' and 'min_tail_steps' must be >= 1")
-        if self.max_substep_s < 0 or self.refine_window_steps < 0:
-            raise SysidError("fit config: fields 'max_substep_s' and 'refine_window_steps' must be >= 0")
+        if self.max_substep_s < 0 or self.refine_window_steps < 0 or self.velocity_lag_s < 0:
+            raise SysidError("fit config: fields 'max_substep_s', 'refine_window_steps' and "
+                             "'velocity_lag_s' must be >= 0")
         if self.select not in ("train_rollout", "cost"):
             raise SysidError(f"fit config: field 'select' is {self.select!r}, expected train_rollout or cost")
+        if self.refine_weighting not in ("sample", "trajectory"):
+            raise SysidError(f"fit config: field 'refine_weighting' is {self.refine_weighting!r}, "
+                             "expected sample or trajectory")
+        if self.refine_objective not in ("mse", "rmse"):
+            raise SysidError(f"fit config: field 'refine_objective' is {self.refine_objective!r}, "
+                             "expected mse or rmse")
         if self.solver not in ("ipopt", "trf"):
             raise SysidError(f"fit config: field 'solver' is {self.solver!r}, expected ipopt or trf")
         if len(self.friction_upper) != 6:

@@ -140,10 +140,16 @@ def burst_chirp(t: float, cfg: ExciteConfig) -> float:
 
 
 class VelocityGuard:
-    """Zero torque while any |dq| exceeds ``limit``; release below ``release`` x limit (rad/s)."""
+    """Trips when any |dq| exceeds ``limit`` and releases below ``release`` x limit (rad/s).
 
-    def __init__(self, limit: float, release: float = 0.7) -> None:
+    While tripped the chirp is replaced by an elbow brake tau = -clip(k dq2, +-brake_nm) with
+    k = brake_nm / (0.5 limit), which takes energy out of the swing (zero torque alone lets a
+    chirp-pumped swing run on to the platform limit). ``brake_nm = 0``: zero torque.
+    """
+
+    def __init__(self, limit: float, release: float = 0.7, brake_nm: float = 0.0) -> None:
         self.limit, self.release, self.tripped, self.trips = limit, release, False, 0
+        self.brake_nm = brake_nm
 
     def __call__(self, dq: np.ndarray, tau: float) -> float:
         v = float(np.abs(dq).max())
@@ -151,7 +157,10 @@ class VelocityGuard:
             self.tripped, self.trips = True, self.trips + 1
         elif self.tripped and v < self.release * self.limit:
             self.tripped = False
-        return 0.0 if self.tripped else tau
+        if not self.tripped:
+            return tau
+        k = self.brake_nm / (0.5 * self.limit)
+        return float(-np.clip(k * dq[1], -self.brake_nm, self.brake_nm))
 
 
 def run_excitation(cfg: ExciteConfig, params: BaseParams, plant_params: BaseParams | None = None,
@@ -176,7 +185,7 @@ def run_excitation(cfg: ExciteConfig, params: BaseParams, plant_params: BasePara
                            "command_latency_steps": 0, "seed": cfg.seed, "jitter_s": cfg.jitter_s,
                            "velocity_noise_rad_s": cfg.velocity_noise_rad_s, **plant_overrides})
     plant = SimPlant(pc, plant_params or params)
-    guard = VelocityGuard(cfg.velocity_limit_rad_s)
+    guard = VelocityGuard(cfg.velocity_limit_rad_s, brake_nm=cfg.torque_limit_nm)
     t, q, dq, tau = [], [], [], []
     abort_t = None
     for k in range(n + 1):

@@ -11,8 +11,12 @@ status or no decrease), scipy ``least_squares(method='trf')`` takes over.
 
 Stage 2 (``refine_window_steps`` > 0): the same minimisation from the stage-1 result with
 windows of ``refine_window_steps`` steps (the default is longer than any trajectory: one
-window per trajectory, i.e. full open-loop rollouts, angle residuals only), which weights the
-long-horizon error that the 80-step windows only see in pieces.
+window per trajectory, i.e. full open-loop rollouts, angle residuals only, each trajectory
+weighted alike), which weights the long-horizon error that the 80-step windows only see in
+pieces.
+
+The fit uses the hardware velocities advanced by ``velocity_lag_s`` (they lag the true ones by
+about 3 ms); the training score below uses the recordings as they are.
 
 Starts: the initial parameters, any ``extra_inits`` and ``starts - 1`` random perturbations.
 Every start gives a stage-1 and (if on) a stage-2 candidate. The candidate returned is the one
@@ -45,7 +49,7 @@ SCALE_FLOOR = np.array([1e-5, 1e-5, 1e-5, 1e-3, 1e-3, 1e-5, 1e-5, 1e-5, 1e-4, 1e
 #: IPOPT statuses treated as failure (trf fallback).
 _IPOPT_FAIL = ("Error_In_Step_Computation", "Restoration_Failed", "Invalid_Number_Detected",
                "Not_Enough_Degrees_Of_Freedom", "Infeasible_Problem_Detected",
-               "Search_Direction_Becomes_Too_Small", "Internal_Error", "Unrecoverable_Exception",
+               "Internal_Error", "Unrecoverable_Exception",
                "Invalid_Problem_Definition", "Invalid_Option", "Insufficient_Memory")
 
 
@@ -89,20 +93,25 @@ def _pd_constraints(p: Any) -> Any:
 
 
 class _GNCache:
-    """Gauss-Newton terms at the last point asked for (IPOPT wants f, grad f, Hessian there)."""
+    """Gauss-Newton terms at the last point asked for (IPOPT wants f, grad f, Hessian there),
+    and the lowest-cost valid point evaluated so far (IPOPT returns its last iterate)."""
 
     def __init__(self, obj: Objective, sc: np.ndarray) -> None:
         self.obj, self.sc = obj, sc
         self._key: bytes | None = None
         self._val: tuple[float, np.ndarray, np.ndarray] | None = None
-        self.iterates: list[np.ndarray] = []
+        self.best: tuple[float, np.ndarray] = (math.inf, np.zeros(NP))
+
+    def _seen(self, c: float, p: np.ndarray) -> None:
+        if c < self.best[0] and _valid(p):
+            self.best = (c, p.copy())
 
     def gn(self, th: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         th = np.ascontiguousarray(th, dtype=float).ravel()
         if th.tobytes() != self._key:
             c, g, H = self.obj.gauss_newton(th * self.sc)
             self._key, self._val = th.tobytes(), (c, g * self.sc, H * np.outer(self.sc, self.sc))
-            self.iterates.append(th * self.sc)
+            self._seen(c, th * self.sc)
         assert self._val is not None
         return self._val
 
@@ -110,7 +119,9 @@ class _GNCache:
         th = np.ascontiguousarray(th, dtype=float).ravel()
         if th.tobytes() == self._key and self._val is not None:
             return self._val[0]
-        return self.obj.cost(th * self.sc)
+        c = self.obj.cost(th * self.sc)
+        self._seen(c, th * self.sc)
+        return c
 
 
 class _Callback(ca.Callback):
@@ -168,8 +179,10 @@ def _solve_ipopt(obj: Objective, p0: np.ndarray, sc: np.ndarray, lo: np.ndarray,
     nlp = {"x": th, "f": f_cb(th), "g": _pd_constraints(th * sc)}
     opts = {"ipopt.print_level": int(cfg.print_level), "print_time": False,
             "ipopt.max_iter": int(max_iter), "ipopt.tol": float(cfg.tol),
-            "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive",
+            "ipopt.acceptable_tol": 1e2, "ipopt.acceptable_iter": 4,
+            "ipopt.acceptable_obj_change_tol": float(cfg.ftol_rel), "ipopt.mu_strategy": "adaptive",
             "ipopt.nlp_scaling_method": "gradient-based", "ipopt.sb": "yes",
+            "ipopt.bound_push": 1e-8, "ipopt.bound_frac": 1e-8, "ipopt.bound_relax_factor": 0.0,
             "grad_f": grad_cb, "hess_lag": hess_cb, "calc_lam_p": False}
     solver = ca.nlpsol("sysid", "ipopt", nlp, opts)
     try:
@@ -180,7 +193,10 @@ def _solve_ipopt(obj: Objective, p0: np.ndarray, sc: np.ndarray, lo: np.ndarray,
     except RuntimeError as e:                                      # callback raised
         p_hat, status, iters = p0.copy(), f"ipopt error: {e}".splitlines()[0][:200], 0
     ok = status not in _IPOPT_FAIL and not status.startswith("ipopt error")
-    return np.clip(p_hat, lo, hi), status, iters, ok
+    p_hat = np.clip(p_hat, lo, hi)
+    if cache.best[0] < obj.cost(p_hat) if _valid(p_hat) else math.isfinite(cache.best[0]):
+        p_hat = np.clip(cache.best[1], lo, hi)                     # best point IPOPT evaluated
+    return p_hat, status, iters, ok
 
 
 def _solve_trf(obj: Objective, p0: np.ndarray, sc: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -230,6 +246,35 @@ def _minimise(obj: Objective, p0: np.ndarray, sc: np.ndarray, lo: np.ndarray, hi
     return p, solver, status, iters, cost
 
 
+def _irls_factors(obj: Objective, p: np.ndarray, floor_deg: float = 0.1) -> dict[str, np.ndarray]:
+    """Weights that turn the squared-error cost into the mean per-trajectory, per-joint angle
+    RMSE at ``p`` (iteratively reweighted least squares: w_ij^2 = n / (n_i T 2) a / RMSE_ij)."""
+    mse = obj.trajectory_mse(p)
+    n_i = {c["bag"]: c["used"] for c in obj.ws.counts}
+    n, T = sum(n_i.values()), len(mse)
+    a = 1.0 / (obj.s[0] * math.sqrt(max(obj.ws.n_transitions, 1)))           # angle scale, rad
+    out = {}
+    for nm, m in mse.items():
+        rmse = np.maximum(np.sqrt(m[:2]), math.radians(floor_deg))
+        w2 = n / (n_i[nm] * T * 2) * a / rmse
+        out[nm] = np.r_[np.sqrt(w2), 1.0, 1.0]
+    return out
+
+
+def _refine(obj: Objective, p1: np.ndarray, sc: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+            cfg: FitConfig) -> tuple[np.ndarray, str, str, int, float]:
+    """Stage 2: least squares (``mse``) or IRLS rounds for the sum of RMSEs (``rmse``)."""
+    if cfg.refine_objective == "mse":
+        return _minimise(obj, p1, sc, lo, hi, cfg.refine_max_iter, cfg)
+    p, statuses, iters, solver, cost = p1, [], 0, cfg.solver, math.inf
+    for _ in range(max(cfg.refine_rounds, 1)):
+        obj.reweight(_irls_factors(obj, p))
+        p, solver, st, it, cost = _minimise(obj, p, sc, lo, hi, cfg.refine_max_iter, cfg)
+        statuses.append(st)
+        iters += it
+    return p, solver, f"IRLS x{len(statuses)}: " + " | ".join(statuses), iters, cost
+
+
 def training_score(trajs: list[Trajectory], p: np.ndarray) -> tuple[float, dict[str, list[float]]]:
     """Mean full-rollout angle RMSE (deg) over the training trajectories and both joints."""
     from .validate import rollout_rmse
@@ -266,8 +311,10 @@ def fisher_summary(jtj: np.ndarray, weak_vif: float = 10.0) -> dict[str, Any]:
 
 
 def _objective(trajs: list[Trajectory], length: int, cfg: FitConfig, velocity_scale: float,
-               rest: float) -> tuple[WindowSet, Objective]:
-    ws = build_windows(trajs, length, cfg.min_tail_steps, rest, cfg.max_substep_s)
+               rest: float, weighting: str = "sample", max_substep_s: float | None = None
+               ) -> tuple[WindowSet, Objective]:
+    ws = build_windows(trajs, length, cfg.min_tail_steps, rest,
+                       cfg.max_substep_s if max_substep_s is None else max_substep_s, weighting)
     return ws, Objective(ws, math.radians(cfg.angle_scale_deg), velocity_scale)
 
 
@@ -278,12 +325,16 @@ def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
     if not trajs:
         raise SysidError("fit: no training trajectories")
     t_start = time.perf_counter()
+    scored = trajs                                   # training score: the validation metric as is
+    trajs = [t.velocity_lag_corrected(cfg.velocity_lag_s) for t in trajs]
     _, _, compiled = step_functions()
     ws1, obj1 = _objective(trajs, cfg.window_steps, cfg, cfg.velocity_scale_rad_s,
                            cfg.rest_velocity_rad_s)
     obj2 = None
     if cfg.refine_window_steps > 0:
-        _, obj2 = _objective(trajs, cfg.refine_window_steps, cfg, cfg.refine_velocity_scale_rad_s, 0.0)
+        _, obj2 = _objective(trajs, cfg.refine_window_steps, cfg, cfg.refine_velocity_scale_rad_s,
+                             0.0, "sample" if cfg.refine_objective == "rmse" else cfg.refine_weighting,
+                             cfg.refine_max_substep_s)
     p_init = init.to_vector()
     sc = np.maximum(np.abs(p_init), SCALE_FLOOR)
     lo, hi = param_bounds(p_init, cfg)
@@ -306,7 +357,7 @@ def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
         rec: dict[str, Any] = {"start": name, "stage": 1, "window_steps": cfg.window_steps,
                                "solver": solver, "status": status, "iterations": iters, "cost": c1}
         if _valid(p1):
-            rec["train_rollout_score_deg"], per = training_score(trajs, p1)
+            rec["train_rollout_score_deg"], per = training_score(scored, p1)
             cands.append({**rec, "p": p1, "per": per, "stage1_cost": c1})
         else:
             rec["status"] += " (invalid parameters)"
@@ -314,13 +365,13 @@ def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
         if bar is not None:
             bar.update(1)
         if obj2 is not None and _valid(p1):
-            p2, solver2, st2, it2, c2 = _minimise(obj2, p1, sc, lo, hi, cfg.refine_max_iter, cfg)
+            p2, solver2, st2, it2, c2 = _refine(obj2, p1, sc, lo, hi, cfg)
             rec2: dict[str, Any] = {"start": name, "stage": 2, "window_steps": cfg.refine_window_steps,
-                                    "solver": solver2, "status": st2, "iterations": it2,
-                                    "cost_stage2": c2}
+                                    "objective": cfg.refine_objective, "solver": solver2,
+                                    "status": st2, "iterations": it2, "cost_stage2": c2}
             if _valid(p2):
                 rec2["cost"] = obj1.cost(p2)
-                rec2["train_rollout_score_deg"], per2 = training_score(trajs, p2)
+                rec2["train_rollout_score_deg"], per2 = training_score(scored, p2)
                 cands.append({**rec2, "p": p2, "per": per2, "stage1_cost": rec2["cost"],
                               "iterations": iters + it2, "status": f"{status}; stage 2: {st2}"})
             else:

@@ -34,20 +34,23 @@ from dp_model.dynamics import BufferedFunction
 
 from .trajectory import SysidError, Trajectory
 
-#: Rows of the per-step data matrix: tau1, tau2, h, y (4: measured state after the step), w.
-ND = 8
+#: Rows of the per-step data matrix: tau1, tau2, h, y (4: measured state after the step) and
+#: w (4: residual weights of q1, q2, dq1, dq2; 0 at substeps that do not end a measured step).
+ND = 11
 #: Padded window lengths are rounded up to a multiple of this (fewer distinct batch shapes).
 PAD_QUANTUM = 32
 
 
 @dataclass
 class Batch:
-    """Windows of one padded length: x0 (4, nw) initial measured states; data (8, nw L) per
-    compute step [tau1, tau2, h, y1..y4, w] (w = 1 where a measured transition ends)."""
+    """Windows of one padded length: x0 (4, nw) initial measured states; data (11, nw L) per
+    compute step [tau1, tau2, h, y1..y4, w1..w4] (w > 0, the residual weights, where a measured
+    transition ends; 0 at substeps and padding); names: the trajectory of each window."""
 
     length: int
     x0: np.ndarray
     data: np.ndarray
+    names: list[str]
 
     @property
     def n_windows(self) -> int:
@@ -77,7 +80,8 @@ def substeps_for(dt: np.ndarray, max_substep_s: float) -> np.ndarray:
 
 
 def build_windows(trajs: list[Trajectory], window_steps: int, min_tail: int = 10,
-                  rest_velocity: float = 0.0, max_substep_s: float = 0.0) -> WindowSet:
+                  rest_velocity: float = 0.0, max_substep_s: float = 0.0,
+                  weighting: str = "sample") -> WindowSet:
     """Cut trajectories into consecutive windows of ``window_steps`` measured steps.
 
     ``window_steps`` at least as long as a trajectory gives one window per trajectory (its
@@ -85,7 +89,13 @@ def build_windows(trajs: list[Trajectory], window_steps: int, min_tail: int = 10
     Windows in which the measured shoulder speed stays below ``rest_velocity`` rad/s (the
     pendulum hanging at rest: no information but static friction, which the model does not
     have) are skipped and counted as ``at_rest_windows``.
+
+    ``weighting``: ``sample`` weights every fitted transition alike; ``trajectory`` weights
+    each trajectory alike (the cost becomes the mean over trajectories of their mean squared
+    error, like the per-trajectory rollout RMSE of the validation).
     """
+    if weighting not in ("sample", "trajectory"):
+        raise SysidError(f"fit: weighting {weighting!r}, expected sample or trajectory")
     if window_steps < 1:
         raise SysidError(f"fit: window length must be >= 1 step, got {window_steps}")
     wins: list[tuple[np.ndarray, np.ndarray]] = []
@@ -112,8 +122,8 @@ def build_windows(trajs: list[Trajectory], window_steps: int, min_tail: int = 10
             d[0:2] = tr.tau[k].T
             d[2] = dt[k] / nsub[k]
             d[3:7] = xs[k + 1].T
-            d[7] = last.astype(float)
-            wins.append((xs[s].copy(), d))
+            d[7:11] = last.astype(float)
+            wins.append((xs[s].copy(), d, tr.name))
             used += m
             nwin += 1
         counts.append({"bag": tr.name, "transitions": n, "used": used, "windows": nwin,
@@ -121,19 +131,25 @@ def build_windows(trajs: list[Trajectory], window_steps: int, min_tail: int = 10
                        "substeps_max": int(nsub.max()) if nsub.size else 1})
     if not wins:
         raise SysidError("fit: no window left to fit (all at rest?)")
-    groups: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
-    for x0, d in wins:
+    if weighting == "trajectory":                                      # w^2 = n / (n_traj T)
+        used = {c["bag"]: c["used"] for c in counts}
+        n_all, n_tr = sum(used.values()), sum(1 for v in used.values() if v > 0)
+        wins = [(x0, np.vstack([d[:7], d[7:] * math.sqrt(n_all / (used[nm] * n_tr))]), nm)
+                for x0, d, nm in wins]
+    groups: dict[int, list[tuple[np.ndarray, np.ndarray, str]]] = {}
+    for x0, d, nm in wins:
         L = int(math.ceil(d.shape[1] / PAD_QUANTUM) * PAD_QUANTUM)
-        groups.setdefault(L, []).append((x0, d))
+        groups.setdefault(L, []).append((x0, d, nm))
     batches = []
     for L in sorted(groups):
-        x0s, ds = [], []
-        for x0, d in groups[L]:
+        x0s, ds, names = [], [], []
+        for x0, d, nm in groups[L]:
             pad = np.zeros((ND, L - d.shape[1]))
             pad[3:7] = d[3:7, -1:]                                     # h = 0, w = 0: identity steps
             x0s.append(x0)
             ds.append(np.hstack([d, pad]))
-        batches.append(Batch(L, np.array(x0s).T, np.hstack(ds)))
+            names.append(nm)
+        batches.append(Batch(L, np.array(x0s).T, np.hstack(ds), names))
     n_tr = int(sum(c["used"] for c in counts))
     n_cs = int(sum(b.data.shape[1] for b in batches))
     return WindowSet(window_steps, batches, counts, n_tr, n_cs)
@@ -158,7 +174,7 @@ def _step_syms() -> tuple[Any, ...]:
     s = ca.SX.sym("s", NX)
     xn = rk4_expr(x, d[0:2], d[2], p)
     e = xn - d[3:7]
-    r = ca.vertcat(_wrap(e[0]), _wrap(e[1]), e[2], e[3]) * s * d[7]
+    r = ca.vertcat(_wrap(e[0]), _wrap(e[1]), e[2], e[3]) * s * d[7:11]
     return x, d, p, s, xn, r
 
 
@@ -204,10 +220,14 @@ class _BatchEval:
         ws = ca.Function("sysid_sens_win", [x0, d, p, s], [r, J])
         self.cost_fn = BufferedFunction(wc.map("sysid_cost_wins", "serial", nw, [2, 3], []))
         self.sens_fn = BufferedFunction(ws.map("sysid_sens_wins", "serial", nw, [2, 3], []))
+        self.batch = b
+        self.set_data(b.data)
+
+    def set_data(self, data: np.ndarray) -> None:
         for f in (self.cost_fn, self.sens_fn):
-            f.inputs[0][...] = b.x0.ravel(order="F")
-            f.inputs[1][...] = b.data.ravel(order="F")
-        self.keep = b.data[7] > 0
+            f.inputs[0][...] = self.batch.x0.ravel(order="F")
+            f.inputs[1][...] = data.ravel(order="F")
+        self.keep = np.any(data[7:11] > 0, axis=0)
 
     def cost(self, p: np.ndarray, s: np.ndarray) -> float:
         f = self.cost_fn
@@ -241,6 +261,29 @@ class Objective:
         self._evals = [_BatchEval(b) for b in ws.batches]
         self.n_cost = 0
         self.n_jac = 0
+
+    def reweight(self, factors: dict[str, np.ndarray]) -> None:
+        """Multiply the residual weights of each trajectory's windows by ``factors[name]`` (4,)."""
+        for e in self._evals:
+            b = e.batch
+            data = b.data.copy()
+            f = np.array([np.asarray(factors.get(nm, np.ones(NX)), dtype=float) for nm in b.names])
+            data[7:11] *= np.repeat(f.T, b.length, axis=1)
+            e.set_data(data)
+
+    def trajectory_mse(self, p: np.ndarray) -> dict[str, np.ndarray]:
+        """Unweighted mean squared residuals (4,) per trajectory (angles in rad^2)."""
+        out: dict[str, list[np.ndarray]] = {}
+        for e in self._evals:
+            b = e.batch
+            e.set_data(b.data)
+            r, _ = e.sens(np.asarray(p, dtype=float), np.ones(NX))
+            keep = np.flatnonzero(e.keep)
+            win = keep // b.length
+            for k, nm in enumerate(b.names):
+                rk = r[win == k]
+                out.setdefault(nm, []).append(rk)
+        return {nm: np.mean(np.vstack(v) ** 2, axis=0) for nm, v in out.items()}
 
     def cost(self, p: np.ndarray) -> float:
         self.n_cost += 1

@@ -58,6 +58,16 @@ class Trajectory:
     def duration_s(self) -> float:
         return float(self.t[-1] - self.t[0]) if self.n_samples else 0.0
 
+    def velocity_lag_corrected(self, lag_s: float) -> Trajectory:
+        """Hardware velocities advanced by ``lag_s`` (the measured dq lags the true one): dq at
+        t[k] interpolated between the samples k and k+1 at t[k] + lag_s (last sample kept)."""
+        if lag_s <= 0 or self.n_samples < 2:
+            return self
+        w = np.minimum(lag_s / self.dt, 1.0)[:, None]
+        dq = self.dq.copy()
+        dq[:-1] = (1.0 - w) * self.dq[:-1] + w * self.dq[1:]
+        return Trajectory(self.t, self.q, dq, self.tau, {**self.meta, "velocity_lag_s": lag_s})
+
     def truncated(self, n: int) -> Trajectory:
         """The first ``n`` samples."""
         return Trajectory(self.t[:n].copy(), self.q[:n].copy(), self.dq[:n].copy(),

@@ -9,7 +9,8 @@ from dp_model import ParamsError, load_params, load_shipped
 from dp_sysid.bags import read_trajectory, write_trajectory
 from dp_sysid.cli import main
 from dp_sysid.config import FitConfig
-from dp_sysid.fit import fit, make_windows
+from dp_sysid.fit import fit
+from dp_sysid.objective import build_windows
 from dp_sysid.trajectory import SysidError, Trajectory
 
 
@@ -68,7 +69,7 @@ def test_too_short_for_window(tmp_path):
     bag = write_trajectory(tmp_path / "b", _traj(n=30))
     tr = read_trajectory(bag)
     with pytest.raises(SysidError, match="too short for one window"):
-        make_windows([tr], 80, 80)
+        build_windows([tr], 80, 80)
     with pytest.raises(SysidError, match="too short for one window"):
         read_trajectory(bag, min_transitions=80)
     with pytest.raises(SysidError, match="too short"):
@@ -90,3 +91,15 @@ def test_bad_archive(tmp_path):
     f = tmp_path / "x.npz"
     np.savez(f, a=np.zeros(3))
     assert main(["import-npz", str(f), "-o", str(tmp_path / "out")]) == 2
+
+
+def test_bad_init_json(tmp_path, capsys):
+    bag = write_trajectory(tmp_path / "b", _traj())
+    j = tmp_path / "init.json"
+    j.write_text('{"P1": 6.5e-4, "P2": 1.75e-4, "P3": 1.84e-4, "P4": 0.09, "P5": 0.03, "P6": 2e-4,'
+                 ' "b1": 0, "b2": 0, "cf1": "x", "cf2": 0, "d1": 0, "d2": 0}')
+    assert main(["fit", str(bag), "--params-init", str(j), "-q", "-o", str(tmp_path / "o.yaml")]) == 2
+    assert "cf1" in capsys.readouterr().err
+    j.write_text("[1, 2")
+    assert main(["fit", str(bag), "--params-init", str(j), "-q", "-o", str(tmp_path / "o.yaml")]) == 2
+    assert str(j) in capsys.readouterr().err

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from conftest import need_cell202
 
-from dp_model import PARAM_NAMES, BaseParams, load_params
+from dp_model import PARAM_NAMES, BaseParams, load_params, load_shipped
 from dp_sysid.bags import read_trajectory
-from dp_sysid.cli import main
+from dp_sysid.cli import load_init, main
+from dp_sysid.config import load_fit_config
+from dp_sysid.fit import fit
 from dp_sysid.validate import rollout_rmse
 
 ARCHIVE = "system_id_data_202_20260720-022553"
@@ -57,15 +60,34 @@ def fitted(bags, tmp_path_factory):
 def test_fit_provenance_and_beats_nominal(fitted):
     prov = fitted.provenance
     assert prov["n_transitions_fitted"] > 7000 and "free_04_free_q1=2.4" in prov["aborted_bags"]
+    assert len(prov["split"]["train"]) == 15 and not set(VALID) & set(prov["split"]["train"])
     assert prov["fisher"]["normalized_condition_number"] > 1
+    sel = prov["selection"]
+    assert sel["criterion"] == "train_rollout" and "validation data not used" in sel["rule"]
+    assert set(prov["train_rollout_rmse_deg"]) == set(prov["split"]["train"])
     nominal = {"free_03_free_q1=1.9": (4.897, 9.722), "exc_09_oid_hi_long_09": (3.011, 7.339)}
     for name, (q1, q2) in nominal.items():
         got = prov["validation"][name]["rollout_rmse_deg"]
-        assert got[0] < q1 and got[1] < q2 * 1.05, (name, got)
+        assert got[0] < q1 and got[1] < q2, (name, got)
 
 
-@pytest.mark.xfail(reason="acceptance not yet met: exc_09 q2 rollout RMSE ~7.5 deg vs the "
-                          "authors' 6.993 (free_03 is beaten)", strict=False)
+def test_fit_does_not_depend_on_validation_bags(bags, fitted):
+    """The same training bags without --valid give the same parameters (validation only reported)."""
+    train = [read_trajectory(p) for p in sorted(bags.iterdir()) if p.name not in VALID]
+    res = fit(train, load_shipped("cell203"), load_fit_config(print_level=0), progress=False)
+    np.testing.assert_allclose(res.params.to_vector(), fitted.to_vector(), rtol=1e-9, atol=1e-18)
+
+
+def test_authors_json_loads_as_init():
+    path = next(need_cell202().glob("identified_params_202_fit_*.json"))
+    assert load_init(str(path)).to_vector() == pytest.approx(_authors().to_vector())
+
+
+# Measured with the shipped config (see dp_sysid/config/fit.yaml): free_03 (3.905, 7.207) deg beats
+# the authors' (4.015, 7.669); exc_09 (2.397, 7.039) deg beats their q1 2.659 but not q2 6.993.
+@pytest.mark.xfail(reason="acceptance not met: exc_09 q2 full-rollout RMSE 7.039 deg > the authors' "
+                          "6.993 (q1 2.397 < 2.659 and free_03 3.905/7.207 < 4.015/7.669 are beaten)",
+                   strict=False)
 def test_validation_rmse_at_most_authors(fitted):
     for name, (q1, q2) in AUTHORS_RMSE.items():
         got = fitted.provenance["validation"][name]["rollout_rmse_deg"]

@@ -47,9 +47,9 @@ def test_recovers_well_identified_parameters(synthetic_bags):
     true, bags = synthetic_bags
     trajs = [read_trajectory(b) for b in bags]
     # The plant integrates the ODE with 5 RK4 substeps per 5 ms period; one RK4 step per measured
-    # step biases b1 by ~4 % (numerical damping), two substeps make the fit model accurate enough.
+    # step biases b1 by ~4 % (numerical damping), 2.5-ms substeps make the fit model accurate enough.
     init = true.scaled(P1=1.1, P2=0.9, P3=1.1, P4=0.93, P5=1.08, P6=0.9, b1=1.5, cf2=0.7)
-    cfg = FitConfig(refine_window_steps=0, max_iter=30, print_level=0, substeps=2)
+    cfg = FitConfig(refine_window_steps=0, max_iter=30, print_level=0, max_substep_s=0.0025)
     res = fit(trajs, init, cfg, progress=False)
     got, want = res.params.values(), true.values()
     errs = {n: abs(got[n] / want[n] - 1) for n in WELL_IDENTIFIED}

@@ -1,0 +1,78 @@
+"""dp_sysid objective: windows, RK4 substeps, sensitivities, weighting, lag correction."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dp_model import load_shipped, rollout, wrap_angle
+from dp_sysid.objective import Objective, build_windows, substeps_for
+from dp_sysid.trajectory import SysidError, Trajectory
+
+
+def _sim(n: int = 300, q1: float = 1.2, seed: int = 0, name: str = "a") -> Trajectory:
+    rng = np.random.default_rng(seed)
+    dt = 0.006 + 0.001 * rng.random(n - 1)
+    dt[50] = 0.03                                       # a network outlier step
+    tau = np.zeros((n, 2))
+    tau[:, 1] = 0.01 * np.sin(np.arange(n) * 0.05)
+    p = load_shipped()
+    x = rollout([q1, 0.1, 0.0, 0.0], tau[:-1], dt, p, substeps=8)
+    t = np.concatenate([[0.0], np.cumsum(dt)])
+    return Trajectory(t, x[:, :2] + 1e-4 * rng.standard_normal((n, 2)), x[:, 2:], tau,
+                      {"name": name, "aborted": False})
+
+
+def test_substeps_and_windows():
+    assert substeps_for(np.array([0.002, 0.0025, 0.006, 0.03]), 0.0025).tolist() == [1, 1, 3, 12]
+    assert substeps_for(np.array([0.006, 0.03]), 0.0).tolist() == [1, 1]
+    tr = _sim()
+    ws = build_windows([tr], 80, 10, 0.0, 0.0025)
+    assert ws.n_transitions == tr.n_transitions and ws.n_windows == 4      # 80, 80, 80, 59
+    assert ws.counts[0]["substeps_max"] == 12
+    w = np.hstack([b.data[7] for b in ws.batches])
+    assert int((w > 0).sum()) == tr.n_transitions                        # one residual per step
+    full = build_windows([tr], 100000, 10, 0.0, 0.0025)
+    assert full.n_windows == 1 and full.n_transitions == tr.n_transitions
+    with pytest.raises(SysidError, match="too short for one window"):
+        build_windows([tr.truncated(5)], 80, 10)
+
+
+def test_cost_matches_rollout_and_gradient():
+    tr = _sim()
+    p = load_shipped().to_vector()
+    ws = build_windows([tr], 100000, 10, 0.0, 0.0)                      # one full rollout
+    obj = Objective(ws, math.radians(1.0), math.inf)
+    xs = rollout(tr.x[0], tr.tau[:-1], tr.dt, p)
+    e = np.degrees(wrap_angle(xs[1:, :2] - tr.q[1:]))
+    assert obj.cost(p) == pytest.approx(0.5 * np.sum(e**2) / tr.n_transitions, rel=1e-9)
+    ws80 = build_windows([tr], 80, 10, 0.0, 0.0025)
+    obj = Objective(ws80, math.radians(1.0), 1.0)
+    c, g, H = obj.gauss_newton(p)
+    assert c == pytest.approx(obj.cost(p), rel=1e-12)
+    r, J = obj.residual_jacobian(p)
+    np.testing.assert_allclose(J.T @ J, H, rtol=1e-10, atol=1e-12 * np.abs(H).max())
+    for j in (0, 3, 9):                                                 # P1, P4, cf2
+        h = 1e-6 * abs(p[j])
+        d = np.zeros_like(p)
+        d[j] = h
+        fd = (obj.cost(p + d) - obj.cost(p - d)) / (2 * h)
+        assert fd == pytest.approx(g[j], rel=1e-4)
+
+
+def test_trajectory_weighting_and_lag():
+    a, b = _sim(300, 1.2, 0, "a"), _sim(120, 0.8, 1, "b")
+    ws = build_windows([a, b], 100000, 10, 0.0, 0.0025, weighting="trajectory")
+    p = load_shipped().scaled(P4=1.02).to_vector()
+    obj = Objective(ws, math.radians(1.0), math.inf)
+    mse = [Objective(build_windows([t], 100000, 10, 0.0, 0.0025), math.radians(1.0), math.inf)
+           .cost(p) for t in (a, b)]
+    assert obj.cost(p) == pytest.approx(0.5 * (mse[0] + mse[1]), rel=1e-9)   # mean of the two
+    lag = a.velocity_lag_corrected(0.003)
+    k = 10
+    w = 0.003 / a.dt[k]
+    np.testing.assert_allclose(lag.dq[k], (1 - w) * a.dq[k] + w * a.dq[k + 1])
+    np.testing.assert_array_equal(lag.dq[-1], a.dq[-1])
+    assert a.velocity_lag_corrected(0.0) is a
