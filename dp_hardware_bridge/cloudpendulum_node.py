@@ -44,7 +44,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
 from dp_msgs_py import qos, topics
-from dp_msgs_py.conversions import arrays_to_joint_state, joint_state_to_arrays, ns_to_time, time_to_ns
+from dp_msgs_py.conversions import (
+    arrays_to_joint_state,
+    joint_state_to_arrays,
+    json_default,
+    ns_to_time,
+    time_to_ns,
+)
 from dp_msgs_py.runtime import declare_dataclass, run_nodes
 
 from .cloudpendulum import (
@@ -251,7 +257,7 @@ class CloudPendulumBridgeNode(Node):
     def _publish_status(self) -> None:
         if self.loop is not None:
             self._last_status = (self.loop.phase if self._thread else "waiting", self.loop.reason)
-        text = mask(json.dumps(self.status(), sort_keys=True, default=_plain), self._token)
+        text = mask(json.dumps(self.status(), sort_keys=True, default=json_default), self._token)
         self._pub_status.publish(String(data=text))
 
     # -------------------------------------------------------- every exit path
@@ -277,14 +283,6 @@ class CloudPendulumBridgeNode(Node):
         if self.loop is not None and not self.loop.finished.is_set():
             self.on_shutdown()
         super().destroy_node()
-
-
-def _plain(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def main(args: list[str] | None = None) -> int:

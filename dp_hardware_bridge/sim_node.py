@@ -61,7 +61,13 @@ from std_msgs.msg import String
 
 import dp_model
 from dp_msgs_py import qos, topics
-from dp_msgs_py.conversions import arrays_to_joint_state, joint_state_to_arrays, ns_to_time, time_to_ns
+from dp_msgs_py.conversions import (
+    arrays_to_joint_state,
+    joint_state_to_arrays,
+    json_default,
+    ns_to_time,
+    time_to_ns,
+)
 from dp_msgs_py.runtime import declare_dataclass, run_nodes
 
 from .sim_plant import NODE_NAME, SimPlant, SimPlantConfig, yaml_defaults
@@ -148,7 +154,7 @@ class SimPlantNode(Node):
         self.samples += int(new)
 
     def _event(self, ev: dict[str, Any]) -> None:
-        self._pub_events.publish(String(data=json.dumps(ev, sort_keys=True, default=_plain)))
+        self._pub_events.publish(String(data=json.dumps(ev, sort_keys=True, default=json_default)))
 
     def _flush_plant_events(self) -> None:
         for ev in self.plant.events[self._events_sent:]:
@@ -235,14 +241,6 @@ class SimPlantNode(Node):
                    "exception": self.plant.exception, **self.counters()}
         self._event(summary)
         self.get_logger().info(f"sim plant stopped: {summary}")
-
-
-def _plain(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def main(args: list[str] | None = None) -> int:

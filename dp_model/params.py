@@ -178,23 +178,25 @@ def save_params(path: str | Path, params: BaseParams, provenance: dict[str, Any]
         "units": dict(PARAM_UNITS),
         "fixed": {"eps": EPS_RAD_S, "v0": V0_RAD_S},
         "sha256": params.sha256(),
-        "provenance": _plain(prov),
+        "provenance": plain(prov),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path
 
 
-def _plain(obj: Any) -> Any:
-    """Convert NumPy scalars/arrays inside provenance to YAML-safe Python types."""
+def plain(obj: Any) -> Any:
+    """NumPy scalars/arrays and paths inside nested provenance -> YAML/JSON-safe Python types."""
     if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
+        return {str(k): plain(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
+        return [plain(v) for v in obj]
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
         return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
     return obj
 
 

@@ -162,14 +162,15 @@ def msg_to_diagnostics(msg: Float64MultiArray) -> dict[str, float]:
 
 
 def json_msg(obj: dict[str, Any]) -> String:
-    return String(data=json.dumps(obj, sort_keys=True, default=_json_default))
+    return String(data=json.dumps(obj, sort_keys=True, default=json_default))
 
 
 def msg_json(msg: String) -> dict[str, Any]:
     return json.loads(msg.data)
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for NumPy arrays and scalars."""
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.generic):

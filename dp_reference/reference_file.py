@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from dp_model import ROBOTS, BaseParams
+from dp_model.params import plain
 
 FORMAT_VERSION = 1
 MODES: tuple[str, ...] = ("compliant", "assisted")
@@ -89,7 +90,7 @@ class Reference:
                      dt=np.float64(self.dt), robot=np.str_(self.robot), mode=np.str_(self.mode),
                      params_sha256=np.str_(self.params_sha256),
                      format_version=np.int64(FORMAT_VERSION),
-                     meta=np.str_(json.dumps(_plain(self.meta), sort_keys=True)))
+                     meta=np.str_(json.dumps(plain(self.meta), sort_keys=True)))
         self.path = path
         return path
 
@@ -97,20 +98,6 @@ class Reference:
     def load(cls, path: str | Path, params: BaseParams | None = None, robot: str | None = None,
              mode: str | None = None) -> Reference:
         return load_reference(path, params=params, robot=robot, mode=mode)
-
-
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def validate(ref: Reference, source: str = "reference") -> None:
