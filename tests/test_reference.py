@@ -75,6 +75,14 @@ def test_shipped_is_dynamically_consistent(shipped: Reference, params) -> None:
                            - shipped.X[:, k + 1]).max() for k in range(N)])
     assert err.max() < 1e-6, f"node {err.argmax()} differs by {err.max():.3g}"
     assert np.abs(shipped.X[:, N] - X_STAR).max() < 1e-6
+    # One open-loop rollout of U from X0 (possible because the 8-substep step is stable at
+    # the stiff friction kink; with the spec's single step it drifts off by 0.05-0.5 rad).
+    x = np.zeros(4)
+    drift = 0.0
+    for k in range(N):
+        x = _rk4(x, shipped.U[:, k], shipped.dt, p, sub)
+        drift = max(drift, float(np.abs(x - shipped.X[:, k + 1]).max()))
+    assert drift < 1e-6, f"open-loop re-simulation from X0 drifts by {drift:.3g}"
 
 
 def test_shipped_hold_bounds_and_provenance(shipped: Reference, params) -> None:
