@@ -29,6 +29,16 @@ from typing import Any
 from .graph import SimOptions, default_domain_id, node_specs, params_yaml
 
 
+def _output_args(p: argparse.ArgumentParser) -> None:
+    """Run folder, bag, report and DDS domain: the same for ``sim`` and ``hardware``."""
+    p.add_argument("--run-dir", default="", help="output folder (default runs/<time>_<robot>_<mode>)")
+    p.add_argument("--bag", default="", help="bag directory (default <run-dir>/bag)")
+    p.add_argument("--no-record", dest="record", action="store_false", help="no bag (and no report)")
+    p.add_argument("--report", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: unique)")
+
+
 def _sim_parser(sub) -> None:
     p = sub.add_parser("sim", help="simulated plant + estimator + reference + NMPC + supervisor")
     p.add_argument("--robot", choices=("acrobot", "pendubot"), required=True)
@@ -46,12 +56,7 @@ def _sim_parser(sub) -> None:
     g2.add_argument("--in-process", dest="in_process", action="store_true", default=True)
     g2.add_argument("--processes", dest="in_process", action="store_false")
     p.add_argument("--rate", type=float, default=400.0, help="control rate, Hz (plant period)")
-    p.add_argument("--run-dir", default="", help="output folder (default runs/<time>_<robot>_<mode>)")
-    p.add_argument("--bag", default="", help="bag directory (default <run-dir>/bag)")
-    p.add_argument("--no-record", dest="record", action="store_false", help="no bag (and no report)")
-    p.add_argument("--report", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: unique)")
+    _output_args(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timeout", type=float, default=0.0, help="wall-clock limit, s (0: none)")
 
@@ -71,12 +76,7 @@ def _hardware_parser(sub) -> None:
                                                     "(default: $CLOUDPENDULUM_TOKEN)")
     p.add_argument("--fake-client", action="store_true",
                    help="dry run against dp_hardware_bridge.fake_client (SimPlant, wall clock)")
-    p.add_argument("--run-dir", default="", help="output folder (default runs/<time>_<robot>_<mode>)")
-    p.add_argument("--bag", default="", help="bag directory (default <run-dir>/bag)")
-    p.add_argument("--no-record", dest="record", action="store_false", help="no bag (and no report)")
-    p.add_argument("--report", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: unique)")
+    _output_args(p)
     p.add_argument("--timeout", type=float, default=0.0, help="wall-clock limit, s (0: none)")
     p.set_defaults(plant_params="", disturbance=[], lockstep=False, in_process=False, seed=0)
 

@@ -57,7 +57,7 @@ def run_closed_loop(plant: SimPlant, controller: Controller, duration_s: float,
     ts = np.zeros(n)
     tf = np.zeros(n)
     tau_applied = np.zeros(2)
-    k = 0
+    used = 0
     for k in range(n):
         s = plant.measure()
         q, dq = est.update(s.t, s.q, s.dq, tau_applied)
@@ -69,10 +69,9 @@ def run_closed_loop(plant: SimPlant, controller: Controller, duration_s: float,
         tf[k] = float(info.get("feedback_time_s", np.nan))
         plant.step(cmd)
         tau_applied = plant.tau_applied.copy()
+        used = k + 1
         if plant.exception:
-            k += 1
             break
-    else:
-        k = n
+    k = used
     return ClosedLoopLog(t[:k], xt[:k], qm[:k], xe[:k], u[:k], st[:k], ts[:k], tf[:k],
                          exception=plant.exception)

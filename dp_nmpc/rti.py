@@ -107,6 +107,8 @@ class RtiController:
             self._w_hold = np.concatenate([config.Q, P.ravel(order="F"), R_a, tail])
         else:
             self._w_hold = self._w_track.copy()
+        if config.terminal_cost_hold == "lqr_always":
+            self._w_track = self._w_hold
         self._prep.inputs[5][...] = self._w_track
         self._hold_weights = False
         pv = params.to_vector()
@@ -150,15 +152,17 @@ class RtiController:
         prep_out = {n: i for i, n in enumerate(P.fn.name_out())}
         fb_out = {n: i for i, n in enumerate(Fb.fn.name_out())}
 
-        def share(src: BufferedFunction, out_idx: int, dst: BufferedFunction, in_idx: int) -> None:
-            arr = src.outputs[out_idx]
+        def bind(dst: BufferedFunction, in_idx: int, arr: np.ndarray) -> None:
+            """Make ``arr`` (another function's buffer) input ``in_idx`` of ``dst``."""
             dst.inputs[in_idx] = arr
             dst._buf.set_arg(in_idx, memoryview(arr))
 
         for name in ("g0", "F"):
-            share(P, prep_out[name], Fb, fb_in[name])
+            bind(Fb, fb_in[name], P.outputs[prep_out[name]])
         for name in ("g", "lba", "uba", "lbx", "ubx"):
-            share(Fb, fb_out[name], Qp, qp_in[name])
+            bind(Qp, qp_in[name], Fb.outputs[fb_out[name]])
+        # The feedback reads ubar straight from the preparation's input.
+        bind(Fb, fb_in["ubar"], P.inputs[1])
         L = self.layout
         # QP matrices: constant slack blocks once, torque blocks copied after each preparation.
         self._qp_h = Qp.inputs[qp_in["h"]].reshape((L.nv, L.nv), order="F")
@@ -190,11 +194,6 @@ class RtiController:
         self._ubar = P.inputs[1].reshape((nu, N), order="F")
         self._xref = P.inputs[2].reshape((4, N + 1), order="F")
         self._uref = P.inputs[3].reshape((nu, N), order="F")
-        # The feedback reads ubar and xbar0 straight from the preparation's inputs.
-        share_in = [("ubar", P.inputs[1])]
-        for name, arr in share_in:
-            Fb.inputs[fb_in[name]] = arr
-            Fb._buf.set_arg(fb_in[name], memoryview(arr))
         self._fb_xmeas = Fb.inputs[fb_in["x_meas"]]
         self._fb_uprev = Fb.inputs[fb_in["u_prev"]]
         self._fb_xbar0 = Fb.inputs[fb_in["xbar0"]]
@@ -218,15 +217,17 @@ class RtiController:
 
     def reference_index(self, t: float) -> int:
         """floor((t - t0) / dt), clipped to the last node (the hold)."""
-        if self.t0 is None:
-            return 0
-        return min(int(math.floor((t - self.t0) / self.dt + 1e-9)), self.n_ref - 1)
+        return 0 if self.t0 is None else self._node_of(t - self.t0)
+
+    def _node_of(self, tau: float) -> int:
+        """Reference node at ``tau`` s after t0: floor(tau / dt), in [0, n - 1]."""
+        return min(int(math.floor(max(tau, 0.0) / self.dt + 1e-9)), self.n_ref - 1)
 
     def _window_at(self, tau: float, out_x: np.ndarray, out_u: np.ndarray) -> None:
         """Reference nodes for a horizon starting ``tau`` s after t0 (floor or interpolated)."""
         N = self.N
         f = max(tau, 0.0) / self.dt
-        i = min(int(math.floor(f + 1e-9)), self.n_ref - 1)
+        i = self._node_of(tau)
         if self.config.reference_timing == "floor":
             self._set_terminal_weight(i + N >= self.hold_start)
             out_x[...] = self._Xpad[:, i:i + N + 1]
@@ -241,8 +242,6 @@ class RtiController:
 
     def _set_terminal_weight(self, hold: bool) -> None:
         """LQR terminal cost once the horizon ends inside the upright hold (see terminal.py)."""
-        if self.config.terminal_cost_hold == "lqr_always":
-            hold = True
         if hold != self._hold_weights:
             self._prep.inputs[5][...] = self._w_hold if hold else self._w_track
             self._hold_weights = hold
@@ -262,8 +261,7 @@ class RtiController:
         """
         N = self.N
         if self.config.reference_timing == "floor":
-            s = int(math.floor(max(tau, 0) / self.dt + 1e-9)) - int(
-                math.floor(max(self._tau_prep, 0) / self.dt + 1e-9))
+            s = self._node_of(tau) - self._node_of(self._tau_prep)
         else:
             s = (tau - self._tau_prep) / self.dt
         if s <= 0:
