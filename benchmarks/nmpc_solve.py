@@ -118,20 +118,15 @@ def main() -> None:
         print(f"  RTI feedback phase      : {percentiles(log.feedback_time_s)}")
         # Baseline at a subsample of the same states (warm-started along the trajectory).
         solver, lbw, ubw, lbg, ubg = ipopt_baseline(ctrl)
-        base = RtiController(params, ref.X, ref.U, ref.dt, cfg)  # reference windows + weights
         N = cfg.horizon
         w0 = None
         times, fails = [], 0
         for k in range(0, len(log.t), args.baseline_every):
-            t, x = log.t[k], log.x_est[k]
-            if base.t0 is None:
-                base.t0 = log.t[0]
-            base._window_at(t - base.t0, base._xref, base._uref)
-            Wt = base._prep.inputs[5][4:20]
-            par = np.concatenate([x, base._xref.ravel(order="F"), base._uref.ravel(order="F"), Wt])
+            xr, ur, Wt = ctrl.horizon_reference(log.t[k] - log.t[0])
+            par = np.concatenate([log.x_est[k], xr.ravel(order="F"), ur.ravel(order="F"),
+                                  Wt.ravel(order="F")])
             if w0 is None:
-                w0 = np.concatenate([base._xref.ravel(order="F"), base._uref.ravel(order="F"),
-                                     np.zeros(2 * N)])
+                w0 = np.concatenate([xr.ravel(order="F"), ur.ravel(order="F"), np.zeros(2 * N)])
             t_start = time.perf_counter()
             sol = solver(x0=w0, p=par, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
             times.append(time.perf_counter() - t_start)

@@ -240,6 +240,16 @@ class RtiController:
         np.multiply(self._Udiff[:, i:i + N], fr, out=out_u)
         out_u += self._Upad[:, i:i + N]
 
+    def horizon_reference(self, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The OCP data for a horizon starting ``tau`` s after t0, as the next preparation
+        would use it: (x_ref (4, N+1), u_ref (nu, N), terminal weight (4, 4)). Copies."""
+        xr, ur = np.empty_like(self._xref), np.empty_like(self._uref)
+        saved = self._hold_weights
+        self._window_at(tau, xr, ur)
+        W = self._prep.inputs[5][4:20].reshape((4, 4), order="F").copy()
+        self._set_terminal_weight(saved)
+        return xr, ur, W
+
     def _set_terminal_weight(self, hold: bool) -> None:
         """LQR terminal cost once the horizon ends inside the upright hold (see terminal.py)."""
         if hold != self._hold_weights:
