@@ -85,7 +85,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                   f"over the measured steps (steps > {cfg.max_substep_s * 1e3:g} ms split into RK4 "
                   f"substeps), IPOPT with Gauss-Newton Hessian, trf fallback; stage 2: "
                   + (f"{cfg.refine_window_steps}-step windows ({cfg.refine_objective}, "
-                     f"{cfg.refine_weighting} weighting) from the stage-1 result"
+                     f"{cfg.refine_weighting} weighting) from the stage-1 result with each of "
+                     f"{', '.join(cfg.refine_solvers)}; candidate selection: {cfg.select}"
                      if cfg.refine_window_steps else "off"),
         "selection": res.selected,
         "solver": res.solver, "solver_status": res.status, "iterations": res.iterations,

@@ -31,6 +31,7 @@ class FitConfig:
     refine_objective: str = "mse"
     refine_rounds: int = 3
     refine_max_substep_s: float = 0.0025
+    refine_solvers: tuple[str, ...] = ("ipopt", "trf")
     solver: str = "ipopt"
     fallback: bool = True
     max_iter: int = 100
@@ -62,6 +63,9 @@ class FitConfig:
                              "expected mse or rmse")
         if self.solver not in ("ipopt", "trf"):
             raise SysidError(f"fit config: field 'solver' is {self.solver!r}, expected ipopt or trf")
+        if not self.refine_solvers or any(v not in ("ipopt", "trf") for v in self.refine_solvers):
+            raise SysidError(f"fit config: field 'refine_solvers' is {list(self.refine_solvers)!r}, "
+                             "expected a non-empty list of ipopt and/or trf")
         if len(self.friction_upper) != 6:
             raise SysidError("fit config: field 'friction_upper' needs 6 values (b1 b2 cf1 cf2 d1 d2)")
         if not 0 < self.lower_factor < 1 < self.upper_factor:
@@ -85,6 +89,10 @@ def load_fit_config(path: str | Path | None = None, **overrides: Any) -> FitConf
     for key in ("velocity_scale_rad_s", "refine_velocity_scale_rad_s"):
         if isinstance(doc.get(key), str) and doc[key].strip().lower() in ("inf", ".inf"):
             doc[key] = math.inf
+    if isinstance(doc.get("refine_solvers"), str):
+        doc["refine_solvers"] = [doc["refine_solvers"]]
+    if "refine_solvers" in doc:
+        doc["refine_solvers"] = tuple(str(v) for v in doc["refine_solvers"])
     if "friction_upper" in doc:
         doc["friction_upper"] = tuple(float(v) for v in doc["friction_upper"])
     return FitConfig(**doc).with_overrides(**overrides)

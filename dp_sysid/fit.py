@@ -13,16 +13,21 @@ Stage 2 (``refine_window_steps`` > 0): the same minimisation from the stage-1 re
 windows of ``refine_window_steps`` steps (the default is longer than any trajectory: one
 window per trajectory, i.e. full open-loop rollouts, angle residuals only, each trajectory
 weighted alike), which weights the long-horizon error that the 80-step windows only see in
-pieces.
+pieces. The full-rollout objective is not convex: it has several shallow local minima close to
+the stage-1 result (on the cell-202 data IPOPT from the stage-1 result stops in one with stage-2
+cost 25.857, trf reaches 25.842 from the same point, and log-normal perturbations of the start
+land in either). Stage 2 therefore runs once per solver in ``refine_solvers`` (IPOPT, trf) from
+the stage-1 result, and each run is a candidate for the training-score selection below.
 
 The fit uses the hardware velocities advanced by ``velocity_lag_s`` (they lag the true ones by
 about 3 ms); the training score below uses the recordings as they are.
 
 Starts: the initial parameters, any ``extra_inits`` and ``starts - 1`` random perturbations.
-Every start gives a stage-1 and (if on) a stage-2 candidate. The candidate returned is the one
-with the lowest TRAINING score: the mean over the training trajectories and both joints of the
-full-rollout angle RMSE (``validate.rollout_rmse``, the validation metric applied to the
-training data) with ``select: train_rollout``, or the lowest stage-1 cost with ``select: cost``.
+Every start gives a stage-1 candidate and (if on) one stage-2 candidate per refine solver.
+The candidate returned is the one with the lowest TRAINING score: the mean over the training
+trajectories and both joints of the full-rollout angle RMSE (``validate.rollout_rmse``, the
+validation metric applied to the training data) with ``select: train_rollout``, or the lowest
+stage-1 cost with ``select: cost``.
 Validation trajectories are never seen by the fit.
 """
 
@@ -30,7 +35,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
@@ -351,7 +356,8 @@ def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(starts) * (2 if obj2 else 1), desc="fit", unit="stage")
+        bar = tqdm(total=len(starts) * (1 + (len(cfg.refine_solvers) if obj2 else 0)), desc="fit",
+                   unit="stage")
     for name, p0 in starts:
         p1, solver, status, iters, c1 = _minimise(obj1, p0, sc, lo, hi, cfg.max_iter, cfg)
         rec: dict[str, Any] = {"start": name, "stage": 1, "window_steps": cfg.window_steps,
@@ -364,8 +370,9 @@ def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
         history.append(rec)
         if bar is not None:
             bar.update(1)
-        if obj2 is not None and _valid(p1):
-            p2, solver2, st2, it2, c2 = _refine(obj2, p1, sc, lo, hi, cfg)
+        for rs in (cfg.refine_solvers if obj2 is not None and _valid(p1) else ()):
+            assert obj2 is not None
+            p2, solver2, st2, it2, c2 = _refine(obj2, p1, sc, lo, hi, replace(cfg, solver=rs))
             rec2: dict[str, Any] = {"start": name, "stage": 2, "window_steps": cfg.refine_window_steps,
                                     "objective": cfg.refine_objective, "solver": solver2,
                                     "status": st2, "iterations": it2, "cost_stage2": c2}
@@ -373,12 +380,13 @@ def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
                 rec2["cost"] = obj1.cost(p2)
                 rec2["train_rollout_score_deg"], per2 = training_score(scored, p2)
                 cands.append({**rec2, "p": p2, "per": per2, "stage1_cost": rec2["cost"],
-                              "iterations": iters + it2, "status": f"{status}; stage 2: {st2}"})
+                              "solver": f"{solver} / {solver2} (stage 2)", "iterations": iters + it2,
+                              "status": f"stage 1: {status}; stage 2: {st2}"})
             else:
                 rec2["status"] += " (invalid parameters)"
             history.append(rec2)
-        if bar is not None:
-            bar.update(1 if obj2 is not None else 0)
+            if bar is not None:
+                bar.update(1)
     if bar is not None:
         bar.close()
     if not cands:

@@ -83,11 +83,9 @@ def test_authors_json_loads_as_init():
     assert load_init(str(path)).to_vector() == pytest.approx(_authors().to_vector())
 
 
-# Measured with the shipped config (see dp_sysid/config/fit.yaml): free_03 (3.905, 7.207) deg beats
-# the authors' (4.015, 7.669); exc_09 (2.397, 7.039) deg beats their q1 2.659 but not q2 6.993.
-@pytest.mark.xfail(reason="acceptance not met: exc_09 q2 full-rollout RMSE 7.039 deg > the authors' "
-                          "6.993 (q1 2.397 < 2.659 and free_03 3.905/7.207 < 4.015/7.669 are beaten)",
-                   strict=False)
+# Measured with the shipped config (dp_sysid/config/fit.yaml; stage 2 with IPOPT and trf, the trf
+# candidate selected by the training score 4.494 deg): free_03 (3.704, 6.974) deg against the
+# authors' (4.015, 7.669); exc_09 (2.363, 6.951) deg against their (2.659, 6.993).
 def test_validation_rmse_at_most_authors(fitted):
     for name, (q1, q2) in AUTHORS_RMSE.items():
         got = fitted.provenance["validation"][name]["rollout_rmse_deg"]

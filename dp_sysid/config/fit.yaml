@@ -1,7 +1,8 @@
 # Defaults of dp_sysid.fit.FitConfig.
 # Stage 1 is the spec's method: 80-step re-anchored RK4 simulation-error minimisation over the
 # measured steps, all 12 parameters, IPOPT (bounds, scaling, Gauss-Newton Hessian), trf fallback.
-# Stage 2 refines from the stage-1 result with full open-loop rollouts of the training data.
+# Stage 2 refines from the stage-1 result with full open-loop rollouts of the training data,
+# once with each solver of `refine_solvers`.
 # The result is the candidate with the lowest TRAINING score (see `select`); the validation
 # bags given to `dp-sysid fit --valid` are only reported, never used by the fit.
 window_steps: 80          # measured steps per re-anchored window (stage 1)
@@ -26,6 +27,11 @@ refine_objective: mse     # mse: least squares; rmse: IRLS rounds minimising the
 refine_rounds: 3          # IRLS rounds (refine_objective: rmse)
 refine_max_iter: 30       # IPOPT iterations of stage 2 (per IRLS round)
 refine_max_substep_s: 0.0025
+refine_solvers: [ipopt, trf]  # stage 2 runs once per solver from the stage-1 result; each result
+                              # is a candidate for `select`. The full-rollout objective has shallow
+                              # local minima near the stage-1 result: on cell 202 IPOPT stops at
+                              # stage-2 cost 25.857 (training score 4.501 deg), trf reaches 25.842
+                              # (4.494 deg) from the same point
 solver: ipopt             # ipopt or trf (scipy least_squares)
 fallback: true            # run trf when IPOPT fails (error status or no decrease)
 max_iter: 100             # IPOPT iterations of stage 1
