@@ -268,7 +268,7 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
     import dp_model
     from dp_estimator import EstimatorConfig, VelocityEstimator
     from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
-    from dp_nmpc.recovery import RecoveryConfig, build_recovering_controller
+    from dp_nmpc.recovery import build_recovering_controller
 
     from .closed_loop import run_closed_loop
 
@@ -281,7 +281,7 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
                           disturbances=json.dumps(dist), **(spec.cell_spec.get("plant") or {}))
     plant = SimPlant(pcfg, plant_params)
     ctrl = build_recovering_controller(spec.robot, "compliant", dp_model.load_shipped(),
-                                       RecoveryConfig.from_dict(spec.recovery))
+                                       spec.recovery)
     n = int(round(spec.duration_s / pcfg.period_s))
     tap = _Tap(ctrl, n, progress)
     log = run_closed_loop(plant, tap, spec.duration_s, VelocityEstimator(EstimatorConfig()))

@@ -37,6 +37,8 @@ def _output_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: unique)")
+    p.add_argument("--recovery", action=argparse.BooleanOptionalAction, default=True,
+                   help="NMPC recovery: brake and swing up again when the upright is lost")
 
 
 def _sim_parser(sub) -> None:
@@ -93,7 +95,7 @@ def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:
                       disturbances=list(a.disturbance), lockstep=a.lockstep, rate_hz=a.rate,
                       in_process=a.in_process, bag_dir=bag if a.record else None, record=a.record,
                       domain_id=a.domain_id if a.domain_id is not None else default_domain_id(),
-                      seed=a.seed)
+                      seed=a.seed, recovery=a.recovery)
     if getattr(a, "cmd", "") == "hardware":
         opts.hardware = True
         opts.cell_id = a.cell

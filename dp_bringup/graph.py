@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from dp_model.robots import ASSIST_LIMIT_NM, get_robot
+from dp_msgs_py import topics
 
 PULSE_NM = 0.015
 PULSE_S = 0.1
@@ -97,6 +98,7 @@ class SimOptions:
     hardware: bool = False             # the CloudPendulum bridge in place of the sim plant
     cell_id: int = 203
     bridge_overrides: dict[str, Any] = field(default_factory=dict)
+    recovery: bool = True              # NMPC recovery state machine (dp_nmpc.recovery)
 
     @property
     def period_s(self) -> float:
@@ -106,7 +108,8 @@ class SimOptions:
         return parse_disturbances(self.disturbances, self.robot)
 
     def resolved_duration_s(self) -> float:
-        """``duration_s`` or the reference length + 1 s (+ 3 s after the last disturbance)."""
+        """``duration_s`` or the reference length + 1 s, and after the last disturbance 3 s
+        (with recovery 10 s: room to brake, swing up again and settle in the hold)."""
         if self.duration_s > 0:
             return self.duration_s
         from dp_reference.reference_file import load_reference, shipped_reference_path
@@ -115,7 +118,8 @@ class SimOptions:
         d = load_reference(path).duration_s + 1.0
         dist = self.disturbance_list()
         if dist:
-            d = max(d, max(float(x["t"]) + float(x.get("duration_s", 0.0)) for x in dist) + 3.0)
+            after = 10.0 if self.recovery else 3.0
+            d = max(d, max(float(x["t"]) + float(x.get("duration_s", 0.0)) for x in dist) + after)
         return d
 
     def summary(self) -> dict[str, Any]:
@@ -191,7 +195,7 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
     reference = {"robot": opts.robot, "mode": opts.mode, "reference_file": opts.reference_file,
                  "params_file": opts.params_file, **sim_time}
     nmpc = {"robot": opts.robot, "mode": opts.mode, "params_file": opts.params_file,
-            "control_period_s": opts.period_s, **sim_time}
+            "control_period_s": opts.period_s, "recovery": bool(opts.recovery), **sim_time}
     if opts.nmpc_overrides:
         nmpc["config_overrides"] = json.dumps(opts.nmpc_overrides)
     params = {"sim_plant": plant, "estimator": estimator, "safety_supervisor": supervisor,
@@ -205,6 +209,8 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
                   "require_publishers": ["/command", "/nmpc/command"],
                   "require_subscribers": ["/joint_states", "/state"], **opts.bridge_overrides}
         specs[0] = NodeSpec("cloudpendulum_bridge", "dp-cloudpendulum-bridge", bridge)
+        # The reference clock starts only once the bridge forwards torque (after its warm-up).
+        specs[-1].params["torque_live_topic"] = topics.TORQUE_LIVE
     return specs
 
 

@@ -15,11 +15,25 @@ arrives for 2 s; failed requests raise ``RuntimeError``.
 duration of each call, ``send(tau)`` clips and sends a torque, ``stop(reason)`` sends zero torque
 and stops the experiment (idempotent, never raises, safe from any thread).
 
-``BridgeLoop.run()`` is the control loop at ``control_period_s`` (absolute schedule, wall clock):
+``BridgeLoop.run()`` is the control loop at ``control_period_s`` on an absolute schedule (wall
+clock; iteration k is due at t_start + k * period, never re-based, so a late iteration does not
+shift the ones after it; whole periods missed are skipped and counted in ``missed_periods``):
 read -> ``on_sample`` -> command from ``command_source`` (which may wait until
 ``answer_wait_periods`` periods after the iteration's scheduled start for the command answering
 this very sample, the real-time analogue of lock-step; zero if the command is older than
-``command_timeout_periods`` periods) -> local safety -> ``send`` -> ``on_tick``.  It ends on
+``command_timeout_periods`` periods) -> local safety -> ``send`` -> ``on_tick``.  With
+``fixed_latency`` (default) the torque is sent at that deadline even when the answer came
+earlier, so the latency from sample to torque is the same every period, whatever the graph's
+jitter (a controller compensates a constant latency: set its ``latency_compensation_s`` to
+``answer_wait_periods * control_period_s`` plus the cell's own latency); an answer later than
+the deadline is not waited for: the previous command is held one more period.
+
+Start-up (torque going live): the loop first runs with zero torque, publishing samples, until
+``live_after_answers`` consecutive samples were answered in time by the graph (or
+``live_timeout_s`` passed: a warning, then live anyway); then ``on_live(reading)`` is called
+once and the commands are forwarded from the next sample on.  A controller that starts its
+reference clock on this signal (``dp-nmpc`` with ``torque_live_topic``) starts exactly when its
+torques reach the cell, with the estimator already settled on real samples.  It ends on
 the booking's end time, a ``request_stop``, a velocity above ``velocity_abort_rad_s``, a server
 ``RuntimeError``, any other exception, or a stall (a call or a loop gap longer than
 ``stall_timeout_s``: the server has then ended the session); on every path ``stop()`` runs.
@@ -76,7 +90,7 @@ STOP_REASONS: dict[str, bool] = {
 #: Layout of /bridge/timing (Float64MultiArray, one message per loop iteration).
 TIMING_FIELDS: tuple[str, ...] = (
     "stamp_s", "loop_dt_s", "get_position_s", "get_velocity_s", "get_torque_s", "set_torque_s",
-    "command_age_s", "stale", "tau1_sent_nm", "tau2_sent_nm", "iteration",
+    "command_age_s", "stale", "tau1_sent_nm", "tau2_sent_nm", "iteration", "live", "late_s",
 )
 
 
@@ -183,6 +197,9 @@ class BridgeConfig:
     control_period_s: float = 0.0025
     command_timeout_periods: float = 4.0
     answer_wait_periods: float = 0.6
+    fixed_latency: bool = True
+    live_after_answers: int = 20
+    live_timeout_s: float = 2.0
     torque_limit_nm: float = PLATFORM_TORQUE_LIMIT_NM
     velocity_abort_rad_s: float = 40.0
     stall_timeout_s: float = SESSION_TIMEOUT_S
@@ -211,6 +228,8 @@ class BridgeConfig:
                              f"got {self.torque_limit_nm}")
         if not 0 <= self.answer_wait_periods < 1:
             raise ValueError(f"answer_wait_periods must be in [0, 1), got {self.answer_wait_periods}")
+        if self.live_after_answers < 0 or not self.live_timeout_s >= 0:
+            raise ValueError("live_after_answers and live_timeout_s must be >= 0")
         if not self.velocity_abort_rad_s > 0 or not self.command_timeout_periods > 0:
             raise ValueError("velocity_abort_rad_s and command_timeout_periods must be > 0")
         if not 0 < self.stall_timeout_s <= SESSION_TIMEOUT_S:
@@ -405,20 +424,25 @@ CommandSource = Callable[[Reading, float], "tuple[Any, int] | None"]
 class BridgeLoop:
     """The real-time loop around one ``CloudPendulumSession`` (see the module docstring).
 
-    Counters: ``iterations``, ``stale`` (zero sent for a missing/old command), ``overruns``
-    (an iteration later than one period), ``clipped``; ``max_call_s`` per request kind;
-    ``reason``/``detail`` once stopped, ``max_abs_velocity``.
+    Counters: ``iterations``, ``stale`` (no command answering the sample in time while warming
+    up, or a missing/old one sent as zero once live; ``stale_live`` the latter only),
+    ``overruns`` (iterations started more than a period late), ``missed_periods`` (whole periods
+    skipped by them), ``clipped``; ``max_call_s`` per request kind, ``max_late_s`` (latest start
+    vs schedule); ``live`` / ``live_iteration`` once commands are forwarded; ``reason``/``detail``
+    once stopped, ``max_abs_velocity``.
     """
 
     def __init__(self, session: CloudPendulumSession, command_source: CommandSource,
                  on_sample: Callable[[Reading], None] | None = None,
                  on_tick: Callable[[dict[str, float]], None] | None = None,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] = time.sleep,
+                 on_live: Callable[[Reading], None] | None = None) -> None:
         self.session = session
         self.config = session.config
         self.command_source = command_source
         self.on_sample = on_sample or (lambda r: None)
         self.on_tick = on_tick or (lambda d: None)
+        self.on_live = on_live or (lambda r: None)
         self._sleep = sleep
         self._mono = session._mono
         self._stop_request: str | None = None
@@ -427,11 +451,19 @@ class BridgeLoop:
         self.detail = ""
         self.iterations = 0
         self.stale = 0
+        self.stale_live = 0
         self.overruns = 0
+        self.missed_periods = 0
+        self.max_late_s = 0.0
+        self.live = False
+        self.live_iteration: int | None = None
         self.max_abs_velocity = 0.0
         self.max_call_s = dict.fromkeys(("get_position", "get_velocity", "get_torque", "set_torque"), 0.0)
         self.last_iteration: float | None = None
         self.finished = threading.Event()
+        # one dict, updated in place every iteration (no per-iteration allocation for on_tick)
+        self._tick: dict[str, float] = dict.fromkeys(TIMING_FIELDS, math.nan)
+        self._zero = np.zeros(2)
 
     def request_stop(self, reason: str = "requested") -> None:
         if self._stop_request is None:
@@ -486,18 +518,35 @@ class BridgeLoop:
             self.finished.set()
         return self.reason
 
+    def _go_live(self, r: Reading, answered: int, t_first: float) -> None:
+        c = self.config
+        self.live = True
+        self.live_iteration = self.iterations
+        if answered < c.live_after_answers:
+            self.session._log("warning", f"torque live after {self._mono() - t_first:.2f} s without "
+                                         f"{c.live_after_answers} samples answered in time in a row "
+                                         f"(best {answered}): the graph is slow or not answering")
+        else:
+            self.session._log("info", f"torque live after {self.iterations} samples "
+                                      f"({self._mono() - t_first:.3f} s of zero torque)")
+        self.on_live(r)
+
     def _loop(self) -> None:
         s, c = self.session, self.config
         period, lim, timeout_ns = c.control_period_s, c.stall_timeout_s, int(c.command_timeout_s * 1e9)
+        wait_s = c.answer_wait_periods * period
         names = ("get_position", "get_velocity", "get_torque")
-        next_t = self._mono()
+        tick, zero, max_call = self._tick, self._zero, self.max_call_s
+        t_first = next_t = self._mono()
         prev_stamp: int | None = None
+        answered_run = best_run = 0          # consecutive samples answered in time (warm-up)
         self.last_iteration = next_t
         while True:
             if self._stop_request is not None or s.stopped:
                 self._end(self._stop_request or s.stop_reason or "requested")
                 return
             now = self._mono()
+            late = now - next_t
             if now >= (s.t_end or math.inf):
                 self._end("end_of_booking", f"booked {c.experiment_time_s:g} s elapsed")
                 return
@@ -505,47 +554,75 @@ class BridgeLoop:
                 self._end("stall", f"loop gap {now - self.last_iteration:.2f} s (> {lim:g} s)")
                 return
             r = s.read()
-            for n, d in zip(names, r.durations, strict=True):
-                self.max_call_s[n] = max(self.max_call_s[n], float(d))
-            slow = int(np.argmax(r.durations))
-            if r.durations[slow] > lim:
-                self._end("stall", f"{names[slow]} took {r.durations[slow]:.2f} s (> {lim:g} s: the "
-                                   "session is dead)")
-                return
-            vmax = float(np.max(np.abs(r.dq)))
+            d = r.durations
+            d0, d1, d2 = float(d[0]), float(d[1]), float(d[2])
+            for n, v in zip(names, (d0, d1, d2), strict=True):
+                if v > max_call[n]:
+                    max_call[n] = v
+                    if v > lim:
+                        self._end("stall", f"{n} took {v:.2f} s (> {lim:g} s: the session is dead)")
+                        return
+            vmax = max(abs(float(r.dq[0])), abs(float(r.dq[1])))
             self.max_abs_velocity = max(self.max_abs_velocity, vmax)
             if vmax > c.velocity_abort_rad_s:
                 self._end("velocity_abort", f"|dq| = {vmax:.1f} rad/s > {c.velocity_abort_rad_s:g} rad/s "
                                             f"(dq = {r.dq.round(2).tolist()})")
                 return
             self.on_sample(r)
-            cmd = self.command_source(r, next_t + c.answer_wait_periods * period)
-            stale = cmd is None or r.stamp_ns - int(cmd[1]) > timeout_ns
+            cmd = self.command_source(r, next_t + wait_s)
+            answered = cmd is not None and int(cmd[1]) >= r.stamp_ns
             age = math.nan if cmd is None else (r.stamp_ns - int(cmd[1])) * 1e-9
-            tau = np.zeros(2) if stale else cmd[0]
+            live = self.live
+            if live:
+                stale = cmd is None or r.stamp_ns - int(cmd[1]) > timeout_ns
+                tau = zero if stale else cmd[0]
+                self.stale_live += int(stale)
+            else:                             # warming up: zero torque, measure the graph's answers
+                stale = not answered
+                tau = zero
             self.stale += int(stale)
+            if c.fixed_latency:               # constant sample-to-torque latency
+                hold = next_t + wait_s - self._mono()
+                if hold > 0:
+                    self._sleep(hold)
             sent, d_set = s.send(tau)
-            self.max_call_s["set_torque"] = max(self.max_call_s["set_torque"], d_set)
-            if d_set > lim:
-                self._end("stall", f"set_torque took {d_set:.2f} s (> {lim:g} s: the session is dead)")
-                return
+            if d_set > max_call["set_torque"]:
+                max_call["set_torque"] = d_set
+                if d_set > lim:
+                    self._end("stall", f"set_torque took {d_set:.2f} s (> {lim:g} s: the session is dead)")
+                    return
             end = self._mono()
             self.iterations += 1
-            loop_dt = (r.stamp_ns - prev_stamp) * 1e-9 if prev_stamp is not None else math.nan
+            tick["stamp_s"] = r.stamp_ns * 1e-9
+            tick["loop_dt_s"] = (r.stamp_ns - prev_stamp) * 1e-9 if prev_stamp is not None else math.nan
+            tick["get_position_s"], tick["get_velocity_s"], tick["get_torque_s"] = d0, d1, d2
+            tick["set_torque_s"] = d_set
+            tick["command_age_s"] = age
+            tick["stale"] = float(stale)
+            tick["tau1_sent_nm"], tick["tau2_sent_nm"] = float(sent[0]), float(sent[1])
+            tick["iteration"] = float(self.iterations)
+            tick["live"] = float(live)
+            tick["late_s"] = late
             prev_stamp = r.stamp_ns
-            self.on_tick({"stamp_s": r.stamp_ns * 1e-9, "loop_dt_s": loop_dt,
-                          "get_position_s": r.durations[0], "get_velocity_s": r.durations[1],
-                          "get_torque_s": r.durations[2], "set_torque_s": d_set, "command_age_s": age,
-                          "stale": float(stale), "tau1_sent_nm": sent[0], "tau2_sent_nm": sent[1],
-                          "iteration": float(self.iterations)})
+            self.on_tick(tick)
             self.last_iteration = end
+            if late > self.max_late_s:
+                self.max_late_s = late
+            if not live:
+                answered_run = answered_run + 1 if answered else 0
+                best_run = max(best_run, answered_run)
+                if answered_run >= c.live_after_answers or end - t_first >= c.live_timeout_s:
+                    self._go_live(r, best_run, t_first)
+            # Absolute schedule: the next slot on the grid t_first + k * period.
             next_t += period
-            wait = next_t - self._mono()
-            if wait > 0:
-                self._sleep(wait)
-            elif wait < -period:        # more than a period late: count it, restart the schedule
+            now = self._mono()
+            if now < next_t:
+                self._sleep(next_t - now)
+            elif now - next_t >= period:      # whole periods missed: skip them, stay on the grid
+                skipped = int((now - next_t) // period)
+                next_t += skipped * period
                 self.overruns += 1
-                next_t = self._mono()
+                self.missed_periods += skipped
 
     def status(self) -> dict[str, Any]:
         """JSON-ready summary for /safety/status (no token, no session token)."""
@@ -558,9 +635,12 @@ class BridgeLoop:
                 "remaining_s": None if s.t_end is None or s.stopped else round(s.remaining_s(), 3),
                 "last_tau_sent_nm": s.last_tau_sent.tolist(), "stop_errors": list(s.stop_errors),
                 "max_abs_velocity_rad_s": self.max_abs_velocity,
+                "live": self.live,
                 "counters": {"iterations": self.iterations, "stale_commands": self.stale,
-                             "overruns": self.overruns, "clipped": s.clipped, "requests": s.requests},
-                "max_call_s": dict(self.max_call_s)}
+                             "stale_commands_live": self.stale_live,
+                             "overruns": self.overruns, "missed_periods": self.missed_periods,
+                             "clipped": s.clipped, "requests": s.requests},
+                "max_call_s": dict(self.max_call_s), "max_late_s": self.max_late_s}
 
 
 __all__ = [

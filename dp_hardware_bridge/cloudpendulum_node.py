@@ -10,15 +10,21 @@ request of each kind; on every change, at ``status_rate_hz``, and once more at s
 ``/bridge/timing`` (std_msgs/Float64MultiArray, RELIABLE, one per loop iteration, fields in
 ``layout.dim[0].label``: ``cloudpendulum.TIMING_FIELDS``: the sample stamp, the loop period,
 the duration of each request, the command age, whether it was stale, the torque sent);
+``/hardware/torque_live`` (``TORQUE_LIVE``, std_msgs/Bool, LATCHED QoS: reliable, transient
+local): false from the start, true once the loop forwards ``/command`` to the cell (after the
+warm-up with zero torque, see ``cloudpendulum.BridgeLoop``), false again when the run ends; a
+controller starts its reference clock on it (``dp-nmpc`` parameter ``torque_live_topic``);
 subscribes ``/command`` (JointState effort, CONTROL QoS; the newest stamp wins; zero is sent when
 it is older than ``command_timeout_periods`` control periods relative to the current sample).
 
-The loop runs in its own thread (network requests never block the executor): see
-``cloudpendulum.BridgeLoop``.  Before booking, the node waits up to ``wait_for_graph_s`` until
-every topic of ``require_subscribers`` has a subscriber and every one of ``require_publishers``
-a publisher (so a slow controller start does not eat the booking).  The run ends (``done``, so
-``run_nodes`` exits; ``exit_code`` 1 on a fault) on the booking's end time, a local safety
-trip, a server error, a stall, or Ctrl-C / SIGTERM (``on_shutdown``); every path sends zero
+The loop runs in its own thread (network requests never block the executor, executor callbacks
+never delay a request), at ``realtime_priority`` (SCHED_FIFO if permitted, else nice -10, else
+normal, logged; as ros2_control's controller manager does): see ``cloudpendulum.BridgeLoop``.
+Before booking, the node waits up to ``wait_for_graph_s`` until every topic of
+``require_subscribers`` has a subscriber and every one of ``require_publishers`` a publisher (so
+a slow controller start does not eat the booking).  The run ends (``done``, so ``run_nodes``
+exits; ``exit_code`` 1 on a fault) on the booking's end time, a local safety trip, a server
+error, a stall, or Ctrl-C / SIGTERM (``on_shutdown``); every path sends zero
 torque and calls ``stop_experiment``.
 
 The user token comes from ``$CLOUDPENDULUM_TOKEN`` or the file named by ``token_file``; it is not
@@ -41,17 +47,15 @@ import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension, String
 
 from dp_msgs_py import qos, topics
 from dp_msgs_py.conversions import (
-    arrays_to_joint_state,
     joint_state_to_arrays,
     json_default,
-    ns_to_time,
     time_to_ns,
 )
-from dp_msgs_py.runtime import declare_dataclass, run_nodes
+from dp_msgs_py.runtime import declare_dataclass, run_nodes, set_thread_priority
 
 from .cloudpendulum import (
     CONFIG_PATH,
@@ -72,6 +76,8 @@ from .cloudpendulum import (
 from .sim_plant import yaml_defaults
 
 BRIDGE_TIMING = "/bridge/timing"
+#: std_msgs/Bool, LATCHED: true while /command is forwarded to the cell.
+TORQUE_LIVE = topics.TORQUE_LIVE
 
 
 @dataclass(frozen=True)
@@ -84,6 +90,7 @@ class BridgeNodeConfig:
     status_rate_hz: float = 10.0
     publish_timing: bool = True
     shutdown_timeout_s: float = 3.0       # on_shutdown waits this long for the loop to stop
+    realtime_priority: int = 50           # SCHED_FIFO priority of the loop thread; 0 = normal
 
 
 def _pick(values: dict[str, Any], cls: type) -> dict[str, Any]:
@@ -123,8 +130,17 @@ class CloudPendulumBridgeNode(Node):
             self._fail_setup(e)
             return
         self.session = CloudPendulumSession(client, self._token, self.config, log=self._log)
-        self.loop = BridgeLoop(self.session, self._command, on_sample=self._on_sample, on_tick=self._on_tick)
+        self.loop = BridgeLoop(self.session, self._command, on_sample=self._on_sample, on_tick=self._on_tick,
+                               on_live=self._on_live)
+        self.priority = ""
+        # run_nodes gives the executor thread the same priority: it takes the GIL for every
+        # callback, and a preempted low-priority GIL holder would stall the loop thread.
+        self.executor_priority = self.node_config.realtime_priority
         self._pub_js = self.create_publisher(JointState, topics.JOINT_STATES, qos.CONTROL)
+        self._pub_live = self.create_publisher(Bool, TORQUE_LIVE, qos.LATCHED)
+        self._pub_live.publish(Bool(data=False))
+        self._js = JointState()
+        self._js.name = list(topics.JOINT_NAMES)
         self._pub_status = self.create_publisher(String, topics.SAFETY_STATUS, qos.RELIABLE)
         self._pub_timing = (self.create_publisher(Float64MultiArray, BRIDGE_TIMING, qos.RELIABLE)
                             if self.node_config.publish_timing else None)
@@ -193,7 +209,7 @@ class CloudPendulumBridgeNode(Node):
                     self._log("warning", f"graph not ready after {waited:.1f} s (subscribers "
                                          f"{self.node_config.require_subscribers}, publishers "
                                          f"{self.node_config.require_publishers}): booking anyway")
-                self._thread = threading.Thread(target=loop.run, name="cloudpendulum_loop", daemon=True)
+                self._thread = threading.Thread(target=self._run_loop, name="cloudpendulum_loop", daemon=True)
                 self._thread.start()
             self._status_if_changed()
             return
@@ -209,6 +225,7 @@ class CloudPendulumBridgeNode(Node):
             return
         loop = self.loop
         self.exit_code = 1 if loop.fault else 0
+        self._pub_live.publish(Bool(data=False))
         self._publish_status()
         level = "error" if loop.fault else "info"
         self._log(level, f"run ended: {loop.reason}{' (' + loop.detail + ')' if loop.detail else ''}; "
@@ -218,6 +235,16 @@ class CloudPendulumBridgeNode(Node):
 
     # -------------------------------------------------------- loop side (loop thread)
 
+    def _run_loop(self) -> None:
+        self.priority, _ = set_thread_priority(self.node_config.realtime_priority)
+        if self.node_config.realtime_priority > 0:
+            self._log("info" if self.priority.startswith("SCHED_FIFO") else "warning",
+                      f"loop thread: {self.priority}")
+        self.loop.run()
+
+    def _on_live(self, r: Reading) -> None:
+        self._pub_live.publish(Bool(data=True))
+
     def _command(self, reading: Reading, deadline: float) -> tuple[np.ndarray, int] | None:
         """The newest /command, waiting until ``deadline`` for the one answering ``reading``."""
         with self._cmd_cond:
@@ -226,11 +253,17 @@ class CloudPendulumBridgeNode(Node):
             return self._cmd
 
     def _on_sample(self, r: Reading) -> None:
-        self._pub_js.publish(arrays_to_joint_state(ns_to_time(r.stamp_ns), r.q, r.dq, r.tau))
+        m = self._js                       # one message, refilled (what arrays_to_joint_state builds)
+        sec, ns = divmod(r.stamp_ns, 1_000_000_000)
+        m.header.stamp.sec, m.header.stamp.nanosec = int(sec), int(ns)
+        m.position = [float(r.q[0]), float(r.q[1])]
+        m.velocity = [float(r.dq[0]), float(r.dq[1])]
+        m.effort = [float(r.tau[0]), float(r.tau[1])]
+        self._pub_js.publish(m)
 
     def _on_tick(self, values: dict[str, float]) -> None:
         if self._pub_timing is not None:
-            self._timing_msg.data = [float(values[k]) for k in TIMING_FIELDS]
+            self._timing_msg.data = [values[k] for k in TIMING_FIELDS]
             self._pub_timing.publish(self._timing_msg)
 
     # -------------------------------------------------------- status

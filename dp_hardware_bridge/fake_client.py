@@ -2,8 +2,10 @@
 
 Implements the documented API (see ``dp_hardware_bridge.cloudpendulum``).  The plant advances
 by wall time: every request first steps the ``SimPlant`` with the torque last set, one
-``period_s`` at a time, until its time catches up with the wall time since the session started
-(a slow client therefore sees a plant that moved on, as on the hardware).  Like the service:
+``period_s`` at a time (the cell's internal cycle: use a short one, e.g. 1 ms, for a fine time
+resolution; a step costs about 30 us), over every period that has ended by the wall time since
+the session started (a slow client therefore sees a plant that moved on, as on the hardware;
+a reading is at most one period old, never ahead of the wall clock).  Like the service:
 the session ends at its booked time, when no request arrives for 2 s, on ``stop_experiment``
 or on a platform safety exception; requests on an ended session raise ``RuntimeError``; the
 torque is zero once it ended.  ``Acrobot`` / ``Pendubot`` select the plant's robot
@@ -81,6 +83,7 @@ class FakeClient:
         self.calls: dict[str, int] = {}
         self.ended: str | None = None       # why the session ended
         self.stopped_by_client = False
+        self._zero = np.zeros(2)
         self._t0 = 0.0
         self._last_request = 0.0
         self._n = 0
@@ -166,8 +169,12 @@ class FakeClient:
             return
         t = self._session_time()
         limit = self.booking["experiment_time"]
-        target = min(t, limit)
-        while p.t + 0.5 * p.config.period_s <= target and self.ended is None:
+        target = min(t, limit) + 1e-9
+        h = p.config.period_s
+        # Causal, like the cell's own motor loop: only whole periods that have ended are
+        # simulated, so a reading shows the latest finished period (never the future) and a
+        # torque set now acts from the next period boundary on.
+        while p.t + h <= target and self.ended is None:
             p.step(self.tau)
             if p.exception is not None:
                 self._end(f"safety exception: {p.exception}")
@@ -175,8 +182,8 @@ class FakeClient:
             self._end("booked time over")
         if self.ended is not None:
             # the pendulum keeps moving freely with zero torque until the client looks again
-            while p.t + 0.5 * p.config.period_s <= min(t, limit + 5.0):
-                p.step(np.zeros(2))
+            while p.t + h <= min(t, limit + 5.0) + 1e-9:
+                p.step(self._zero)
 
     def _end(self, why: str) -> None:
         if self.ended is None:

@@ -4,6 +4,10 @@
 a finite timeout (rclpy 7.1.6's EventsExecutor hangs otherwise), clean shutdown on Ctrl-C,
 SIGTERM and ExternalShutdownException, with each node's ``on_shutdown()`` called while the
 context is still valid (so a torque-owning node can publish zero first).
+
+``set_thread_priority`` gives the calling thread a real-time scheduling priority (the
+CloudPendulum bridge's loop thread; on a machine shared with CPU-heavy work a normal-priority
+200-400 Hz Python loop waits milliseconds for a core), ``restore_thread_priority`` undoes it.
 """
 
 from __future__ import annotations
@@ -87,6 +91,48 @@ def isolated_env_defaults() -> None:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 
+def set_thread_priority(priority: int, nice: int = -10) -> tuple[str, Any]:
+    """Raise the calling thread's scheduling priority; never raises.
+
+    ``priority`` 1..99: SCHED_FIFO at that priority if permitted (root or CAP_SYS_NICE, or an
+    rtprio limit in /etc/security/limits.conf), else the thread's nice value ``nice`` if
+    permitted, else unchanged.  0: unchanged.  Linux applies both per thread.  Returns (what was
+    done, for the log; the previous setting, for ``restore_thread_priority``).
+    """
+    import threading
+
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return "normal priority", None
+    tid = threading.get_native_id()
+    prev = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority,
+            os.getpriority(os.PRIO_PROCESS, tid))
+    try:
+        p = max(1, min(int(priority), os.sched_get_priority_max(os.SCHED_FIFO)))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(p))
+        return f"SCHED_FIFO priority {p}", prev
+    except (OSError, ValueError) as e:
+        why = e.strerror if isinstance(e, OSError) else str(e)
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, int(nice))
+        return f"nice {nice} (SCHED_FIFO not permitted: {why})", prev
+    except OSError as e:
+        return f"normal priority (SCHED_FIFO and nice {nice} not permitted: {why}; {e.strerror})", prev
+
+
+def restore_thread_priority(prev: Any) -> None:
+    """Undo ``set_thread_priority`` in the same thread (``prev`` is what it returned); never raises."""
+    import threading
+
+    if prev is None:
+        return
+    policy, prio, nice = prev
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(prio))
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except OSError:
+        pass
+
+
 def make_executor(context: Context | None = None):
     from rclpy.experimental import EventsExecutor
 
@@ -110,9 +156,15 @@ def run_nodes(factories: Sequence[Callable[..., Node]], args: list[str] | None =
               spin_timeout_s: float = 0.05) -> int:
     """Run nodes in this process on one events executor until Ctrl-C, SIGTERM or a node is done.
 
-    A node may define ``done`` (bool attribute: stop the process) and ``on_shutdown()``.
+    A node may define ``done`` (bool attribute: stop the process), ``on_shutdown()`` and
+    ``executor_priority`` (int: the executor thread, which runs every callback of the process,
+    gets ``set_thread_priority(max of them)``).  ``$DP_REALTIME_PRIORITY`` (int) does the same for
+    the whole process from the start (every thread created later inherits it).
     """
     isolated_env_defaults()
+    env_prio = int(os.environ.get("DP_REALTIME_PRIORITY", "0") or 0)
+    if env_prio > 0:
+        print(f"[run_nodes] {set_thread_priority(env_prio)[0]}")
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
 
     def _term(signum, frame):  # SIGTERM behaves like Ctrl-C: zero torque, close files, exit
@@ -123,6 +175,9 @@ def run_nodes(factories: Sequence[Callable[..., Node]], args: list[str] | None =
     code = 0
     try:
         nodes = [f() for f in factories]
+        prio = max([int(getattr(n, "executor_priority", 0) or 0) for n in nodes] or [0])
+        if prio > env_prio:
+            nodes[0].get_logger().info(f"executor thread: {set_thread_priority(prio)[0]}")
         executor = make_executor()
         for n in nodes:
             executor.add_node(n)

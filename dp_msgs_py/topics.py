@@ -13,6 +13,7 @@ SAFETY_STATUS = "/safety/status"      # std_msgs/String (JSON)
 CLOCK = "/clock"                      # rosgraph_msgs/Clock
 PLANT_EVENTS = "/plant/events"        # std_msgs/String (JSON): disturbances, exceptions
 CONTROLLER_MODE = "/controller/mode"  # std_msgs/String (JSON): swing-up / hold / recovery
+TORQUE_LIVE = "/hardware/torque_live"  # std_msgs/Bool, latched: the bridge forwards /command
 
 ALL = (JOINT_STATES, STATE, REFERENCE, REFERENCE_INFO, NMPC_COMMAND, NMPC_DIAGNOSTICS,
-       COMMAND, SAFETY_STATUS, CLOCK, PLANT_EVENTS, CONTROLLER_MODE)
+       COMMAND, SAFETY_STATUS, CLOCK, PLANT_EVENTS, CONTROLLER_MODE, TORQUE_LIVE)

@@ -5,7 +5,10 @@ shipped cell-203 model), ``config_file`` ("" = ``dp_nmpc/config/{robot}.yaml``),
 ``control_period_s`` (0 = the config's), ``config_overrides`` (JSON object of ``NmpcConfig``
 fields), ``start_on_first_state``, ``recovery`` (wrap the controller in ``recovery.RecoveringController``:
 swing-up / hold / brake-and-restart; transitions published on ``/controller/mode``, std_msgs/String
-JSON ``{t, from, to, reason}``), ``recovery_overrides`` (JSON object of ``RecoveryConfig`` fields).
+JSON ``{t, from, to, reason}``), ``recovery_overrides`` (JSON object of ``RecoveryConfig`` fields),
+``torque_live_topic`` (hardware: "" = not used; e.g. the CloudPendulum bridge's
+``/hardware/torque_live``, std_msgs/Bool, transient local), ``realtime_priority`` (SCHED_FIFO
+priority of the executor thread under ``run_nodes``, 0 = normal).
 
 Reference: ``/reference`` (JointTrajectory) and ``/reference/info`` (String JSON with robot,
 mode, params_sha256), both transient-local. When both have arrived, the info is checked against
@@ -16,8 +19,11 @@ builds the ``RtiController`` once (compiling or loading the cached .so; seconds 
 Per /state (lock-step contract: every output carries the /state stamp):
 ``feedback`` -> publish ``/nmpc/command`` -> publish ``/nmpc/diagnostics`` -> ``prepare``.
 The reference clock starts on the first /state after the controller is ready
-(``start_on_first_state``) or on the ``~/start`` service (std_srvs/Trigger); until then each
-/state is answered with a zero command and no diagnostics. A nonzero solver status gives a zero
+(``start_on_first_state``) or on the ``~/start`` service (std_srvs/Trigger); with
+``torque_live_topic`` instead on the first /state after that topic says true (the bridge forwards
+commands to the cell from then on, so the swing-up does not start behind its reference), and
+it stops (zero commands) when it says false.  Until then each /state is answered with a zero
+command and no diagnostics. A nonzero solver status gives a zero
 command (the controller's rule) and is counted; any exception in the callback gives a zero
 command and an error log line, never a dead node.
 
@@ -43,7 +49,7 @@ from typing import Any
 import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Bool, Float64MultiArray, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
@@ -77,6 +83,8 @@ class NmpcNodeConfig:
     start_on_first_state: bool = True
     recovery: bool = False           # wrap in RecoveringController (brake and restart on loss)
     recovery_overrides: str = "{}"   # JSON object of RecoveryConfig fields
+    torque_live_topic: str = ""      # "" = off; std_msgs/Bool: start the clock when torque is live
+    realtime_priority: int = 0       # SCHED_FIFO priority of the executor thread (run_nodes)
 
 
 class NmpcNode(Node):
@@ -96,6 +104,8 @@ class NmpcNode(Node):
         self.controller: RtiController | None = None
         self.refused: str | None = None          # reason, once a reference was refused
         self.started = False
+        self.torque_live = False
+        self.executor_priority = int(cfg.realtime_priority)
         self.updates = 0
         self.failures = 0
         self.errors = 0
@@ -110,6 +120,8 @@ class NmpcNode(Node):
         self.create_subscription(JointTrajectory, topics.REFERENCE, self._on_reference, qos.LATCHED)
         self.create_subscription(String, topics.REFERENCE_INFO, self._on_reference_info, qos.LATCHED)
         self.create_service(Trigger, "~/start", self._on_start)
+        if cfg.torque_live_topic:
+            self.create_subscription(Bool, cfg.torque_live_topic, self._on_torque_live, qos.LATCHED)
         self.get_logger().info(
             f"{cfg.robot}/{cfg.mode}, params sha256 {self.params.sha256()[:12]}, "
             f"period {self.nmpc_config.control_period_s * 1e3:.2f} ms; waiting for /reference")
@@ -170,9 +182,10 @@ class NmpcNode(Node):
         try:
             self.controller = RtiController(self.params, X, U, dt, self.nmpc_config)
             if self.node_config.recovery:
-                from .recovery import RecoveringController, RecoveryConfig
+                from .recovery import RecoveringController, load_recovery_config
 
-                rec = RecoveryConfig.from_dict(json.loads(self.node_config.recovery_overrides or "{}"))
+                rec = load_recovery_config(self.node_config.robot,
+                                           **json.loads(self.node_config.recovery_overrides or "{}"))
                 self.controller = RecoveringController(self.controller, self.node_config.robot, rec)
         except Exception as e:  # noqa: BLE001 - a bad reference must not kill the node
             self._refuse(f"controller construction failed: {type(e).__name__}: {e}")
@@ -180,7 +193,8 @@ class NmpcNode(Node):
         self.get_logger().info(f"controller ready in {time.perf_counter() - t0:.2f} s: "
                                f"{X.shape[1]} nodes of {dt * 1e3:.0f} ms, hold from node "
                                f"{self.controller.hold_start}")
-        self.started = bool(self.node_config.start_on_first_state)
+        self.started = (self.torque_live if self.node_config.torque_live_topic
+                        else bool(self.node_config.start_on_first_state))
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -195,6 +209,17 @@ class NmpcNode(Node):
             response.success = True
             response.message = "reference clock starts on the next /state"
         return response
+
+    def _on_torque_live(self, msg: Bool) -> None:
+        live = bool(msg.data)
+        if live and not self.torque_live:
+            self.get_logger().info("torque live: the reference clock starts on the next /state")
+            if self.controller is not None:
+                self.controller.reset()
+                self.started = True
+        elif not live and self.torque_live:
+            self.started = False
+        self.torque_live = live
 
     # -------------------------------------------------------- control loop
 

@@ -17,7 +17,12 @@ computes the command:
 ``BRAKE`` (code 2)
     The RTI is idle; the main joint applies the energy-removing damping law
     ``u_main = sat(-k dq_main, +-torque_limit_nm)`` (passivity: dE/dt = u_main dq_main - friction
-    <= 0, so no velocity can grow beyond what the energy at the start of braking allows).  When
+    <= 0, so no velocity can grow beyond what the energy at the start of braking allows).  With
+    ``counter_pump_amplitude_rad`` > 0 the acrobot's elbow instead tracks, by PD,
+    ``q2* = -a (2/pi) atan(dq1 / counter_pump_velocity_rad_s)``: Spong's swing-up pumping with
+    the sign reversed, so the elbow's motion takes energy out of the passive shoulder's swing
+    (measured: hanging at rest after 2.9 s instead of 7.0 s on average, see dp_nmpc/README.md).
+    When
     the state has stayed near hanging at rest (wrapped |q1|, |q2| < ``settle_pos_rad``,
     |dq| < ``settle_vel_rad_s``) for ``settle_time_s``, the RTI is ``reset()`` and -> ``SWING_UP``
     from the start of the reference.  Hanging at q1 = 2 pi k is fine: the RTI moves measured
@@ -68,6 +73,10 @@ class RecoveryConfig:
     settle_vel_rad_s: float = 0.3        # "at rest": |dq1|, |dq2| below this
     settle_time_s: float = 0.3           # ... for this long, then SWING_UP
     min_brake_s: float = 0.0             # stay in BRAKE at least this long
+    counter_pump_amplitude_rad: float = 0.0   # acrobot brake: a of q2* (0: plain damping)
+    counter_pump_velocity_rad_s: float = 2.0  # ... shoulder speed scale of the atan
+    counter_pump_kp_nm_rad: float = 0.03      # ... PD on the elbow: stiffness
+    counter_pump_kd_nm_s: float = 0.002       # ... and damping
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -205,11 +214,18 @@ class RecoveringController:
                 self._settled_since = None
 
     def brake_command(self, x: np.ndarray) -> np.ndarray:
-        """Damping of the main joint, saturated; passive component exactly 0."""
+        """Damping (or acrobot counter-pumping) on the main joint, saturated; passive exactly 0."""
         c = self.config
         a = self.robot.active
         u = np.zeros(2)
-        u[a] = min(max(-c.brake_gain_nm_s * float(x[2 + a]), -c.torque_limit_nm), c.torque_limit_nm)
+        if c.counter_pump_amplitude_rad > 0.0 and a == 1:
+            q2_target = -c.counter_pump_amplitude_rad * (2.0 / math.pi) * math.atan(
+                float(x[2]) / max(c.counter_pump_velocity_rad_s, 1e-6))
+            e = float(_wrap(float(x[1]) - q2_target))
+            v = -c.counter_pump_kp_nm_rad * e - c.counter_pump_kd_nm_s * float(x[3])
+        else:
+            v = -c.brake_gain_nm_s * float(x[2 + a])
+        u[a] = min(max(v, -c.torque_limit_nm), c.torque_limit_nm)
         return u
 
     # ------------------------------------------------------------------ the loop
@@ -269,10 +285,31 @@ def build_recovering_controller(robot: str, mode: str = "compliant", params: Any
     params = params or dp_model.load_shipped()
     ref = load_shipped_reference(robot, mode, params=params)
     rti = RtiController(params, ref.X, ref.U, ref.dt, load_config(robot, mode, **nmpc_overrides))
-    if isinstance(recovery, dict):
-        recovery = RecoveryConfig.from_dict(recovery)
+    if not isinstance(recovery, RecoveryConfig):
+        recovery = load_recovery_config(robot, **(recovery or {}))
     return RecoveringController(rti, robot, recovery)
 
 
+def load_recovery_config(robot: str, path: str | None = None, **overrides: Any) -> RecoveryConfig:
+    """The ``recovery:`` section of ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
+    from pathlib import Path
+
+    import yaml
+
+    from .config import config_path
+
+    p = Path(path) if path else config_path(robot)
+    try:
+        doc = yaml.safe_load(p.read_text()) or {}
+    except OSError as e:
+        raise FileNotFoundError(f"recovery config {p}: {e}") from e
+    values = dict(doc.get("recovery") or {})
+    values.update(overrides)
+    try:
+        return RecoveryConfig.from_dict(values)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{p}: recovery: {e}") from e
+
+
 __all__ = ["BRAKE", "HOLD", "MODE_CODES", "SWING_UP", "RecoveringController", "RecoveryConfig",
-           "build_recovering_controller"]
+           "build_recovering_controller", "load_recovery_config"]

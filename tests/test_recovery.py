@@ -3,8 +3,8 @@
 Closed-loop cases (lock-step, no ROS, shipped cell-203 plant with the shipped sim realism):
 reset to hanging at rest, reset to an arbitrary state, push at upright.  Each must end upright
 (HOLD, final error < 0.1 rad) without a platform exception, with |u_main| <= 0.13 N m and the
-passive command exactly 0.  The acrobot's push at upright is xfail: a 3 rad/s push in the
-hold is caught by neither the hold NMPC nor (yet) the brake-and-retry within the run.
+passive command exactly 0.  A 3 rad/s elbow push knocks the acrobot out of the hold; the
+counter-pumping brake then settles it hanging and the swing-up runs again.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from dp_nmpc.recovery import (
     RecoveringController,
     RecoveryConfig,
     build_recovering_controller,
+    load_recovery_config,
 )
 
 P = dp_model.load_shipped()
@@ -37,7 +38,8 @@ def _rti(robot: str):
 
 
 def _controller(robot: str, **kw) -> RecoveringController:
-    return RecoveringController(_rti(robot), robot, RecoveryConfig(**kw))
+    """The shipped recovery config of ``robot`` (dp_nmpc/config/<robot>.yaml) + overrides."""
+    return RecoveringController(_rti(robot), robot, load_recovery_config(robot, **kw))
 
 
 def _wrapped_error(x: np.ndarray) -> tuple[float, float]:
@@ -51,8 +53,46 @@ def test_brake_command_saturates_and_leaves_passive_zero():
     u = c.brake_command(np.array([1.0, 2.0, 10.0, -30.0]))
     assert u[0] == pytest.approx(-0.13) and u[1] == 0.0
     assert c.brake_command(np.array([0, 0, 1.0, 5.0]))[0] == pytest.approx(-0.05)
-    a = _controller("acrobot", brake_gain_nm_s=0.01).brake_command(np.array([0, 0, 40.0, -2.0]))
+    a = _controller("acrobot", brake_gain_nm_s=0.01, counter_pump_amplitude_rad=0.0).brake_command(
+        np.array([0, 0, 40.0, -2.0]))
     assert a[0] == 0.0 and a[1] == pytest.approx(0.02)
+
+
+def test_acrobot_counter_pumping_brake_law_and_settling():
+    """Elbow PD to q2* = -a (2/pi) atan(dq1 / v); settles hanging faster than plain damping."""
+    c = _controller("acrobot")
+    k = c.config
+    assert k.counter_pump_amplitude_rad > 0          # the shipped acrobot config uses it
+    x = np.array([0.3, 0.1, 1.5, -0.4])
+    q2_target = -k.counter_pump_amplitude_rad * 2 / math.pi * math.atan(1.5 / k.counter_pump_velocity_rad_s)
+    want = -k.counter_pump_kp_nm_rad * (0.1 - q2_target) - k.counter_pump_kd_nm_s * -0.4
+    u = c.brake_command(x)
+    assert u[0] == 0.0 and u[1] == pytest.approx(min(max(want, -0.13), 0.13), rel=1e-12)
+    assert c.brake_command(np.array([0.0, 3.0, 0.0, -200.0]))[1] == pytest.approx(0.13)
+
+    def settle_time(**kw) -> float:
+        plant = SimPlant(SimPlantConfig(robot="acrobot", initial_state=[2.0, 0.5, 0.0, 0.0], seed=2))
+        ctl = _controller("acrobot", **kw)
+        log = run_closed_loop(plant, ctl, 16.0)
+        assert log.exception is None and np.all(log.u[:, 0] == 0.0)
+        assert np.abs(log.u[:, 1]).max() <= k.torque_limit_nm + 1e-12
+        starts = [tr["t"] for tr in ctl.transitions if tr["to"] == SWING_UP and tr["reason"] != "start"]
+        return starts[0] if starts else math.inf
+
+    pumped, damped = settle_time(), settle_time(counter_pump_amplitude_rad=0.0)
+    assert pumped < 0.7 * damped, (pumped, damped)
+
+
+def test_recovery_config_file_errors(tmp_path):
+    bad = tmp_path / "r.yaml"
+    bad.write_text("recovery:\n  counter_pump_amplitude_rad: -1.0\n")
+    with pytest.raises(ValueError, match=r"r\.yaml: recovery: .*counter_pump_amplitude_rad"):
+        load_recovery_config("acrobot", path=str(bad))
+    bad.write_text("recovery:\n  brake_gain: 1.0\n")
+    with pytest.raises(ValueError, match="unknown field"):
+        load_recovery_config("acrobot", path=str(bad))
+    with pytest.raises(FileNotFoundError, match="missing.yaml"):
+        load_recovery_config("acrobot", path=str(tmp_path / "missing.yaml"))
 
 
 def test_config_validation():
@@ -113,12 +153,6 @@ def _check_recovered(robot: str, log, c: RecoveringController, expect_brake: boo
 
 
 ROBOTS = ["pendubot", "acrobot"]
-ROBOTS_PUSH = [
-    "pendubot",
-    pytest.param("acrobot", marks=pytest.mark.xfail(
-        reason="measured: the acrobot does not get back upright within the run after a 3 rad/s "
-               "push in the hold", strict=False)),
-]
 
 
 @pytest.mark.parametrize("robot", ROBOTS)
@@ -135,7 +169,8 @@ def test_recovery_from_reset_to_random_state(robot):
     _check_recovered(robot, log, c)
 
 
-@pytest.mark.parametrize("robot", ROBOTS_PUSH)
+@pytest.mark.parametrize("robot", ROBOTS)
 def test_recovery_from_push_at_upright(robot):
-    log, c = _run(robot, {"kind": "push", "t": 4.0, "dq": [0.0, 3.0]}, 12.0)
+    # 15 s: the acrobot brakes from the upright's energy for ~4.6 s (counter-pumping elbow)
+    log, c = _run(robot, {"kind": "push", "t": 4.0, "dq": [0.0, 3.0]}, 15.0)
     _check_recovered(robot, log, c, expect_brake=False)

@@ -16,6 +16,9 @@ cloudpendulum_bridge:
     control_period_s: 0.0025         # 400 Hz target
     command_timeout_periods: 4.0     # /command older than this (vs the current sample) -> zero torque
     answer_wait_periods: 0.6         # wait up to this part of a period for the /command answering the sample
+    fixed_latency: true              # send at that deadline even if the answer came earlier: constant latency
+    live_after_answers: 20           # warm-up: zero torque until this many samples in a row were answered in time
+    live_timeout_s: 2.0              # ... or this long (warning), then /hardware/torque_live goes true
     end_margin_s: 0.05               # stop this long before the booked end
     # ---- local safety (independent of dp-safety-supervisor)
     torque_limit_nm: 0.15            # every torque sent is clipped to this (platform limit)
@@ -31,3 +34,4 @@ cloudpendulum_bridge:
     status_rate_hz: 10.0             # /safety/status heartbeat
     publish_timing: true             # /bridge/timing, one Float64MultiArray per iteration
     shutdown_timeout_s: 3.0          # how long on_shutdown waits for the loop to stop
+    realtime_priority: 50            # SCHED_FIFO priority of the loop and executor threads; 0 = normal
