@@ -157,12 +157,79 @@ def _cmd_excite(args: argparse.Namespace) -> int:
                        velocity_limit_rad_s=args.velocity_limit, q1_0=args.q1,
                        period_s=args.period, seed=args.seed)
     params = load_params(args.params) if args.params else load_shipped("cell203")
+    if Path(args.bag).exists():                   # before a booking, not after it
+        raise SysidError(f"{args.bag}: output bag already exists")
+    if args.target == "cloudpendulum":
+        return _excite_cloudpendulum(args, cfg, params)
     traj = run_excitation(cfg, params)
     write_trajectory(args.bag, traj)
     flag = f" (aborted at {traj.meta['abort_t']:.2f} s)" if traj.aborted else ""
     print(f"wrote {args.bag}: {traj.meta['label']}, {traj.n_samples} samples, peak |dq| "
           f"{abs(traj.dq).max():.1f} rad/s{flag}")
     return 0
+
+
+FAKE_CLIENT_MODULE = "dp_hardware_bridge.fake_client"
+
+
+def _excite_cloudpendulum(args: argparse.Namespace, cfg, params: BaseParams) -> int:
+    """The excitation through the CloudPendulum bridge loop; bag written whatever the ending."""
+    from dp_hardware_bridge.cloudpendulum import (
+        CLIENT_MODULE,
+        ClientMissingError,
+        Secret,
+        TokenError,
+        import_client_class,
+        read_token,
+    )
+
+    from .excite import bridge_config_for, run_excitation_bridge
+
+    module = FAKE_CLIENT_MODULE if args.fake_client else CLIENT_MODULE
+    try:
+        bridge = bridge_config_for(cfg, experiment_type=args.experiment_type, cell_id=args.cell,
+                                   preparation_time_s=args.preparation_time, record=args.record,
+                                   velocity_abort_rad_s=args.velocity_abort, client_module=module,
+                                   token_file=args.token_file or "")
+        client = import_client_class(module)()
+        try:
+            token = read_token(args.token_file or "")
+        except TokenError:
+            if not args.fake_client:
+                raise
+            from dp_hardware_bridge.fake_client import VALID_TOKEN
+
+            token = Secret(VALID_TOKEN)
+    except ClientMissingError as e:
+        raise SysidError(f"{e} For a dry run of `dp-sysid excite` without a cell: --fake-client "
+                         "(the bridge loop on the simulated plant) or --target sim.") from None
+    except (TokenError, ValueError) as e:
+        raise SysidError(str(e)) from None
+
+    def log(level: str, text: str) -> None:   # text is masked by the session
+        print(f"[{level}] {text}", file=sys.stderr, flush=True)
+
+    where = "fake client" if args.fake_client else f"CloudPendulum cell {bridge.cell_id}"
+    print(f"excite {cfg.kind} via {where} ({bridge.experiment_type}, {cfg.duration():g} s, "
+          f"booking {bridge.experiment_time_s:g} s)", file=sys.stderr)
+    res = run_excitation_bridge(cfg, params, bridge, client, token, log=log)
+    traj = res.traj
+    write_trajectory(args.bag, traj, t0_ns=traj.meta["t0_ns"], effort=res.effort)
+    b = traj.meta["bridge"]
+    if cfg.kind == "free-swing" and b["initial_state_requested"]:
+        dq1 = abs(b["initial_state_measured"][0] - b["initial_state_requested"][0])
+        if dq1 > 0.1:
+            print(f"warning: the free swing started at q1 = {b['initial_state_measured'][0]:.2f} rad, "
+                  f"not the requested {b['initial_state_requested'][0]:.2f} rad (the cell's "
+                  "preparation did not reach initial_state): the bag holds the swing from the "
+                  "state the cell was in", file=sys.stderr)
+    flag = (f" (aborted at {traj.meta['abort_t']:.2f} s: {traj.meta['abort_reason']})"
+            if traj.aborted else "")
+    print(f"wrote {args.bag}: {traj.meta['label']}, {traj.n_samples} samples, peak |dq| "
+          f"{abs(traj.dq).max():.1f} rad/s, video {b['video_url'] or '-'}{flag}")
+    if b["reason"] == "shutdown":
+        return 130
+    return 1 if traj.aborted else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -198,7 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="figure of measured vs simulated angles (PNG)")
     p.set_defaults(func=_cmd_validate)
 
-    p = sub.add_parser("excite", help="run an excitation on the simulated plant into a bag")
+    p = sub.add_parser("excite", help="run an excitation on the simulated plant or a CloudPendulum "
+                                      "cell into a bag")
     p.add_argument("--kind", choices=("free-swing", "multisine", "chirp"), required=True)
     p.add_argument("--duration", type=float, default=None, help="s (default per kind)")
     p.add_argument("--q1", type=float, default=1.0, help="free swing: release angle q1(0), rad")
@@ -206,7 +274,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--velocity-limit", type=float, default=20.0, help="rad/s guard / bound")
     p.add_argument("--period", type=float, default=0.005, help="control period, s")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--params", help="plant parameters (default: shipped cell203)")
+    p.add_argument("--params", help="design model (multisine) and, for --target sim, the plant "
+                                    "(default: shipped cell203)")
+    p.add_argument("--target", choices=("sim", "cloudpendulum"), default="sim",
+                   help="sim: the simulated plant; cloudpendulum: a real cell through the bridge's "
+                        "session loop (organisers' client, token from $CLOUDPENDULUM_TOKEN or --token-file)")
+    p.add_argument("--cell", type=int, default=203, help="cloudpendulum: cell id")
+    p.add_argument("--experiment-type", choices=("Acrobot", "DoublePendulum", "Pendubot"), default="Acrobot",
+                   help="cloudpendulum: experiment type (the excitation drives the elbow)")
+    p.add_argument("--token-file", help="cloudpendulum: file holding the user token (chmod 600); "
+                                        "default $CLOUDPENDULUM_TOKEN. Never give the token itself")
+    p.add_argument("--preparation-time", type=float, default=0.0,
+                   help="cloudpendulum: organisers' preparation time, s (free swing: moves to q1(0))")
+    p.add_argument("--no-record", dest="record", action="store_false",
+                   help="cloudpendulum: no video recording")
+    p.add_argument("--velocity-abort", type=float, default=40.0,
+                   help="cloudpendulum: bridge's local abort, rad/s")
+    p.add_argument("--fake-client", action="store_true",
+                   help="cloudpendulum: the test double on the simulated plant (dry run, "
+                        "options in $DP_FAKE_CLIENT)")
     p.add_argument("--bag", required=True, help="output bag folder")
     p.set_defaults(func=_cmd_excite)
     return ap
