@@ -8,15 +8,31 @@ answering /command minus receipt of the sample, both at the recorder), missed de
 answer arrived after the next sample, or never), plant timer overruns, and CPU per node
 (/proc/<pid>/stat utime + stime over the run; in-process: the one process, getrusage).
 
+Plant side (the sim plant's loop thread, its ``timing`` event in the bag): achieved rate and
+period of its publish times, latency = sample published -> answering /command received by the
+plant, late answers (not there when the next slot started), start lateness vs the absolute
+schedule.  This is the control loop as the plant sees it; the recorder-side numbers add the
+recorder's own scheduling (in-process: its place in the executor queue).
+
+Machine load over each run: /proc/stat busy time of all cores, ours (the benchmark process and
+its children) and the rest ("others": e.g. other simulations sharing the machine), and the
+1-min load average at the start and the end.  In-process, CPU per thread (main = executor,
+the plant loop, DDS threads) from /proc/self/task.
+
+Real-time priority (``--realtime-priority N``, default 50; 0 = normal): SCHED_FIFO for the plant
+loop and every executor of the control path (see ``dp_bringup.inprocess`` / ``processes``).
+
 Issue 6 targets (2-core machine): 500 Hz in-process with period SD <= 0.2 ms and latency
 p99 <= 1 ms; 400 Hz with --processes (spec: 383-387 Hz, SD ~0.99 ms).
 
-Usage: ``python benchmarks/graph_rate.py [--duration 6] [--robot pendubot] [--only in-process]``
+Usage: ``python benchmarks/graph_rate.py [--duration 20] [--repeat 2] [--robot pendubot]
+[--only in-process|processes] [--rates 400 500] [--realtime-priority 50] [--json FILE]``
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import tempfile
@@ -39,6 +55,70 @@ def proc_cpu_s(pid: int) -> float | None:
     except OSError:
         return None
     return (int(fields[11]) + int(fields[12])) / TICK      # utime, stime (fields 14, 15)
+
+
+def machine_busy_s() -> tuple[float, float]:
+    """(busy CPU seconds of all cores, wall-ish total CPU seconds) from /proc/stat."""
+    v = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = v[3] + v[4]                       # idle + iowait
+    total = sum(v[:8])                       # user .. steal
+    return (total - idle) / TICK, total / TICK
+
+
+def loadavg1() -> float:
+    return float(Path("/proc/loadavg").read_text().split()[0])
+
+
+class ThreadPoller:
+    """In-process: CPU per thread of this process (/proc/self/task), first and last readings."""
+
+    def __init__(self) -> None:
+        self.first: dict[int, tuple[float, float, str]] = {}
+        self.last: dict[int, tuple[float, float, str]] = {}
+        self._stop = threading.Event()
+        self._me = 0
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        self._me = threading.get_native_id()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            try:
+                tids = [int(t) for t in os.listdir("/proc/self/task")]
+            except OSError:
+                tids = []
+            for tid in tids:
+                if tid == self._me:
+                    continue
+                try:
+                    raw = Path(f"/proc/self/task/{tid}/stat").read_text()
+                except OSError:
+                    continue
+                comm = raw[raw.index("(") + 1:raw.rindex(")")]
+                f = raw.rsplit(")", 1)[1].split()
+                c = (int(f[11]) + int(f[12])) / TICK
+                self.first.setdefault(tid, (now, c, comm))
+                self.last[tid] = (now, c, comm)
+            self._stop.wait(0.2)
+
+    def stop(self, wall: float) -> dict[str, float]:
+        self._stop.set()
+        self._thread.join()
+        pid = os.getpid()
+        out: dict[str, float] = {}
+        for tid, (_, c1, comm) in self.last.items():
+            c0 = self.first[tid][1]
+            if tid == pid:
+                key = "executor (main thread)"
+            elif comm.startswith("python"):
+                key = "plant loop + other Python threads"
+            else:
+                key = "DDS/rclpy threads"
+            out[key] = out.get(key, 0.0) + 100.0 * (c1 - c0) / wall
+        return out
 
 
 class CpuPoller:
@@ -107,49 +187,96 @@ def metrics(bag: Path) -> dict[str, float]:
             "failed": int(np.sum(diag["status"] != 0))}
 
 
-def bench(in_process: bool, rate: float, duration: float, robot: str, root: Path) -> dict:
+def plant_timing(bag: Path) -> dict:
+    """The plant's own ``timing`` event (empty if the plant ran without its loop thread)."""
+    ev = [e for e in read_run(bag).events if e.get("kind") == "timing"]
+    return ev[-1] if ev else {}
+
+
+def bench(in_process: bool, rate: float, duration: float, robot: str, root: Path,
+          priority: int, rep: int = 1) -> dict:
     name = f"{'inproc' if in_process else 'procs'}_{rate:g}"
     opts = SimOptions(robot=robot, lockstep=False, rate_hz=rate, in_process=in_process,
-                      duration_s=duration, bag_dir=root / name / "bag")
+                      duration_s=duration, bag_dir=root / f"{name}_{rep}" / "bag",
+                      realtime_priority=priority)
     poller = CpuPoller()
+    tpoller = ThreadPoller() if in_process else None
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
+    ruc0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    b0, l0 = machine_busy_s(), loadavg1()
     w0 = time.monotonic()
-    out = run_sim(opts, root / name, report=False, plot=False, quiet=True,
+    if tpoller is not None:
+        tpoller.start()
+    out = run_sim(opts, root / f"{name}_{rep}", report=False, plot=False, quiet=True,
                   on_started=None if in_process else poller.start, wall_timeout_s=duration + 120)
     wall = time.monotonic() - w0
+    b1, l1 = machine_busy_s(), loadavg1()
     ru1 = resource.getrusage(resource.RUSAGE_SELF)
+    ruc1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    own = ((ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+           + (ruc1.ru_utime - ruc0.ru_utime) + (ruc1.ru_stime - ruc0.ru_stime))
     if in_process:
-        used = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
-        cpu = {"all nodes (1 process)": 100.0 * used / wall}
+        cpu = {"all nodes (1 process)": 100.0 * own / wall, **tpoller.stop(wall)}
     else:
         cpu = poller.stop()
     m = metrics(out["bag"])
     m["cpu_percent"] = cpu
     m["reason"] = out["result"].reason
-    return {"name": name, **m}
+    busy = b1[0] - b0[0]
+    m["load"] = {"machine_busy_pct": 100.0 * busy / wall, "ours_pct": 100.0 * own / wall,
+                 "others_pct": 100.0 * (busy - own) / wall, "loadavg1_start": l0, "loadavg1_end": l1,
+                 "cores": os.cpu_count()}
+    m["plant"] = plant_timing(out["bag"])
+    m["priority"] = m["plant"].get("priority", "?")
+    return {"name": name, "rep": rep, **m}
+
+
+def print_row(r: dict) -> None:
+    print(f"{r['name']:<11}#{r['rep']} recorder: rate {r['rate_hz']:6.1f} Hz | period "
+          f"{r['period_mean_ms']:.3f} +- {r['period_sd_ms']:.3f} ms (max {r['period_max_ms']:.2f}) | "
+          f"latency p50 {r['lat_p50_ms']:.3f} / p99 {r['lat_p99_ms']:.3f} ms | missed "
+          f"{r['missed']}/{r['samples']} | solve "
+          f"{r['solve_mean_ms']:.3f} ms | failed {r['failed']} | {r['reason']}", flush=True)
+    pt = r["plant"]
+    if pt.get("samples"):
+        print(f"{'':<13}plant:    rate {pt['rate_hz']:6.1f} Hz | period {pt['period_mean_ms']:.3f} +- "
+              f"{pt['period_sd_ms']:.3f} ms (max {pt['period_max_ms']:.2f}) | latency p50 "
+              f"{pt['latency_p50_ms']:.3f} / p99 {pt['latency_p99_ms']:.3f} ms "
+              f"(max {pt['latency_max_ms']:.2f})"
+              f" | late answers {pt['late_answers']}/{pt['samples']} (unanswered {pt['unanswered']}) | "
+              f"start late p99 {pt['start_late_p99_ms']:.3f} ms | overruns {pt['overruns']} "
+              f"(slots {pt['missed_periods']})", flush=True)
+    print(f"{'':<13}priority: {r['priority']}", flush=True)
+    print(f"{'':<13}CPU %: " + ", ".join(f"{k} {v:.0f}" for k, v in r["cpu_percent"].items()), flush=True)
+    ld = r["load"]
+    print(f"{'':<13}load: machine {ld['machine_busy_pct']:.0f} % of {ld['cores'] * 100} % (ours "
+          f"{ld['ours_pct']:.0f}, others {ld['others_pct']:.0f}); loadavg1 {ld['loadavg1_start']:.2f} -> "
+          f"{ld['loadavg1_end']:.2f}", flush=True)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--duration", type=float, default=6.0, help="simulated (= wall) seconds per run")
+    p.add_argument("--duration", type=float, default=20.0, help="simulated (= wall) seconds per run")
+    p.add_argument("--repeat", type=int, default=1, help="runs per configuration")
     p.add_argument("--robot", default="pendubot")
     p.add_argument("--only", choices=("in-process", "processes"), default=None)
     p.add_argument("--rates", type=float, nargs="+", default=[400.0, 500.0])
+    p.add_argument("--realtime-priority", type=int, default=50, metavar="N",
+                   help="SCHED_FIFO priority of the control path (falls back to nice, then "
+                        "normal); 0 = normal")
+    p.add_argument("--json", default="", help="write every row to this JSON file")
     a = p.parse_args()
     archs = [True, False] if a.only is None else [a.only == "in-process"]
     rows = []
     with tempfile.TemporaryDirectory(prefix="graph_rate_") as tmp:
-        for in_process in archs:
-            for rate in a.rates:
-                r = bench(in_process, rate, a.duration, a.robot, Path(tmp))
-                rows.append(r)
-                print(f"{r['name']:<12} rate {r['rate_hz']:7.1f} Hz | period {r['period_mean_ms']:.3f} +- "
-                      f"{r['period_sd_ms']:.3f} ms (max {r['period_max_ms']:.2f}) | latency p50 "
-                      f"{r['lat_p50_ms']:.3f} / p99 {r['lat_p99_ms']:.3f} ms | missed {r['missed']}/"
-                      f"{r['samples']} | overruns {r['overruns']} | solve {r['solve_mean_ms']:.3f} ms | "
-                      f"failed {r['failed']} | {r['reason']}", flush=True)
-                print("             CPU %: " + ", ".join(f"{k} {v:.0f}" for k, v in r["cpu_percent"].items()),
-                      flush=True)
+        for rep in range(1, a.repeat + 1):
+            for in_process in archs:
+                for rate in a.rates:
+                    r = bench(in_process, rate, a.duration, a.robot, Path(tmp), a.realtime_priority, rep)
+                    rows.append(r)
+                    print_row(r)
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1, default=str))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
 ``dp-bringup sim --robot {acrobot,pendubot} [--mode compliant|assisted] [--duration S]
 [--params FILE] [--plant-params FILE] [--reference FILE] [--disturbance jump@5 ...]
-[--lockstep | --realtime] [--rate HZ] [--processes | --in-process] [--run-dir DIR] [--bag DIR]
+[--lockstep | --realtime [--realtime-priority N]] [--rate HZ] [--processes | --in-process]
+[--run-dir DIR] [--bag DIR]
 [--no-report] [--no-plot] [--domain-id N] [--seed N]``
 
 Writes ``runs/<time>_<robot>_<mode>/`` (or ``--run-dir``): ``bag/`` (rosbag2, mcap),
@@ -58,6 +59,10 @@ def _sim_parser(sub) -> None:
     g2.add_argument("--in-process", dest="in_process", action="store_true", default=True)
     g2.add_argument("--processes", dest="in_process", action="store_false")
     p.add_argument("--rate", type=float, default=400.0, help="control rate, Hz (plant period)")
+    p.add_argument("--realtime-priority", type=int, default=50, metavar="N",
+                   help="--realtime: SCHED_FIFO priority 1..99 of the plant loop and of every "
+                        "control-path executor (the recorder N-10); falls back to nice -10, then "
+                        "normal, and says so; 0 = normal priority (default 50)")
     _output_args(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timeout", type=float, default=0.0, help="wall-clock limit, s (0: none)")
@@ -80,7 +85,8 @@ def _hardware_parser(sub) -> None:
                    help="dry run against dp_hardware_bridge.fake_client (SimPlant, wall clock)")
     _output_args(p)
     p.add_argument("--timeout", type=float, default=0.0, help="wall-clock limit, s (0: none)")
-    p.set_defaults(plant_params="", disturbance=[], lockstep=False, in_process=False, seed=0)
+    p.set_defaults(plant_params="", disturbance=[], lockstep=False, in_process=False, seed=0,
+                   realtime_priority=0)
 
 
 def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:
@@ -95,7 +101,7 @@ def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:
                       disturbances=list(a.disturbance), lockstep=a.lockstep, rate_hz=a.rate,
                       in_process=a.in_process, bag_dir=bag if a.record else None, record=a.record,
                       domain_id=a.domain_id if a.domain_id is not None else default_domain_id(),
-                      seed=a.seed, recovery=a.recovery)
+                      seed=a.seed, recovery=a.recovery, realtime_priority=a.realtime_priority)
     if getattr(a, "cmd", "") == "hardware":
         opts.hardware = True
         opts.cell_id = a.cell

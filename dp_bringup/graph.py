@@ -99,6 +99,7 @@ class SimOptions:
     cell_id: int = 203
     bridge_overrides: dict[str, Any] = field(default_factory=dict)
     recovery: bool = True              # NMPC recovery state machine (dp_nmpc.recovery)
+    realtime_priority: int = 0         # real-time runs: SCHED_FIFO priority of the control path; 0 = normal
 
     @property
     def period_s(self) -> float:
@@ -127,7 +128,8 @@ class SimOptions:
                 "params_file": self.params_file, "plant_params_file": self.plant_params_file,
                 "reference_file": self.reference_file, "disturbances": self.disturbance_list(),
                 "disturbance_presets": list(self.disturbances), "lockstep": self.lockstep,
-                "rate_hz": self.rate_hz, "in_process": self.in_process, "seed": self.seed}
+                "rate_hz": self.rate_hz, "in_process": self.in_process, "seed": self.seed,
+                "realtime_priority": 0 if self.lockstep else int(self.realtime_priority)}
 
 
 @dataclass
@@ -186,7 +188,9 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
              "params_file": opts.plant_params_file or opts.params_file,
              "passive_assist_nm": ASSIST_LIMIT_NM if assisted else 0.0,
              "disturbances": json.dumps(opts.disturbance_list()),
-             "lockstep_timeout_s": opts.lockstep_timeout_s, **opts.plant_overrides}
+             "lockstep_timeout_s": opts.lockstep_timeout_s,
+             "realtime_priority": 0 if opts.lockstep else int(opts.realtime_priority),
+             **opts.plant_overrides}
     estimator = {**sim_time}
     if opts.params_file:
         estimator["params_file"] = opts.params_file

@@ -4,12 +4,22 @@ Shutdown (end of the run, Ctrl-C, SIGTERM, or an exception in a callback) is ord
 supervisor publishes a zero ``/command`` and leaves together with the NMPC (so nothing
 non-zero can follow), the executor spins briefly so the plant and the recorder receive it, then
 the other nodes stop and the bag is closed.
+
+Real time (``opts.lockstep`` false, ``opts.realtime_priority`` > 0): the calling thread, which
+runs the executor (every callback of every node), gets ``set_thread_priority`` before
+``rclpy.init`` (so the DDS threads created there inherit it) and its old priority back at the end;
+the plant's loop thread gets the same priority (its ``realtime_priority`` parameter).  In real
+time the run is under ``GcControl`` (heap frozen once the nodes are built, young generations
+collected once the current sample is answered) and the interpreter's GIL switch interval is
+``REALTIME_SWITCH_INTERVAL_S`` (the plant loop thread waits at most that long for the executor
+thread to hand over the GIL; the default 5 ms would delay a due tick by up to 5 ms).
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -22,6 +32,8 @@ from .graph import NodeSpec, SimOptions, default_domain_id
 
 #: Wall seconds the executor keeps spinning after the zero command / before closing the bag.
 DRAIN_S = 0.15
+#: sys.setswitchinterval during an in-process real-time run.
+REALTIME_SWITCH_INTERVAL_S = 0.0002
 
 
 @dataclass
@@ -69,11 +81,23 @@ def run_in_process(opts: SimOptions, specs: list[NodeSpec], meta: dict[str, Any]
     from rclpy.context import Context
     from rclpy.parameter import Parameter
 
-    from dp_msgs_py.runtime import make_executor
+    from dp_msgs_py.runtime import (
+        GcControl,
+        make_executor,
+        restore_thread_priority,
+        set_thread_priority,
+    )
 
     from .record import Recorder
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    realtime = not opts.lockstep
+    prio_prev = None
+    switch_prev = sys.getswitchinterval()
+    if realtime and opts.realtime_priority > 0:
+        what, prio_prev = set_thread_priority(opts.realtime_priority)
+        print(f"[dp-bringup] executor thread: {what}", flush=True)
+    gc_ctl = GcControl() if realtime else None
     ctx = Context()
     domain = opts.domain_id if opts.domain_id is not None else default_domain_id()
     rclpy.init(context=ctx, domain_id=domain)
@@ -94,6 +118,9 @@ def run_in_process(opts: SimOptions, specs: list[NodeSpec], meta: dict[str, Any]
                 nodes[s.name] = node
                 ex.add_node(node)
             plant = nodes["sim_plant"]
+            if gc_ctl is not None:
+                gc_ctl.start()
+                sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
             last_progress = 0.0
             while True:
                 if flag["stop"]:
@@ -106,14 +133,20 @@ def run_in_process(opts: SimOptions, specs: list[NodeSpec], meta: dict[str, Any]
                     reason = "timeout"
                     break
                 ex.spin_once(timeout_sec=0.05)
+                if gc_ctl is not None and not plant.loop_thread:
+                    gc_ctl.idle()            # (a loop thread collects once each sample is answered)
                 if progress is not None and time.monotonic() - last_progress > 0.1:
                     last_progress = time.monotonic()
                     progress(plant.plant.t)
         except Exception as e:  # noqa: BLE001 - a node crashed: still stop cleanly, close the bag
             reason, error = "crashed", f"{type(e).__name__}: {e}"
         finally:
+            sys.setswitchinterval(switch_prev)
+            if gc_ctl is not None:
+                gc_ctl.stop()
             counters = _shutdown(ex, nodes, rec)
     rclpy.try_shutdown(context=ctx)
+    restore_thread_priority(prio_prev)
     plant = nodes.get("sim_plant")
     return RunResult(reason, opts.bag_dir if rec is not None else None,
                      float(plant.plant.t) if plant is not None else 0.0,
@@ -159,6 +192,7 @@ def _shutdown(ex, nodes: dict[str, Any], rec) -> dict[str, Any]:
             hook(nodes[name])
     if "sim_plant" in nodes:
         counters["sim_plant"] = nodes["sim_plant"].counters()
+        counters["sim_plant_timing"] = nodes["sim_plant"].timing_stats()
     if ex is not None:
         try:
             _spin_for(ex, DRAIN_S)

@@ -12,6 +12,13 @@ the graph, the NMPC last (in lock-step nothing advances before its first command
 Stop (end of the run = the plant exits; Ctrl-C; SIGTERM; any node exiting early): SIGINT to the
 supervisor (its last ``/command`` is zero), then to the NMPC and the other nodes, the recorder
 last; SIGKILL after a grace period.
+
+Real time (``opts.lockstep`` false, ``opts.realtime_priority`` N > 0): every node process gets
+``DP_REALTIME_PRIORITY=N`` (``run_nodes`` raises the whole process, DDS threads included, before
+``rclpy.init``, falls back to nice / normal and logs it, and freezes the GC), the plant's loop
+thread runs at N too, and the recorder (not in the control path; ``dp-record`` does not read the
+variable, so it is started under SCHED_FIFO N - 10, at least 1, where permitted): above other
+work on the machine, below the control path.
 """
 
 from __future__ import annotations
@@ -54,6 +61,16 @@ def child_env(domain_id: int) -> dict[str, str]:
     return env
 
 
+def child_priority_env(env: dict[str, str], opts: SimOptions, name: str) -> dict[str, str]:
+    """``env`` with ``DP_REALTIME_PRIORITY`` for node ``name`` (module docstring)."""
+    out = dict(env)
+    out.pop("DP_REALTIME_PRIORITY", None)
+    prio = 0 if opts.lockstep else int(opts.realtime_priority)
+    if prio > 0:
+        out["DP_REALTIME_PRIORITY"] = str(max(1, prio - 10) if name == "recorder" else prio)
+    return out
+
+
 def _die_with_parent() -> None:
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -62,15 +79,27 @@ def _die_with_parent() -> None:
 
 
 class Child:
-    def __init__(self, name: str, argv: list[str], env: dict[str, str], log_dir: Path) -> None:
+    def __init__(self, name: str, argv: list[str], env: dict[str, str], log_dir: Path,
+                 fifo_priority: int = 0) -> None:
+        """``fifo_priority`` > 0: the child starts under SCHED_FIFO at it if permitted (set
+        between fork and exec, for processes that do not read ``DP_REALTIME_PRIORITY``)."""
         self.name = name
         self.argv = argv
         log_dir.mkdir(parents=True, exist_ok=True)
         self.log_path = log_dir / f"{name}.log"
         self._log = self.log_path.open("wb")
+
+        def preexec() -> None:
+            _die_with_parent()
+            if fifo_priority > 0:
+                try:
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+                except OSError:
+                    pass
+
         self.proc = subprocess.Popen(argv, env=env, stdout=self._log, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, process_group=0,
-                                     preexec_fn=_die_with_parent)
+                                     preexec_fn=preexec)
         self.pid = self.proc.pid
 
     def alive(self) -> bool:
@@ -143,7 +172,9 @@ def run_processes(opts: SimOptions, specs: list[NodeSpec], run_dir: Path,
     reason, error = "duration", None
 
     def spawn(name: str, argv: list[str]) -> Child:
-        c = Child(name, argv, env, log_dir)
+        cenv = child_priority_env(env, opts, name)
+        fifo = int(cenv.get("DP_REALTIME_PRIORITY", "0")) if name == "recorder" else 0
+        c = Child(name, argv, cenv, log_dir, fifo_priority=fifo)
         children[name] = c
         return c
 

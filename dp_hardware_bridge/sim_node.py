@@ -27,9 +27,27 @@ d) Until the very first answering ``/command`` arrives, sample 0 (same stamp, sa
 
 The wall-clock watchdog for c) and d) ticks every min(startup_republish_s, lockstep_timeout_s) / 2.
 
-Real-time mode (``lockstep`` false): a steady-clock timer every ``period_s`` steps the plant with
-the newest ``/command`` and publishes the sample, stamped wall time at start + simulated time;
-no ``/clock``.  Ticks later than two periods are counted in ``overruns``.
+Real-time mode (``lockstep`` false): every ``period_s`` the plant steps with the newest ``/command``
+and publishes the sample, stamped wall time at start + simulated time; no ``/clock``.  By default
+(``realtime_thread``) a loop thread of its own does this on an absolute schedule (slot k at
+start + k * period_s, never re-based after a late tick, as the CloudPendulum bridge does), at
+``realtime_priority`` (SCHED_FIFO if permitted, else nice -10, else normal; logged), and the node
+asks ``run_nodes`` for the same priority for its executor thread (``executor_priority``).  A tick
+started a whole period or more late is an overrun: the skipped slots are still simulated (the
+plant keeps moving, as a real one does) but not published (``missed_periods``).
+``realtime_thread`` false: an executor timer on the steady clock instead (the old behaviour;
+ticks later than two periods are counted in ``overruns``).  ``realtime_gc`` (default true, loop
+thread only): garbage collection frozen and disabled for the run, young generations collected
+in the loop's idle time once the current sample is answered (``runtime.GcControl``).
+
+Real-time timing (loop thread): per sample the publish time and the arrival of the first
+``/command`` answering it (stamp equal to the sample's) are kept; ``late_answers`` counts samples
+whose answer had not arrived when the next slot started.  At the end of the run one
+``{"kind": "timing", ...}`` event carries the plant-side statistics over the samples from the
+first answered one + 0.1 s: ``rate_hz``, ``period_mean_ms``/``period_sd_ms``/``period_max_ms``
+(publish times), ``latency_p50_ms``/``latency_p99_ms``/``latency_max_ms`` (sample published ->
+its answer received), ``late_answers``, ``unanswered``, ``start_late_p99_ms``/``start_late_max_ms``
+(slot start vs schedule), ``overruns``, ``missed_periods``, ``samples``, ``priority``.
 
 Events on ``/plant/events`` (one JSON object per message, always with ``kind``, ``t`` [s], ``k``):
 ``disturbance`` (``type`` jump / push / pulse / reset / reset_released, its fields, ``t_applied``),
@@ -48,6 +66,7 @@ simulated time reaches ``duration_s`` (> 0), or on a safety exception if ``stop_
 from __future__ import annotations
 
 import json
+import threading
 import time
 from dataclasses import dataclass, fields
 from typing import Any
@@ -62,13 +81,11 @@ from std_msgs.msg import String
 import dp_model
 from dp_msgs_py import qos, topics
 from dp_msgs_py.conversions import (
-    arrays_to_joint_state,
     joint_state_to_arrays,
     json_default,
-    ns_to_time,
     time_to_ns,
 )
-from dp_msgs_py.runtime import declare_dataclass, run_nodes
+from dp_msgs_py.runtime import GcControl, declare_dataclass, run_nodes, set_thread_priority
 
 from .sim_plant import NODE_NAME, SimPlant, SimPlantConfig, yaml_defaults
 
@@ -85,6 +102,9 @@ class SimNodeConfig:
     duration_s: float = 0.0
     startup_republish_s: float = 0.05
     stop_on_exception: bool = True
+    realtime_thread: bool = True        # real-time mode: own loop thread (else an executor timer)
+    realtime_priority: int = 0          # SCHED_FIFO priority of the loop and executor threads; 0 = normal
+    realtime_gc: bool = True            # real-time loop thread: GC frozen, young generations in idle time
 
 
 def _pick(values: dict[str, Any], cls: type) -> dict[str, Any]:
@@ -97,7 +117,8 @@ class SimPlantNode(Node):
 
     Counters for tests and reports: ``samples`` (distinct samples published, = steps + 1),
     ``publishes`` (including startup republishes), ``commands``, ``stale_commands``,
-    ``missed_deadlines``, ``overruns`` (real-time mode).  ``params`` overrides the model file.
+    ``missed_deadlines``, ``overruns``, ``missed_periods``, ``late_answers`` (real-time mode).
+    ``params`` overrides the model file.
     """
 
     def __init__(self, params: dp_model.BaseParams | None = None, **kw: Any) -> None:
@@ -116,25 +137,43 @@ class SimPlantNode(Node):
         self.stale_commands = 0
         self.missed_deadlines = 0
         self.overruns = 0
+        self.missed_periods = 0
+        self.late_answers = 0
+        self.priority = "normal priority"
         self._first_command = False
-        self._tau = np.zeros(2)
-        self._tau_stamp_ns = -1
-        self._events_sent = 0
+        self._cmd: tuple[np.ndarray, int] = (np.zeros(2), -1)   # newest command, its stamp (one tuple:
+        self._events_sent = 0                                    # replaced atomically across threads)
         self._wall_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._t0_ns = 0 if nc.lockstep else self.get_clock().now().nanoseconds
         self._pub_js = self.create_publisher(JointState, topics.JOINT_STATES, qos.CONTROL)
         self._pub_events = self.create_publisher(String, topics.PLANT_EVENTS, qos.RELIABLE)
         self._pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, qos.CLOCK) if nc.lockstep else None
+        self._js = JointState()                 # one message of each kind, refilled per sample
+        self._js.name = list(topics.JOINT_NAMES)
+        self._clock_msg = ClockMsg()
         self.create_subscription(JointState, topics.COMMAND, self._on_command, qos.CONTROL)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._timing: _Timing | None = None
+        self._late = 0.0
+        self.executor_priority = 0 if nc.lockstep else int(nc.realtime_priority)
         if nc.lockstep:
             tick = max(1e-3, min(nc.startup_republish_s, nc.lockstep_timeout_s) / 2)
             self.create_timer(tick, self._watchdog, clock=self._wall_clock)
-        else:
+        elif not nc.realtime_thread:
             self.create_timer(self.config.period_s, self._tick, clock=self._wall_clock)
-        self._publish_sample(new=True)
+        mode = "lock-step" if nc.lockstep else ("real-time (loop thread)" if nc.realtime_thread
+                                                 else "real-time (executor timer)")
         self.get_logger().info(
-            f"{'lock-step' if nc.lockstep else 'real-time'} {self.config.robot} plant, params sha256 "
+            f"{mode} {self.config.robot} plant, params sha256 "
             f"{self.plant.params.sha256()[:12]}, x0 {self.plant.x.tolist()}")
+        if not nc.lockstep and nc.realtime_thread:
+            n = int(round(nc.duration_s / self.config.period_s)) + 2 if nc.duration_s > 0 else 1 << 18
+            self._timing = _Timing(min(n, 1 << 22))
+            self._thread = threading.Thread(target=self._rt_loop, name="sim_plant_loop", daemon=True)
+            self._thread.start()
+        else:
+            self._publish_sample(new=True)
 
     # -------------------------------------------------------- publishing
 
@@ -145,11 +184,21 @@ class SimPlantNode(Node):
 
     def _publish_sample(self, new: bool) -> None:
         s = self.plant.measure()
-        stamp = ns_to_time(self.stamp_ns)
+        sec, nsec = divmod(self.stamp_ns, _NS)
         if self._pub_clock is not None:
-            self._pub_clock.publish(ClockMsg(clock=stamp))
-        self._pub_js.publish(arrays_to_joint_state(stamp, s.q, s.dq, s.effort))
-        self._last_pub_wall = time.monotonic()
+            c = self._clock_msg.clock
+            c.sec, c.nanosec = sec, nsec
+            self._pub_clock.publish(self._clock_msg)
+        m = self._js
+        m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+        q, dq, e = s.q, s.dq, s.effort
+        m.position = [float(q[0]), float(q[1])]
+        m.velocity = [float(dq[0]), float(dq[1])]
+        m.effort = [float(e[0]), float(e[1])]
+        self._last_pub_wall = now = time.monotonic()
+        if self._timing is not None and new:
+            self._timing.published(self.samples, self.stamp_ns, now, self._late)
+        self._pub_js.publish(m)
         self.publishes += 1
         self.samples += int(new)
 
@@ -163,12 +212,14 @@ class SimPlantNode(Node):
 
     # -------------------------------------------------------- stepping
 
-    def _advance(self, tau: np.ndarray) -> None:
+    def _advance(self, tau: np.ndarray, publish: bool = True) -> None:
         """Step the plant one period with ``tau`` (2,) N m and publish the new sample."""
         had_exception = self.plant.exception is not None
         self.plant.step(tau)
-        self._publish_sample(new=True)
-        self._flush_plant_events()
+        if publish:
+            self._publish_sample(new=True)
+        if len(self.plant.events) > self._events_sent:
+            self._flush_plant_events()
         nc = self.node_config
         if self.plant.exception is not None and not had_exception:
             self.get_logger().error(f"safety exception: {self.plant.exception}")
@@ -179,13 +230,23 @@ class SimPlantNode(Node):
 
     def _finish(self, reason: str) -> None:
         self.done = True
+        if self._timing is not None:
+            self._event({"kind": "timing", "t": self.plant.t, "k": self.plant.k, **self.timing_stats()})
         self._event({"kind": "end", "reason": reason, "t": self.plant.t, "k": self.plant.k,
                      **self.counters()})
 
     def counters(self) -> dict[str, int]:
         return {"samples": self.samples, "publishes": self.publishes, "commands": self.commands,
                 "stale_commands": self.stale_commands, "missed_deadlines": self.missed_deadlines,
-                "overruns": self.overruns}
+                "overruns": self.overruns, "missed_periods": self.missed_periods,
+                "late_answers": self.late_answers}
+
+    def timing_stats(self) -> dict[str, Any]:
+        """Plant-side real-time statistics (module docstring); {} outside the loop-thread mode."""
+        if self._timing is None:
+            return {}
+        return {**self._timing.stats(self.config.period_s), "overruns": self.overruns,
+                "missed_periods": self.missed_periods, "priority": self.priority}
 
     def _on_command(self, msg: JointState) -> None:
         if self.done:
@@ -200,8 +261,10 @@ class SimPlantNode(Node):
             return
         self.commands += 1
         t_ns = time_to_ns(msg.header.stamp)
-        if t_ns >= self._tau_stamp_ns:
-            self._tau, self._tau_stamp_ns = tau, t_ns
+        if self._timing is not None:
+            self._timing.answer(t_ns, time.monotonic())
+        if t_ns >= self._cmd[1]:
+            self._cmd = (tau, t_ns)
         if not self.node_config.lockstep:
             return
         if t_ns < self.stamp_ns:
@@ -224,23 +287,155 @@ class SimPlantNode(Node):
             self.missed_deadlines += 1
             self._event({"kind": "missed_deadline", "t": self.plant.t, "k": self.plant.k,
                          "waited_s": waited, "missed_deadlines": self.missed_deadlines})
-            self._advance(self._tau)
+            self._advance(self._cmd[0])
 
     def _tick(self) -> None:
-        """Real-time mode: one period with the newest command."""
+        """Real-time mode, executor timer: one period with the newest command."""
         if self.done:
             return
         if time.monotonic() - self._last_pub_wall > 2 * self.config.period_s:
             self.overruns += 1
-        self._advance(self._tau)
+        self._advance(self._cmd[0])
+
+    def _rt_loop(self) -> None:
+        """Real-time mode, loop thread: absolute schedule, slot k at start + k * period."""
+        nc, period = self.node_config, self.config.period_s
+        self.priority, _ = set_thread_priority(nc.realtime_priority)
+        if nc.realtime_priority > 0:
+            log = self.get_logger()
+            if self.priority.startswith("SCHED_FIFO"):
+                log.info(f"loop thread: {self.priority}")
+            else:
+                log.warning(f"loop thread: {self.priority}")
+        gc_ctl = GcControl() if nc.realtime_gc else None
+        if gc_ctl is not None:
+            gc_ctl.start()
+        mono, sleep = time.monotonic, time.sleep
+        try:
+            next_t = mono()
+            self._publish_sample(new=True)
+            while not self.done and not self._stop.is_set():
+                next_t += period
+                now = mono()
+                if now < next_t:
+                    if (gc_ctl is not None and next_t - now > 0.3 * period
+                            and self._cmd[1] >= self.stamp_ns):
+                        gc_ctl.idle()        # young generations: sample answered, nothing due
+                        now = mono()
+                    if now < next_t:
+                        sleep(next_t - now)
+                    now = mono()
+                late = now - next_t
+                if late >= period:           # whole slots missed: simulate them, publish the current one
+                    skipped = int(late // period)
+                    self.overruns += 1
+                    for _ in range(skipped):
+                        if self.done:
+                            break
+                        self._advance(self._cmd[0], publish=False)
+                        self.missed_periods += 1
+                    next_t += skipped * period
+                    late -= skipped * period
+                    if self.done:
+                        break
+                tau, stamp = self._cmd
+                if 0 <= stamp < self.stamp_ns:
+                    self.late_answers += 1
+                self._late = late
+                self._advance(tau)
+        except Exception as e:  # noqa: BLE001 - end the run (done), never a silent dead thread
+            try:
+                self.get_logger().error(f"real-time loop failed: {type(e).__name__}: {e}")
+                if not self.done:
+                    self._finish("exception")
+            except Exception:  # noqa: BLE001 - context already shut down
+                self.done = True
+        finally:
+            if gc_ctl is not None:
+                gc_ctl.stop()
+
+    @property
+    def loop_thread(self) -> bool:
+        """True in real-time mode with the loop thread."""
+        return self._thread is not None
+
+    def stop_loop(self, timeout_s: float = 1.0) -> None:
+        """Stop the real-time loop thread (idempotent)."""
+        self._stop.set()
+        th = self._thread
+        if th is not None and th.is_alive() and th is not threading.current_thread():
+            th.join(timeout=timeout_s)
+
+    def destroy_node(self) -> None:
+        self.stop_loop()
+        super().destroy_node()
 
     def on_shutdown(self) -> None:
         """Called by ``run_nodes`` while the context is valid: report the run."""
+        self.stop_loop()
+        if self._timing is not None and not self.done:
+            self._event({"kind": "timing", "t": self.plant.t, "k": self.plant.k, **self.timing_stats()})
         self._flush_plant_events()
         summary = {"kind": "shutdown", "t": self.plant.t, "k": self.plant.k,
                    "exception": self.plant.exception, **self.counters()}
         self._event(summary)
         self.get_logger().info(f"sim plant stopped: {summary}")
+
+
+class _Timing:
+    """Publish time and first-answer time per sample (ring of ``n``), for ``timing_stats``."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.pub = np.full(n, np.nan)
+        self.ans = np.full(n, np.nan)
+        self.late = np.full(n, np.nan)
+        self.count = 0
+        self._recent: dict[int, int] = {}     # stamp ns -> sample index, the last few samples
+
+    def published(self, k: int, stamp_ns: int, t: float, late: float) -> None:
+        """Sample ``k`` with ``stamp_ns`` is being published at monotonic ``t``, ``late`` s late."""
+        i = k % self.n
+        self.pub[i], self.ans[i], self.late[i] = t, np.nan, late
+        self.count = k + 1
+        recent = self._recent
+        recent[stamp_ns] = k
+        if len(recent) > 8:
+            del recent[next(iter(recent))]
+
+    def answer(self, stamp_ns: int, t: float) -> None:
+        k = self._recent.get(stamp_ns)
+        if k is not None:
+            i = k % self.n
+            if self.ans[i] != self.ans[i]:   # nan: the first answer
+                self.ans[i] = t
+
+    def stats(self, period_s: float) -> dict[str, Any]:
+        n = min(self.count, self.n)
+        order = np.arange(self.count - n, self.count) % self.n
+        pub, ans, late = self.pub[order], self.ans[order], self.late[order]
+        answered = np.flatnonzero(np.isfinite(ans))
+        if len(answered) < 3:
+            return {"samples": 0}
+        first = answered[0] + int(round(0.1 / period_s))
+        pub, ans, late = pub[first:], ans[first:], late[first:]
+        if len(pub) < 3:
+            return {"samples": 0}
+        per = np.diff(pub)
+        lat = ans - pub
+        ok = np.isfinite(lat)
+        lat_ms = lat[ok] * 1e3
+        pct = (lambda q: float(np.percentile(lat_ms, q))) if len(lat_ms) else (lambda q: float("nan"))
+        # answered in time = before the next sample's publish
+        late_ans = int(np.sum(~(ans[:-1] <= pub[1:])))
+        return {"samples": int(len(pub)), "rate_hz": float((len(pub) - 1) / (pub[-1] - pub[0])),
+                "period_mean_ms": float(per.mean() * 1e3), "period_sd_ms": float(per.std() * 1e3),
+                "period_max_ms": float(per.max() * 1e3),
+                "latency_p50_ms": pct(50), "latency_p99_ms": pct(99),
+                "latency_max_ms": float(lat_ms.max()) if len(lat_ms) else float("nan"),
+                "late_answers": late_ans, "unanswered": int(np.sum(~ok)),
+                "start_late_p99_ms": float(np.percentile(late, 99) * 1e3),
+                "start_late_max_ms": float(late.max() * 1e3)}
 
 
 def main(args: list[str] | None = None) -> int:

@@ -8,11 +8,14 @@ context is still valid (so a torque-owning node can publish zero first).
 ``set_thread_priority`` gives the calling thread a real-time scheduling priority (the
 CloudPendulum bridge's loop thread; on a machine shared with CPU-heavy work a normal-priority
 200-400 Hz Python loop waits milliseconds for a core), ``restore_thread_priority`` undoes it.
+``GcControl`` keeps the garbage collector out of a real-time loop (freeze + disable, collect
+the young generations when the loop is idle; a full collection costs 7-10 ms on this machine).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import signal
 import typing
@@ -133,6 +136,59 @@ def restore_thread_priority(prev: Any) -> None:
         pass
 
 
+class GcControl:
+    """Garbage collection for a real-time process: ``start()`` collects everything, freezes the
+    heap (moved out of every later collection) and disables automatic collection; ``idle()``
+    (call it when nothing is due) collects generation 0 once it holds more than ``gen0``
+    objects, and generation 1 every ``gen1``-th time (both cost well under a millisecond;
+    generation 2, the frozen start-up heap, is never collected during the run); ``stop()``
+    restores automatic collection if it was on.  Nesting (in-process: the runner and the plant
+    loop) is harmless: only the outermost ``stop`` re-enables.
+    """
+
+    _depth = 0
+
+    def __init__(self, gen0: int = 2000, gen1: int = 10) -> None:
+        self.gen0, self.gen1 = int(gen0), int(gen1)
+        self._was_enabled = False
+        self._started = False
+
+    def start(self) -> None:
+        if self._started:
+            return
+        self._started = True
+        if GcControl._depth == 0:
+            self._was_enabled = gc.isenabled()
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        GcControl._depth += 1
+
+    def idle(self) -> bool:
+        """Collect the young generations if due. True if it collected."""
+        c0, c1, _ = gc.get_count()
+        if c0 <= self.gen0:
+            return False
+        gc.collect(1 if c1 >= self.gen1 else 0)
+        return True
+
+    def stop(self) -> None:
+        if not self._started:
+            return
+        self._started = False
+        GcControl._depth = max(0, GcControl._depth - 1)
+        if GcControl._depth == 0 and self._was_enabled:
+            gc.enable()
+
+
+def realtime_priority_from_env() -> int:
+    """``$DP_REALTIME_PRIORITY`` as an int (0 if unset, empty or not a number)."""
+    try:
+        return max(0, int(os.environ.get("DP_REALTIME_PRIORITY", "0") or 0))
+    except ValueError:
+        return 0
+
+
 def make_executor(context: Context | None = None):
     from rclpy.experimental import EventsExecutor
 
@@ -159,12 +215,15 @@ def run_nodes(factories: Sequence[Callable[..., Node]], args: list[str] | None =
     A node may define ``done`` (bool attribute: stop the process), ``on_shutdown()`` and
     ``executor_priority`` (int: the executor thread, which runs every callback of the process,
     gets ``set_thread_priority(max of them)``).  ``$DP_REALTIME_PRIORITY`` (int) does the same for
-    the whole process from the start (every thread created later inherits it).
+    the whole process from the start (every thread created later inherits it: the DDS threads
+    that deliver messages too).  A real-time process (either of them > 0) also runs under
+    ``GcControl``: the heap frozen after the nodes are built, young generations collected
+    between executor events.
     """
     isolated_env_defaults()
-    env_prio = int(os.environ.get("DP_REALTIME_PRIORITY", "0") or 0)
+    env_prio = realtime_priority_from_env()
     if env_prio > 0:
-        print(f"[run_nodes] {set_thread_priority(env_prio)[0]}")
+        print(f"[run_nodes] {set_thread_priority(env_prio)[0]}", flush=True)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
 
     def _term(signum, frame):  # SIGTERM behaves like Ctrl-C: zero torque, close files, exit
@@ -173,6 +232,7 @@ def run_nodes(factories: Sequence[Callable[..., Node]], args: list[str] | None =
     signal.signal(signal.SIGTERM, _term)
     nodes: list[Node] = []
     code = 0
+    gc_ctl: GcControl | None = None
     try:
         nodes = [f() for f in factories]
         prio = max([int(getattr(n, "executor_priority", 0) or 0) for n in nodes] or [0])
@@ -181,12 +241,19 @@ def run_nodes(factories: Sequence[Callable[..., Node]], args: list[str] | None =
         executor = make_executor()
         for n in nodes:
             executor.add_node(n)
+        if max(prio, env_prio) > 0:
+            gc_ctl = GcControl()
+            gc_ctl.start()
         while rclpy.ok() and not any(getattr(n, "done", False) for n in nodes):
             executor.spin_once(timeout_sec=spin_timeout_s)
+            if gc_ctl is not None:
+                gc_ctl.idle()
         code = max([int(getattr(n, "exit_code", 0)) for n in nodes] or [0])
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if gc_ctl is not None:
+            gc_ctl.stop()
         for n in nodes:
             hook = getattr(n, "on_shutdown", None)
             if hook is not None:

@@ -1,0 +1,135 @@
+"""Real-time options: priority fallback, GC control, the plant's loop thread, bring-up plumbing.
+
+Functional only (no timed assertions): SCHED_FIFO being refused is simulated by making
+``os.sched_setscheduler`` raise PermissionError.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+
+import numpy as np
+import pytest
+from test_sim_node import IDEAL, Responder, graph, plant_node
+
+from dp_bringup.graph import SimOptions, node_specs
+from dp_msgs_py import runtime
+from dp_msgs_py.runtime import GcControl, set_thread_priority
+
+
+def _refuse(*args, **kw):
+    raise PermissionError(1, "Operation not permitted")
+
+
+@pytest.fixture
+def no_rt(monkeypatch):
+    """SCHED_FIFO and nice changes both refused (as for an unprivileged user)."""
+    monkeypatch.setattr(os, "sched_setscheduler", _refuse)
+    monkeypatch.setattr(os, "setpriority", _refuse)
+
+
+def test_priority_falls_back_to_nice(monkeypatch):
+    monkeypatch.setattr(os, "sched_setscheduler", _refuse)
+    calls = []
+    monkeypatch.setattr(os, "setpriority", lambda *a: calls.append(a))
+    what, prev = set_thread_priority(50, nice=-5)
+    assert what.startswith("nice -5") and "not permitted" in what
+    assert calls and calls[0][2] == -5 and prev is not None
+
+
+def test_priority_falls_back_to_normal(no_rt):
+    what, prev = set_thread_priority(50)
+    assert what.startswith("normal priority") and "not permitted" in what
+    runtime.restore_thread_priority(prev)          # must not raise either
+
+
+def test_priority_zero_changes_nothing(no_rt):
+    assert set_thread_priority(0) == ("normal priority", None)
+
+
+def test_realtime_priority_from_env(monkeypatch):
+    for text, want in (("", 0), ("40", 40), ("x", 0), ("-3", 0)):
+        monkeypatch.setenv("DP_REALTIME_PRIORITY", text)
+        assert runtime.realtime_priority_from_env() == want
+
+
+def test_gc_control_restores_and_collects():
+    was = gc.isenabled()
+    gc.enable()
+    try:
+        outer, inner = GcControl(gen0=10), GcControl()
+        outer.start()
+        inner.start()
+        assert not gc.isenabled()
+        junk = [[i] for i in range(100)]
+        for x in junk:
+            x.append(x)                            # cycles: only a collection frees them
+        del junk
+        assert outer.idle()
+        inner.stop()
+        assert not gc.isenabled()                  # the outer one still holds it
+        outer.stop()
+        assert gc.isenabled()
+    finally:
+        gc.unfreeze()
+        if not was:
+            gc.disable()
+
+
+def test_plant_loop_thread_runs_when_priority_refused(ros, no_rt):
+    plant = plant_node(ros, lockstep=False, realtime_priority=50, duration_s=0.1, **IDEAL)
+    resp = Responder(ros)
+    assert plant.loop_thread and plant.executor_priority == 50
+    with graph(ros, plant, resp) as ex:
+        assert runtime.spin_until(ex, lambda: plant.done, timeout_s=10.0)
+        assert runtime.spin_until(ex, lambda: any(e["kind"] == "end" for e in resp.events), timeout_s=2.0)
+    assert plant.priority.startswith("normal priority") and "not permitted" in plant.priority
+    stamps = resp.sequence()[0]
+    assert len(stamps) >= 10 and np.all(np.diff(stamps) % 2500000 == 0)   # on the period grid
+    kinds = [e["kind"] for e in resp.events]
+    assert "timing" in kinds and kinds.index("timing") < kinds.index("end")
+    timing = next(e for e in resp.events if e["kind"] == "timing")
+    assert timing["priority"] == plant.priority
+    if timing["samples"]:
+        assert {"rate_hz", "period_sd_ms", "latency_p99_ms", "late_answers"} <= set(timing)
+    # the simulated time kept up with the slots, published or skipped
+    assert plant.plant.k == plant.samples - 1 + plant.missed_periods
+
+
+def test_plant_timer_mode_still_available(ros):
+    plant = plant_node(ros, lockstep=False, realtime_thread=False, **IDEAL)
+    resp = Responder(ros)
+    assert not plant.loop_thread
+    with graph(ros, plant, resp) as ex:
+        assert runtime.spin_until(ex, lambda: len(resp.samples) >= 5, timeout_s=5.0)
+    assert plant.timing_stats() == {}
+
+
+def test_bringup_priority_plumbing():
+    from dp_bringup.processes import child_priority_env
+
+    rt = SimOptions(robot="pendubot", lockstep=False, realtime_priority=50, duration_s=1.0)
+    ls = SimOptions(robot="pendubot", lockstep=True, realtime_priority=50, duration_s=1.0)
+    assert node_specs(rt)[0].params["realtime_priority"] == 50
+    assert node_specs(ls)[0].params["realtime_priority"] == 0
+    env = {"A": "1", "DP_REALTIME_PRIORITY": "7"}
+    assert child_priority_env(env, rt, "estimator")["DP_REALTIME_PRIORITY"] == "50"
+    assert child_priority_env(env, rt, "recorder")["DP_REALTIME_PRIORITY"] == "40"
+    assert "DP_REALTIME_PRIORITY" not in child_priority_env(env, ls, "estimator")
+    assert child_priority_env(env, rt, "nmpc")["A"] == "1"
+
+
+def test_cli_realtime_priority(tmp_path):
+    import argparse
+
+    from dp_bringup import cli
+
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="cmd")
+    cli._sim_parser(sub)
+    a = p.parse_args(["sim", "--robot", "pendubot", "--realtime", "--run-dir", str(tmp_path / "r")])
+    assert cli.options_from_args(a)[0].realtime_priority == 50
+    a = p.parse_args(["sim", "--robot", "pendubot", "--realtime", "--realtime-priority", "0",
+                      "--run-dir", str(tmp_path / "r")])
+    assert cli.options_from_args(a)[0].realtime_priority == 0
