@@ -171,6 +171,8 @@ def test_recovery_from_reset_to_random_state(robot):
 
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_recovery_from_push_at_upright(robot):
-    # 15 s: the acrobot brakes from the upright's energy for ~4.6 s (counter-pumping elbow)
-    log, c = _run(robot, {"kind": "push", "t": 4.0, "dq": [0.0, 3.0]}, 15.0)
+    # 20 s: the acrobot brakes from the upright's energy for ~3.7 s (counter-pumping elbow);
+    # its first retry from "near rest" may lose the tracking and brake again (measured: upright
+    # in the hold from 17.0 s)
+    log, c = _run(robot, {"kind": "push", "t": 4.0, "dq": [0.0, 3.0]}, 20.0)
     _check_recovered(robot, log, c, expect_brake=False)

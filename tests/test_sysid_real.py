@@ -17,6 +17,7 @@ from dp_sysid.validate import rollout_rmse
 
 ARCHIVE = "system_id_data_202_20260720-022553"
 VALID = ("free_03_free_q1=1.9", "exc_09_oid_hi_long_09")
+ABORTED = "free_04_free_q1=2.4"
 AUTHORS_RMSE = {"free_03_free_q1=1.9": (4.015, 7.669), "exc_09_oid_hi_long_09": (2.659, 6.993)}
 
 
@@ -89,4 +90,38 @@ def test_authors_json_loads_as_init():
 def test_validation_rmse_at_most_authors(fitted):
     for name, (q1, q2) in AUTHORS_RMSE.items():
         got = fitted.provenance["validation"][name]["rollout_rmse_deg"]
+        assert got[0] <= q1 and got[1] <= q2, (name, got)
+
+
+# The authors' exact split (14 sets: also without the aborted free_04). Measured with the shipped
+# config: stage 1 stalls at its 100-iteration limit (the cost no longer decreases: 18.8615 after
+# 100 or 400 iterations; four perturbed starts reach the same minimum), the IPOPT stage-2
+# candidate is selected (training score 4.606 deg; trf 4.615) and free_03 gives (8.756, 15.940)
+# deg, exc_09 (2.189, 7.294). Cause: free_04 is the only training set reaching the elbow speeds of
+# free_03 (|dq2| 37 vs 35 rad/s; every other set stays below 22 rad/s); without it the friction
+# and coupling-inertia terms are extrapolated (the 14-set fit also predicts free_04 itself with
+# (8.2, 23.5) deg, like the authors' parameters (7.6, 23.5)). Known defect, not fixed yet.
+@pytest.fixture(scope="module")
+def fitted_authors_14(bags, tmp_path_factory):
+    out = tmp_path_factory.mktemp("fit14") / "cell202.yaml"
+    train = [str(p) for p in sorted(bags.iterdir()) if p.name not in (*VALID, ABORTED)]
+    assert main(["fit", *train, "--valid", *(str(bags / v) for v in VALID), "--cell", "202",
+                 "-q", "-o", str(out)]) == 0
+    return load_params(out)
+
+
+def test_authors_14_split_fit(fitted_authors_14):
+    prov = fitted_authors_14.provenance
+    assert len(prov["split"]["train"]) == 14 and ABORTED not in prov["split"]["train"]
+    assert not set(VALID) & set(prov["split"]["train"])
+    assert prov["selection"]["criterion"] == "train_rollout"
+    got = prov["validation"]["exc_09_oid_hi_long_09"]["rollout_rmse_deg"]
+    assert got[0] <= AUTHORS_RMSE["exc_09_oid_hi_long_09"][0], got
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: without free_04 (the only training set at "
+                   "free_03's elbow speeds) the fit extrapolates badly to free_03")
+def test_authors_14_split_validation_rmse_at_most_authors(fitted_authors_14):
+    for name, (q1, q2) in AUTHORS_RMSE.items():
+        got = fitted_authors_14.provenance["validation"][name]["rollout_rmse_deg"]
         assert got[0] <= q1 and got[1] <= q2, (name, got)

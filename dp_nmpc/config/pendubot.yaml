@@ -25,3 +25,12 @@ nmpc:
   # it a +-5 % inertia/gravity mismatch leaves the pendulum stuck 0.02-0.04 rad off upright).
   hold_dither_nm: 0.02
   hold_dither_hz: 50.0
+# Recovery state machine (dp_nmpc/recovery.py, RecoveryConfig; SI units).
+recovery:
+  # Swing-up restarts from "near hanging at rest" (wrapped |q| < 0.3 rad, |dq| < 1 rad/s for
+  # 50 ms) instead of exactly at rest: the RTI absorbs the offset in the first nodes. Measured
+  # (benchmark trials, default protocol, cell 203, 4 x 120 s): 86.7 % -> 87.9 % mean uptime,
+  # no exceptions (issue 9 note).
+  settle_pos_rad: 0.3
+  settle_vel_rad_s: 1.0
+  settle_time_s: 0.05
