@@ -37,11 +37,11 @@ recovery:
   counter_pump_velocity_rad_s: 2.0
   counter_pump_kp_nm_rad: 0.03
   counter_pump_kd_nm_s: 0.002
-  # Swing-up restarts from "near hanging at rest" (wrapped |q| < 0.3 rad, |dq| < 1 rad/s for
-  # 50 ms) instead of exactly at rest: the RTI absorbs the offset in the first nodes. Measured
-  # (benchmark trials, default protocol, cell 203, 8 x 120 s): acrobot 71.7 % -> 76.4 % mean
-  # uptime, no exceptions; a retry from near rest loses the tracking more often, but the
-  # restarts come sooner (issue 9 note).
-  settle_pos_rad: 0.3
-  settle_vel_rad_s: 1.0
-  settle_time_s: 0.05
+  # Swing-up restarts from "near hanging at rest" (wrapped |q| < 0.2 rad, |dq| < 0.6 rad/s for
+  # 0.1 s) instead of exactly at rest (0.1 rad, 0.3 rad/s, 0.3 s): the RTI absorbs the offset in
+  # the first nodes. Measured (benchmark trials, default protocol, cell 203, 8 x 120 s): 71.7 %
+  # -> 75.5 % mean uptime, no exceptions. Looser (0.3 rad, 1 rad/s, 50 ms) gave 76.4 % but its
+  # retries lose the tracking more often (the jump preset then needs a third swing-up).
+  settle_pos_rad: 0.2
+  settle_vel_rad_s: 0.6
+  settle_time_s: 0.1
