@@ -77,6 +77,7 @@ class RecoveryConfig:
     counter_pump_velocity_rad_s: float = 2.0  # ... shoulder speed scale of the atan
     counter_pump_kp_nm_rad: float = 0.03      # ... PD on the elbow: stiffness
     counter_pump_kd_nm_s: float = 0.002       # ... and damping
+    full_brake_above_rad_s: float = 0.0       # |dq_main| beyond this: full torque against it (0: off)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -225,6 +226,8 @@ class RecoveringController:
             v = -c.counter_pump_kp_nm_rad * e - c.counter_pump_kd_nm_s * float(x[3])
         else:
             v = -c.brake_gain_nm_s * float(x[2 + a])
+        if c.full_brake_above_rad_s > 0.0 and abs(float(x[2 + a])) > c.full_brake_above_rad_s:
+            v = -math.copysign(c.torque_limit_nm, float(x[2 + a]))   # keep far from 50 rad/s
         u[a] = min(max(v, -c.torque_limit_nm), c.torque_limit_nm)
         return u
 

@@ -69,6 +69,11 @@ def test_acrobot_counter_pumping_brake_law_and_settling():
     u = c.brake_command(x)
     assert u[0] == 0.0 and u[1] == pytest.approx(min(max(want, -0.13), 0.13), rel=1e-12)
     assert c.brake_command(np.array([0.0, 3.0, 0.0, -200.0]))[1] == pytest.approx(0.13)
+    # beyond full_brake_above_rad_s the elbow is opposed with full torque, whatever the PD says
+    assert k.full_brake_above_rad_s > 0
+    fast = k.full_brake_above_rad_s + 1.0
+    assert c.brake_command(np.array([0.0, -3.0, 0.0, fast]))[1] == pytest.approx(-k.torque_limit_nm)
+    assert c.brake_command(np.array([0.0, 3.0, 0.0, -fast]))[1] == pytest.approx(k.torque_limit_nm)
 
     def settle_time(**kw) -> float:
         plant = SimPlant(SimPlantConfig(robot="acrobot", initial_state=[2.0, 0.5, 0.0, 0.0], seed=2))

@@ -37,6 +37,9 @@ recovery:
   counter_pump_velocity_rad_s: 2.0
   counter_pump_kp_nm_rad: 0.03
   counter_pump_kd_nm_s: 0.002
+  # Above 25 rad/s on the elbow the brake opposes it with full torque (a reset released near
+  # upright made the elbow whip to 48.4 rad/s under the counter-pumping PD alone).
+  full_brake_above_rad_s: 25.0
   # Swing-up restarts from "near hanging at rest" (wrapped |q| < 0.2 rad, |dq| < 0.6 rad/s for
   # 0.1 s) instead of exactly at rest (0.1 rad, 0.3 rad/s, 0.3 s): the RTI absorbs the offset in
   # the first nodes. Measured (benchmark trials, default protocol, cell 203, 8 x 120 s): 71.7 %
