@@ -20,7 +20,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cache
+from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -140,7 +140,12 @@ class OcpSolution:
                 and self.terminal_error < 1e-8)
 
 
-@cache
+# Bounded: one solver per (structure, n, IPOPT options) holds the expanded SX graph and exact
+# Hessian of n nodes x 8 RK4 substeps, about 0.8 GB and 14 s to build at n = 150 (measured:
+# max RSS 4.85 GB after 3 pendubot OCPs with both solvers). Unbounded, a T search of a hard
+# parameter set grew past 15 GB. Solvers are built on first use (most solves never need the
+# cold one), and at most four are kept.
+@lru_cache(maxsize=4)
 def _solver(robot: str, compliant: bool, n: int, dt: float, r_ref: tuple[float, float],
             substeps: int, max_iter: int, tol: float, constr_viol_tol: float, print_level: int,
             mu_init: float, obj_scaling: float) -> tuple[ca.Function, int]:
@@ -195,11 +200,20 @@ class SwingUpOcp:
         self.compliant = structure == "compliant"
         self._print_level = config.print_level if print_level is None else print_level
         self._max_iter = max_iter or config.max_iter
-        key = (robot, self.compliant, n, config.dt_s, tuple(float(v) for v in config.r_ref(robot)),
-               int(config.rk4_substeps), self._max_iter, config.tol, config.constr_viol_tol,
-               self._print_level)
-        self.solver, self.nu = _solver(*key, 0.1, 1.0)                    # IPOPT defaults: cold
-        self.warm_solver, _ = _solver(*key, config.warm_mu_init, config.warm_obj_scaling)
+        self._key = (robot, self.compliant, n, config.dt_s, tuple(float(v) for v in config.r_ref(robot)),
+                     int(config.rk4_substeps), self._max_iter, config.tol, config.constr_viol_tol,
+                     self._print_level)
+        self.nu = 1 if self.compliant else NU
+
+    @property
+    def solver(self) -> ca.Function:
+        """IPOPT with its default barrier start and scaling (cold starts, fallback)."""
+        return _solver(*self._key, 0.1, 1.0)[0]
+
+    @property
+    def warm_solver(self) -> ca.Function:
+        """IPOPT with a small initial barrier and the cost scaled to O(1) (warm starts)."""
+        return _solver(*self._key, self.config.warm_mu_init, self.config.warm_obj_scaling)[0]
 
     def _pack(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         u = U[[self.active]] if self.compliant else U
