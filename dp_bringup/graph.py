@@ -102,6 +102,11 @@ class SimOptions:
     realtime_priority: int = 0         # real-time runs: SCHED_FIFO priority of the control path; 0 = normal
 
     @property
+    def effective_realtime_priority(self) -> int:
+        """``realtime_priority`` in a real-time run; 0 in lock-step (simulated time needs none)."""
+        return 0 if self.lockstep else int(self.realtime_priority)
+
+    @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
 
@@ -129,7 +134,7 @@ class SimOptions:
                 "reference_file": self.reference_file, "disturbances": self.disturbance_list(),
                 "disturbance_presets": list(self.disturbances), "lockstep": self.lockstep,
                 "rate_hz": self.rate_hz, "in_process": self.in_process, "seed": self.seed,
-                "realtime_priority": 0 if self.lockstep else int(self.realtime_priority)}
+                "realtime_priority": self.effective_realtime_priority}
 
 
 @dataclass
@@ -189,7 +194,7 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
              "passive_assist_nm": ASSIST_LIMIT_NM if assisted else 0.0,
              "disturbances": json.dumps(opts.disturbance_list()),
              "lockstep_timeout_s": opts.lockstep_timeout_s,
-             "realtime_priority": 0 if opts.lockstep else int(opts.realtime_priority),
+             "realtime_priority": opts.effective_realtime_priority,
              **opts.plant_overrides}
     estimator = {**sim_time}
     if opts.params_file:

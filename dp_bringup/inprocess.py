@@ -94,8 +94,8 @@ def run_in_process(opts: SimOptions, specs: list[NodeSpec], meta: dict[str, Any]
     realtime = not opts.lockstep
     prio_prev = None
     switch_prev = sys.getswitchinterval()
-    if realtime and opts.realtime_priority > 0:
-        what, prio_prev = set_thread_priority(opts.realtime_priority)
+    if opts.effective_realtime_priority > 0:
+        what, prio_prev = set_thread_priority(opts.effective_realtime_priority)
         print(f"[dp-bringup] executor thread: {what}", flush=True)
     gc_ctl = GcControl() if realtime else None
     ctx = Context()

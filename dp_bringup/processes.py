@@ -65,7 +65,7 @@ def child_priority_env(env: dict[str, str], opts: SimOptions, name: str) -> dict
     """``env`` with ``DP_REALTIME_PRIORITY`` for node ``name`` (module docstring)."""
     out = dict(env)
     out.pop("DP_REALTIME_PRIORITY", None)
-    prio = 0 if opts.lockstep else int(opts.realtime_priority)
+    prio = opts.effective_realtime_priority
     if prio > 0:
         out["DP_REALTIME_PRIORITY"] = str(max(1, prio - 10) if name == "recorder" else prio)
     return out

@@ -88,13 +88,19 @@ def config_path(robot: str) -> Path:
     return Path(str(resources.files("dp_nmpc") / "config" / f"{robot}.yaml"))
 
 
-def load_config(robot: str, mode: str = "compliant", path: str | Path | None = None,
-                **overrides: Any) -> NmpcConfig:
-    """Per-robot defaults from ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
+def read_config_file(robot: str, path: str | Path | None = None) -> tuple[Path, dict[str, Any]]:
+    """(path, parsed document) of ``dp_nmpc/config/{robot}.yaml`` or ``path``; its sections are
+    ``nmpc:`` (``load_config``) and ``recovery:`` (``recovery.load_recovery_config``)."""
     p = Path(path) if path else config_path(robot)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: NMPC config file not found")
-    doc = yaml.safe_load(p.read_text()) or {}
+    return p, yaml.safe_load(p.read_text()) or {}
+
+
+def load_config(robot: str, mode: str = "compliant", path: str | Path | None = None,
+                **overrides: Any) -> NmpcConfig:
+    """Per-robot defaults from ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
+    p, doc = read_config_file(robot, path)
     values = doc.get("nmpc", doc)
     known = {f.name for f in dataclasses.fields(NmpcConfig)}
     unknown = sorted(set(values) - known)

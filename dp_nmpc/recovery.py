@@ -21,7 +21,8 @@ computes the command:
     ``counter_pump_amplitude_rad`` > 0 the acrobot's elbow instead tracks, by PD,
     ``q2* = -a (2/pi) atan(dq1 / counter_pump_velocity_rad_s)``: Spong's swing-up pumping with
     the sign reversed, so the elbow's motion takes energy out of the passive shoulder's swing
-    (measured: hanging at rest after 2.9 s instead of 7.0 s on average, see dp_nmpc/README.md).
+    (measured: hanging at rest after 2.9 s instead of 7.0 s on average over cells 201-204 and
+    three release states; ``tests/test_recovery.py`` checks it settles faster than damping).
     When
     the state has stayed near hanging at rest (wrapped |q1|, |q2| < ``settle_pos_rad``,
     |dq| < ``settle_vel_rad_s``) for ``settle_time_s``, the RTI is ``reset()`` and -> ``SWING_UP``
@@ -295,17 +296,9 @@ def build_recovering_controller(robot: str, mode: str = "compliant", params: Any
 
 def load_recovery_config(robot: str, path: str | None = None, **overrides: Any) -> RecoveryConfig:
     """The ``recovery:`` section of ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
-    from pathlib import Path
+    from .config import read_config_file
 
-    import yaml
-
-    from .config import config_path
-
-    p = Path(path) if path else config_path(robot)
-    try:
-        doc = yaml.safe_load(p.read_text()) or {}
-    except OSError as e:
-        raise FileNotFoundError(f"recovery config {p}: {e}") from e
+    p, doc = read_config_file(robot, path)
     values = dict(doc.get("recovery") or {})
     values.update(overrides)
     try:

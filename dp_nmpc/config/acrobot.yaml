@@ -31,7 +31,7 @@ nmpc:
 # Recovery state machine (dp_nmpc/recovery.py, RecoveryConfig; SI units). The brake
 # counter-pumps: the elbow's PD tracks q2* = -a (2/pi) atan(dq1 / v), which removes the passive
 # shoulder's swing energy (measured on cells 201-204 from 3 release states: at rest after 2.9 s
-# on average instead of 7.0 s with plain elbow damping; see dp_nmpc/README.md).
+# on average instead of 7.0 s with plain elbow damping; tests/test_recovery.py checks the gain).
 recovery:
   counter_pump_amplitude_rad: 1.0
   counter_pump_velocity_rad_s: 2.0
