@@ -237,6 +237,7 @@ class TrialSpec:
     out_dir: str
     cell_spec: dict[str, Any] = field(default_factory=dict)
     recovery: dict[str, Any] = field(default_factory=dict)
+    adaptation: dict[str, Any] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -281,7 +282,7 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
                           disturbances=json.dumps(dist), **(spec.cell_spec.get("plant") or {}))
     plant = SimPlant(pcfg, plant_params)
     ctrl = build_recovering_controller(spec.robot, "compliant", dp_model.load_shipped(),
-                                       spec.recovery)
+                                       spec.recovery, spec.adaptation)
     n = int(round(spec.duration_s / pcfg.period_s))
     tap = _Tap(ctrl, n, progress)
     log = run_closed_loop(plant, tap, spec.duration_s, VelocityEstimator(EstimatorConfig()))
@@ -309,10 +310,13 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
         "max_abs_u_passive_nm": float(np.abs(log.u[:, 1 if spec.robot == "pendubot" else 0]).max())
         if len(log.t) else 0.0,
         "swing_ups": ctrl.swing_ups, "mode_transitions": len(ctrl.transitions),
+        "adaptations": [{k: v for k, v in a.items() if k != "params"}
+                        for a in getattr(ctrl, "adaptations", [])],
         "recoveries": rec, "disturbances": dist, "wall_s": time.perf_counter() - t_wall,
         "npz": str(base.with_suffix(".npz")),
     }
     meta = {**result, "events": plant.events, "transitions": ctrl.transitions,
+            "adaptations": getattr(ctrl, "adaptations", []),
             "plant_config": {k: getattr(pcfg, k) for k in pcfg.__dataclass_fields__ if k != "disturbances"},
             "plant_params": plant_params.values()}
     base.with_suffix(".json").write_text(json.dumps(meta, indent=1, default=float))
@@ -489,13 +493,18 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2) - 1))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--recovery", default="{}", help="JSON object of RecoveryConfig overrides")
+    p.add_argument("--adapt", action=argparse.BooleanOptionalAction, default=True,
+                   help="online identification and re-planning after a lost swing-up "
+                        "(dp_nmpc/adapt.py; the controller starts from the shipped cell-203 model "
+                        "either way); --no-adapt: the cell-203 model throughout")
+    p.add_argument("--adaptation", default="{}", help="JSON object of AdaptationConfig overrides")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: float, protocol: str,
                   jobs: int, seed: int, out_dir: Path, recovery: dict[str, Any] | None = None,
-                  quiet: bool = False) -> dict[str, Any]:
+                  quiet: bool = False, adaptation: dict[str, Any] | None = None) -> dict[str, Any]:
     from tqdm import tqdm
 
     prot = load_protocol(protocol)
@@ -512,12 +521,16 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
         except CellUnavailable as e:
             skipped[c] = str(e)
             print(f"[benchmark] {e}", file=sys.stderr)
-    specs = [TrialSpec(rb, c, k, duration_s, prot, seed, str(out_dir), cell_specs[c], dict(recovery or {}))
+    adaptation = {"enabled": False, **(adaptation or {})}
+    specs = [TrialSpec(rb, c, k, duration_s, prot, seed, str(out_dir), cell_specs[c], dict(recovery or {}),
+                       dict(adaptation))
              for rb in robots for c in run_cells for k in range(trials)]
+    adapt_on = bool(adaptation["enabled"])
     print(f"[benchmark] {len(specs)} trials ({','.join(robots)}; cells {run_cells}; "
           f"{trials} x {duration_s:g} s; "
           f"protocol {prot['name']}), {jobs} worker process(es), lock-step closed loop without ROS "
-          f"(SimPlant -> VelocityEstimator -> RecoveringController(RtiController))", flush=True)
+          f"(SimPlant -> VelocityEstimator -> "
+          f"{'AdaptiveController' if adapt_on else 'RecoveringController'}(RtiController))", flush=True)
     t0 = time.perf_counter()
     total_steps = sum(int(round(s.duration_s / 0.0025)) for s in specs)
     results: list[dict[str, Any]] = []
@@ -557,7 +570,8 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
     table = format_table(summaries, run_cells, prot["name"], duration_s)
     cmd = " ".join(["dp-bringup", "benchmark", "--robot", ",".join(robots), "--cells",
                     ",".join(map(str, cells)), "--trials", str(trials), "--duration", f"{duration_s:g}",
-                    "--protocol", protocol, "--jobs", str(jobs), "--seed", str(seed), "-o", str(out_dir)])
+                    "--protocol", protocol, "--jobs", str(jobs), "--seed", str(seed),
+                    "--adapt" if adapt_on else "--no-adapt", "-o", str(out_dir)])
     summary = {
         "command": cmd, "protocol": dict(prot), "cells": run_cells, "skipped_cells": skipped,
         "trials_per_cell": trials, "duration_s": duration_s, "seed": seed,
@@ -565,8 +579,11 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
                   "VelocityEstimator, RecoveringController wrapping RtiController), multiprocessing workers",
         "uptime_definition": f"measured positions: |wrap(q1 - pi)| < {UPRIGHT_TOL_RAD} rad and "
                              f"|wrap(q2)| < {UPRIGHT_TOL_RAD} rad; a sample counts until the next one",
-        "controller_params": "shipped cell203", "cell_specs": {str(c): cell_specs[c] for c in run_cells},
-        "recovery_overrides": recovery or {},
+        "controller_params": ("shipped cell203 at the start; online identification and re-planning "
+                              "after a lost swing-up (dp_nmpc.adapt)" if adapt_on
+                              else "shipped cell203 throughout"),
+        "cell_specs": {str(c): cell_specs[c] for c in run_cells},
+        "recovery_overrides": recovery or {}, "adaptation": adaptation,
         "wall_s": time.perf_counter() - t0,
         "robots": summaries,
         "trials": [{k: v for k, v in r.items() if k not in ("disturbances", "traceback")} for r in results],
@@ -610,8 +627,9 @@ def benchmark_main(a: argparse.Namespace) -> int:
             raise SystemExit(f"dp-bringup benchmark: unknown robot {r!r}")
     cells = [int(c) for c in a.cells.split(",") if c.strip()]
     rec = json.loads(a.recovery or "{}")
+    adaptation = {**json.loads(a.adaptation or "{}"), "enabled": bool(a.adapt)}
     summary = run_benchmark(robots, cells, a.trials, a.duration, a.protocol, a.jobs, a.seed, Path(a.output),
-                            rec, a.quiet)
+                            rec, a.quiet, adaptation)
     errors = sum(len(summary["robots"][r]["errors"]) for r in robots)
     return 1 if errors or not summary["cells"] else 0
 

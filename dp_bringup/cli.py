@@ -40,6 +40,9 @@ def _output_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: unique)")
     p.add_argument("--recovery", action=argparse.BooleanOptionalAction, default=True,
                    help="NMPC recovery: brake and swing up again when the upright is lost")
+    p.add_argument("--adapt", action=argparse.BooleanOptionalAction, default=False,
+                   help="with recovery: identify the plant online after a lost swing-up and "
+                        "re-plan the reference for it (dp_nmpc/adapt.py)")
 
 
 def _sim_parser(sub) -> None:
@@ -101,7 +104,8 @@ def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:
                       disturbances=list(a.disturbance), lockstep=a.lockstep, rate_hz=a.rate,
                       in_process=a.in_process, bag_dir=bag if a.record else None, record=a.record,
                       domain_id=a.domain_id if a.domain_id is not None else default_domain_id(),
-                      seed=a.seed, recovery=a.recovery, realtime_priority=a.realtime_priority)
+                      seed=a.seed, recovery=a.recovery, adapt=a.adapt,
+                      realtime_priority=a.realtime_priority)
     if getattr(a, "cmd", "") == "hardware":
         opts.hardware = True
         opts.cell_id = a.cell

@@ -12,6 +12,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+import dp_model
 from dp_estimator import EstimatorConfig, VelocityEstimator
 from dp_hardware_bridge.sim_plant import SimPlant
 
@@ -63,6 +64,10 @@ def run_closed_loop(plant: SimPlant, controller: Controller, duration_s: float,
         q, dq = est.update(s.t, s.q, s.dq, tau_applied)
         x = np.concatenate([q, dq])
         cmd, info = controller.step(s.t, x)
+        ad = info.get("adaptation")
+        if ad and ad.get("adopted") and hasattr(est, "set_params"):
+            # The graph's /controller/model: the estimator predicts with the adopted model too.
+            est.set_params(dp_model.BaseParams(**ad["params"]))
         t[k], xt[k], qm[k], xe[k], u[k] = s.t, plant.x, s.q, x, cmd
         st[k] = int(info.get("status", 0))
         ts[k] = float(info.get("solve_time_s", np.nan))

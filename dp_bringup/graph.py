@@ -99,6 +99,7 @@ class SimOptions:
     cell_id: int = 203
     bridge_overrides: dict[str, Any] = field(default_factory=dict)
     recovery: bool = True              # NMPC recovery state machine (dp_nmpc.recovery)
+    adapt: bool = False                # with recovery: online identification + re-planning (dp_nmpc.adapt)
     realtime_priority: int = 0         # real-time runs: SCHED_FIFO priority of the control path; 0 = normal
 
     @property
@@ -204,7 +205,8 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
     reference = {"robot": opts.robot, "mode": opts.mode, "reference_file": opts.reference_file,
                  "params_file": opts.params_file, **sim_time}
     nmpc = {"robot": opts.robot, "mode": opts.mode, "params_file": opts.params_file,
-            "control_period_s": opts.period_s, "recovery": bool(opts.recovery), **sim_time}
+            "control_period_s": opts.period_s, "recovery": bool(opts.recovery),
+            "adaptation": bool(opts.recovery and opts.adapt), **sim_time}
     if opts.nmpc_overrides:
         nmpc["config_overrides"] = json.dumps(opts.nmpc_overrides)
     params = {"sim_plant": plant, "estimator": estimator, "safety_supervisor": supervisor,

@@ -54,10 +54,11 @@ TOPIC_TYPES: dict[str, str] = {
     topics.PLANT_EVENTS: "std_msgs/msg/String",
     topics.CONTROLLER_MODE: "std_msgs/msg/String",
     topics.TORQUE_LIVE: "std_msgs/msg/Bool",
+    topics.CONTROLLER_MODEL: "std_msgs/msg/String",
 }
 #: What ``dp-bringup`` records: everything except /clock (the samples carry the same stamps).
 DEFAULT_TOPICS: tuple[str, ...] = tuple(t for t in topics.ALL if t != topics.CLOCK)
-LATCHED_TOPICS = (topics.REFERENCE, topics.REFERENCE_INFO, topics.TORQUE_LIVE)
+LATCHED_TOPICS = (topics.REFERENCE, topics.REFERENCE_INFO, topics.TORQUE_LIVE, topics.CONTROLLER_MODEL)
 BEST_EFFORT_TOPICS = (*qos.CONTROL_TOPICS, topics.CLOCK)
 
 _BEST_EFFORT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,

@@ -194,6 +194,14 @@ class VelocityEstimator:
         self._hist: deque[np.ndarray] = deque(maxlen=self.config.median_window)
         self._ema = np.zeros(2)
 
+    def set_params(self, params: BaseParams) -> None:
+        """Predict with ``params`` from the next update on (a model identified online); the
+        estimate itself is kept."""
+        if self.config.method == "kalman":
+            self._p = params.to_vector()
+            for f in self._fns.values():      # the compiled prediction steps read it from input 8
+                f.inputs[8][...] = self._p
+
     @property
     def initialised(self) -> bool:
         return self._t is not None

@@ -10,16 +10,23 @@ effort falls back to it.
 torque, stamped with the *input* sample's stamp (the lock-step contract: the plant advances when a
 /command with that stamp comes back). A rejected sample (NaN, out of range) publishes nothing, so
 the supervisor's freshness rule zeroes the torque if rejections persist.
+
+With ``follow_controller_model`` (default true) the Kalman prediction switches to a model the
+NMPC adopted online (``/controller/model``, std_msgs/String JSON ``{t, params, source}``,
+latched; see dp_nmpc/adapt.py).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 
+from dp_model import BaseParams
 from dp_msgs_py import arrays_to_joint_state, joint_state_to_arrays, qos, topics
 from dp_msgs_py.runtime import declare_dataclass, run_nodes
 
@@ -44,7 +51,20 @@ class EstimatorNode(Node):
         self._pub = self.create_publisher(JointState, topics.STATE, qos.CONTROL)
         self.create_subscription(JointState, topics.JOINT_STATES, self._on_sample, qos.CONTROL)
         self.create_subscription(JointState, topics.COMMAND, self._on_command, qos.CONTROL)
+        if bool(self.declare_parameter("follow_controller_model", True).value):
+            self.create_subscription(String, topics.CONTROLLER_MODEL, self._on_model, qos.LATCHED)
         self.get_logger().info(f"estimator method '{cfg.method}', model '{cfg.params}'")
+
+    def _on_model(self, msg: String) -> None:
+        """A model the NMPC identified online: predict with it from now on."""
+        try:
+            params = BaseParams(**{k: float(v) for k, v in json.loads(msg.data)["params"].items()})
+        except (ValueError, KeyError, TypeError) as e:
+            self.get_logger().error(f"/controller/model: bad message ({type(e).__name__}: {e}); "
+                                    "keeping the current model")
+            return
+        self.estimator.set_params(params)
+        self.get_logger().info(f"estimator model from /controller/model (sha256 {params.sha256()[:12]})")
 
     def _on_command(self, msg: JointState) -> None:
         try:

@@ -14,6 +14,7 @@ CLOCK = "/clock"                      # rosgraph_msgs/Clock
 PLANT_EVENTS = "/plant/events"        # std_msgs/String (JSON): disturbances, exceptions
 CONTROLLER_MODE = "/controller/mode"  # std_msgs/String (JSON): swing-up / hold / recovery
 TORQUE_LIVE = "/hardware/torque_live"  # std_msgs/Bool, latched: the bridge forwards /command
+CONTROLLER_MODEL = "/controller/model"  # std_msgs/String (JSON), latched: model adopted online
 
 ALL = (JOINT_STATES, STATE, REFERENCE, REFERENCE_INFO, NMPC_COMMAND, NMPC_DIAGNOSTICS,
-       COMMAND, SAFETY_STATUS, CLOCK, PLANT_EVENTS, CONTROLLER_MODE, TORQUE_LIVE)
+       COMMAND, SAFETY_STATUS, CLOCK, PLANT_EVENTS, CONTROLLER_MODE, TORQUE_LIVE, CONTROLLER_MODEL)

@@ -6,6 +6,11 @@ shipped cell-203 model), ``config_file`` ("" = ``dp_nmpc/config/{robot}.yaml``),
 fields), ``start_on_first_state``, ``recovery`` (wrap the controller in ``recovery.RecoveringController``:
 swing-up / hold / brake-and-restart; transitions published on ``/controller/mode``, std_msgs/String
 JSON ``{t, from, to, reason}``), ``recovery_overrides`` (JSON object of ``RecoveryConfig`` fields),
+``adaptation`` (with ``recovery``: ``adapt.AdaptiveController``, online identification and
+re-planning; each finished identification is published on ``/controller/mode`` as
+``{"adaptation": {...}}``, and an adopted model on ``/controller/model``, latched, for the
+estimator),
+``adaptation_overrides`` (JSON object of ``AdaptationConfig`` fields),
 ``torque_live_topic`` (hardware: "" = not used; e.g. the CloudPendulum bridge's
 ``/hardware/torque_live``, std_msgs/Bool, transient local), ``realtime_priority`` (SCHED_FIFO
 priority of the executor thread under ``run_nodes``, 0 = normal).
@@ -83,6 +88,8 @@ class NmpcNodeConfig:
     start_on_first_state: bool = True
     recovery: bool = False           # wrap in RecoveringController (brake and restart on loss)
     recovery_overrides: str = "{}"   # JSON object of RecoveryConfig fields
+    adaptation: bool = False         # with recovery: online identification + re-planning (adapt.py)
+    adaptation_overrides: str = "{}"  # JSON object of AdaptationConfig fields
     torque_live_topic: str = ""      # "" = off; std_msgs/Bool: start the clock when torque is live
     realtime_priority: int = 0       # SCHED_FIFO priority of the executor thread (run_nodes)
 
@@ -116,6 +123,7 @@ class NmpcNode(Node):
         self._cmd_pub = self.create_publisher(JointState, topics.NMPC_COMMAND, qos.CONTROL)
         self._diag_pub = self.create_publisher(Float64MultiArray, topics.NMPC_DIAGNOSTICS, qos.RELIABLE)
         self._mode_pub = self.create_publisher(String, topics.CONTROLLER_MODE, qos.RELIABLE)
+        self._model_pub = self.create_publisher(String, topics.CONTROLLER_MODEL, qos.LATCHED)
         self.create_subscription(JointState, topics.STATE, self._on_state, qos.CONTROL)
         self.create_subscription(JointTrajectory, topics.REFERENCE, self._on_reference, qos.LATCHED)
         self.create_subscription(String, topics.REFERENCE_INFO, self._on_reference_info, qos.LATCHED)
@@ -186,7 +194,20 @@ class NmpcNode(Node):
 
                 rec = load_recovery_config(self.node_config.robot,
                                            **json.loads(self.node_config.recovery_overrides or "{}"))
-                self.controller = RecoveringController(self.controller, self.node_config.robot, rec)
+                if self.node_config.adaptation:
+                    from .adapt import AdaptiveController, load_adaptation_config
+
+                    # Real time: identification and re-planning in a child process; with
+                    # simulated time the update runs them inline (the lock-step plant waits) and
+                    # adopts the result only after their wall time has passed in simulated time.
+                    executor = "inline" if self.get_parameter("use_sim_time").value else "process"
+                    ad = load_adaptation_config(self.node_config.robot, **{
+                        "executor": executor,
+                        **json.loads(self.node_config.adaptation_overrides or "{}"), "enabled": True})
+                    self.controller = AdaptiveController(self.controller, self.node_config.robot, rec,
+                                                         adaptation=ad)
+                else:
+                    self.controller = RecoveringController(self.controller, self.node_config.robot, rec)
         except Exception as e:  # noqa: BLE001 - a bad reference must not kill the node
             self._refuse(f"controller construction failed: {type(e).__name__}: {e}")
             return
@@ -260,6 +281,12 @@ class NmpcNode(Node):
         tr = info.get("transition")
         if tr is not None:
             self._mode_pub.publish(String(data=json.dumps(tr)))
+        ad = info.get("adaptation")
+        if ad is not None:
+            self._mode_pub.publish(String(data=json.dumps({"adaptation": ad}, default=float)))
+            if ad.get("adopted"):
+                self._model_pub.publish(String(data=json.dumps(
+                    {"t": t, "params": ad["params"], "source": "online identification"})))
         try:
             self._prep_time_s = ctrl.prepare() if status != 2 else 0.0
         except Exception as e:  # noqa: BLE001

@@ -279,8 +279,13 @@ class RecoveringController:
 
 def build_recovering_controller(robot: str, mode: str = "compliant", params: Any = None,
                                 recovery: RecoveryConfig | dict[str, Any] | None = None,
-                                **nmpc_overrides: Any) -> RecoveringController:
-    """Shipped reference + per-robot NMPC config (+ overrides) wrapped in recovery."""
+                                adaptation: Any = None, **nmpc_overrides: Any) -> RecoveringController:
+    """Shipped reference + per-robot NMPC config (+ overrides) wrapped in recovery.
+
+    ``adaptation``: an ``adapt.AdaptationConfig`` or a dict of overrides of the robot file's
+    ``adaptation:`` section; when enabled the result is an ``adapt.AdaptiveController``
+    (online identification and re-planning), else a plain ``RecoveringController``.
+    """
     import dp_model
     from dp_reference.reference_file import load_shipped_reference
 
@@ -291,6 +296,13 @@ def build_recovering_controller(robot: str, mode: str = "compliant", params: Any
     rti = RtiController(params, ref.X, ref.U, ref.dt, load_config(robot, mode, **nmpc_overrides))
     if not isinstance(recovery, RecoveryConfig):
         recovery = load_recovery_config(robot, **(recovery or {}))
+    from .adapt import AdaptationConfig, AdaptiveController, load_adaptation_config
+
+    if not isinstance(adaptation, AdaptationConfig):
+        adaptation = load_adaptation_config(robot, **(adaptation or {}))
+    if adaptation.enabled:
+        return AdaptiveController(rti, robot, recovery, adaptation=adaptation,
+                                  swing_up_nodes=ref.swing_up_nodes)
     return RecoveringController(rti, robot, recovery)
 
 

@@ -33,6 +33,10 @@ nmpc:
 # shoulder's swing energy (measured on cells 201-204 from 3 release states: at rest after 2.9 s
 # on average instead of 7.0 s with plain elbow damping; tests/test_recovery.py checks the gain).
 recovery:
+  # Tracking is lost on the position error; a velocity error alone up to 25 rad/s is the
+  # estimator's lag in fast elbow passages with a few updates of loop delay (measured on the
+  # cell-204 settings: 12 rad/s aborted swing-ups whose position error was 0.02-0.09 rad).
+  track_vel_tol_rad_s: 25.0
   counter_pump_amplitude_rad: 1.0
   counter_pump_velocity_rad_s: 2.0
   counter_pump_kp_nm_rad: 0.03
@@ -48,3 +52,15 @@ recovery:
   settle_pos_rad: 0.2
   settle_vel_rad_s: 0.6
   settle_time_s: 0.1
+# Online identification and re-planning (dp_nmpc/adapt.py, AdaptationConfig; SI units). After a
+# lost swing-up the controller fits the 12 base parameters to its own logged data and plans a
+# new swing-up for them. Off here; `dp-bringup sim|hardware|benchmark` switch it with --adapt.
+adaptation:
+  enabled: false
+  executor: inline
+  min_data_s: 4.0
+  max_data_s: 30.0
+  window_s: 0.4
+  latency_steps: [0, 1, 2, 3]
+  min_improvement: 0.5
+  max_adaptations: 2

@@ -27,6 +27,10 @@ nmpc:
   hold_dither_hz: 50.0
 # Recovery state machine (dp_nmpc/recovery.py, RecoveryConfig; SI units).
 recovery:
+  # Tracking is lost on the position error; a velocity error alone up to 25 rad/s is the
+  # estimator's lag in fast elbow passages with a few updates of loop delay (measured on the
+  # cell-204 settings: 12 rad/s aborted swing-ups whose position error was 0.02-0.09 rad).
+  track_vel_tol_rad_s: 25.0
   # Swing-up restarts from "near hanging at rest" (wrapped |q| < 0.3 rad, |dq| < 1 rad/s for
   # 50 ms) instead of exactly at rest: the RTI absorbs the offset in the first nodes. Measured
   # (benchmark trials, default protocol, cell 203, 4 x 120 s): 86.7 % -> 87.9 % mean uptime,
@@ -34,3 +38,15 @@ recovery:
   settle_pos_rad: 0.3
   settle_vel_rad_s: 1.0
   settle_time_s: 0.05
+# Online identification and re-planning (dp_nmpc/adapt.py, AdaptationConfig; SI units). After a
+# lost swing-up the controller fits the 12 base parameters to its own logged data and plans a
+# new swing-up for them. Off here; `dp-bringup sim|hardware|benchmark` switch it with --adapt.
+adaptation:
+  enabled: false
+  executor: inline
+  min_data_s: 4.0
+  max_data_s: 30.0
+  window_s: 0.4
+  latency_steps: [0, 1, 2, 3]
+  min_improvement: 0.5
+  max_adaptations: 2

@@ -1,0 +1,588 @@
+"""Online identification and re-planning around the recovering NMPC (no rclpy).
+
+The swing-up reference and the NMPC model are computed for one cell (the shipped cell-203
+parameters).  On another cell a few per cent of inertia, gravity or friction difference makes
+the 3-s compliant swing-up fail every time (``benchmarks/swingup_robustness.py``).  This module
+lets the controller commission the cell it runs on from its own closed-loop data:
+
+1. ``AdaptiveController`` logs every update's state estimate and command.
+2. After a swing-up was lost and enough moving data is logged, it identifies the 12 base
+   parameters (``identify``): the spec's re-anchored RK4 simulation-error fit (``dp_sysid``)
+   over windows cut from the log, starting from the controller's model.  The command delay of
+   the cell is unknown, so the fit is repeated with the commands delayed by each of
+   ``latency_steps`` updates and the lowest cost wins; windows hit by something the model
+   cannot explain (a push, an organizer reset) are dropped as outliers and the fit repeated.
+3. If the identified model explains the data clearly better than the current one, a new
+   reference is planned for it (``replan``): the current reference, time-scaled by
+   sqrt(inertia ratio / gravity ratio) and torque-scaled by the gravity ratio (the exact
+   similarity transform when only those two change), seeds the spec's swing-up OCP
+   (``dp_reference``) for the identified model; if IPOPT does not converge, the scaled
+   reference itself is used.
+4. At the next update in ``BRAKE`` after the result is ready, the NMPC is rebuilt with the
+   identified model and the new reference, and the next swing-up uses them.
+
+Timing: with ``executor: process`` the work runs in a child process and is adopted when it is
+done.  In lock-step simulation (``executor: inline``) it runs inside the update (the plant
+waits) and its result is adopted only once the simulated time has advanced by the measured
+wall time of the work: the same delay a background process on a free core would have.
+
+Every adaptation is recorded in ``adaptations`` (times, delay, costs, parameters, OCP status).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from dp_model import BaseParams
+
+from .recovery import BRAKE, SWING_UP, RecoveringController
+from .rti import RtiController
+
+_INERTIA = ("P1", "P2", "P3", "P6")
+_GRAVITY = ("P4", "P5")
+
+
+@dataclass(frozen=True)
+class AdaptationConfig:
+    """When and how the controller identifies its cell and re-plans (SI units: s, rad/s)."""
+
+    enabled: bool = False
+    executor: str = "inline"          # inline (lock-step simulation) or process (real time)
+    min_data_s: float = 4.0           # logged moving data needed before identifying
+    max_data_s: float = 30.0          # the most recent data used
+    window_s: float = 0.4             # re-anchored window length (the spec's 80 steps at 5 ms)
+    moving_rad_s: float = 0.5         # a window counts only if some |dq| exceeds this
+    latency_steps: tuple[int, ...] = (0, 1, 2, 3)   # command delays tried, in updates
+    outlier_factor: float = 6.0       # windows with MSE above this x the median are dropped
+    min_improvement: float = 0.5      # adopt only if cost(identified) < this x cost(current) ...
+    min_param_change: float = 0.03    # ... and an inertia or gravity term moved by this much: the
+                                      # fit absorbs sensor lag and delay into 1-2 % changes even
+                                      # on the cell the model came from (measured on cell 203)
+    max_adaptations: int = 2          # identifications adopted per run
+    min_gap_s: float = 10.0           # simulated/real time between two identifications
+    fit_max_iter: int = 100           # IPOPT iterations of each fit
+    max_torque_nm: float = 0.145      # cap of the widened NMPC torque bound (platform: 0.15)
+    compensate_latency: bool = True   # the adopted NMPC compensates the identified loop delay
+    replan: str = "simulation"        # simulation (replan_by_simulation) or ocp (seeded IPOPT OCP)
+    ocp_max_iter: int = 200           # IPOPT iterations of the seeded swing-up OCP
+
+    def __post_init__(self) -> None:
+        if self.executor not in ("inline", "process"):
+            raise ValueError("AdaptationConfig.executor must be 'inline' or 'process', "
+                             f"got {self.executor!r}")
+        if self.replan not in ("simulation", "ocp"):
+            raise ValueError(f"AdaptationConfig.replan must be 'simulation' or 'ocp', got {self.replan!r}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("enabled", "executor", "latency_steps", "replan", "compensate_latency"):
+                continue
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"AdaptationConfig.{f.name} must be a finite number >= 0, got {v!r}")
+        if not self.latency_steps or any(int(k) < 0 for k in self.latency_steps):
+            raise ValueError("AdaptationConfig.latency_steps must be a non-empty list of delays >= 0")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> AdaptationConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"AdaptationConfig: unknown field(s) {unknown}")
+        v = dict(values)
+        if "latency_steps" in v:
+            v["latency_steps"] = tuple(int(k) for k in v["latency_steps"])
+        for k in ("max_adaptations", "fit_max_iter", "ocp_max_iter"):
+            if k in v:
+                v[k] = int(v[k])
+        return cls(**v)
+
+
+def load_adaptation_config(robot: str, path: str | None = None, **overrides: Any) -> AdaptationConfig:
+    """The ``adaptation:`` section of ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
+    from .config import read_config_file
+
+    p, doc = read_config_file(robot, path)
+    values = dict(doc.get("adaptation") or {})
+    values.update(overrides)
+    try:
+        return AdaptationConfig.from_dict(values)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{p}: adaptation: {e}") from e
+
+
+# ---------------------------------------------------------------------- identification
+
+
+@dataclass
+class Identification:
+    params: BaseParams
+    latency_steps: int
+    cost: float              # per-transition cost of the identified model (kept windows)
+    cost_current: float      # the same for the model the controller had
+    windows: int
+    dropped: int
+    fit_time_s: float
+
+
+def _windows(t: np.ndarray, x: np.ndarray, u: np.ndarray, shift: int, length: int,
+             moving: float) -> list[Any]:
+    """The log cut into ``length``-step Trajectories, commands delayed by ``shift`` updates."""
+    from dp_sysid.trajectory import Trajectory
+
+    us = np.vstack([np.zeros((shift, 2)), u[:len(u) - shift]]) if shift else u
+    out = []
+    for s in range(shift, len(t) - length, length):
+        sl = slice(s, s + length + 1)
+        xs = x[sl]
+        if not np.isfinite(xs).all() or np.abs(xs[:, 2:]).max() < moving:
+            continue
+        dt = np.diff(t[sl])
+        if dt.min() <= 0 or dt.max() > 5 * np.median(dt):
+            continue                                   # a gap in the log: no window across it
+        out.append(Trajectory(t=t[sl].copy(), q=xs[:, :2].copy(), dq=xs[:, 2:].copy(),
+                              tau=us[sl].copy(), meta={"name": f"w{s}"}))
+    return out
+
+
+def identify(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
+             config: AdaptationConfig) -> Identification | None:
+    """Fit the 12 base parameters to a closed-loop log (t (n,), x (n, 4), u (n, 2)).
+
+    None when the log has too few moving windows for a fit.
+    """
+    from dp_sysid.config import load_fit_config
+    from dp_sysid.fit import _objective, fit
+
+    t0 = time.perf_counter()
+    period = float(np.median(np.diff(t)))
+    length = max(int(round(config.window_s / period)), 10)
+    cfg = load_fit_config(print_level=0, window_steps=length, refine_window_steps=0,
+                          velocity_lag_s=0.0, max_substep_s=0.0, rest_velocity_rad_s=0.0,
+                          min_tail_steps=length, starts=1, max_iter=config.fit_max_iter)
+    best: tuple[float, int, Any, list[Any]] | None = None
+    for shift in config.latency_steps:
+        wins = _windows(t, x, u, int(shift), length, config.moving_rad_s)
+        if len(wins) < 3:
+            return None
+        r = fit(wins, current, cfg, progress=False)
+        if best is None or r.cost < best[0]:
+            best = (r.cost, int(shift), r.params, wins)
+    assert best is not None
+    _, shift, p, wins = best
+    # Outliers: windows the fitted model cannot explain (an external push or reset).
+    _, obj = _objective(wins, length, cfg, cfg.velocity_scale_rad_s, 0.0)
+    mse = obj.trajectory_mse(p.to_vector())
+    tot = np.array([float(np.sum(mse[w.name])) for w in wins])
+    keep = [w for w, m in zip(wins, tot, strict=True) if m <= config.outlier_factor * np.median(tot)]
+    if len(keep) < len(wins) and len(keep) >= 3:
+        p = fit(keep, p, cfg, progress=False).params
+    _, obj = _objective(keep, length, cfg, cfg.velocity_scale_rad_s, 0.0)
+    return Identification(params=p, latency_steps=shift, cost=float(obj.cost(p.to_vector())),
+                          cost_current=float(obj.cost(current.to_vector())), windows=len(keep),
+                          dropped=len(wins) - len(keep), fit_time_s=time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------- re-planning
+
+
+def similarity_scales(params: BaseParams, reference_params: BaseParams) -> tuple[float, float]:
+    """(time scale sigma, torque scale g): geometric-mean inertia ratio a and gravity ratio g of
+    ``params`` to ``reference_params``; sigma = sqrt(a / g).  With M, C scaled by a and G by g,
+    x(t) = x_ref(t / sigma) under tau(t) = g tau_ref(t / sigma) solves the new dynamics."""
+    v, v0 = params.values(), reference_params.values()
+    a = math.exp(float(np.mean([math.log(v[n] / v0[n]) for n in _INERTIA])))
+    g = math.exp(float(np.mean([math.log(v[n] / v0[n]) for n in _GRAVITY])))
+    return math.sqrt(a / g), g
+
+
+def scaled_reference(X: np.ndarray, U: np.ndarray, swing_up_nodes: int, dt: float, sigma: float,
+                     g: float) -> tuple[np.ndarray, np.ndarray]:
+    """Swing-up part of (X (4, n), U (2, n-1)) time-scaled by sigma and torque-scaled by g, on the
+    same node spacing; returns (X (4, m+1), U (2, m)) ending at the last swing-up node's state."""
+    n = int(swing_up_nodes)
+    m = max(int(round(n * sigma)), 1)
+    t_new = np.arange(m + 1) * dt / sigma
+    t_old = np.arange(n + 1) * dt
+    Xs = np.vstack([np.interp(t_new, t_old, X[i, :n + 1]) for i in range(4)])
+    Xs[2:] /= sigma
+    Xs[:, -1] = X[:, n]
+    tu_new = (np.arange(m) + 0.5) * dt / sigma
+    tu_old = (np.arange(n) + 0.5) * dt
+    Us = np.vstack([np.interp(tu_new, tu_old, U[i, :n]) for i in range(U.shape[0])]) * g
+    return Xs, Us
+
+
+@dataclass
+class Replan:
+    X: np.ndarray
+    U: np.ndarray
+    converged: bool
+    status: str
+    sigma: float
+    torque_scale: float
+    duration_s: float
+    solve_time_s: float
+
+
+def replan(params: BaseParams, robot: str, mode: str, X: np.ndarray, U: np.ndarray,
+           swing_up_nodes: int, dt: float, reference_params: BaseParams,
+           ocp_max_iter: int = 200) -> Replan:
+    """A swing-up reference (with hold) for ``params``: the OCP seeded by the scaled reference."""
+    from dp_reference.generate import append_hold
+    from dp_reference.ocp import OcpSolution, load_ocp_config, solve_swing_up
+
+    t0 = time.perf_counter()
+    sigma, g = similarity_scales(params, reference_params)
+    Xs, Us = scaled_reference(X, U, swing_up_nodes, dt, sigma, g)
+    m = Us.shape[1]
+    cfg = load_ocp_config(print_level=0, warm_starts=(), max_iter=ocp_max_iter)
+    hold_s = (X.shape[1] - 1 - swing_up_nodes) * dt
+    if abs(cfg.dt_s - dt) > 1e-12:
+        raise ValueError(f"reference dt {dt} s differs from the OCP's {cfg.dt_s} s")
+    bound = float(cfg.torque_bounds(robot, mode).max())
+    Us = np.clip(Us, -bound, bound)
+    seed = OcpSolution(Xs, Us, "", True, 0, 0.0, 0.0, 0.0, 0.0)
+    res = solve_swing_up(params, robot, mode, cfg, m * dt, log=lambda *_: None, print_level=0,
+                         seed=seed)
+    if res.converged and res.solution is not None:
+        Xn, Un = res.solution.X, res.solution.U.copy()
+        status = res.solution.status
+    else:
+        Xn, Un = Xs, Us
+        status = (res.attempts[-1]["status"] if res.attempts else "not solved") + " (scaled reference used)"
+    Xh, Uh = append_hold(Xn, Un, hold_s, dt)
+    return Replan(X=Xh, U=Uh, converged=bool(res.converged), status=str(status), sigma=sigma,
+                  torque_scale=g, duration_s=m * dt, solve_time_s=time.perf_counter() - t0)
+
+
+def simulate_tracking(params: BaseParams, X: np.ndarray, U: np.ndarray, dt: float, config: Any,
+                      latency_steps: int, settle_s: float = 1.0, substeps: int = 4,
+                      pos_tol_rad: float = 0.8, vel_tol_rad_s: float = 12.0
+                      ) -> tuple[bool, np.ndarray, np.ndarray, float]:
+    """The NMPC (``config``, model ``params``) tracking (X, U) on a noise-free plant of the same
+    ``params`` whose commands arrive ``latency_steps`` updates late.
+
+    Returns (success, x (k+1, 4) states and u (k, 2) applied torques per update, final error):
+    success = the recovery's tracking tolerances hold over the swing-up and the state is within
+    0.05 rad and 0.5 rad/s of upright ``settle_s`` after the reference reaches the hold.
+    """
+    from dp_model import BufferedFunction, multi_step_function
+
+    rti = RtiController(params, X, U, dt, config)
+    period = config.control_period_s
+    n_swing = rti.hold_start
+    steps = int(round((n_swing * dt + settle_s) / period))
+    f = BufferedFunction(multi_step_function(substeps))
+    f.inputs[2][...] = period / substeps
+    f.inputs[3][...] = params.to_vector()
+    xs = np.zeros((steps + 1, 4))
+    us = np.zeros((steps, 2))
+    xs[0] = X[:, 0]
+    queue = [np.zeros(2)] * int(latency_steps)
+    ok = True
+    for k in range(steps):
+        t = k * period
+        x = xs[k]
+        if not np.isfinite(x).all() or np.abs(x[2:]).max() > 40.0:
+            ok = False
+            break
+        fr = min(t / dt, X.shape[1] - 1.0)
+        i = min(int(fr), X.shape[1] - 2)
+        r = X[:, i] + (fr - i) * (X[:, i + 1] - X[:, i])
+        ep = np.abs((x[:2] - r[:2] + math.pi) % (2 * math.pi) - math.pi)
+        if t < n_swing * dt and (ep.max() > pos_tol_rad or np.abs(x[2:] - r[2:]).max() > vel_tol_rad_s):
+            ok = False
+            break
+        u, _ = rti.step(t, x)
+        queue.append(np.asarray(u, dtype=float).copy())
+        ua = queue.pop(0)
+        us[k] = ua
+        f.inputs[0][...] = x
+        f.inputs[1][...] = ua
+        f()
+        xs[k + 1] = f.outputs[0]
+    xe = xs[min(k + 1, steps)] if ok else xs[k]
+    err = float(max(abs((xe[0] - math.pi + math.pi) % (2 * math.pi) - math.pi),
+                    abs((xe[1] + math.pi) % (2 * math.pi) - math.pi)))
+    ok = ok and err < 0.05 and float(np.abs(xe[2:]).max()) < 0.5
+    return ok, xs, us, err
+
+
+def reference_from_simulation(xs: np.ndarray, us: np.ndarray, period: float, dt: float,
+                              swing_up_nodes: int, hold_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Node states (every dt) and node-averaged applied torques of a simulated swing-up, plus the
+    upright hold: a reference the simulated model follows exactly under its own feedback."""
+    from dp_reference.generate import append_hold
+
+    r = int(round(dt / period))
+    m = int(swing_up_nodes)
+    Xn = xs[:m * r + 1:r].T.copy()
+    Un = us[:m * r].reshape(m, r, 2).mean(axis=1).T.copy()
+    return append_hold(Xn, Un, hold_s, dt)
+
+
+def replan_by_simulation(params: BaseParams, latency_steps: int, X: np.ndarray, U: np.ndarray,
+                         swing_up_nodes: int, dt: float, reference_params: BaseParams, config: Any,
+                         time_factors: tuple[float, ...] = (1.0, 1.03, 0.97, 1.06, 0.94, 1.1, 0.9)
+                         ) -> Replan:
+    """A reference for ``params`` without an OCP: the current reference scaled by the similarity
+    transform (times ``time_factors`` in turn) is tracked by the NMPC on a simulated plant of the
+    identified model; the first candidate that swings up and settles becomes the new reference
+    (its simulated node states and torques), re-checked once by simulation."""
+    t0 = time.perf_counter()
+    sigma0, g = similarity_scales(params, reference_params)
+    hold_s = (X.shape[1] - 1 - swing_up_nodes) * dt
+    from dp_reference.generate import append_hold
+
+    period = config.control_period_s
+    status = "no candidate swung up in simulation"
+    best: tuple[float, np.ndarray, np.ndarray, float] | None = None
+    for k in time_factors:
+        sigma = sigma0 * k
+        Xs, Us = scaled_reference(X, U, swing_up_nodes, dt, sigma, g)
+        bound = float(np.max(config.torque_upper()))
+        Us = np.clip(Us, -bound, bound)
+        Xh, Uh = append_hold(Xs, Us, hold_s, dt)
+        ok, xs, us, err = simulate_tracking(params, Xh, Uh, dt, config, latency_steps)
+        if best is None or err < best[0]:
+            best = (err, Xh, Uh, sigma)
+        if not ok:
+            continue
+        Xn, Un = reference_from_simulation(xs, us, period, dt, Us.shape[1], hold_s)
+        ok2, _, _, err2 = simulate_tracking(params, Xn, Un, dt, config, latency_steps)
+        if ok2:
+            return Replan(X=Xn, U=Un, converged=True, status=f"simulated swing-up (time factor {k:g}, "
+                          f"final error {err2:.3f} rad)", sigma=sigma, torque_scale=g,
+                          duration_s=Us.shape[1] * dt, solve_time_s=time.perf_counter() - t0)
+        status = f"time factor {k:g}: its simulated trajectory did not re-track (error {err2:.3f} rad)"
+    assert best is not None
+    _, Xh, Uh, sigma = best
+    return Replan(X=Xh, U=Uh, converged=False, status=status + "; scaled reference used", sigma=sigma,
+                  torque_scale=g, duration_s=(swing_up_nodes * sigma) * dt,
+                  solve_time_s=time.perf_counter() - t0)
+
+
+def adopted_nmpc_overrides(ident: Identification, reference_params: BaseParams, nmpc_config: Any,
+                           config: AdaptationConfig) -> dict[str, float]:
+    """NMPC settings for the identified cell: the loop delay compensated, and the torque and
+    velocity bounds widened by the similarity scales (a cell with 10 % more gravity needs 10 %
+    more torque for the same swing-up, one with a faster time scale proportionally higher
+    speeds), capped at ``max_torque_nm`` below the platform's 0.15 N m."""
+    if nmpc_config is None:
+        return {}
+    out: dict[str, float] = {}
+    period = nmpc_config.control_period_s
+    if config.compensate_latency:
+        out["latency_compensation_s"] = max(ident.latency_steps, 1) * period
+    sigma, g = similarity_scales(ident.params, reference_params)
+    out["main_torque_limit_nm"] = min(nmpc_config.main_torque_limit_nm * max(g, 1.0), config.max_torque_nm)
+    out["velocity_max_rad_s"] = nmpc_config.velocity_max_rad_s * max(1.0 / sigma, 1.0)
+    return out
+
+
+def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams, robot: str,
+               mode: str, X: np.ndarray, U: np.ndarray, swing_up_nodes: int, dt: float,
+               reference_params: BaseParams, config: AdaptationConfig, nmpc_config: Any = None
+               ) -> dict[str, Any]:
+    """Identify, and re-plan if the identified model is clearly better (child-process safe)."""
+    t_start = time.perf_counter()
+    if nmpc_config is None:
+        from .config import load_config
+
+        nmpc_config = load_config(robot, mode)
+    ident = identify(t, x, u, current, config)
+    out: dict[str, Any] = {"identified": ident is not None}
+    if ident is None:
+        out["reason"] = "too few moving windows"
+    else:
+        out.update({"latency_steps": ident.latency_steps, "cost": ident.cost,
+                    "cost_current": ident.cost_current, "windows": ident.windows,
+                    "dropped": ident.dropped, "fit_time_s": ident.fit_time_s,
+                    "params": ident.params.values()})
+        v, v0 = ident.params.values(), current.values()
+        change = max(abs(v[n] / v0[n] - 1.0) for n in (*_INERTIA, *_GRAVITY))
+        out["max_inertia_gravity_change"] = change
+        better = (ident.cost < config.min_improvement * ident.cost_current
+                  and change >= config.min_param_change)
+        out["adopt"] = bool(better)
+        if not better:
+            out["reason"] = (f"identified model not clearly different: cost {ident.cost:.4g} vs "
+                             f"{ident.cost_current:.4g} (adopt below {config.min_improvement:g} x), largest "
+                             f"inertia/gravity change {change:.1%} (adopt from "
+                             f"{config.min_param_change:.0%})")
+        else:
+            overrides = adopted_nmpc_overrides(ident, reference_params, nmpc_config, config)
+            out["nmpc_overrides"] = overrides
+            if nmpc_config is not None:
+                nmpc_config = dataclasses.replace(nmpc_config, **overrides)
+            if config.replan == "simulation":
+                rp = replan_by_simulation(ident.params, ident.latency_steps, X, U, swing_up_nodes,
+                                          dt, reference_params, nmpc_config)
+            else:
+                rp = replan(ident.params, robot, mode, X, U, swing_up_nodes, dt, reference_params,
+                            config.ocp_max_iter)
+            out.update({"X": rp.X, "U": rp.U, "ocp_converged": rp.converged, "ocp_status": rp.status,
+                        "sigma": rp.sigma, "torque_scale": rp.torque_scale,
+                        "swing_up_s": rp.duration_s, "ocp_time_s": rp.solve_time_s})
+    out["wall_s"] = time.perf_counter() - t_start
+    return out
+
+
+# ---------------------------------------------------------------------- the controller
+
+
+class AdaptiveController(RecoveringController):
+    """``RecoveringController`` that identifies its cell online and re-plans (module docstring).
+
+    Parameters as ``RecoveringController``, plus ``adaptation`` (AdaptationConfig) and
+    ``reference_params`` (the model the current reference was computed for; default: the RTI's).
+    """
+
+    def __init__(self, rti: RtiController, robot: str | None = None, config: Any = None,
+                 start_mode: str | None = None, adaptation: AdaptationConfig | None = None,
+                 swing_up_nodes: int | None = None) -> None:
+        self.adaptation = adaptation or AdaptationConfig(enabled=True)
+        self._base_rti = rti
+        self._base_nodes = int(swing_up_nodes if swing_up_nodes is not None else rti.hold_start)
+        period = rti.config.control_period_s
+        self._cap = int(math.ceil(self.adaptation.max_data_s / period)) + 1
+        self._pool: ProcessPoolExecutor | None = None
+        super().__init__(rti, robot, config, start_mode)
+
+    def reset(self) -> None:
+        if getattr(self, "_base_rti", None) is not None and self.rti is not self._base_rti:
+            self._swap(self._base_rti)
+        super().reset()
+        self._log_t = np.zeros(self._cap)
+        self._log_x = np.zeros((self._cap, 4))
+        self._log_u = np.zeros((self._cap, 2))
+        self._n = 0
+        self._lost_swing_ups = 0
+        self._pending: Future | dict[str, Any] | None = None
+        self._pending_since = 0.0
+        self._ready_at = math.inf
+        self._last_launch = -math.inf
+        self.adaptations: list[dict[str, Any]] = []
+        self._adopted = 0
+        self._just_done: dict[str, Any] | None = None
+
+    def _swap(self, rti: RtiController) -> None:
+        self.rti = rti
+        self.hold_start = rti.hold_start
+        self._Xref = rti.X_ref
+        self._dt = rti.dt
+
+    def _enter(self, t: float, mode: str, reason: str) -> None:
+        if mode == BRAKE and self.mode == SWING_UP:
+            self._lost_swing_ups += 1
+        super()._enter(t, mode, reason)
+
+    def _record(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
+        k = self._n % self._cap
+        self._log_t[k], self._log_x[k], self._log_u[k] = t, x, u
+        self._n += 1
+
+    def log_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The logged (t, x, u), oldest first (at most ``max_data_s``)."""
+        n = min(self._n, self._cap)
+        idx = (np.arange(self._n - n, self._n)) % self._cap
+        return self._log_t[idx].copy(), self._log_x[idx].copy(), self._log_u[idx].copy()
+
+    def _moving_s(self) -> float:
+        n = min(self._n, self._cap)
+        if n == 0:
+            return 0.0
+        moving = np.abs(self._log_x[:n, 2:]).max(axis=1) > self.adaptation.moving_rad_s
+        return float(moving.sum()) * self.rti.config.control_period_s
+
+    def _launch(self, t: float) -> None:
+        c = self.adaptation
+        tl, xl, ul = self.log_arrays()
+        base = self._base_rti
+        args = (tl, xl, ul, self.rti.params, self.robot.name, base.config.mode, base.X_ref,
+                base.U_ref, self._base_nodes, base.dt, base.params, c, base.config)
+        self._last_launch = t
+        self._pending_since = t
+        self.adaptations.append({"t_launch": float(t), "state": "running"})
+        if c.executor == "process":
+            if self._pool is None:
+                import multiprocessing as mp
+
+                self._pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+            self._pending = self._pool.submit(commission, *args)
+            self._ready_at = t
+        else:
+            res = commission(*args)
+            self._pending = res
+            self._ready_at = t + float(res["wall_s"])
+
+    def _poll(self, t: float) -> None:
+        """Adopt a finished identification (only while braking: the RTI is idle then)."""
+        if self._pending is None or t < self._ready_at or self.mode != BRAKE:
+            return
+        if isinstance(self._pending, Future):
+            if not self._pending.done():
+                return
+            try:
+                res = self._pending.result()
+            except Exception as e:            # a failed identification never stops the loop
+                res = {"identified": False, "reason": f"{type(e).__name__}: {e}"}
+        else:
+            res = self._pending
+        self._pending = None
+        rec = self.adaptations[-1]
+        rec.update({k: v for k, v in res.items() if k not in ("X", "U")})
+        rec.update({"state": "done", "t_ready": float(t), "adopted": False})
+        self._just_done = rec
+        if res.get("adopt"):
+            params = BaseParams(**res["params"], provenance={"source": "online identification",
+                                                             "t": float(t)})
+            cfg = dataclasses.replace(self._base_rti.config, **res.get("nmpc_overrides", {}))
+            rti = RtiController(params, res["X"], res["U"], self._base_rti.dt, cfg)
+            self._swap(rti)
+            self._adopted += 1
+            self._lost_swing_ups = 0
+            rec["adopted"] = True
+
+    def _maybe_launch(self, t: float) -> None:
+        c = self.adaptation
+        if (not c.enabled or self._pending is not None or self.mode != BRAKE
+                or self._lost_swing_ups == 0 or self._adopted >= c.max_adaptations
+                or t - self._last_launch < c.min_gap_s or self._moving_s() < c.min_data_s):
+            return
+        self._lost_swing_ups = 0
+        self._launch(t)
+
+    def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        if self.adaptation.enabled:
+            self._poll(t)
+        u, info = super().feedback(t, x)
+        info["adaptation"], self._just_done = self._just_done, None   # once, for /controller/mode
+        if self.adaptation.enabled:
+            xa = np.asarray(x, dtype=float).reshape(-1)
+            if xa.shape == (4,) and np.isfinite(xa).all():
+                self._record(t, xa, u)
+            self._maybe_launch(t)
+        return u, info
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+
+def adaptation_record(config: AdaptationConfig) -> dict[str, Any]:
+    d = asdict(config)
+    d["latency_steps"] = list(config.latency_steps)
+    return d
+
+
+__all__ = ["AdaptationConfig", "AdaptiveController", "Identification", "Replan",
+           "adaptation_record", "commission", "identify", "load_adaptation_config", "replan",
+           "scaled_reference", "similarity_scales"]

@@ -1,0 +1,198 @@
+"""Online identification and re-planning (dp_nmpc/adapt.py).
+
+- The similarity transform is exact: a model with inertias x a and gravity terms x g (no
+  friction) follows the time-scaled, torque-scaled reference (checked by an independent RK4
+  rollout of dp_model).
+- ``identify`` on 8 s of closed-loop data from a cell-202 plant (the shipped cell-203 controller
+  failing its swing-ups) recovers P1..P6 within 3 % and the cell's 2-update command delay.
+- On data of the plant it already models, ``commission`` finds no inertia or gravity term off by
+  3 % and keeps the model (no re-planning).
+- Closed loop: on the simulated cell-202 pendubot the adaptive controller adopts an identified
+  model after its lost swing-ups and then swings up and holds, passive torque exactly 0.
+- Bad settings name the file and the field.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dp_model
+from dp_bringup.benchmark import cell_params, load_cells, uptime_s
+from dp_bringup.closed_loop import run_closed_loop
+from dp_estimator import EstimatorConfig, VelocityEstimator
+from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+from dp_nmpc.adapt import (
+    AdaptationConfig,
+    AdaptiveController,
+    commission,
+    identify,
+    load_adaptation_config,
+    scaled_reference,
+    similarity_scales,
+)
+from dp_nmpc.recovery import build_recovering_controller
+from dp_reference.reference_file import load_shipped_reference
+
+P203 = dp_model.load_shipped()
+
+
+@functools.cache
+def _cell(c: int) -> tuple[dp_model.BaseParams, dict]:
+    spec = load_cells()[c]
+    return cell_params(c, spec), dict(spec.get("plant") or {})
+
+
+def _closed_loop_log(robot: str, cell: int, duration_s: float):
+    params, plant_cfg = _cell(cell)
+    plant = SimPlant(SimPlantConfig(robot=robot, seed=3, **plant_cfg), params)
+    ctrl = build_recovering_controller(robot, params=P203)
+    return run_closed_loop(plant, ctrl, duration_s, VelocityEstimator(EstimatorConfig())), ctrl
+
+
+def test_similarity_transform_is_exact_without_friction():
+    a, g = 1.1, 0.9
+    p0 = P203.scaled(b1=0.0, b2=0.0, cf1=0.0, cf2=0.0, d1=0.0, d2=0.0)
+    p1 = p0.scaled(P1=a, P2=a, P3=a, P6=a, P4=g, P5=g)
+    sigma, gs = similarity_scales(p1, p0)
+    assert sigma == pytest.approx(math.sqrt(a / g)) and gs == pytest.approx(g)
+    # An open-loop swing of p0 under a smooth torque, on a fine grid.
+    dt, n = 0.002, 400
+    U0 = np.zeros((2, n))
+    U0[0] = 0.05 * np.sin(np.arange(n) * dt * 6.0)
+    X0 = dp_model.rollout(np.zeros(4), U0.T, dt, p0, substeps=4).T
+    Xs, Us = scaled_reference(X0, U0, n, dt, sigma, gs)
+    # Xs is X0 at t / sigma (interpolated on the same grid): p1 under Us must reproduce it.
+    X1 = dp_model.rollout(Xs[:, 0], Us.T, dt, p1, substeps=4).T
+    m = Us.shape[1]
+    assert m == round(n * sigma)
+    err = np.abs(X1[:, :m] - Xs[:, :m]).max(axis=1)
+    assert err[:2].max() < 2e-3 and err[2:].max() < 2e-2, err
+    # ... and p0 under the same torques does not (the check can fail).
+    X_wrong = dp_model.rollout(Xs[:, 0], Us.T, dt, p0, substeps=4).T
+    assert np.abs(X_wrong[:2, :m] - Xs[:2, :m]).max() > 0.05
+
+
+def test_identify_closed_loop_data_of_another_cell():
+    log, ctrl = _closed_loop_log("pendubot", 202, 8.0)
+    assert any(tr["to"] == "BRAKE" for tr in ctrl.transitions)          # the 203 model fails there
+    cfg = AdaptationConfig(enabled=True)
+    ident = identify(log.t, log.x_est, log.u, P203, cfg)
+    assert ident is not None and ident.windows >= 10
+    true, _ = _cell(202)
+    got, want = ident.params.values(), true.values()
+    for name in ("P1", "P2", "P3", "P4", "P5", "P6"):
+        assert got[name] == pytest.approx(want[name], rel=0.03), name
+    assert ident.latency_steps == 2                                    # cells.yaml: 202 commands 2 late
+    assert ident.cost < 0.01 * ident.cost_current
+
+
+def test_commission_keeps_a_model_that_already_fits():
+    log, _ = _closed_loop_log("pendubot", 203, 8.0)
+    ref = load_shipped_reference("pendubot", params=P203)
+    out = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
+                     ref.swing_up_nodes, ref.dt, P203, AdaptationConfig(enabled=True))
+    assert out["identified"] and out["adopt"] is False
+    assert out["max_inertia_gravity_change"] < 0.03
+    assert "X" not in out and "not clearly different" in out["reason"]
+
+
+def test_adaptive_pendubot_swings_up_on_cell_202():
+    params, plant_cfg = _cell(202)
+    plant = SimPlant(SimPlantConfig(robot="pendubot", seed=0, **plant_cfg), params)
+    ctrl = build_recovering_controller("pendubot", params=P203, adaptation={"enabled": True})
+    assert isinstance(ctrl, AdaptiveController)
+    log = run_closed_loop(plant, ctrl, 30.0, VelocityEstimator(EstimatorConfig()))
+    assert log.exception is None
+    assert np.all(log.u[:, 1] == 0.0)
+    done = [a for a in ctrl.adaptations if a.get("state") == "done"]
+    assert done and done[0]["adopted"] and done[0]["t_ready"] >= done[0]["t_launch"] + done[0]["wall_s"]
+    t_adopt = done[0]["t_ready"]
+    assert uptime_s(log.t, log.q_meas, 0.0025) > 10.0
+    up = log.t[(np.abs((log.q_meas[:, 0] - math.pi + math.pi) % (2 * math.pi) - math.pi) < 0.2)
+               & (np.abs(log.q_meas[:, 1]) < 0.2)]
+    assert up.size and up[0] > t_adopt                       # upright only with the identified model
+    e1, e2 = log.final_error()
+    assert e1 < 0.05 and e2 < 0.05
+    # Without adaptation the same plant is never upright.
+    plant = SimPlant(SimPlantConfig(robot="pendubot", seed=0, **plant_cfg), params)
+    base = build_recovering_controller("pendubot", params=P203)
+    log0 = run_closed_loop(plant, base, 15.0, VelocityEstimator(EstimatorConfig()))
+    assert uptime_s(log0.t, log0.q_meas, 0.0025) < 1.0
+
+
+def test_bad_adaptation_settings_name_file_and_field(tmp_path: Path):
+    with pytest.raises(ValueError, match="executor"):
+        AdaptationConfig(executor="thread")
+    with pytest.raises(ValueError, match="min_data_s"):
+        AdaptationConfig(min_data_s=math.nan)
+    with pytest.raises(ValueError, match="latency_steps"):
+        AdaptationConfig(latency_steps=())
+    f = tmp_path / "pendubot.yaml"
+    f.write_text("adaptation:\n  enabled: true\n  window_steps: 80\n")
+    with pytest.raises(ValueError, match=r"pendubot\.yaml: adaptation: .*window_steps"):
+        load_adaptation_config("pendubot", str(f))
+    assert load_adaptation_config("acrobot").enabled is False          # shipped: off unless asked
+
+
+def test_graph_with_adaptation_on_a_cell_202_plant(tmp_path: Path):
+    """dp-bringup sim --adapt: the node graph (in-process, lock-step) on a cell-202 plant; the
+    adaptation is published on /controller/mode, recorded, and the run ends upright."""
+    import json
+
+    from rosbags.highlevel import AnyReader
+
+    from dp_bringup.bagdata import read_run
+    from dp_bringup.cli import run_sim
+    from dp_bringup.graph import SimOptions, node_specs
+
+    params, _ = _cell(202)
+    plant_file = tmp_path / "cell202.yaml"
+    dp_model.save_params(plant_file, params, {"cell": 202})
+    opts = SimOptions(robot="pendubot", mode="compliant", duration_s=22.0,
+                      plant_params_file=str(plant_file), bag_dir=tmp_path / "bag", in_process=True,
+                      lockstep=True, adapt=True)
+    assert {s.name: s for s in node_specs(opts)}["nmpc"].params["adaptation"] is True
+    out = run_sim(opts, tmp_path, report=True, plot=False, wall_timeout_s=300.0, quiet=True)
+    report = json.loads(Path(out["report_json"]).read_text())
+    run = read_run(out["bag"])
+    assert not report.get("supervisor_tripped", False)
+    assert len(run.command) > 8000 and np.all(run.command.effort[:, 1] == 0.0)   # passive: exactly 0
+    with AnyReader([Path(out["bag"])]) as r:
+        cons = [c for c in r.connections if c.topic == "/controller/mode"]
+        msgs = [json.loads(r.deserialize(raw, c.msgtype).data) for c, _, raw in r.messages(cons)]
+    ad = [m["adaptation"] for m in msgs if "adaptation" in m]
+    assert ad and ad[0]["adopted"] and ad[0]["latency_steps"] >= 1
+    assert abs(ad[0]["params"]["P3"] / params.P3 - 1.0) < 0.05
+    modes = [m["to"] for m in msgs if "to" in m]
+    assert "BRAKE" in modes and modes[-1] == "HOLD"
+    q = run.joint_states.position[-1]
+    assert abs((q[0] - math.pi + math.pi) % (2 * math.pi) - math.pi) < 0.05 and abs(q[1]) < 0.05
+
+
+def test_process_executor_adopts_in_real_time_order():
+    """executor: process (the real-time path): the work runs in a child process; the loop keeps
+    running meanwhile and the result is adopted at the first BRAKE update after it is done."""
+    from concurrent.futures import Future
+
+    params, plant_cfg = _cell(202)
+    plant = SimPlant(SimPlantConfig(robot="pendubot", seed=1, **plant_cfg), params)
+    ctrl = build_recovering_controller("pendubot", params=P203,
+                                       adaptation={"enabled": True, "executor": "process"})
+    try:
+        run_closed_loop(plant, ctrl, 8.0, VelocityEstimator(EstimatorConfig()))
+        assert isinstance(ctrl._pending, Future)                 # launched, not yet adopted
+        assert ctrl.adaptations[0]["state"] == "running"
+        ctrl._pending.result(timeout=240)
+        log = run_closed_loop(plant, ctrl, 12.0, VelocityEstimator(EstimatorConfig()))
+    finally:
+        ctrl.close()
+    rec = ctrl.adaptations[0]
+    assert rec["state"] == "done" and rec["adopted"] and rec["t_ready"] >= rec["t_launch"]
+    assert log.exception is None and np.all(log.u[:, 1] == 0.0)
+    e1, e2 = log.final_error()
+    assert e1 < 0.05 and e2 < 0.05
