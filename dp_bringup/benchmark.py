@@ -387,8 +387,22 @@ def summarise(results: list[dict[str, Any]], duration_s: float) -> dict[str, Any
         "max_abs_u_passive_nm": max((r["max_abs_u_passive_nm"] for r in ok), default=None),
         "recovery_after_reset_s": [None if v is None else float(v) for v in rec],
         "recovery_by_type": by_type,
+        "adaptation": _adaptation_summary(ok),
         "duration_s": duration_s,
     }
+
+
+def _adaptation_summary(ok: list[dict[str, Any]]) -> dict[str, Any]:
+    """Online identifications over the trials: how many, adopted, when the first was adopted."""
+    recs = [a for r in ok for a in r.get("adaptations", []) if a.get("state") == "done"]
+    first = [min(a["t_ready"] for a in r["adaptations"] if a.get("adopted"))
+             for r in ok if any(a.get("adopted") for a in r.get("adaptations", []))]
+    work = np.array([a["wall_s"] for a in recs if "wall_s" in a])
+    return {"identifications": len(recs), "adopted": sum(bool(a.get("adopted")) for a in recs),
+            "trials_adopted": len(first),
+            "first_adoption_s_median": float(np.median(first)) if first else None,
+            "work_s_median": float(np.median(work)) if work.size else None,
+            "work_s_max": float(work.max()) if work.size else None}
 
 
 def format_table(summaries: dict[str, dict[str, Any]], cells: list[int], protocol: str, duration_s: float
@@ -432,7 +446,14 @@ def format_table(summaries: dict[str, dict[str, Any]], cells: list[int], protoco
                 lines.append(f"  {r:<9} {typ:<6} n={b['count']:<3} recovered {b['recovered']:<3} "
                              f"(never left upright {b['stayed_upright']}), median {f2(b['median_s'])} s, "
                              f"p90 {f2(b['p90_s'])} s, max {f2(b['max_s'])} s")
-    del n
+    ads = {r: summaries[r].get("adaptation") or {} for r in robots}
+    if any(a.get("identifications") for a in ads.values()):
+        lines += ["", "Online identification (dp_nmpc/adapt.py; adopted only while braking):"]
+        for r, a in ads.items():
+            lines.append(f"  {r:<9} {a['identifications']} identifications, {a['adopted']} adopted, in "
+                         f"{a['trials_adopted']} of {n[r]} trials; first adoption at median "
+                         f"{f2(a['first_adoption_s_median'])} s; work median {f2(a['work_s_median'])} s, "
+                         f"max {f2(a['work_s_max'])} s (wall, counted as simulated time)")
     return "\n".join(lines)
 
 

@@ -12,21 +12,28 @@ lets the controller commission the cell it runs on from its own closed-loop data
    the cell is unknown, so the fit is repeated with the commands delayed by each of
    ``latency_steps`` updates and the lowest cost wins; windows hit by something the model
    cannot explain (a push, an organizer reset) are dropped as outliers and the fit repeated.
-3. If the identified model explains the data clearly better than the current one, a new
-   reference is planned for it (``replan``): the current reference, time-scaled by
-   sqrt(inertia ratio / gravity ratio) and torque-scaled by the gravity ratio (the exact
-   similarity transform when only those two change), seeds the spec's swing-up OCP
-   (``dp_reference``) for the identified model; if IPOPT does not converge, the scaled
-   reference itself is used.
+3. If the identified model explains the data clearly better than the current one and an
+   inertia or gravity term moved by ``min_param_change``, a new reference is planned for it
+   (``replan_by_simulation``): the current reference, time-scaled by sqrt(inertia ratio /
+   gravity ratio) and torque-scaled by the gravity ratio (the exact similarity transform when
+   only those two change), is tracked by the NMPC on a simulated plant of the identified model
+   with the identified delay; the first time factor whose simulation swings up and settles
+   gives the new reference (the simulated node states and torques).  ``replan: ocp`` instead
+   seeds the spec's swing-up OCP (``dp_reference``) with the scaled reference (slow: 24-192 s,
+   and it often does not converge; the scaled reference is then used).
 4. At the next update in ``BRAKE`` after the result is ready, the NMPC is rebuilt with the
-   identified model and the new reference, and the next swing-up uses them.
+   identified model and the new reference (delay compensation and bounds adapted, see
+   ``adopted_nmpc_overrides``), and the next swing-up uses them.  The estimator should predict
+   with the same model: the node graph passes it on ``/controller/model``; the lock-step
+   ``dp_bringup.closed_loop`` calls ``VelocityEstimator.set_params``.
 
 Timing: with ``executor: process`` the work runs in a child process and is adopted when it is
 done.  In lock-step simulation (``executor: inline``) it runs inside the update (the plant
 waits) and its result is adopted only once the simulated time has advanced by the measured
 wall time of the work: the same delay a background process on a free core would have.
 
-Every adaptation is recorded in ``adaptations`` (times, delay, costs, parameters, OCP status).
+Every identification is recorded in ``adaptations`` (times, delay, costs, parameters,
+re-planning status, whether it was adopted).
 """
 
 from __future__ import annotations
@@ -35,7 +42,7 @@ import dataclasses
 import math
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -66,6 +73,7 @@ class AdaptationConfig:
                                       # fit absorbs sensor lag and delay into 1-2 % changes even
                                       # on the cell the model came from (measured on cell 203)
     max_adaptations: int = 2          # identifications adopted per run
+    max_identifications: int = 5      # identifications per run (adopted or not)
     min_gap_s: float = 10.0           # simulated/real time between two identifications
     fit_max_iter: int = 100           # IPOPT iterations of each fit
     max_torque_nm: float = 0.145      # cap of the widened NMPC torque bound (platform: 0.15)
@@ -97,7 +105,7 @@ class AdaptationConfig:
         v = dict(values)
         if "latency_steps" in v:
             v["latency_steps"] = tuple(int(k) for k in v["latency_steps"])
-        for k in ("max_adaptations", "fit_max_iter", "ocp_max_iter"):
+        for k in ("max_adaptations", "max_identifications", "fit_max_iter", "ocp_max_iter"):
             if k in v:
                 v[k] = int(v[k])
         return cls(**v)
@@ -105,15 +113,9 @@ class AdaptationConfig:
 
 def load_adaptation_config(robot: str, path: str | None = None, **overrides: Any) -> AdaptationConfig:
     """The ``adaptation:`` section of ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
-    from .config import read_config_file
+    from .config import load_section
 
-    p, doc = read_config_file(robot, path)
-    values = dict(doc.get("adaptation") or {})
-    values.update(overrides)
-    try:
-        return AdaptationConfig.from_dict(values)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{p}: adaptation: {e}") from e
+    return load_section(robot, "adaptation", AdaptationConfig.from_dict, path, **overrides)
 
 
 # ---------------------------------------------------------------------- identification
@@ -121,6 +123,8 @@ def load_adaptation_config(robot: str, path: str | None = None, **overrides: Any
 
 @dataclass
 class Identification:
+    """Result of ``identify``: the fitted model, the chosen command delay and the fit costs."""
+
     params: BaseParams
     latency_steps: int
     cost: float              # per-transition cost of the identified model (kept windows)
@@ -157,7 +161,7 @@ def identify(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
     None when the log has too few moving windows for a fit.
     """
     from dp_sysid.config import load_fit_config
-    from dp_sysid.fit import _objective, fit
+    from dp_sysid.fit import fit, window_objective
 
     t0 = time.perf_counter()
     period = float(np.median(np.diff(t)))
@@ -176,13 +180,13 @@ def identify(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
     assert best is not None
     _, shift, p, wins = best
     # Outliers: windows the fitted model cannot explain (an external push or reset).
-    _, obj = _objective(wins, length, cfg, cfg.velocity_scale_rad_s, 0.0)
+    obj = window_objective(wins, cfg)
     mse = obj.trajectory_mse(p.to_vector())
     tot = np.array([float(np.sum(mse[w.name])) for w in wins])
     keep = [w for w, m in zip(wins, tot, strict=True) if m <= config.outlier_factor * np.median(tot)]
     if len(keep) < len(wins) and len(keep) >= 3:
         p = fit(keep, p, cfg, progress=False).params
-    _, obj = _objective(keep, length, cfg, cfg.velocity_scale_rad_s, 0.0)
+    obj = window_objective(keep, cfg)
     return Identification(params=p, latency_steps=shift, cost=float(obj.cost(p.to_vector())),
                           cost_current=float(obj.cost(current.to_vector())), windows=len(keep),
                           dropped=len(wins) - len(keep), fit_time_s=time.perf_counter() - t0)
@@ -220,6 +224,8 @@ def scaled_reference(X: np.ndarray, U: np.ndarray, swing_up_nodes: int, dt: floa
 
 @dataclass
 class Replan:
+    """A new reference (X (4, n), U (2, n-1) with the hold) and how it was obtained."""
+
     X: np.ndarray
     U: np.ndarray
     converged: bool
@@ -427,9 +433,10 @@ def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
             else:
                 rp = replan(ident.params, robot, mode, X, U, swing_up_nodes, dt, reference_params,
                             config.ocp_max_iter)
-            out.update({"X": rp.X, "U": rp.U, "ocp_converged": rp.converged, "ocp_status": rp.status,
+            out.update({"X": rp.X, "U": rp.U, "replan": config.replan,
+                        "replan_converged": rp.converged, "replan_status": rp.status,
                         "sigma": rp.sigma, "torque_scale": rp.torque_scale,
-                        "swing_up_s": rp.duration_s, "ocp_time_s": rp.solve_time_s})
+                        "swing_up_s": rp.duration_s, "replan_time_s": rp.solve_time_s})
     out["wall_s"] = time.perf_counter() - t_start
     return out
 
@@ -554,6 +561,7 @@ class AdaptiveController(RecoveringController):
         c = self.adaptation
         if (not c.enabled or self._pending is not None or self.mode != BRAKE
                 or self._lost_swing_ups == 0 or self._adopted >= c.max_adaptations
+                or len(self.adaptations) >= c.max_identifications
                 or t - self._last_launch < c.min_gap_s or self._moving_s() < c.min_data_s):
             return
         self._lost_swing_ups = 0
@@ -577,12 +585,6 @@ class AdaptiveController(RecoveringController):
             self._pool = None
 
 
-def adaptation_record(config: AdaptationConfig) -> dict[str, Any]:
-    d = asdict(config)
-    d["latency_steps"] = list(config.latency_steps)
-    return d
-
-
 __all__ = ["AdaptationConfig", "AdaptiveController", "Identification", "Replan",
-           "adaptation_record", "commission", "identify", "load_adaptation_config", "replan",
-           "scaled_reference", "similarity_scales"]
+           "adopted_nmpc_overrides", "commission", "identify", "load_adaptation_config", "replan",
+           "replan_by_simulation", "scaled_reference", "similarity_scales", "simulate_tracking"]

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
 
 from dp_model.robots import ASSIST_LIMIT_NM, MAIN_TORQUE_LIMIT_NM, get_robot
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,19 @@ def read_config_file(robot: str, path: str | Path | None = None) -> tuple[Path, 
     if not p.is_file():
         raise FileNotFoundError(f"{p}: NMPC config file not found")
     return p, yaml.safe_load(p.read_text()) or {}
+
+
+def load_section(robot: str, section: str, factory: Callable[[dict[str, Any]], T],
+                 path: str | Path | None = None, **overrides: Any) -> T:
+    """``factory(values)`` of one section of the robot file (then ``overrides``); a bad value
+    raises ValueError naming the file and the section."""
+    p, doc = read_config_file(robot, path)
+    values = dict(doc.get(section) or {})
+    values.update(overrides)
+    try:
+        return factory(values)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{p}: {section}: {e}") from e
 
 
 def load_config(robot: str, mode: str = "compliant", path: str | Path | None = None,

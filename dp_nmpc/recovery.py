@@ -308,15 +308,9 @@ def build_recovering_controller(robot: str, mode: str = "compliant", params: Any
 
 def load_recovery_config(robot: str, path: str | None = None, **overrides: Any) -> RecoveryConfig:
     """The ``recovery:`` section of ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
-    from .config import read_config_file
+    from .config import load_section
 
-    p, doc = read_config_file(robot, path)
-    values = dict(doc.get("recovery") or {})
-    values.update(overrides)
-    try:
-        return RecoveryConfig.from_dict(values)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{p}: recovery: {e}") from e
+    return load_section(robot, "recovery", RecoveryConfig.from_dict, path, **overrides)
 
 
 __all__ = ["BRAKE", "HOLD", "MODE_CODES", "SWING_UP", "RecoveringController", "RecoveryConfig",

@@ -323,6 +323,12 @@ def _objective(trajs: list[Trajectory], length: int, cfg: FitConfig, velocity_sc
     return ws, Objective(ws, math.radians(cfg.angle_scale_deg), velocity_scale)
 
 
+def window_objective(trajs: list[Trajectory], cfg: FitConfig) -> Objective:
+    """The stage-1 objective ``fit`` minimises for ``trajs`` (its cost, per-trajectory MSE and
+    Gauss-Newton terms at any parameter vector)."""
+    return _objective(trajs, cfg.window_steps, cfg, cfg.velocity_scale_rad_s, cfg.rest_velocity_rad_s)[1]
+
+
 def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
         progress: bool = True, extra_inits: list[BaseParams] | None = None) -> FitResult:
     """Fit all 12 parameters to ``trajs``; ``init`` sets the bounds and scales and is a start."""

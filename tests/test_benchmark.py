@@ -104,5 +104,9 @@ def test_benchmark_cli_60s_one_trial(tmp_path):
     assert trial["uptime_s"] > 30.0
     meta = json.loads((out / "trials" / "pendubot_203_0.json").read_text())
     assert meta["transitions"][0]["to"] == "SWING_UP"
+    # Online identification is on by default and its records are kept per trial
+    # (tests/test_adapt.py checks what it does on the other cells).
+    assert s["adaptation"]["enabled"] is True and "--adapt" in s["command"]
+    assert isinstance(meta["adaptations"], list) and "adaptations" in trial
     assert (out / "report.txt").read_text().startswith("Simulated benchmark")
     assert (out / "figure.png").stat().st_size > 0

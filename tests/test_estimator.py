@@ -120,3 +120,34 @@ def test_kalman_uses_applied_torque():
             _, dq = est.update(0.005 * k, [0.0, 0.0], [0.0, 0.0], tau)
         outs.append(dq)
     assert outs[1][1] > outs[0][1] + 1e-3
+
+
+def test_set_params_predicts_like_an_estimator_built_with_them():
+    """After ``set_params`` (the model adopted online) the estimate converges to that of an
+    estimator constructed with those parameters, and differs from keeping the old model."""
+    import dp_model
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+
+    new = dp_model.load_shipped().scaled(P1=1.1, P2=0.9, P4=1.1, cf2=2.0)
+    rng = np.random.default_rng(0)
+    t = np.arange(400) * 0.0025
+    q = np.c_[0.8 * np.sin(3 * t), 1.2 * np.sin(5 * t + 0.3)]
+    dq = np.c_[2.4 * np.cos(3 * t), 6.0 * np.cos(5 * t + 0.3)] + rng.normal(0, 0.05, (400, 2))
+    tau = np.c_[np.zeros(400), 0.03 * np.sin(7 * t)]
+    a = VelocityEstimator(EstimatorConfig())
+    b = VelocityEstimator(EstimatorConfig(), params=new)
+    c = VelocityEstimator(EstimatorConfig())
+    for k in range(200):
+        a.update(t[k], q[k], dq[k], tau[k])
+        c.update(t[k], q[k], dq[k], tau[k])
+    a.set_params(new)
+    diff_c = 0.0
+    for k in range(200, 400):
+        ea = a.update(t[k], q[k], dq[k], tau[k])
+        ec = c.update(t[k], q[k], dq[k], tau[k])
+        diff_c = max(diff_c, float(np.abs(ea[1] - ec[1]).max()))
+    for k in range(400):
+        b_state = b.update(t[k], q[k], dq[k], tau[k])
+    assert diff_c > 1e-4                       # the new model changes the estimate
+    # After the switch the two filters converge to the same estimate (same model, same data).
+    np.testing.assert_allclose(ea[1], b_state[1], atol=5e-3)

@@ -53,3 +53,32 @@ def test_state_keeps_input_stamp_unwraps_and_carries_torque(ros):
         ex.shutdown(timeout_sec=1.0)
         est.destroy_node()
         h.destroy_node()
+
+
+def test_follows_the_model_adopted_on_controller_model(ros):
+    """A latched /controller/model (the NMPC's online identification) replaces the Kalman model;
+    a malformed one is logged and ignored."""
+    import json
+
+    from std_msgs.msg import String
+
+    import dp_model
+
+    est = EstimatorNode(context=ros)
+    h = rclpy.create_node("harness_model", context=ros)
+    pub = h.create_publisher(String, topics.CONTROLLER_MODEL, qos.LATCHED)
+    ex = make_executor(ros)
+    ex.add_node(est)
+    ex.add_node(h)
+    new = dp_model.load_shipped().scaled(P1=1.1, P4=0.9)
+    try:
+        assert spin_until(ex, lambda: pub.get_subscription_count() > 0, 5.0)
+        pub.publish(String(data="{not json"))
+        spin_until(ex, lambda: False, 0.3)
+        np.testing.assert_allclose(est.estimator._p, dp_model.load_shipped().to_vector())
+        pub.publish(String(data=json.dumps({"t": 1.0, "params": new.values(), "source": "test"})))
+        assert spin_until(ex, lambda: np.allclose(est.estimator._p, new.to_vector()), 5.0)
+    finally:
+        ex.shutdown(timeout_sec=1.0)
+        est.destroy_node()
+        h.destroy_node()

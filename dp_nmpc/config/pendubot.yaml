@@ -50,3 +50,4 @@ adaptation:
   latency_steps: [0, 1, 2, 3]
   min_improvement: 0.5
   max_adaptations: 2
+  max_identifications: 5   # each costs seconds of work; aio3 resets every 4 s would retrigger it
