@@ -49,7 +49,8 @@ import numpy as np
 
 from dp_model import BaseParams
 
-from .recovery import BRAKE, SWING_UP, RecoveringController
+from .config import check_fields
+from .recovery import BRAKE, SWING_UP, RecoveringController, _wrap, reference_at
 from .rti import RtiController
 
 _INERTIA = ("P1", "P2", "P3", "P6")
@@ -98,10 +99,7 @@ class AdaptationConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> AdaptationConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"AdaptationConfig: unknown field(s) {unknown}")
+        check_fields(cls, values, "AdaptationConfig: unknown field(s)")
         v = dict(values)
         if "latency_steps" in v:
             v["latency_steps"] = tuple(int(k) for k in v["latency_steps"])
@@ -298,10 +296,8 @@ def simulate_tracking(params: BaseParams, X: np.ndarray, U: np.ndarray, dt: floa
         if not np.isfinite(x).all() or np.abs(x[2:]).max() > 40.0:
             ok = False
             break
-        fr = min(t / dt, X.shape[1] - 1.0)
-        i = min(int(fr), X.shape[1] - 2)
-        r = X[:, i] + (fr - i) * (X[:, i + 1] - X[:, i])
-        ep = np.abs((x[:2] - r[:2] + math.pi) % (2 * math.pi) - math.pi)
+        r = reference_at(X, dt, t)
+        ep = np.abs(_wrap(x[:2] - r[:2]))
         if t < n_swing * dt and (ep.max() > pos_tol_rad or np.abs(x[2:] - r[2:]).max() > vel_tol_rad_s):
             ok = False
             break
@@ -314,8 +310,7 @@ def simulate_tracking(params: BaseParams, X: np.ndarray, U: np.ndarray, dt: floa
         f()
         xs[k + 1] = f.outputs[0]
     xe = xs[min(k + 1, steps)] if ok else xs[k]
-    err = float(max(abs((xe[0] - math.pi + math.pi) % (2 * math.pi) - math.pi),
-                    abs((xe[1] + math.pi) % (2 * math.pi) - math.pi)))
+    err = float(max(abs(_wrap(xe[0] - math.pi)), abs(_wrap(xe[1]))))
     ok = ok and err < 0.05 and float(np.abs(xe[2:]).max()) < 0.5
     return ok, xs, us, err
 
@@ -380,8 +375,6 @@ def adopted_nmpc_overrides(ident: Identification, reference_params: BaseParams, 
     velocity bounds widened by the similarity scales (a cell with 10 % more gravity needs 10 %
     more torque for the same swing-up, one with a faster time scale proportionally higher
     speeds), capped at ``max_torque_nm`` below the platform's 0.15 N m."""
-    if nmpc_config is None:
-        return {}
     out: dict[str, float] = {}
     period = nmpc_config.control_period_s
     if config.compensate_latency:
@@ -425,8 +418,7 @@ def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
         else:
             overrides = adopted_nmpc_overrides(ident, reference_params, nmpc_config, config)
             out["nmpc_overrides"] = overrides
-            if nmpc_config is not None:
-                nmpc_config = dataclasses.replace(nmpc_config, **overrides)
+            nmpc_config = dataclasses.replace(nmpc_config, **overrides)
             if config.replan == "simulation":
                 rp = replan_by_simulation(ident.params, ident.latency_steps, X, U, swing_up_nodes,
                                           dt, reference_params, nmpc_config)
@@ -448,7 +440,8 @@ class AdaptiveController(RecoveringController):
     """``RecoveringController`` that identifies its cell online and re-plans (module docstring).
 
     Parameters as ``RecoveringController``, plus ``adaptation`` (AdaptationConfig) and
-    ``reference_params`` (the model the current reference was computed for; default: the RTI's).
+    ``swing_up_nodes`` (the reference's swing-up length; default: the RTI's hold start).  The
+    model the reference was computed for is the RTI's ``params``.
     """
 
     def __init__(self, rti: RtiController, robot: str | None = None, config: Any = None,
@@ -464,26 +457,21 @@ class AdaptiveController(RecoveringController):
 
     def reset(self) -> None:
         if getattr(self, "_base_rti", None) is not None and self.rti is not self._base_rti:
-            self._swap(self._base_rti)
+            self.use_rti(self._base_rti)
         super().reset()
         self._log_t = np.zeros(self._cap)
         self._log_x = np.zeros((self._cap, 4))
         self._log_u = np.zeros((self._cap, 2))
+        self._log_moving = np.zeros(self._cap, dtype=bool)
+        self._moving_n = 0                 # moving samples in the log (kept, not recounted)
         self._n = 0
         self._lost_swing_ups = 0
         self._pending: Future | dict[str, Any] | None = None
-        self._pending_since = 0.0
         self._ready_at = math.inf
         self._last_launch = -math.inf
         self.adaptations: list[dict[str, Any]] = []
         self._adopted = 0
         self._just_done: dict[str, Any] | None = None
-
-    def _swap(self, rti: RtiController) -> None:
-        self.rti = rti
-        self.hold_start = rti.hold_start
-        self._Xref = rti.X_ref
-        self._dt = rti.dt
 
     def _enter(self, t: float, mode: str, reason: str) -> None:
         if mode == BRAKE and self.mode == SWING_UP:
@@ -493,6 +481,9 @@ class AdaptiveController(RecoveringController):
     def _record(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
         k = self._n % self._cap
         self._log_t[k], self._log_x[k], self._log_u[k] = t, x, u
+        moving = abs(x[2]) > self.adaptation.moving_rad_s or abs(x[3]) > self.adaptation.moving_rad_s
+        self._moving_n += int(moving) - int(self._log_moving[k])   # the overwritten sample leaves
+        self._log_moving[k] = moving
         self._n += 1
 
     def log_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -502,11 +493,8 @@ class AdaptiveController(RecoveringController):
         return self._log_t[idx].copy(), self._log_x[idx].copy(), self._log_u[idx].copy()
 
     def _moving_s(self) -> float:
-        n = min(self._n, self._cap)
-        if n == 0:
-            return 0.0
-        moving = np.abs(self._log_x[:n, 2:]).max(axis=1) > self.adaptation.moving_rad_s
-        return float(moving.sum()) * self.rti.config.control_period_s
+        """Logged time with some |dq| above ``moving_rad_s``, s."""
+        return self._moving_n * self.rti.config.control_period_s
 
     def _launch(self, t: float) -> None:
         c = self.adaptation
@@ -515,7 +503,6 @@ class AdaptiveController(RecoveringController):
         args = (tl, xl, ul, self.rti.params, self.robot.name, base.config.mode, base.X_ref,
                 base.U_ref, self._base_nodes, base.dt, base.params, c, base.config)
         self._last_launch = t
-        self._pending_since = t
         self.adaptations.append({"t_launch": float(t), "state": "running"})
         if c.executor == "process":
             if self._pool is None:
@@ -552,7 +539,7 @@ class AdaptiveController(RecoveringController):
                                                              "t": float(t)})
             cfg = dataclasses.replace(self._base_rti.config, **res.get("nmpc_overrides", {}))
             rti = RtiController(params, res["X"], res["U"], self._base_rti.dt, cfg)
-            self._swap(rti)
+            self.use_rti(rti)
             self._adopted += 1
             self._lost_swing_ups = 0
             rec["adopted"] = True

@@ -100,6 +100,13 @@ def read_config_file(robot: str, path: str | Path | None = None) -> tuple[Path, 
     return p, yaml.safe_load(p.read_text()) or {}
 
 
+def check_fields(cls: type, values: dict[str, Any], message: str) -> None:
+    """ValueError ``"{message} [names]"`` if ``values`` has keys that are not fields of ``cls``."""
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ValueError(f"{message} {unknown}")
+
+
 def load_section(robot: str, section: str, factory: Callable[[dict[str, Any]], T],
                  path: str | Path | None = None, **overrides: Any) -> T:
     """``factory(values)`` of one section of the robot file (then ``overrides``); a bad value
@@ -118,10 +125,7 @@ def load_config(robot: str, mode: str = "compliant", path: str | Path | None = N
     """Per-robot defaults from ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
     p, doc = read_config_file(robot, path)
     values = doc.get("nmpc", doc)
-    known = {f.name for f in dataclasses.fields(NmpcConfig)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"{p}: unknown NMPC config field(s) {unknown}")
+    check_fields(NmpcConfig, values, f"{p}: unknown NMPC config field(s)")
     values = {**values, "robot": robot, "mode": mode, **overrides}
     hints = {f.name: f.type for f in dataclasses.fields(NmpcConfig)}
     for k, v in values.items():  # YAML 1.1 reads "1e5" as a string: coerce by field type

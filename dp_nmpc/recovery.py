@@ -49,6 +49,7 @@ import numpy as np
 
 from dp_model.robots import get_robot
 
+from .config import check_fields
 from .rti import STATUS_NAN_STATE, STATUS_OK, RtiController
 
 SWING_UP = "SWING_UP"
@@ -90,15 +91,23 @@ class RecoveryConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> RecoveryConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"RecoveryConfig: unknown field(s) {unknown}")
+        check_fields(cls, values, "RecoveryConfig: unknown field(s)")
         return cls(**{k: float(v) if k != "max_qp_failures" else int(v) for k, v in values.items()})
 
 
 def _wrap(a: Any) -> Any:
     return (np.asarray(a, dtype=float) + math.pi) % (2 * math.pi) - math.pi
+
+
+def reference_at(X: np.ndarray, dt: float, tau: float) -> np.ndarray:
+    """State (4,) of the reference X (4, n) on the ``dt`` grid at ``tau`` s, linearly
+    interpolated between nodes; before the start the first node, after the end the last."""
+    f = max(tau, 0.0) / dt
+    n = X.shape[1]
+    i = min(int(math.floor(f)), n - 1)
+    if i >= n - 1:
+        return X[:, -1].copy()
+    return X[:, i] + (f - i) * (X[:, i + 1] - X[:, i])
 
 
 class RecoveringController:
@@ -124,10 +133,15 @@ class RecoveringController:
         if start_mode not in (None, SWING_UP, BRAKE):
             raise ValueError(f"start_mode must be None, {SWING_UP!r} or {BRAKE!r}, got {start_mode!r}")
         self.start_mode = start_mode
+        self.use_rti(rti)
+        self.reset()
+
+    def use_rti(self, rti: RtiController) -> None:
+        """Track with ``rti`` (its reference, hold start and node spacing) from now on."""
+        self.rti = rti
         self.hold_start = rti.hold_start
         self._Xref = rti.X_ref
         self._dt = rti.dt
-        self.reset()
 
     # ------------------------------------------------------------------ state
 
@@ -165,13 +179,7 @@ class RecoveringController:
     def reference_state(self, t: float) -> np.ndarray:
         """Reference state (4,) at the RTI's reference time ``t - t0`` (interpolated)."""
         t0 = self.rti.t0
-        f = 0.0 if t0 is None else max(t - t0, 0.0) / self._dt
-        n = self._Xref.shape[1]
-        i = min(int(math.floor(f)), n - 1)
-        if i >= n - 1:
-            return self._Xref[:, -1].copy()
-        fr = f - i
-        return self._Xref[:, i] + fr * (self._Xref[:, i + 1] - self._Xref[:, i])
+        return reference_at(self._Xref, self._dt, 0.0 if t0 is None else t - t0)
 
     def _check(self, t: float, x: np.ndarray) -> None:
         """Mode transitions for the state ``x`` measured at ``t`` (before the command)."""
