@@ -312,6 +312,8 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
         "swing_ups": ctrl.swing_ups, "mode_transitions": len(ctrl.transitions),
         "adaptations": [{k: v for k, v in a.items() if k != "params"}
                         for a in getattr(ctrl, "adaptations", [])],
+        "candidate_switches": getattr(ctrl, "switches", []),
+        "candidates": [c.record() for c in getattr(ctrl, "candidates", [])],
         "recoveries": rec, "disturbances": dist, "wall_s": time.perf_counter() - t_wall,
         "npz": str(base.with_suffix(".npz")),
     }
@@ -399,6 +401,7 @@ def _adaptation_summary(ok: list[dict[str, Any]]) -> dict[str, Any]:
              for r in ok if any(a.get("adopted") for a in r.get("adaptations", []))]
     work = np.array([a["wall_s"] for a in recs if "wall_s" in a])
     return {"identifications": len(recs), "adopted": sum(bool(a.get("adopted")) for a in recs),
+            "candidate_switches": sum(len(r.get("candidate_switches", [])) for r in ok),
             "trials_adopted": len(first),
             "first_adoption_s_median": float(np.median(first)) if first else None,
             "work_s_median": float(np.median(work)) if work.size else None,
@@ -428,6 +431,7 @@ def format_table(summaries: dict[str, dict[str, Any]], cells: list[int], protoco
     lines += [
         row("Zero-score trials", lambda s: f"{s['zero_score_trials']} / {s['trials']}"),
         row("Status SUCCESS / FAILED", lambda s: f"{s['status']['SUCCESS']} / {s['status']['FAILED']}"),
+        row("Trials that raised (not scored)", lambda s: str(len(s["errors"]))),
         row("Velocity-limit exceptions", lambda s: str(s["exceptions"]["velocity"])),
         row("Torque-limit exceptions", lambda s: str(s["exceptions"]["torque"])),
         row(f"Mean fraction of {duration_s:g} s",
@@ -453,7 +457,8 @@ def format_table(summaries: dict[str, dict[str, Any]], cells: list[int], protoco
             lines.append(f"  {r:<9} {a['identifications']} identifications, {a['adopted']} adopted, in "
                          f"{a['trials_adopted']} of {n[r]} trials; first adoption at median "
                          f"{f2(a['first_adoption_s_median'])} s; work median {f2(a['work_s_median'])} s, "
-                         f"max {f2(a['work_s_max'])} s (wall, counted as simulated time)")
+                         f"max {f2(a['work_s_max'])} s (wall, counted as simulated time); "
+                         f"{a.get('candidate_switches', 0)} candidate switches after lost swing-ups")
     return "\n".join(lines)
 
 

@@ -26,6 +26,12 @@ lets the controller commission the cell it runs on from its own closed-loop data
    ``adopted_nmpc_overrides``), and the next swing-up uses them.  The estimator should predict
    with the same model: the node graph passes it on ``/controller/model``; the lock-step
    ``dp_bringup.closed_loop`` calls ``VelocityEstimator.set_params``.
+5. One identification gives one ``Candidate`` per ``gravity_factors`` entry (the identified
+   model with P4, P5 times the factor, and its own reference): a fit from a few seconds of data
+   is 1-4 % off, and the acrobot's swing-up fails on 1.5 %.  Every swing-up is credited to the
+   candidate in use; after ``switch_after_failures`` lost swing-ups in a row the best other
+   candidate by its Laplace success estimate takes over, and while nothing has worked the
+   controller identifies again from the longer log.
 
 Timing: with ``executor: process`` the work runs in a child process and is adopted when it is
 done.  In lock-step simulation (``executor: inline``) it runs inside the update (the plant
@@ -50,7 +56,7 @@ import numpy as np
 from dp_model import BaseParams
 
 from .config import check_fields
-from .recovery import BRAKE, SWING_UP, RecoveringController, _wrap, reference_at
+from .recovery import BRAKE, HOLD, SWING_UP, RecoveringController, _wrap, reference_at
 from .rti import RtiController
 
 _INERTIA = ("P1", "P2", "P3", "P6")
@@ -73,8 +79,14 @@ class AdaptationConfig:
     min_param_change: float = 0.03    # ... and an inertia or gravity term moved by this much: the
                                       # fit absorbs sensor lag and delay into 1-2 % changes even
                                       # on the cell the model came from (measured on cell 203)
-    max_adaptations: int = 2          # identifications adopted per run
-    max_identifications: int = 5      # identifications per run (adopted or not)
+    max_adaptations: int = 4          # identifications adopted per run
+    max_identifications: int = 8      # identifications per run (adopted or not)
+    # Candidates per adopted identification: the identified model with its gravity terms (P4, P5)
+    # times each factor, each with its own re-planned reference.  The acrobot's swing-up fails on
+    # a 1.5 % gravity error, about what 9 s of closed-loop data identifies (measured on the
+    # cell-201 benchmark logs); which way the error goes is not known, so the controller tries.
+    gravity_factors: tuple[float, ...] = (1.0, 1.03, 0.97)
+    switch_after_failures: int = 2    # lost swing-ups in a row before another candidate is tried
     min_gap_s: float = 10.0           # simulated/real time between two identifications
     fit_max_iter: int = 100           # IPOPT iterations of each fit
     max_torque_nm: float = 0.145      # cap of the widened NMPC torque bound (platform: 0.15)
@@ -90,12 +102,18 @@ class AdaptationConfig:
             raise ValueError(f"AdaptationConfig.replan must be 'simulation' or 'ocp', got {self.replan!r}")
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ("enabled", "executor", "latency_steps", "replan", "compensate_latency"):
+            if f.name in ("enabled", "executor", "latency_steps", "replan", "compensate_latency",
+                          "gravity_factors"):
                 continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"AdaptationConfig.{f.name} must be a finite number >= 0, got {v!r}")
         if not self.latency_steps or any(int(k) < 0 for k in self.latency_steps):
             raise ValueError("AdaptationConfig.latency_steps must be a non-empty list of delays >= 0")
+        if not self.gravity_factors or not all(0.5 < float(k) < 2.0 for k in self.gravity_factors):
+            raise ValueError("AdaptationConfig.gravity_factors must be a non-empty list of factors "
+                             f"in (0.5, 2), got {self.gravity_factors!r}")
+        if self.switch_after_failures < 1:
+            raise ValueError("AdaptationConfig.switch_after_failures must be >= 1")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> AdaptationConfig:
@@ -103,7 +121,10 @@ class AdaptationConfig:
         v = dict(values)
         if "latency_steps" in v:
             v["latency_steps"] = tuple(int(k) for k in v["latency_steps"])
-        for k in ("max_adaptations", "max_identifications", "fit_max_iter", "ocp_max_iter"):
+        if "gravity_factors" in v:
+            v["gravity_factors"] = tuple(float(k) for k in v["gravity_factors"])
+        for k in ("max_adaptations", "max_identifications", "fit_max_iter", "ocp_max_iter",
+                  "switch_after_failures"):
             if k in v:
                 v[k] = int(v[k])
         return cls(**v)
@@ -387,9 +408,15 @@ def adopted_nmpc_overrides(ident: Identification, reference_params: BaseParams, 
 
 def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams, robot: str,
                mode: str, X: np.ndarray, U: np.ndarray, swing_up_nodes: int, dt: float,
-               reference_params: BaseParams, config: AdaptationConfig, nmpc_config: Any = None
-               ) -> dict[str, Any]:
-    """Identify, and re-plan if the identified model is clearly better (child-process safe)."""
+               reference_params: BaseParams, config: AdaptationConfig, nmpc_config: Any = None,
+               failing: bool = False) -> dict[str, Any]:
+    """Identify, and re-plan if the identified model is clearly better (child-process safe).
+
+    ``failing``: the controller's current swing-ups keep failing; then any identified model that
+    explains the data better than the current one is adopted (a fit from more data, its
+    re-planned references differ), without the ``min_improvement`` and ``min_param_change``
+    margins.
+    """
     t_start = time.perf_counter()
     if nmpc_config is None:
         from .config import load_config
@@ -407,9 +434,11 @@ def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
         v, v0 = ident.params.values(), current.values()
         change = max(abs(v[n] / v0[n] - 1.0) for n in (*_INERTIA, *_GRAVITY))
         out["max_inertia_gravity_change"] = change
-        better = (ident.cost < config.min_improvement * ident.cost_current
-                  and change >= config.min_param_change)
+        better = ((ident.cost < config.min_improvement * ident.cost_current
+                   and change >= config.min_param_change)
+                  or (failing and ident.cost < ident.cost_current))
         out["adopt"] = bool(better)
+        out["failing"] = bool(failing)
         if not better:
             out["reason"] = (f"identified model not clearly different: cost {ident.cost:.4g} vs "
                              f"{ident.cost_current:.4g} (adopt below {config.min_improvement:g} x), largest "
@@ -419,12 +448,19 @@ def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
             overrides = adopted_nmpc_overrides(ident, reference_params, nmpc_config, config)
             out["nmpc_overrides"] = overrides
             nmpc_config = dataclasses.replace(nmpc_config, **overrides)
-            if config.replan == "simulation":
-                rp = replan_by_simulation(ident.params, ident.latency_steps, X, U, swing_up_nodes,
-                                          dt, reference_params, nmpc_config)
-            else:
-                rp = replan(ident.params, robot, mode, X, U, swing_up_nodes, dt, reference_params,
-                            config.ocp_max_iter)
+            rps = []
+            for k in config.gravity_factors:
+                pk = ident.params if k == 1.0 else ident.params.scaled(P4=k, P5=k)
+                if config.replan == "simulation":
+                    rps.append((pk, replan_by_simulation(pk, ident.latency_steps, X, U, swing_up_nodes,
+                                                         dt, reference_params, nmpc_config)))
+                else:
+                    rps.append((pk, replan(pk, robot, mode, X, U, swing_up_nodes, dt, reference_params,
+                                           config.ocp_max_iter)))
+            rp = rps[0][1]
+            out["alternatives"] = [{"X": r.X, "U": r.U, "params": pk.values(), "gravity_factor": k,
+                                    "replan_status": r.status, "sigma": r.sigma}
+                                   for k, (pk, r) in zip(config.gravity_factors[1:], rps[1:], strict=True)]
             out.update({"X": rp.X, "U": rp.U, "replan": config.replan,
                         "replan_converged": rp.converged, "replan_status": rp.status,
                         "sigma": rp.sigma, "torque_scale": rp.torque_scale,
@@ -434,6 +470,33 @@ def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
 
 
 # ---------------------------------------------------------------------- the controller
+
+
+@dataclass
+class Candidate:
+    """One (model, reference, NMPC settings) the controller can swing up with, and its record.
+
+    ``tries`` / ``successes``: swing-ups started with it / that reached the upright hold;
+    ``streak``: lost swing-ups in a row since it was last chosen or last succeeded.
+    """
+
+    label: str
+    params: BaseParams
+    X: np.ndarray
+    U: np.ndarray
+    overrides: dict[str, float]
+    rti: RtiController | None = None
+    tries: int = 0
+    successes: int = 0
+    streak: int = 0
+
+    @property
+    def score(self) -> float:
+        """Laplace estimate of its swing-up success rate, (successes + 1) / (tries + 2)."""
+        return (self.successes + 1) / (self.tries + 2)
+
+    def record(self) -> dict[str, Any]:
+        return {"label": self.label, "tries": self.tries, "successes": self.successes}
 
 
 class AdaptiveController(RecoveringController):
@@ -459,6 +522,10 @@ class AdaptiveController(RecoveringController):
         if getattr(self, "_base_rti", None) is not None and self.rti is not self._base_rti:
             self.use_rti(self._base_rti)
         super().reset()
+        b = self._base_rti
+        self.candidates = [Candidate("shipped", b.params, b.X_ref, b.U_ref, {}, rti=b)]
+        self._current = 0
+        self.switches: list[dict[str, Any]] = []
         self._log_t = np.zeros(self._cap)
         self._log_x = np.zeros((self._cap, 4))
         self._log_u = np.zeros((self._cap, 2))
@@ -471,12 +538,54 @@ class AdaptiveController(RecoveringController):
         self._last_launch = -math.inf
         self.adaptations: list[dict[str, Any]] = []
         self._adopted = 0
+        self._want_identification = False
         self._just_done: dict[str, Any] | None = None
 
     def _enter(self, t: float, mode: str, reason: str) -> None:
-        if mode == BRAKE and self.mode == SWING_UP:
-            self._lost_swing_ups += 1
+        if self.mode == SWING_UP and mode in (BRAKE, HOLD):
+            cand = self.candidates[self._current]
+            cand.tries += 1
+            if mode == HOLD:
+                cand.successes += 1
+                cand.streak = 0
+                self._want_identification = False
+            else:
+                cand.streak += 1
+                self._lost_swing_ups += 1
         super()._enter(t, mode, reason)
+
+    @property
+    def failing(self) -> bool:
+        """The candidate in use lost its last ``switch_after_failures`` swing-ups."""
+        return self.candidates[self._current].streak >= self.adaptation.switch_after_failures
+
+    def _use_candidate(self, t: float, index: int, reason: str) -> None:
+        """Swing up with candidate ``index`` from the next swing-up on (called while braking)."""
+        cand = self.candidates[index]
+        if cand.rti is None:
+            cfg = dataclasses.replace(self._base_rti.config, **cand.overrides)
+            cand.rti = RtiController(cand.params, cand.X, cand.U, self._base_rti.dt, cfg)
+        prev = self.candidates[self._current]
+        cand.streak = 0
+        self._current = index
+        self.use_rti(cand.rti)
+        rec = {"t": float(t), "event": "switch", "from": prev.record(), "to": cand.label,
+               "reason": reason}
+        self.switches.append(rec)
+        # "adopted" + "params": the node publishes the model on /controller/model and the
+        # lock-step loop hands it to the estimator, as for an adopted identification.
+        self._just_done = {**rec, "adopted": True, "params": cand.params.values()}
+
+    def _maybe_switch(self, t: float) -> None:
+        """After ``switch_after_failures`` lost swing-ups in a row, the best other candidate by its
+        Laplace success estimate (the newest among equals) takes over."""
+        if self.mode != BRAKE or not self.failing or len(self.candidates) < 2:
+            return
+        others = [i for i in range(len(self.candidates)) if i != self._current]
+        best = max(others, key=lambda i: (self.candidates[i].score, i))
+        cur = self.candidates[self._current]
+        self._use_candidate(t, best, f"{cur.label}: {cur.streak} lost swing-ups in a row "
+                                     f"({cur.successes}/{cur.tries} upright)")
 
     def _record(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
         k = self._n % self._cap
@@ -496,12 +605,12 @@ class AdaptiveController(RecoveringController):
         """Logged time with some |dq| above ``moving_rad_s``, s."""
         return self._moving_n * self.rti.config.control_period_s
 
-    def _launch(self, t: float) -> None:
+    def _launch(self, t: float, failing: bool = False) -> None:
         c = self.adaptation
         tl, xl, ul = self.log_arrays()
         base = self._base_rti
         args = (tl, xl, ul, self.rti.params, self.robot.name, base.config.mode, base.X_ref,
-                base.U_ref, self._base_nodes, base.dt, base.params, c, base.config)
+                base.U_ref, self._base_nodes, base.dt, base.params, c, base.config, failing)
         self._last_launch = t
         self.adaptations.append({"t_launch": float(t), "state": "running"})
         if c.executor == "process":
@@ -531,32 +640,56 @@ class AdaptiveController(RecoveringController):
             res = self._pending
         self._pending = None
         rec = self.adaptations[-1]
-        rec.update({k: v for k, v in res.items() if k not in ("X", "U")})
+        rec.update({k: v for k, v in res.items() if k not in ("X", "U", "alternatives")})
         rec.update({"state": "done", "t_ready": float(t), "adopted": False})
         self._just_done = rec
         if res.get("adopt"):
             params = BaseParams(**res["params"], provenance={"source": "online identification",
                                                              "t": float(t)})
-            cfg = dataclasses.replace(self._base_rti.config, **res.get("nmpc_overrides", {}))
-            rti = RtiController(params, res["X"], res["U"], self._base_rti.dt, cfg)
-            self.use_rti(rti)
+            ov = dict(res.get("nmpc_overrides", {}))
             self._adopted += 1
+            first = len(self.candidates)
+            refs = [{"X": res["X"], "U": res["U"], "params": None}, *res.get("alternatives", [])]
+            for j, r in enumerate(refs):
+                pj = params if r["params"] is None else BaseParams(**r["params"], provenance={
+                    "source": "online identification, gravity terms x "
+                              f"{r.get('gravity_factor', 1.0):g}", "t": float(t)})
+                self.candidates.append(Candidate(f"id{self._adopted}.{j}", pj, r["X"], r["U"], ov))
+            prev = self.candidates[self._current]
+            self._use_candidate(t, first, "identification adopted")
+            self.switches.pop()            # recorded as the identification, not as a switch
+            self._just_done = rec
+            self._want_identification = False
             self._lost_swing_ups = 0
             rec["adopted"] = True
+            rec["candidates"] = len(refs)
+            rec["replaced"] = prev.record()
 
     def _maybe_launch(self, t: float) -> None:
+        """Identify after the first lost swing-up; once a model is adopted, only when the candidate
+        in use keeps failing and no other candidate has succeeded more often than failed (a
+        working candidate is never replaced by an untried one)."""
         c = self.adaptation
-        if (not c.enabled or self._pending is not None or self.mode != BRAKE
-                or self._lost_swing_ups == 0 or self._adopted >= c.max_adaptations
+        wanted = self._lost_swing_ups > 0 if self._adopted == 0 else self._want_identification
+        if (not c.enabled or self._pending is not None or self.mode != BRAKE or not wanted
+                or self._adopted >= c.max_adaptations
                 or len(self.adaptations) >= c.max_identifications
                 or t - self._last_launch < c.min_gap_s or self._moving_s() < c.min_data_s):
             return
         self._lost_swing_ups = 0
-        self._launch(t)
+        self._launch(t, failing=self._adopted > 0)
+        self._want_identification = False
 
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         if self.adaptation.enabled:
             self._poll(t)
+            if self.mode == BRAKE and self.failing and not any(
+                    cand.successes and cand.score >= 0.5
+                    for i, cand in enumerate(self.candidates) if i != self._current):
+                # More data gives a better fit (the first, from 4 s, was 1-4 % off on the
+                # cell-201 benchmark logs): identify again while the untried candidates are tried.
+                self._want_identification = True
+            self._maybe_switch(t)
         u, info = super().feedback(t, x)
         info["adaptation"], self._just_done = self._just_done, None   # once, for /controller/mode
         if self.adaptation.enabled:
@@ -572,6 +705,7 @@ class AdaptiveController(RecoveringController):
             self._pool = None
 
 
-__all__ = ["AdaptationConfig", "AdaptiveController", "Identification", "Replan",
+__all__ = ["AdaptationConfig", "AdaptiveController", "Candidate", "Identification", "Replan",
            "adopted_nmpc_overrides", "commission", "identify", "load_adaptation_config", "replan",
-           "replan_by_simulation", "scaled_reference", "similarity_scales", "simulate_tracking"]
+           "replan_by_simulation", "scaled_reference", "similarity_scales",
+           "simulate_tracking"]

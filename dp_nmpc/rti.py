@@ -371,10 +371,16 @@ class RtiController:
         self._fb_xmeas[...] = x
         self._fb_uprev[...] = self.u_prev
         self._fb()
-        self._qp()
+        try:
+            self._qp()
+            ok = math.isfinite(float(self._qp_x.sum()))
+        except RuntimeError:
+            # The QP solver rejects ill-posed data (bounds of +-1e21 from a diverged iterate, seen
+            # once in 16 benchmark trials on acrobot cell 204): a failed QP, not a dead loop; after
+            # max_consecutive_failures the preparation restarts the iterate from the reference.
+            ok = False
         du = self._qp_x
         u = np.zeros(2)
-        ok = math.isfinite(float(du.sum()))
         if ok:
             for c, j in enumerate(self.active):   # nu <= 2 scalars: cheaper than array ops
                 ua = float(self._ubar[c, 0] + du[c])

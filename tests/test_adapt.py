@@ -9,6 +9,9 @@
   3 % and keeps the model (no re-planning).
 - Closed loop: on the simulated cell-202 pendubot the adaptive controller adopts an identified
   model after its lost swing-ups and then swings up and holds, passive torque exactly 0.
+- Candidates: after ``switch_after_failures`` lost swing-ups in a row the controller swings up
+  with the best other (model, reference) by its success record, announces the model (for the
+  estimator) and counts the outcome for the candidate that swung up.
 - Bad settings name the file and the field.
 """
 
@@ -29,6 +32,7 @@ from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
 from dp_nmpc.adapt import (
     AdaptationConfig,
     AdaptiveController,
+    Candidate,
     commission,
     identify,
     load_adaptation_config,
@@ -123,6 +127,53 @@ def test_adaptive_pendubot_swings_up_on_cell_202():
     base = build_recovering_controller("pendubot", params=P203)
     log0 = run_closed_loop(plant, base, 15.0, VelocityEstimator(EstimatorConfig()))
     assert uptime_s(log0.t, log0.q_meas, 0.0025) < 1.0
+
+
+def test_candidate_switch_after_lost_swing_ups():
+    ctrl = build_recovering_controller("pendubot", params=P203,
+                                       adaptation={"enabled": True, "switch_after_failures": 3})
+    base = ctrl.rti
+    other = P203.scaled(P4=1.05, P5=1.05)
+    ctrl.candidates.append(Candidate("other", other, base.X_ref, base.U_ref,
+                                     {"latency_compensation_s": 0.005}))
+    period = base.config.control_period_s
+    rest = np.zeros(4)
+    far = np.array([1.5, 0.0, 0.0, 0.0])        # 1.5 rad from the reference's start: tracking lost
+    t = 0.0
+    switch = None
+
+    def run(x: np.ndarray, n: int) -> None:
+        nonlocal t, switch
+        for _ in range(n):
+            _, info = ctrl.step(t, x)
+            if info.get("adaptation") is not None:
+                switch = info["adaptation"]
+            t += period
+
+    run(rest, 1)
+    assert ctrl.mode == "SWING_UP"
+    for k in range(3):
+        run(far, 1)                              # lost -> BRAKE
+        assert ctrl.mode == "BRAKE" and ctrl.candidates[0].streak == k + 1
+        if k < 2:
+            run(rest, 60)                        # settled -> SWING_UP with the same candidate
+            assert ctrl.mode == "SWING_UP" and ctrl.rti is base and switch is None
+    run(rest, 1)                                 # the next braking update switches
+    assert switch is not None and switch["event"] == "switch" and switch["adopted"] is True
+    assert switch["to"] == "other" and switch["from"] == {"label": "shipped", "tries": 3, "successes": 0}
+    assert switch["params"] == other.values()     # what /controller/model and the estimator get
+    assert ctrl.rti is ctrl.candidates[1].rti and ctrl.rti.params.values() == other.values()
+    assert ctrl.rti.config.latency_compensation_s == 0.005
+    assert ctrl.switches == [{k: v for k, v in switch.items() if k not in ("adopted", "params")}]
+    # The candidate in use is credited with the next swing-up's outcome: track the reference.
+    run(rest, 60)
+    assert ctrl.mode == "SWING_UP"
+    t0 = ctrl.rti.t0
+    while ctrl.mode == "SWING_UP" and t - t0 < 4.0:
+        run(ctrl.reference_state(t), 1)
+    assert ctrl.mode == "HOLD"
+    assert (ctrl.candidates[1].tries, ctrl.candidates[1].successes, ctrl.candidates[1].streak) == (1, 1, 0)
+    assert (ctrl.candidates[0].tries, ctrl.candidates[0].successes) == (3, 0)
 
 
 def test_bad_adaptation_settings_name_file_and_field(tmp_path: Path):

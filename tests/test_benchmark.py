@@ -77,6 +77,19 @@ def test_uptime_and_recovery_on_synthetic_data():
     assert r[0]["recovery_s"] == pytest.approx(1.0) and r[0]["was_upright"]
 
 
+def test_table_counts_a_trial_that_raised():
+    """A trial whose controller raised is not scored, and the table says so (not 'FAILED 0')."""
+    ok = {"name": "acrobot_204_1", "robot": "acrobot", "cell": 204, "uptime_s": 150.0,
+          "uptime_fraction": 0.5, "recoveries": [], "exception": None, "max_abs_dq_rad_s": 30.0,
+          "max_abs_u_nm": 0.14, "max_abs_u_passive_nm": 0.0, "adaptations": []}
+    bad = {"name": "acrobot_204_0", "robot": "acrobot", "cell": 204, "error": "RuntimeError: x"}
+    s = bm.summarise([ok, bad], 300.0)
+    assert s["trials"] == 1 and len(s["errors"]) == 1 and s["uptime_s_mean"] == 150.0
+    table = bm.format_table({"acrobot": s}, [204], "default", 300.0)
+    line = next(ln for ln in table.splitlines() if ln.startswith("Trials that raised"))
+    assert line.split()[-1] == "1"
+
+
 def _independent_uptime(npz) -> float:
     """Uptime recomputed from the recorded measured positions (no benchmark code)."""
     t, q = npz["t"], npz["q_meas"]

@@ -131,6 +131,29 @@ def test_nan_state_gives_zero_command_and_status():
     assert c.failures == 1
 
 
+def test_ill_posed_qp_from_a_diverged_iterate_is_a_failed_update_not_a_crash():
+    """A diverged iterate (seen once in a benchmark trial) gave velocity-row bounds of -2.6e21,
+    which the QP solver rejects with an exception: the update reports a failed QP with a zero
+    command, and the next preparation is well posed again."""
+    from dp_nmpc import STATUS_QP_FAILED
+
+    X, U = _upright_reference()
+    rti = RtiController(P, X, U, 0.02, load_config("acrobot", "compliant"))
+    x = np.array([np.pi, 0.01, 0.0, 0.0])
+    for k in range(3):
+        u, info = rti.step(0.0025 * k, x)
+        assert info["status"] == STATUS_OK
+    rti._Vs[...] = 1e22                        # prepared velocity rows of a diverged iterate
+    with pytest.raises(RuntimeError, match="Ill-posed"):
+        rti._qp_fn(h=np.eye(rti._qp_fn.size1_in(0)), lba=-1e20, uba=-2.6e21,
+                   a=np.zeros(rti._qp_fn.sparsity_in(2).shape), g=0.0, lbx=-1, ubx=1)
+    u, info = rti.feedback(0.0075, x)
+    assert info["status"] == STATUS_QP_FAILED and np.all(u == 0.0) and rti.failures == 1
+    rti.prepare()
+    u, info = rti.step(0.01, x)
+    assert info["status"] == STATUS_OK and np.abs(u).max() > 0.0
+
+
 def test_from_files_refuses_reference_of_other_parameters(tmp_path):
     other = P.scaled(P1=1.01)
     path = dp_model.save_params(tmp_path / "other.yaml", other)

@@ -37,6 +37,10 @@ recovery:
   # estimator's lag in fast elbow passages with a few updates of loop delay (measured on the
   # cell-204 settings: 12 rad/s aborted swing-ups whose position error was 0.02-0.09 rad).
   track_vel_tol_rad_s: 25.0
+  # In SWING_UP / HOLD, |dq| beyond this brakes (default 40). The benchmark (default protocol,
+  # 16 trials) saw the hold whip the elbow to 46.2 rad/s on cell 204 with the guard at 40: the
+  # brake needs the margin to the platform's 50 rad/s.
+  velocity_guard_rad_s: 35.0
   counter_pump_amplitude_rad: 1.0
   counter_pump_velocity_rad_s: 2.0
   counter_pump_kp_nm_rad: 0.03
@@ -63,5 +67,7 @@ adaptation:
   window_s: 0.4
   latency_steps: [0, 1, 2, 3]
   min_improvement: 0.5
-  max_adaptations: 2
-  max_identifications: 5   # each costs seconds of work; aio3 resets every 4 s would retrigger it
+  max_adaptations: 4
+  max_identifications: 8   # each costs seconds of work; aio3 resets every 4 s would retrigger it
+  gravity_factors: [1.0, 1.03, 0.97]   # candidates per adopted identification (see AdaptationConfig)
+  switch_after_failures: 2

@@ -49,5 +49,7 @@ adaptation:
   window_s: 0.4
   latency_steps: [0, 1, 2, 3]
   min_improvement: 0.5
-  max_adaptations: 2
-  max_identifications: 5   # each costs seconds of work; aio3 resets every 4 s would retrigger it
+  max_adaptations: 4
+  max_identifications: 8   # each costs seconds of work; aio3 resets every 4 s would retrigger it
+  gravity_factors: [1.0, 1.03, 0.97]   # candidates per adopted identification (see AdaptationConfig)
+  switch_after_failures: 2
