@@ -286,7 +286,9 @@ class NmpcNode(Node):
             self._mode_pub.publish(String(data=json.dumps({"adaptation": ad}, default=float)))
             if ad.get("adopted"):
                 self._model_pub.publish(String(data=json.dumps(
-                    {"t": t, "params": ad["params"], "source": "online identification"})))
+                    {"t": t, "params": ad["params"],
+                     "source": "candidate switch" if ad.get("event") == "switch"
+                     else "online identification"})))
         try:
             self._prep_time_s = ctrl.prepare() if status != 2 else 0.0
         except Exception as e:  # noqa: BLE001

@@ -105,6 +105,26 @@ def test_commission_keeps_a_model_that_already_fits():
     assert "X" not in out and "not clearly different" in out["reason"]
 
 
+def test_commission_while_failing_adopts_a_better_fit_with_gravity_candidates():
+    """A failing controller takes any fit that explains its data better, even one within 3 % of
+    its model, and gets one reference per gravity factor (P4, P5 scaled, the rest identical)."""
+    log, _ = _closed_loop_log("pendubot", 203, 8.0)
+    ref = load_shipped_reference("pendubot", params=P203)
+    cfg = AdaptationConfig(enabled=True, gravity_factors=(1.0, 1.03, 0.97))
+    out = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
+                     ref.swing_up_nodes, ref.dt, P203, cfg, failing=True)
+    assert out["identified"] and out["failing"] and out["adopt"] is True
+    assert out["cost"] < out["cost_current"] and out["max_inertia_gravity_change"] < 0.03
+    alts = out["alternatives"]
+    assert [a["gravity_factor"] for a in alts] == [1.03, 0.97]
+    for a in alts:
+        for name, v in a["params"].items():
+            k = a["gravity_factor"] if name in ("P4", "P5") else 1.0
+            assert v == pytest.approx(out["params"][name] * k, rel=1e-12)
+        assert a["X"].shape[0] == 4 and a["U"].shape[1] == a["X"].shape[1] - 1
+    assert out["X"].shape[0] == 4
+
+
 def test_adaptive_pendubot_swings_up_on_cell_202():
     params, plant_cfg = _cell(202)
     plant = SimPlant(SimPlantConfig(robot="pendubot", seed=0, **plant_cfg), params)

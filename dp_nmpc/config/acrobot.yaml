@@ -37,9 +37,11 @@ recovery:
   # estimator's lag in fast elbow passages with a few updates of loop delay (measured on the
   # cell-204 settings: 12 rad/s aborted swing-ups whose position error was 0.02-0.09 rad).
   track_vel_tol_rad_s: 25.0
-  # In SWING_UP / HOLD, |dq| beyond this brakes (default 40). The benchmark (default protocol,
-  # 16 trials) saw the hold whip the elbow to 46.2 rad/s on cell 204 with the guard at 40: the
-  # brake needs the margin to the platform's 50 rad/s.
+  # In SWING_UP / HOLD, |dq| beyond this brakes (default 40). A falling hold on cell 204 whips the
+  # elbow: true peak 46.2 rad/s with the guard at 40 (benchmark, default protocol, 16 trials),
+  # 46.9 rad/s with it at 35 (guard tripped at an estimated 36.6 rad/s; the 3-update loop delay
+  # and the fall's own acceleration add the rest). No exception in either; the margin to the
+  # platform's 50 rad/s is thin on that cell.
   velocity_guard_rad_s: 35.0
   counter_pump_amplitude_rad: 1.0
   counter_pump_velocity_rad_s: 2.0
