@@ -559,33 +559,37 @@ class AdaptiveController(RecoveringController):
         """The candidate in use lost its last ``switch_after_failures`` swing-ups."""
         return self.candidates[self._current].streak >= self.adaptation.switch_after_failures
 
-    def _use_candidate(self, t: float, index: int, reason: str) -> None:
+    def _use_candidate(self, index: int) -> None:
         """Swing up with candidate ``index`` from the next swing-up on (called while braking)."""
         cand = self.candidates[index]
         if cand.rti is None:
             cfg = dataclasses.replace(self._base_rti.config, **cand.overrides)
             cand.rti = RtiController(cand.params, cand.X, cand.U, self._base_rti.dt, cfg)
-        prev = self.candidates[self._current]
         cand.streak = 0
         self._current = index
         self.use_rti(cand.rti)
-        rec = {"t": float(t), "event": "switch", "from": prev.record(), "to": cand.label,
-               "reason": reason}
-        self.switches.append(rec)
-        # "adopted" + "params": the node publishes the model on /controller/model and the
-        # lock-step loop hands it to the estimator, as for an adopted identification.
-        self._just_done = {**rec, "adopted": True, "params": cand.params.values()}
 
     def _maybe_switch(self, t: float) -> None:
         """After ``switch_after_failures`` lost swing-ups in a row, the best other candidate by its
-        Laplace success estimate (the newest among equals) takes over."""
+        Laplace success estimate (the newest among equals) takes over; if no other candidate has
+        succeeded more often than failed, the controller also identifies again."""
         if self.mode != BRAKE or not self.failing or len(self.candidates) < 2:
             return
         others = [i for i in range(len(self.candidates)) if i != self._current]
+        if not any(self.candidates[i].successes and self.candidates[i].score >= 0.5 for i in others):
+            # More data gives a better fit (the first, from 4 s, was 1-4 % off on the cell-201
+            # benchmark logs): identify again while the untried candidates are tried.
+            self._want_identification = True
         best = max(others, key=lambda i: (self.candidates[i].score, i))
         cur = self.candidates[self._current]
-        self._use_candidate(t, best, f"{cur.label}: {cur.streak} lost swing-ups in a row "
-                                     f"({cur.successes}/{cur.tries} upright)")
+        self._use_candidate(best)
+        rec = {"t": float(t), "event": "switch", "from": cur.record(), "to": self.candidates[best].label,
+               "reason": f"{cur.label}: {cur.streak} lost swing-ups in a row "
+                         f"({cur.successes}/{cur.tries} upright)"}
+        self.switches.append(rec)
+        # "adopted" + "params": the node publishes the model on /controller/model and the
+        # lock-step loop hands it to the estimator, as for an adopted identification.
+        self._just_done = {**rec, "adopted": True, "params": self.candidates[best].params.values()}
 
     def _record(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
         k = self._n % self._cap
@@ -656,9 +660,7 @@ class AdaptiveController(RecoveringController):
                               f"{r.get('gravity_factor', 1.0):g}", "t": float(t)})
                 self.candidates.append(Candidate(f"id{self._adopted}.{j}", pj, r["X"], r["U"], ov))
             prev = self.candidates[self._current]
-            self._use_candidate(t, first, "identification adopted")
-            self.switches.pop()            # recorded as the identification, not as a switch
-            self._just_done = rec
+            self._use_candidate(first)
             self._want_identification = False
             self._lost_swing_ups = 0
             rec["adopted"] = True
@@ -683,12 +685,6 @@ class AdaptiveController(RecoveringController):
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         if self.adaptation.enabled:
             self._poll(t)
-            if self.mode == BRAKE and self.failing and not any(
-                    cand.successes and cand.score >= 0.5
-                    for i, cand in enumerate(self.candidates) if i != self._current):
-                # More data gives a better fit (the first, from 4 s, was 1-4 % off on the
-                # cell-201 benchmark logs): identify again while the untried candidates are tried.
-                self._want_identification = True
             self._maybe_switch(t)
         u, info = super().feedback(t, x)
         info["adaptation"], self._just_done = self._just_done, None   # once, for /controller/mode
