@@ -399,7 +399,7 @@ def _adaptation_summary(ok: list[dict[str, Any]]) -> dict[str, Any]:
     recs = [a for r in ok for a in r.get("adaptations", []) if a.get("state") == "done"]
     first = [min(a["t_ready"] for a in r["adaptations"] if a.get("adopted"))
              for r in ok if any(a.get("adopted") for a in r.get("adaptations", []))]
-    work = np.array([a["wall_s"] for a in recs if "wall_s" in a])
+    work = np.array([a["cpu_s"] for a in recs if "cpu_s" in a])
     return {"identifications": len(recs), "adopted": sum(bool(a.get("adopted")) for a in recs),
             "candidate_switches": sum(len(r.get("candidate_switches", [])) for r in ok),
             "trials_adopted": len(first),
@@ -457,7 +457,7 @@ def format_table(summaries: dict[str, dict[str, Any]], cells: list[int], protoco
             lines.append(f"  {r:<9} {a['identifications']} identifications, {a['adopted']} adopted, in "
                          f"{a['trials_adopted']} of {n[r]} trials; first adoption at median "
                          f"{f2(a['first_adoption_s_median'])} s; work median {f2(a['work_s_median'])} s, "
-                         f"max {f2(a['work_s_max'])} s (wall, counted as simulated time); "
+                         f"max {f2(a['work_s_max'])} s (CPU, counted as simulated time); "
                          f"{a.get('candidate_switches', 0)} candidate switches after lost swing-ups")
     return "\n".join(lines)
 
@@ -558,6 +558,9 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
           f"(SimPlant -> VelocityEstimator -> "
           f"{'AdaptiveController' if adapt_on else 'RecoveringController'}(RtiController))", flush=True)
     t0 = time.perf_counter()
+    from dp_msgs_py.runtime import CpuSteal
+
+    steal = CpuSteal().start()          # reported: the host's share of the CPU time while it ran
     total_steps = sum(int(round(s.duration_s / 0.0025)) for s in specs)
     results: list[dict[str, Any]] = []
     bar = tqdm(total=total_steps * 0.0025, unit="sim s", disable=quiet or None,
@@ -610,7 +613,7 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
                               else "shipped cell203 throughout"),
         "cell_specs": {str(c): cell_specs[c] for c in run_cells},
         "recovery_overrides": recovery or {}, "adaptation": adaptation,
-        "wall_s": time.perf_counter() - t0,
+        "wall_s": time.perf_counter() - t0, "host_steal_fraction": steal.fraction,
         "robots": summaries,
         "trials": [{k: v for k, v in r.items() if k not in ("disturbances", "traceback")} for r in results],
     }
@@ -621,7 +624,7 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
     summary["uptime_s_mean"] = float(np.mean([r["uptime_s"] for r in ok])) if ok else None
     summary["uptime_fraction_mean"] = float(np.mean([r["uptime_fraction"] for r in ok])) if ok else None
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
-    report = table + f"\n\ncommand: {cmd}\nwall time: {summary['wall_s']:.0f} s\n"
+    report = table + f"\n\ncommand: {cmd}\nwall time: {summary['wall_s']:.0f} s ({steal.describe()})\n"
     if skipped:
         report += "".join(f"skipped: {m}\n" for m in skipped.values())
     (out_dir / "report.txt").write_text(report)

@@ -10,6 +10,8 @@ CloudPendulum bridge's loop thread; on a machine shared with CPU-heavy work a no
 200-400 Hz Python loop waits milliseconds for a core), ``restore_thread_priority`` undoes it.
 ``GcControl`` keeps the garbage collector out of a real-time loop (freeze + disable, collect
 the young generations when the loop is idle; a full collection costs 7-10 ms on this machine).
+``CpuSteal`` measures the share of CPU time a virtual machine's host gave to other guests
+over a span (``/proc/stat`` "steal"): no thread priority inside the guest gets that time back.
 """
 
 from __future__ import annotations
@@ -179,6 +181,55 @@ class GcControl:
         GcControl._depth = max(0, GcControl._depth - 1)
         if GcControl._depth == 0 and self._was_enabled:
             gc.enable()
+
+
+def _cpu_ticks(path: str) -> tuple[int, int] | None:
+    """(steal, total) jiffies of the aggregate ``cpu`` line of ``/proc/stat``; None if unreadable."""
+    try:
+        with open(path) as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if len(fields) < 9 or fields[0] != "cpu":
+        return None
+    ticks = [int(v) for v in fields[1:9]]     # user nice system idle iowait irq softirq steal
+    return ticks[7], sum(ticks)
+
+
+class CpuSteal:
+    """Context manager (or ``start()``): ``fraction`` of all CPU time (every core) stolen by the
+    hypervisor while the block ran (so far, if still open), from ``/proc/stat`` (None where it
+    cannot be read, e.g. not Linux).
+
+    A real-time run in a virtual machine whose host takes 20-35 % of the CPU (measured on this
+    machine's host on a busy day) misses its deadlines at any guest priority.
+    """
+
+    def __init__(self, path: str = "/proc/stat") -> None:
+        self.path = path
+        self._start: tuple[int, int] | None = None
+        self._end: tuple[int, int] | None = None
+
+    def start(self) -> CpuSteal:
+        self._start, self._end = _cpu_ticks(self.path), None
+        return self
+
+    def __enter__(self) -> CpuSteal:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self._end = _cpu_ticks(self.path)
+
+    @property
+    def fraction(self) -> float | None:
+        end = self._end or _cpu_ticks(self.path)
+        if self._start is None or end is None or end[1] <= self._start[1]:
+            return None
+        return (end[0] - self._start[0]) / (end[1] - self._start[1])
+
+    def describe(self) -> str:
+        f = self.fraction
+        return "host steal unknown" if f is None else f"host steal {100 * f:.1f} % of CPU time"
 
 
 def realtime_priority_from_env() -> int:

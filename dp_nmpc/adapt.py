@@ -35,8 +35,11 @@ lets the controller commission the cell it runs on from its own closed-loop data
 
 Timing: with ``executor: process`` the work runs in a child process and is adopted when it is
 done.  In lock-step simulation (``executor: inline``) it runs inside the update (the plant
-waits) and its result is adopted only once the simulated time has advanced by the measured
-wall time of the work: the same delay a background process on a free core would have.
+waits) and its result is adopted only once the simulated time has advanced by the CPU time
+the work took (``time.process_time``): the delay a background process on a free core would
+have.  Not the wall time: that also counts the other benchmark jobs on the same cores and the
+time a virtual machine's host takes away (20-40 % on a busy day here), which would make the
+simulated cell's result depend on the machine's load.
 
 Every identification is recorded in ``adaptations`` (times, delay, costs, parameters,
 re-planning status, whether it was adopted).
@@ -417,7 +420,7 @@ def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
     re-planned references differ), without the ``min_improvement`` and ``min_param_change``
     margins.
     """
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     if nmpc_config is None:
         from .config import load_config
 
@@ -466,6 +469,7 @@ def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
                         "sigma": rp.sigma, "torque_scale": rp.torque_scale,
                         "swing_up_s": rp.duration_s, "replan_time_s": rp.solve_time_s})
     out["wall_s"] = time.perf_counter() - t_start
+    out["cpu_s"] = time.process_time() - cpu_start
     return out
 
 
@@ -627,7 +631,7 @@ class AdaptiveController(RecoveringController):
         else:
             res = commission(*args)
             self._pending = res
-            self._ready_at = t + float(res["wall_s"])
+            self._ready_at = t + float(res["cpu_s"])
 
     def _poll(self, t: float) -> None:
         """Adopt a finished identification (only while braking: the RTI is idle then)."""

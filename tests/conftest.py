@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -10,6 +12,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
 CELL202 = SHARED / "data" / "cloudpendulum" / "cell202"
+# Above this share of CPU time taken by the VM's host, a failed real-time test is skipped as
+# "not a real-time run".  Quiet days measure 0-1 %; the busy day that prompted this, 22-35 %
+# (the bridge loop at SCHED_FIFO 50 then started up to 83 ms late).
+MAX_HOST_STEAL = 0.05
 
 # Nodes sharing a Context talk without discovery; nothing leaves the machine.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "OFF"
@@ -33,3 +39,18 @@ def need_cell202() -> Path:
     if not CELL202.is_dir():
         pytest.skip(f"real CloudPendulum data not found at {CELL202} (shared/ is absent)")
     return CELL202
+
+
+@contextlib.contextmanager
+def unless_host_stole(steal, limit: float = MAX_HOST_STEAL) -> Iterator[None]:
+    """Run a real-time test's assertions; if one fails while the host stole more than ``limit``
+    of the CPU time (``dp_msgs_py.runtime.CpuSteal`` around the run), skip with the measured
+    steal and the failure instead.  With the CPU delivered, a failure fails."""
+    try:
+        yield
+    except AssertionError as e:
+        f = steal.fraction
+        if f is not None and f > limit:
+            pytest.skip(f"not a real-time run: {steal.describe()} (limit {100 * limit:.0f} %); "
+                        f"the failed check: {str(e).splitlines()[0][:400]}")
+        raise

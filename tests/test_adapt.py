@@ -134,7 +134,7 @@ def test_adaptive_pendubot_swings_up_on_cell_202():
     assert log.exception is None
     assert np.all(log.u[:, 1] == 0.0)
     done = [a for a in ctrl.adaptations if a.get("state") == "done"]
-    assert done and done[0]["adopted"] and done[0]["t_ready"] >= done[0]["t_launch"] + done[0]["wall_s"]
+    assert done and done[0]["adopted"] and done[0]["t_ready"] >= done[0]["t_launch"] + done[0]["cpu_s"]
     t_adopt = done[0]["t_ready"]
     assert uptime_s(log.t, log.q_meas, 0.0025) > 10.0
     up = log.t[(np.abs((log.q_meas[:, 0] - math.pi + math.pi) % (2 * math.pi) - math.pi) < 0.2)

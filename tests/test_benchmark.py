@@ -121,5 +121,9 @@ def test_benchmark_cli_60s_one_trial(tmp_path):
     # (tests/test_adapt.py checks what it does on the other cells).
     assert s["adaptation"]["enabled"] is True and "--adapt" in s["command"]
     assert isinstance(meta["adaptations"], list) and "adaptations" in trial
-    assert (out / "report.txt").read_text().startswith("Simulated benchmark")
+    report = (out / "report.txt").read_text()
+    assert report.startswith("Simulated benchmark")
+    # the host's share of the CPU while it ran is reported beside the wall time (Linux)
+    assert s["host_steal_fraction"] is None or 0.0 <= s["host_steal_fraction"] <= 1.0
+    assert "host steal" in report
     assert (out / "figure.png").stat().st_size > 0

@@ -6,6 +6,7 @@ import json
 import time
 
 import numpy as np
+from conftest import unless_host_stole
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -24,7 +25,7 @@ from dp_msgs_py import (
     reference_to_trajectory,
     topics,
 )
-from dp_msgs_py.runtime import make_executor, spin_until
+from dp_msgs_py.runtime import CpuSteal, make_executor, spin_until
 from dp_nmpc.node import NmpcNode
 from dp_reference.reference_file import load_shipped_reference
 
@@ -67,19 +68,21 @@ def test_fixed_latency_sends_at_the_deadline_on_the_absolute_schedule():
         answered.append(time.monotonic() - client._t0)      # session time: answered at once ...
         return [0.0, 0.002], r.stamp_ns
 
-    loop, client, _, _ = _loop(source, client, control_period_s=period, answer_wait_periods=wait,
-                               live_after_answers=0, experiment_time_s=1.0)
+    with CpuSteal() as steal:
+        loop, client, _, _ = _loop(source, client, control_period_s=period, answer_wait_periods=wait,
+                                   live_after_answers=0, experiment_time_s=1.0)
     t_set = np.array([t[0] for t in client.torque_log[1:-1]])   # session time of each set_torque
     assert len(t_set) == len(answered) == loop.iterations
-    # ... but sent at the deadline: a constant latency, 'wait' periods after the scheduled start
-    hold = t_set - np.array(answered)
-    assert 0.8 * wait * period < np.median(hold) < wait * period + 0.5e-3, hold   # + sleep overshoot
-    assert np.percentile(hold, 90) - np.percentile(hold, 10) < 0.2 * period, hold
-    # every send on the grid of the first one (absolute schedule, no drift over 190 periods)
-    k = np.round((t_set - t_set[0]) / period)
-    off = t_set - k * period
-    assert np.percentile(np.abs(off - np.median(off)), 90) < 0.1 * period, off
-    assert loop.iterations + loop.missed_periods >= 0.95 * (1.0 - loop.config.end_margin_s) / period - 2
+    with unless_host_stole(steal):
+        # ... but sent at the deadline: a constant latency, 'wait' periods after the scheduled start
+        hold = t_set - np.array(answered)
+        assert 0.8 * wait * period < np.median(hold) < wait * period + 0.5e-3, hold  # + sleep overshoot
+        assert np.percentile(hold, 90) - np.percentile(hold, 10) < 0.2 * period, hold
+        # every send on the grid of the first one (absolute schedule, no drift over 190 periods)
+        k = np.round((t_set - t_set[0]) / period)
+        off = t_set - k * period
+        assert np.percentile(np.abs(off - np.median(off)), 90) < 0.1 * period, off
+        assert loop.iterations + loop.missed_periods >= 0.95 * (1.0 - loop.config.end_margin_s) / period - 2
 
 
 class _Harness(Node):

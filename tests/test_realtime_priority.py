@@ -133,3 +133,43 @@ def test_cli_realtime_priority(tmp_path):
     a = p.parse_args(["sim", "--robot", "pendubot", "--realtime", "--realtime-priority", "0",
                       "--run-dir", str(tmp_path / "r")])
     assert cli.options_from_args(a)[0].realtime_priority == 0
+
+
+def test_cpu_steal_reads_the_aggregate_line_of_proc_stat(tmp_path):
+    stat = tmp_path / "stat"
+    #                user nice system idle iowait irq softirq steal guest guest_nice
+    stat.write_text("cpu  100 0 20 800 5 0 5 70 0 0\ncpu0 50 0 10 400 2 0 2 35 0 0\n")
+    steal = runtime.CpuSteal(str(stat))
+    with steal:
+        stat.write_text("cpu  160 0 30 880 5 0 5 120 0 0\n")     # +60 +10 +80 idle +50 steal
+    assert steal.fraction == pytest.approx(50 / 200)
+    assert steal.describe() == "host steal 25.0 % of CPU time"
+
+
+def test_cpu_steal_is_unknown_without_proc_stat(tmp_path):
+    with runtime.CpuSteal(str(tmp_path / "absent")) as steal:
+        pass
+    assert steal.fraction is None and steal.describe() == "host steal unknown"
+    (tmp_path / "garbled").write_text("intr 1 2 3\n")
+    with runtime.CpuSteal(str(tmp_path / "garbled")) as steal:
+        pass
+    assert steal.fraction is None
+
+
+def test_a_failed_real_time_check_is_skipped_only_when_the_host_stole_the_cpu(tmp_path):
+    from conftest import unless_host_stole
+
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 0 0 100 0 0 0 0\n")
+    with runtime.CpuSteal(str(stat)) as steal:
+        stat.write_text("cpu  190 0 0 200 0 0 0 10\n")              # 5 % stolen: at the limit
+    with pytest.raises(AssertionError), unless_host_stole(steal, limit=0.05):
+        raise AssertionError("late")
+    stat.write_text("cpu  100 0 0 100 0 0 0 0\n")
+    with runtime.CpuSteal(str(stat)) as steal:
+        stat.write_text("cpu  150 0 0 120 0 0 0 30\n")              # 30 % stolen
+    with pytest.raises(pytest.skip.Exception, match="not a real-time run: host steal 30.0 %"), \
+            unless_host_stole(steal, limit=0.05):
+        raise AssertionError("late")
+    with unless_host_stole(steal, limit=0.05):                        # nothing failed: passes
+        pass
