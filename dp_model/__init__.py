@@ -4,14 +4,17 @@ from .dynamics import (
     NP,
     NU,
     NX,
+    RK4_STABLE_Z,
     BufferedFunction,
     energy,
     energy_expr,
+    friction_stiffness,
     multi_step_function,
     rk4_expr,
     rk4_function,
     rk4_step,
     rollout,
+    stable_rk4_substeps,
     xdot,
     xdot_expr,
     xdot_function,
@@ -32,7 +35,8 @@ from .params import (
 from .robots import ROBOTS, Robot, passive_joint, torque_bounds, wrap_angle
 
 __all__ = [
-    "NP", "NU", "NX", "BufferedFunction", "energy", "energy_expr", "multi_step_function",
+    "NP", "NU", "NX", "RK4_STABLE_Z", "BufferedFunction", "energy", "energy_expr",
+    "friction_stiffness", "multi_step_function", "stable_rk4_substeps",
     "rk4_expr", "rk4_function", "rk4_step", "rollout", "xdot", "xdot_expr", "xdot_function",
     "EPS_RAD_S", "PARAM_NAMES", "PARAM_UNITS", "V0_RAD_S", "BaseParams", "ParamsError",
     "load_params", "load_shipped", "save_params", "shipped_params_path", "validate_values",

@@ -11,6 +11,8 @@ well under a microsecond of C for loops that run thousands of times.
 
 from __future__ import annotations
 
+import functools
+import math
 from functools import cache
 from typing import Any
 
@@ -190,6 +192,42 @@ def multi_step_function(substeps: int) -> ca.Function:
         xk = rk4_expr(xk, tau, h, p)
     return ca.Function(f"rk4_multi_{substeps}", [x, tau, h, p], [xk],
                        ["x", "tau", "h", "p"], ["x_next"])
+
+
+#: RK4's stability interval on the negative real axis is (-2.785, 0); steps are kept to this
+#: fraction of it so that a small change of the parameters does not cross it.
+RK4_STABLE_Z = 2.5
+
+
+@functools.lru_cache(maxsize=8)
+def _velocity_jacobian(eps: float) -> ca.Function:
+    x = ca.SX.sym("x", NX)
+    p = ca.SX.sym("p", NP)
+    return ca.Function("dxdot_ddq", [x, p], [ca.jacobian(xdot_expr(x, ca.SX.zeros(NU), p, eps)[2:], x[2:])])
+
+
+def friction_stiffness(p: Any, eps: float = EPS_RAD_S) -> float:
+    """Largest |eigenvalue| (1/s) of d(ddq)/d(dq) at rest, over the elbow angle.
+
+    At dq = 0 the smoothed Coulomb term cf tanh(dq / eps) acts as a viscous damping cf / eps;
+    divided by the joint inertia it is the model's fastest mode (1194 1/s for the cell-204
+    benchmark model at eps = 0.1 rad/s, 538 1/s for cell 203).  An explicit RK4 step longer
+    than 2.785 / this value amplifies velocity errors near rest instead of damping them.
+    """
+    jac = _velocity_jacobian(float(eps))
+    pv = as_param_vector(p)
+    worst = 0.0
+    for q2 in np.linspace(0.0, 2.0 * np.pi, 9)[:-1]:
+        a = np.array(jac([0.0, q2, 0.0, 0.0], pv))
+        worst = max(worst, float(np.abs(np.linalg.eigvals(a)).max()))
+    return worst
+
+
+def stable_rk4_substeps(duration_s: float, p: Any, eps: float = EPS_RAD_S, minimum: int = 1) -> int:
+    """RK4 substeps for ``duration_s`` so each stays inside ``RK4_STABLE_Z / friction_stiffness``."""
+    lam = friction_stiffness(p, eps)
+    need = math.ceil(duration_s * lam / RK4_STABLE_Z - 1e-9) if lam > 0 else 1
+    return max(int(minimum), int(need), 1)
 
 
 class BufferedFunction:

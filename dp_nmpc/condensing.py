@@ -208,15 +208,17 @@ def build_preparation(N: int, active: list[int], substeps: int = 8, eps: float =
     return prep, L
 
 
-def build_feedback_setup(N: int, active: list[int], eps: float = EPS_RAD_S, m: int = 6
-                         ) -> ca.Function:
+def build_feedback_setup(N: int, active: list[int], eps: float = EPS_RAD_S, m: int = 6,
+                         latency_substeps: int = 1) -> ca.Function:
     """``fb(x_meas, u_prev, xbar0, ubar, g0, F, Vs, CVs, lbu, ubu, slew, tau_lat, p, vmax, z)``.
 
     Returns (g, lba, uba, lbx, ubx, d, x0): the measurement-dependent QP data for the torque
     increments and the ``m`` screened soft rows (Vs (m,), CVs (m, 4): their velocity offset and
     d-sensitivity).  The measured angles are first moved by whole turns onto the branch of
     xbar0 (continuous angles, error wrapped consistently), then predicted ``tau_lat`` seconds
-    ahead with the previous command (one RK4 step: the plant applies a command one period late).
+    ahead with the previous command in ``latency_substeps`` RK4 steps (the plant applies a
+    command a period or more late; one 7.5-ms step of a model with stiff friction near rest
+    would multiply a velocity error by up to 180, see ``dp_model.friction_stiffness``).
     """
     nu = len(active)
     L = QpLayout(N, nu, m)
@@ -240,7 +242,9 @@ def build_feedback_setup(N: int, active: list[int], eps: float = EPS_RAD_S, m: i
     two_pi = 2 * ca.pi
     q = x_meas[0:2] - two_pi * ca.floor((x_meas[0:2] - xbar0[0:2]) / two_pi + 0.5)
     xs = ca.vertcat(q, x_meas[2:4])
-    x0 = rk4_expr(xs, u_prev, tau_lat, p, eps)
+    x0 = xs
+    for _ in range(max(int(latency_substeps), 1)):
+        x0 = rk4_expr(x0, u_prev, tau_lat / max(int(latency_substeps), 1), p, eps)
     d = x0 - xbar0
     g = ca.vertcat(g0 + F @ d, z * ca.SX.ones(m))
     vel = Vs + CVs @ d

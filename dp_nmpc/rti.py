@@ -15,7 +15,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from dp_model import BaseParams, BufferedFunction, load_params, multi_step_function
+from dp_model import BaseParams, BufferedFunction, load_params, multi_step_function, stable_rk4_substeps
 from dp_model.robots import get_robot
 
 from .codegen import compiled
@@ -62,12 +62,21 @@ class RtiController:
 
         eps = config.model_coulomb_eps_rad_s
         m = min(int(config.soft_rows), 2 * N)
-        prep, layout = build_preparation(N, self.active, config.rk4_substeps, eps,
+        # Explicit RK4 is unstable beyond 2.785 / (fastest mode): near rest the smoothed Coulomb
+        # friction is a stiff damping (1194 1/s for the cell-204 benchmark model), and 8 steps
+        # of 2.5 ms per node, or one 7.5-ms latency step, then amplify errors (measured: node
+        # sensitivities of 1e18 and a frozen upright hold).  So the step counts follow the model.
+        self.node_substeps = stable_rk4_substeps(config.node_dt_s, params, eps,
+                                                          minimum=config.rk4_substeps)
+        self.latency_substeps = stable_rk4_substeps(config.latency_compensation_s, params, eps)
+        self.predict_substeps = stable_rk4_substeps(config.control_period_s, params)
+        prep, layout = build_preparation(N, self.active, self.node_substeps, eps,
                                          config.shooting == "single", m)
-        fb = build_feedback_setup(N, self.active, eps, m)
+        fb = build_feedback_setup(N, self.active, eps, m, self.latency_substeps)
         self.layout: QpLayout = layout
         if config.codegen:
-            tag = f"rti_N{N}_s{config.rk4_substeps}_m{m}_{'_'.join(map(str, self.active))}"
+            tag = (f"rti_N{N}_s{self.node_substeps}_l{self.latency_substeps}_m{m}_"
+                   f"{'_'.join(map(str, self.active))}")
             prep, fb = compiled([prep, fb], list(config.codegen_flags), name=tag)
         Hs, As, self._H_const, self._A_const = qp_structure(layout, config.slack_Z)
         opts: dict[str, Any] = {"error_on_fail": False}
@@ -103,7 +112,7 @@ class RtiController:
         self.hold_start = hold_start_index(X_ref)
         if config.terminal_cost_hold in ("lqr", "lqr_always"):
             P = upright_lqr_cost(params, self.active, np.asarray(config.Q, dtype=float), R_a, dt,
-                                 config.rk4_substeps)
+                                 self.node_substeps)
             self._w_hold = np.concatenate([config.Q, P.ravel(order="F"), R_a, tail])
         else:
             self._w_hold = self._w_track.copy()
@@ -121,7 +130,7 @@ class RtiController:
         self._fb.inputs[fi["ubu"]][...] = self._ubu
         self._fb.inputs[fi["slew"]][...] = self._slew
         self._fb.inputs[fi["tau_lat"]][...] = config.latency_compensation_s
-        self._predict = BufferedFunction(multi_step_function(1))
+        self._predict = BufferedFunction(multi_step_function(self.predict_substeps))
         self._predict.inputs[3][...] = pv
         self.reset()
 
@@ -438,7 +447,7 @@ class RtiController:
         pr = self._predict
         pr.inputs[0][...] = self._x0
         pr.inputs[1][...] = self.u_prev
-        pr.inputs[2][...] = self.config.control_period_s
+        pr.inputs[2][...] = self.config.control_period_s / self.predict_substeps
         pr()
         self._xbar[:, 0] = pr.outputs[0]
         self._run_preparation()
