@@ -195,3 +195,41 @@ def test_rollout_matches_rk4_steps():
         np.testing.assert_allclose(X1[k + 1], x1, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(X5[k + 1], x5, rtol=1e-13, atol=1e-15)
     assert np.abs(X1 - X5).max() > 0                 # substeps matter
+
+
+def _stiff_cell204() -> BaseParams:
+    """The benchmark's cell 204 (inertias x 0.9, gravity x 1.1, friction x 2) of cell 203."""
+    f = 2.0
+    return dp_model.load_shipped().scaled(P1=0.9, P2=0.9, P3=0.9, P6=0.9, P4=1.1, P5=1.1,
+                                          b1=f, b2=f, cf1=f, cf2=f, d1=f, d2=f)
+
+
+@pytest.mark.parametrize("params", [dp_model.load_shipped(), _stiff_cell204()], ids=["203", "204"])
+def test_friction_stiffness_matches_finite_differences_at_rest(params):
+    """Fastest mode at rest (spec eps 0.05) from central differences of xdot in dq."""
+    worst = 0.0
+    for q2 in np.linspace(0.0, 2 * np.pi, 9)[:-1]:
+        J = np.zeros((2, 2))
+        for j in range(2):
+            h = np.zeros(4)
+            h[2 + j] = 1e-6
+            x = np.array([0.3, q2, 0.0, 0.0])
+            J[:, j] = (dp_model.xdot(x + h, np.zeros(2), params)[2:]
+                       - dp_model.xdot(x - h, np.zeros(2), params)[2:]) / 2e-6
+        worst = max(worst, np.abs(np.linalg.eigvals(J)).max())
+    assert dp_model.friction_stiffness(params) == pytest.approx(worst, rel=1e-4)
+    # RK4's real-axis stability limit is 2.785: a step of 2.9 / lambda amplifies, 2.5 / lambda damps
+    lam = worst
+    r = [1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24 for z in (-2.9, -dp_model.RK4_STABLE_Z)]
+    assert abs(r[0]) > 1.0 > abs(r[1])
+    n = dp_model.stable_rk4_substeps(0.02, params)
+    assert 0.02 / n * lam <= dp_model.RK4_STABLE_Z < 0.02 / max(n - 1, 1e-9) * lam
+    assert dp_model.stable_rk4_substeps(0.02, params, minimum=400) == 400
+
+
+def test_cell204_model_is_stiffer_than_eight_steps_per_node():
+    """Why the NMPC's step counts follow the model: 8 RK4 steps per 20-ms node (the configured
+    minimum) are enough for cell 203 at the NMPC's eps 0.1 rad/s, not for cell 204."""
+    assert dp_model.stable_rk4_substeps(0.02, dp_model.load_shipped(), 0.1, minimum=8) == 8
+    assert dp_model.stable_rk4_substeps(0.02, _stiff_cell204(), 0.1, minimum=8) == 10
+    assert dp_model.stable_rk4_substeps(0.0075, _stiff_cell204(), 0.1) == 4

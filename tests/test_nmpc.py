@@ -167,3 +167,52 @@ def test_config_rejects_unknown_fields(tmp_path):
     bad.write_text("nmpc:\n  horizon: 18\n  Qx: [1, 2]\n")
     with pytest.raises(ValueError, match="Qx"):
         load_config("pendubot", path=bad)
+
+
+def _cell204_model() -> dp_model.BaseParams:
+    """The benchmark's cell 204 (inertias x 0.9, gravity x 1.1, friction x 2): stiff near rest."""
+    return P.scaled(P1=0.9, P2=0.9, P3=0.9, P6=0.9, P4=1.1, P5=1.1, b1=2.0, b2=2.0, cf1=2.0,
+                    cf2=2.0, d1=2.0, d2=2.0)
+
+
+def test_step_counts_follow_the_model_stiffness_and_keep_the_hold_alive(monkeypatch):
+    """On the cell-204 model (fastest mode 1194 1/s at eps 0.1) the configured 8 RK4 steps per
+    node and one 5-ms latency step are unstable near rest: node sensitivities of 1e17 froze the
+    command while the acrobot fell (benchmark, hold lost 2 s after every swing-up).  With the
+    step counts from ``stable_rk4_substeps`` the sensitivities stay physical and the acrobot
+    holds upright through a 2-period command delay on that plant."""
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc import rti as rti_mod
+
+    p204 = _cell204_model()
+    X, U = _upright_reference()
+    cfg = load_config("acrobot", "compliant", latency_compensation_s=0.005)
+    x_rest = np.array([np.pi, 0.0, 0.0, 0.0])
+
+    def node_sensitivity(ctrl: RtiController) -> float:
+        for k in range(4):
+            ctrl.step(0.0025 * k, x_rest)
+        return float(np.abs(ctrl._Phi).max())
+
+    rti = RtiController(p204, X, U, 0.02, cfg)
+    assert (rti.node_substeps, rti.latency_substeps) == (10, 3)
+    assert node_sensitivity(rti) < 1e4
+    with monkeypatch.context() as m:               # the fixed counts the NMPC had before
+        m.setattr(rti_mod, "stable_rk4_substeps", lambda d, p, e=0.05, minimum=1: max(minimum, 1))
+        old = RtiController(p204, X, U, 0.02, cfg)
+        assert old.node_substeps == 8 and node_sensitivity(old) > 1e10
+
+    plant = SimPlant(SimPlantConfig(robot="acrobot", initial_state=[np.pi + 0.005, -0.005, 0.0, 0.0],
+                                    command_latency_steps=2, measurement_latency_steps=0, seed=3),
+                     p204)
+    rti.reset()
+    commands = []
+    for _ in range(int(4.0 / 0.0025)):
+        s = plant.measure()
+        u, info = rti.step(s.t, np.concatenate([s.q, s.dq]))
+        assert info["status"] == STATUS_OK
+        commands.append(u[1])
+        plant.step(u)
+    assert plant.exception is None and u[0] == 0.0
+    assert abs(_wrap(plant.x[0] - np.pi)) < 0.05 and abs(_wrap(plant.x[1])) < 0.05, plant.x
+    assert np.std(commands[-400:]) > 0.0                  # a live feedback, not a frozen command
