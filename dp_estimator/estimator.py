@@ -40,8 +40,10 @@ import numpy as np
 
 from dp_model import (
     NX,
+    RK4_STABILITY_LIMIT,
     BaseParams,
     BufferedFunction,
+    friction_stiffness,
     load_params,
     load_shipped,
     multi_step_function,
@@ -67,7 +69,8 @@ class EstimatorConfig:
     sigma_q_rad: float = 0.002        # position measurement noise
     sigma_dq_hw_rad_s: float = 1.2    # hardware velocity measurement noise
     hw_lag_s: float = 0.003           # lag of the hardware velocity behind the true one
-    max_substep_s: float = 0.005      # RK4 substep bound of the prediction
+    max_substep_s: float = 0.005      # RK4 substep bound of the prediction (lowered to what the
+                                      # model's friction stiffness allows, see _use_model)
     reset_innovation_rad: float = 0.5  # a larger position innovation re-initialises the filter
     gate_sigma: float = 8.0           # position innovations beyond this many SDs are not trusted
     max_gated: int = 3                # more untrusted steps in a row re-initialise the filter
@@ -173,8 +176,9 @@ class VelocityEstimator:
         self.rejected = False
         self.status = "init"
         self._p = None
+        self._max_substep_s = self.config.max_substep_s
         if self.config.method == "kalman":
-            self._p = _load_model(params if params is not None else self.config.params).to_vector()
+            self._use_model(_load_model(params if params is not None else self.config.params))
         self._fns: dict[int, BufferedFunction] = {}
         c = self.config
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
@@ -198,9 +202,19 @@ class VelocityEstimator:
         """Predict with ``params`` from the next update on (a model identified online); the
         estimate itself is kept."""
         if self.config.method == "kalman":
-            self._p = params.to_vector()
+            self._use_model(params)
             for f in self._fns.values():      # the compiled prediction steps read it from input 8
                 f.inputs[8][...] = self._p
+
+    def _use_model(self, params: BaseParams) -> None:
+        # RK4 substeps no longer than the model's stiff friction allows near rest (an unstable
+        # step multiplies the velocity error instead of damping it): 2.59 ms for cell 203 (one
+        # step per 400-Hz update, two per 200-Hz CloudPendulum sample), 1.17 ms for the
+        # benchmark's cell 204, at the model's eps 0.05 rad/s.  The filter's correction keeps it
+        # well-behaved inside the limit, so no margin is added (each substep costs ~0.1 ms).
+        self._p = params.to_vector()
+        stable = 0.999 * RK4_STABILITY_LIMIT / max(friction_stiffness(params), 1e-9)
+        self._max_substep_s = min(self.config.max_substep_s, stable)
 
     @property
     def initialised(self) -> bool:
@@ -286,7 +300,7 @@ class VelocityEstimator:
         the hardware velocity only. A huge one, or ``max_gated`` gated steps in a row, re-initialise.
         """
         cfg = self.config
-        n = max(1, math.ceil(dt / cfg.max_substep_s - 1e-9))
+        n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
         fn = self._fns.get(n)
         if fn is None:
             fn = self._fns[n] = BufferedFunction(_ekf_function(n))

@@ -4,6 +4,7 @@ from .dynamics import (
     NP,
     NU,
     NX,
+    RK4_STABILITY_LIMIT,
     RK4_STABLE_Z,
     BufferedFunction,
     energy,
@@ -35,7 +36,7 @@ from .params import (
 from .robots import ROBOTS, Robot, passive_joint, torque_bounds, wrap_angle
 
 __all__ = [
-    "NP", "NU", "NX", "RK4_STABLE_Z", "BufferedFunction", "energy", "energy_expr",
+    "NP", "NU", "NX", "RK4_STABILITY_LIMIT", "RK4_STABLE_Z", "BufferedFunction", "energy", "energy_expr",
     "friction_stiffness", "multi_step_function", "stable_rk4_substeps",
     "rk4_expr", "rk4_function", "rk4_step", "rollout", "xdot", "xdot_expr", "xdot_function",
     "EPS_RAD_S", "PARAM_NAMES", "PARAM_UNITS", "V0_RAD_S", "BaseParams", "ParamsError",

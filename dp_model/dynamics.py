@@ -194,8 +194,10 @@ def multi_step_function(substeps: int) -> ca.Function:
                        ["x", "tau", "h", "p"], ["x_next"])
 
 
-#: RK4's stability interval on the negative real axis is (-2.785, 0); steps are kept to this
-#: fraction of it so that a small change of the parameters does not cross it.
+#: RK4's stability interval on the negative real axis is (-2.785, 0) ...
+RK4_STABILITY_LIMIT = 2.785
+#: ... and the NMPC keeps its steps to this part of it, so that a small change of the
+#: parameters does not cross it.
 RK4_STABLE_Z = 2.5
 
 
