@@ -31,7 +31,7 @@ class NmpcConfig:
     reference_timing: str = "interpolate"  # or "floor" (spec: reference index floor(t / dt))
     model_coulomb_eps_rad_s: float = 0.05  # Coulomb smoothing of the prediction model only
     shooting: str = "single"               # "single": re-simulate each preparation (no gaps)
-    rk4_substeps: int = 8                  # RK4 steps per node (stiff friction, see condensing)
+    rk4_substeps: int = 8                  # RK4 steps per node, at least (stiffer models get more)
     control_period_s: float = 0.0025       # expected update period (400 Hz)
     Q: list[float] = field(default_factory=lambda: [120.0, 50.0, 2.0, 2.0])
     Qf: list[float] = field(default_factory=lambda: [3000.0, 1200.0, 80.0, 80.0])

@@ -151,3 +151,31 @@ def test_set_params_predicts_like_an_estimator_built_with_them():
     assert diff_c > 1e-4                       # the new model changes the estimate
     # After the switch the two filters converge to the same estimate (same model, same data).
     np.testing.assert_allclose(ea[1], b_state[1], atol=5e-3)
+
+
+def test_prediction_substeps_follow_the_model_friction_stiffness():
+    """With the benchmark's cell-204 model (friction x 2, inertias x 0.9: fastest mode 2387 1/s
+    at eps 0.05) one 2.5-ms RK4 step is outside RK4's stability interval; the filter splits it.
+    At rest with 0.1 rad/s hardware-velocity noise, its elbow-velocity estimate is then calmer
+    than with the single unstable step."""
+    import dp_model
+
+    p204 = dp_model.load_shipped().scaled(P1=0.9, P2=0.9, P3=0.9, P6=0.9, P4=1.1, P5=1.1, b1=2.0,
+                                          b2=2.0, cf1=2.0, cf2=2.0, d1=2.0, d2=2.0)
+    lam = dp_model.friction_stiffness(p204)
+    assert 0.0025 * lam > dp_model.RK4_STABILITY_LIMIT
+
+    def rest_std(single_step: bool) -> np.ndarray:
+        e = VelocityEstimator(EstimatorConfig(), params=p204)
+        assert e._max_substep_s * lam < dp_model.RK4_STABILITY_LIMIT
+        if single_step:
+            e._max_substep_s = 0.005                       # the configured bound alone
+        rng = np.random.default_rng(0)
+        dq = [e.update(k * 0.0025, rng.normal(0, 5e-4, 2), rng.normal(0, 0.1, 2), np.zeros(2))[1]
+              for k in range(800)]
+        return np.std(dq[100:], axis=0)
+
+    split, single = rest_std(False), rest_std(True)
+    assert split[1] < 0.8 * single[1], (split, single)
+    # the shipped cell-203 model keeps one step per 400-Hz update (no extra cost)
+    assert VelocityEstimator(EstimatorConfig())._max_substep_s > 0.0025

@@ -23,7 +23,7 @@ nmpc:
   # shooting keeps the linearisation on the previous iterate. Coulomb smoothing 0.1 rad/s (plant
   # 0.05) softens the friction kink the Gauss-Newton step sees when velocities cross zero.
   model_coulomb_eps_rad_s: 0.1
-  rk4_substeps: 8
+  rk4_substeps: 8            # a minimum: stiffer (adopted) models get more, see dp_nmpc/README.md
   terminal_cost_hold: lqr_always
   reference_timing: interpolate
   shooting: multiple
