@@ -225,10 +225,11 @@ def friction_stiffness(p: Any, eps: float = EPS_RAD_S) -> float:
     return worst
 
 
-def stable_rk4_substeps(duration_s: float, p: Any, eps: float = EPS_RAD_S, minimum: int = 1) -> int:
-    """RK4 substeps for ``duration_s`` so each stays inside ``RK4_STABLE_Z / friction_stiffness``."""
+def stable_rk4_substeps(duration_s: float, p: Any, eps: float = EPS_RAD_S, minimum: int = 1,
+                        z_max: float = RK4_STABLE_Z) -> int:
+    """RK4 substeps for ``duration_s`` so each stays inside ``z_max / friction_stiffness``."""
     lam = friction_stiffness(p, eps)
-    need = math.ceil(duration_s * lam / RK4_STABLE_Z - 1e-9) if lam > 0 else 1
+    need = math.ceil(duration_s * lam / z_max - 1e-9) if lam > 0 else 1
     return max(int(minimum), int(need), 1)
 
 

@@ -15,7 +15,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from dp_model import BaseParams, BufferedFunction, load_params, multi_step_function, stable_rk4_substeps
+from dp_model import (
+    RK4_STABILITY_LIMIT,
+    BaseParams,
+    BufferedFunction,
+    load_params,
+    multi_step_function,
+    stable_rk4_substeps,
+)
 from dp_model.robots import get_robot
 
 from .codegen import compiled
@@ -69,7 +76,10 @@ class RtiController:
         self.node_substeps = stable_rk4_substeps(config.node_dt_s, params, eps,
                                                           minimum=config.rk4_substeps)
         self.latency_substeps = stable_rk4_substeps(config.latency_compensation_s, params, eps)
-        self.predict_substeps = stable_rk4_substeps(config.control_period_s, params)
+        # The next-update prediction (spec model, eps 0.05) only needs to stay stable: one step
+        # for cell 203 (2.69 of 2.785), as the references and the benchmarks were made with.
+        self.predict_substeps = stable_rk4_substeps(config.control_period_s, params,
+                                                    z_max=0.999 * RK4_STABILITY_LIMIT)
         prep, layout = build_preparation(N, self.active, self.node_substeps, eps,
                                          config.shooting == "single", m)
         fb = build_feedback_setup(N, self.active, eps, m, self.latency_substeps)
