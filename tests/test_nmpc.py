@@ -198,7 +198,7 @@ def test_step_counts_follow_the_model_stiffness_and_keep_the_hold_alive(monkeypa
     assert (rti.node_substeps, rti.latency_substeps) == (10, 3)
     assert node_sensitivity(rti) < 1e4
     with monkeypatch.context() as m:               # the fixed counts the NMPC had before
-        m.setattr(rti_mod, "stable_rk4_substeps", lambda d, p, e=0.05, minimum=1: max(minimum, 1))
+        m.setattr(rti_mod, "stable_rk4_substeps", lambda d, p, e=0.05, minimum=1, **kw: max(minimum, 1))
         old = RtiController(p204, X, U, 0.02, cfg)
         assert old.node_substeps == 8 and node_sensitivity(old) > 1e10
 
