@@ -25,7 +25,13 @@ from dp_msgs_py import (
     reference_to_trajectory,
     topics,
 )
-from dp_msgs_py.runtime import CpuSteal, make_executor, spin_until
+from dp_msgs_py.runtime import (
+    CpuSteal,
+    make_executor,
+    restore_thread_priority,
+    set_thread_priority,
+    spin_until,
+)
 from dp_nmpc.node import NmpcNode
 from dp_reference.reference_file import load_shipped_reference
 
@@ -68,9 +74,16 @@ def test_fixed_latency_sends_at_the_deadline_on_the_absolute_schedule():
         answered.append(time.monotonic() - client._t0)      # session time: answered at once ...
         return [0.0, 0.002], r.stamp_ns
 
-    with CpuSteal() as steal:
-        loop, client, _, _ = _loop(source, client, control_period_s=period, answer_wait_periods=wait,
-                                   live_after_answers=0, experiment_time_s=1.0)
+    # At real-time priority where permitted, as the bridge node runs its loop thread (measured:
+    # at normal priority, with two benchmark processes on the two cores, 10 % of the sends were
+    # more than 0.5 ms off the grid).
+    _, prio = set_thread_priority(50)
+    try:
+        with CpuSteal() as steal:
+            loop, client, _, _ = _loop(source, client, control_period_s=period, answer_wait_periods=wait,
+                                       live_after_answers=0, experiment_time_s=1.0)
+    finally:
+        restore_thread_priority(prio)
     t_set = np.array([t[0] for t in client.torque_log[1:-1]])   # session time of each set_torque
     assert len(t_set) == len(answered) == loop.iterations
     with unless_host_stole(steal):
