@@ -40,13 +40,13 @@ import numpy as np
 
 from dp_model import (
     NX,
-    RK4_STABILITY_LIMIT,
+    RK4_STABLE_Z_MAX,
     BaseParams,
     BufferedFunction,
-    friction_stiffness,
     load_params,
     load_shipped,
     multi_step_function,
+    stable_rk4_step_s,
     xdot_function,
 )
 
@@ -213,8 +213,8 @@ class VelocityEstimator:
         # benchmark's cell 204, at the model's eps 0.05 rad/s.  The filter's correction keeps it
         # well-behaved inside the limit, so no margin is added (each substep costs ~0.1 ms).
         self._p = params.to_vector()
-        stable = 0.999 * RK4_STABILITY_LIMIT / max(friction_stiffness(params), 1e-9)
-        self._max_substep_s = min(self.config.max_substep_s, stable)
+        self._max_substep_s = min(self.config.max_substep_s,
+                                  stable_rk4_step_s(params, z_max=RK4_STABLE_Z_MAX))
 
     @property
     def initialised(self) -> bool:

@@ -6,6 +6,7 @@ from .dynamics import (
     NX,
     RK4_STABILITY_LIMIT,
     RK4_STABLE_Z,
+    RK4_STABLE_Z_MAX,
     BufferedFunction,
     energy,
     energy_expr,
@@ -15,6 +16,7 @@ from .dynamics import (
     rk4_function,
     rk4_step,
     rollout,
+    stable_rk4_step_s,
     stable_rk4_substeps,
     xdot,
     xdot_expr,
@@ -36,8 +38,9 @@ from .params import (
 from .robots import ROBOTS, Robot, passive_joint, torque_bounds, wrap_angle
 
 __all__ = [
-    "NP", "NU", "NX", "RK4_STABILITY_LIMIT", "RK4_STABLE_Z", "BufferedFunction", "energy", "energy_expr",
-    "friction_stiffness", "multi_step_function", "stable_rk4_substeps",
+    "NP", "NU", "NX", "RK4_STABILITY_LIMIT", "RK4_STABLE_Z", "RK4_STABLE_Z_MAX", "BufferedFunction",
+    "energy", "energy_expr", "friction_stiffness", "multi_step_function", "stable_rk4_step_s",
+    "stable_rk4_substeps",
     "rk4_expr", "rk4_function", "rk4_step", "rollout", "xdot", "xdot_expr", "xdot_function",
     "EPS_RAD_S", "PARAM_NAMES", "PARAM_UNITS", "V0_RAD_S", "BaseParams", "ParamsError",
     "load_params", "load_shipped", "save_params", "shipped_params_path", "validate_values",

@@ -11,7 +11,6 @@ well under a microsecond of C for loops that run thousands of times.
 
 from __future__ import annotations
 
-import functools
 import math
 from functools import cache
 from typing import Any
@@ -196,12 +195,14 @@ def multi_step_function(substeps: int) -> ca.Function:
 
 #: RK4's stability interval on the negative real axis is (-2.785, 0) ...
 RK4_STABILITY_LIMIT = 2.785
-#: ... and the NMPC keeps its steps to this part of it, so that a small change of the
-#: parameters does not cross it.
+#: ... the NMPC keeps its node and latency steps to this part of it, so that a small change of
+#: the parameters does not cross it ...
 RK4_STABLE_Z = 2.5
+#: ... and predictions that a filter or the next update corrects only stay inside it.
+RK4_STABLE_Z_MAX = 0.999 * RK4_STABILITY_LIMIT
 
 
-@functools.lru_cache(maxsize=8)
+@cache
 def _velocity_jacobian(eps: float) -> ca.Function:
     x = ca.SX.sym("x", NX)
     p = ca.SX.sym("p", NP)
@@ -223,6 +224,12 @@ def friction_stiffness(p: Any, eps: float = EPS_RAD_S) -> float:
         a = np.array(jac([0.0, q2, 0.0, 0.0], pv))
         worst = max(worst, float(np.abs(np.linalg.eigvals(a)).max()))
     return worst
+
+
+def stable_rk4_step_s(p: Any, eps: float = EPS_RAD_S, z_max: float = RK4_STABLE_Z) -> float:
+    """Longest RK4 step (s) within ``z_max / friction_stiffness`` (inf without friction)."""
+    lam = friction_stiffness(p, eps)
+    return z_max / lam if lam > 0 else math.inf
 
 
 def stable_rk4_substeps(duration_s: float, p: Any, eps: float = EPS_RAD_S, minimum: int = 1,

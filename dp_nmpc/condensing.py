@@ -242,9 +242,10 @@ def build_feedback_setup(N: int, active: list[int], eps: float = EPS_RAD_S, m: i
     two_pi = 2 * ca.pi
     q = x_meas[0:2] - two_pi * ca.floor((x_meas[0:2] - xbar0[0:2]) / two_pi + 0.5)
     xs = ca.vertcat(q, x_meas[2:4])
+    n_lat = max(int(latency_substeps), 1)
     x0 = xs
-    for _ in range(max(int(latency_substeps), 1)):
-        x0 = rk4_expr(x0, u_prev, tau_lat / max(int(latency_substeps), 1), p, eps)
+    for _ in range(n_lat):
+        x0 = rk4_expr(x0, u_prev, tau_lat / n_lat, p, eps)
     d = x0 - xbar0
     g = ca.vertcat(g0 + F @ d, z * ca.SX.ones(m))
     vel = Vs + CVs @ d

@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from dp_model import (
-    RK4_STABILITY_LIMIT,
+    RK4_STABLE_Z_MAX,
     BaseParams,
     BufferedFunction,
     load_params,
@@ -74,12 +74,12 @@ class RtiController:
         # of 2.5 ms per node, or one 7.5-ms latency step, then amplify errors (measured: node
         # sensitivities of 1e18 and a frozen upright hold).  So the step counts follow the model.
         self.node_substeps = stable_rk4_substeps(config.node_dt_s, params, eps,
-                                                          minimum=config.rk4_substeps)
+                                                 minimum=config.rk4_substeps)
         self.latency_substeps = stable_rk4_substeps(config.latency_compensation_s, params, eps)
         # The next-update prediction (spec model, eps 0.05) only needs to stay stable: one step
         # for cell 203 (2.69 of 2.785), as the references and the benchmarks were made with.
         self.predict_substeps = stable_rk4_substeps(config.control_period_s, params,
-                                                    z_max=0.999 * RK4_STABILITY_LIMIT)
+                                                    z_max=RK4_STABLE_Z_MAX)
         prep, layout = build_preparation(N, self.active, self.node_substeps, eps,
                                          config.shooting == "single", m)
         fb = build_feedback_setup(N, self.active, eps, m, self.latency_substeps)

@@ -159,9 +159,9 @@ def test_prediction_substeps_follow_the_model_friction_stiffness():
     At rest with 0.1 rad/s hardware-velocity noise, its elbow-velocity estimate is then calmer
     than with the single unstable step."""
     import dp_model
+    from dp_bringup.benchmark import cell_params, load_cells
 
-    p204 = dp_model.load_shipped().scaled(P1=0.9, P2=0.9, P3=0.9, P6=0.9, P4=1.1, P5=1.1, b1=2.0,
-                                          b2=2.0, cf1=2.0, cf2=2.0, d1=2.0, d2=2.0)
+    p204 = cell_params(204, load_cells()[204])
     lam = dp_model.friction_stiffness(p204)
     assert 0.0025 * lam > dp_model.RK4_STABILITY_LIMIT
 

@@ -199,9 +199,9 @@ def test_rollout_matches_rk4_steps():
 
 def _stiff_cell204() -> BaseParams:
     """The benchmark's cell 204 (inertias x 0.9, gravity x 1.1, friction x 2) of cell 203."""
-    f = 2.0
-    return dp_model.load_shipped().scaled(P1=0.9, P2=0.9, P3=0.9, P6=0.9, P4=1.1, P5=1.1,
-                                          b1=f, b2=f, cf1=f, cf2=f, d1=f, d2=f)
+    from dp_bringup.benchmark import cell_params, load_cells
+
+    return cell_params(204, load_cells()[204])
 
 
 @pytest.mark.parametrize("params", [dp_model.load_shipped(), _stiff_cell204()], ids=["203", "204"])

@@ -171,8 +171,9 @@ def test_config_rejects_unknown_fields(tmp_path):
 
 def _cell204_model() -> dp_model.BaseParams:
     """The benchmark's cell 204 (inertias x 0.9, gravity x 1.1, friction x 2): stiff near rest."""
-    return P.scaled(P1=0.9, P2=0.9, P3=0.9, P6=0.9, P4=1.1, P5=1.1, b1=2.0, b2=2.0, cf1=2.0,
-                    cf2=2.0, d1=2.0, d2=2.0)
+    from dp_bringup.benchmark import cell_params, load_cells
+
+    return cell_params(204, load_cells()[204])
 
 
 def test_step_counts_follow_the_model_stiffness_and_keep_the_hold_alive(monkeypatch):
