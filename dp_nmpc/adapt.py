@@ -8,7 +8,9 @@ lets the controller commission the cell it runs on from its own closed-loop data
 1. ``AdaptiveController`` logs every update's state estimate and command.
 2. After a swing-up was lost and enough moving data is logged, it identifies the 12 base
    parameters (``identify``): the spec's re-anchored RK4 simulation-error fit (``dp_sysid``)
-   over windows cut from the log, starting from the controller's model.  The command delay of
+   over windows cut from the log, starting from the controller's model, with every window's
+   initial state estimated too (``free_anchors``: the logged velocity estimates are noisy) and
+   RK4 substeps short enough for the stiff friction at rest (``fit_max_substep_s``).  The command delay of
    the cell is unknown, so the fit is repeated with the commands delayed by each of
    ``latency_steps`` updates and the lowest cost wins; windows hit by something the model
    cannot explain (a push, an organizer reset) are dropped as outliers and the fit repeated.
@@ -76,7 +78,7 @@ class AdaptationConfig:
     max_data_s: float = 30.0          # the most recent data used
     window_s: float = 0.4             # re-anchored window length (the spec's 80 steps at 5 ms)
     moving_rad_s: float = 0.5         # a window counts only if some |dq| exceeds this
-    latency_steps: tuple[int, ...] = (0, 1, 2, 3)   # command delays tried, in updates
+    latency_steps: tuple[int, ...] = (1, 2, 3)   # command delays tried, in updates
     outlier_factor: float = 6.0       # windows with MSE above this x the median are dropped
     min_improvement: float = 0.5      # adopt only if cost(identified) < this x cost(current) ...
     min_param_change: float = 0.03    # ... and an inertia or gravity term moved by this much: the
@@ -91,7 +93,21 @@ class AdaptationConfig:
     gravity_factors: tuple[float, ...] = (1.0, 1.03, 0.97)
     switch_after_failures: int = 2    # lost swing-ups in a row before another candidate is tried
     min_gap_s: float = 10.0           # simulated/real time between two identifications
-    fit_max_iter: int = 100           # IPOPT iterations of each fit
+    # IPOPT iterations of each fit, without the trf fallback: the fits converge in 11-15
+    # iterations; a wrong delay can make IPOPT wander and fail (a cell-201 pendubot log: 47
+    # iterations, then 200 trf evaluations, 58 s of CPU), and that delay loses on cost anyway.
+    fit_max_iter: int = 30
+    max_windows: int = 24             # windows per fit, spread evenly over the log (9.6 s of data)
+    # The log's states are the estimator's: velocities 0.05-0.1 rad/s noisy and filtered with the
+    # controller's (wrong) model.  Windows starting at those states drift, and the parameters
+    # absorb it: 1-3 % inertia/gravity errors (acrobot), up to 7 % (pendubot) from 4 s of data.
+    # Free anchors estimate each window's initial state too (dp_sysid.objective.Objective).
+    free_anchors: bool = True
+    # RK4 substep of the fit: the plant's smoothed Coulomb term (eps 0.05 rad/s) is stiff at
+    # rest, 1074 1/s on cell 203, 2387 1/s with the cell-204 friction (dp_model.friction_stiffness);
+    # one 2.5-ms RK4 step per update is unstable above 1114 1/s and the fit then models an
+    # integrator artefact.  0.84 ms = 3 substeps per update, stable up to 3300 1/s.
+    fit_max_substep_s: float = 0.00084
     max_torque_nm: float = 0.145      # cap of the widened NMPC torque bound (platform: 0.15)
     compensate_latency: bool = True   # the adopted NMPC compensates the identified loop delay
     replan: str = "simulation"        # simulation (replan_by_simulation) or ocp (seeded IPOPT OCP)
@@ -106,7 +122,7 @@ class AdaptationConfig:
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name in ("enabled", "executor", "latency_steps", "replan", "compensate_latency",
-                          "gravity_factors"):
+                          "gravity_factors", "free_anchors"):
                 continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"AdaptationConfig.{f.name} must be a finite number >= 0, got {v!r}")
@@ -115,6 +131,8 @@ class AdaptationConfig:
         if not self.gravity_factors or not all(0.5 < float(k) < 2.0 for k in self.gravity_factors):
             raise ValueError("AdaptationConfig.gravity_factors must be a non-empty list of factors "
                              f"in (0.5, 2), got {self.gravity_factors!r}")
+        if self.max_windows < 3:
+            raise ValueError(f"AdaptationConfig.max_windows must be >= 3, got {self.max_windows}")
         if self.switch_after_failures < 1:
             raise ValueError("AdaptationConfig.switch_after_failures must be >= 1")
 
@@ -127,7 +145,7 @@ class AdaptationConfig:
         if "gravity_factors" in v:
             v["gravity_factors"] = tuple(float(k) for k in v["gravity_factors"])
         for k in ("max_adaptations", "max_identifications", "fit_max_iter", "ocp_max_iter",
-                  "switch_after_failures"):
+                  "switch_after_failures", "max_windows"):
             if k in v:
                 v[k] = int(v[k])
         return cls(**v)
@@ -189,14 +207,27 @@ def identify(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
     period = float(np.median(np.diff(t)))
     length = max(int(round(config.window_s / period)), 10)
     cfg = load_fit_config(print_level=0, window_steps=length, refine_window_steps=0,
-                          velocity_lag_s=0.0, max_substep_s=0.0, rest_velocity_rad_s=0.0,
-                          min_tail_steps=length, starts=1, max_iter=config.fit_max_iter)
+                          velocity_lag_s=0.0, max_substep_s=config.fit_max_substep_s,
+                          rest_velocity_rad_s=0.0, min_tail_steps=length, starts=1,
+                          max_iter=config.fit_max_iter, free_anchors=config.free_anchors,
+                          fallback=False)
     best: tuple[float, int, Any, list[Any]] | None = None
     for shift in config.latency_steps:
         wins = _windows(t, x, u, int(shift), length, config.moving_rad_s)
         if len(wins) < 3:
             return None
-        r = fit(wins, current, cfg, progress=False)
+        if len(wins) > config.max_windows:          # evenly over the log: cost grows with windows
+            idx = np.unique(np.linspace(0, len(wins) - 1, config.max_windows).round().astype(int))
+            wins = [wins[i] for i in idx]
+        # Free anchors cost ~10x a fixed-anchor fit; choosing the delay by fixed-anchor fits picked
+        # 2 instead of 3 updates on a cell-204 pendubot log (4.9 % P2 error), so each delay gets
+        # the full fit, started from the fixed-anchor fit: from the controller's model the
+        # free-anchor fit can end in a local minimum (a cell-202 acrobot log: cost 8.3 at the
+        # true delay against 0.23 at a wrong one).
+        start = current
+        if cfg.free_anchors:
+            start = fit(wins, current, dataclasses.replace(cfg, free_anchors=False), progress=False).params
+        r = fit(wins, start, cfg, progress=False)
         if best is None or r.cost < best[0]:
             best = (r.cost, int(shift), r.params, wins)
     assert best is not None

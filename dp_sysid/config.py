@@ -18,6 +18,8 @@ class FitConfig:
     """Settings of the re-anchored window fit (see config/fit.yaml for the meaning of each)."""
 
     window_steps: int = 80
+    free_anchors: bool = False
+    anchor_iterations: int = 2
     min_tail_steps: int = 10
     max_substep_s: float = 0.0025
     velocity_lag_s: float = 0.003
@@ -48,6 +50,9 @@ class FitConfig:
     print_level: int = 5
 
     def __post_init__(self) -> None:
+        if self.anchor_iterations < 1:
+            raise SysidError("fit config: field 'anchor_iterations' must be >= 1, "
+                             f"got {self.anchor_iterations}")
         if self.window_steps < 1 or self.min_tail_steps < 1:
             raise SysidError("fit config: field 'window_steps' and 'min_tail_steps' must be >= 1")
         if self.max_substep_s < 0 or self.refine_window_steps < 0 or self.velocity_lag_s < 0:

@@ -19,6 +19,13 @@ cost 25.857, trf reaches 25.842 from the same point, and log-normal perturbation
 land in either). Stage 2 therefore runs once per solver in ``refine_solvers`` (IPOPT, trf) from
 the stage-1 result, and each run is a candidate for the training-score selection below.
 
+``free_anchors`` (off by default, on in the controller's online identification): each stage-1
+window's initial state is estimated with the parameters, the measured state being one more
+residual (variable projection, ``Objective``). A window started at a noisy measured velocity
+drifts, and the parameters absorb the drift; with 0.08 rad/s velocity noise on a synthetic 4-s
+log, the largest P1..P6 error is 1.0 % anchored and 0.005 % with free anchors
+(``tests/test_sysid_objective.py``).
+
 The fit uses the hardware velocities advanced by ``velocity_lag_s`` (they lag the true ones by
 about 3 ms); the training score below uses the recordings as they are.
 
@@ -316,17 +323,19 @@ def fisher_summary(jtj: np.ndarray, weak_vif: float = 10.0) -> dict[str, Any]:
 
 
 def _objective(trajs: list[Trajectory], length: int, cfg: FitConfig, velocity_scale: float,
-               rest: float, weighting: str = "sample", max_substep_s: float | None = None
-               ) -> tuple[WindowSet, Objective]:
+               rest: float, weighting: str = "sample", max_substep_s: float | None = None,
+               free_anchors: bool = False) -> tuple[WindowSet, Objective]:
     ws = build_windows(trajs, length, cfg.min_tail_steps, rest,
                        cfg.max_substep_s if max_substep_s is None else max_substep_s, weighting)
-    return ws, Objective(ws, math.radians(cfg.angle_scale_deg), velocity_scale)
+    return ws, Objective(ws, math.radians(cfg.angle_scale_deg), velocity_scale, free_anchors,
+                         cfg.anchor_iterations)
 
 
 def window_objective(trajs: list[Trajectory], cfg: FitConfig) -> Objective:
     """The stage-1 objective ``fit`` minimises for ``trajs`` (its cost, per-trajectory MSE and
     Gauss-Newton terms at any parameter vector)."""
-    return _objective(trajs, cfg.window_steps, cfg, cfg.velocity_scale_rad_s, cfg.rest_velocity_rad_s)[1]
+    return _objective(trajs, cfg.window_steps, cfg, cfg.velocity_scale_rad_s, cfg.rest_velocity_rad_s,
+                      free_anchors=cfg.free_anchors)[1]
 
 
 def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
@@ -340,7 +349,7 @@ def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
     trajs = [t.velocity_lag_corrected(cfg.velocity_lag_s) for t in trajs]
     _, _, compiled = step_functions()
     ws1, obj1 = _objective(trajs, cfg.window_steps, cfg, cfg.velocity_scale_rad_s,
-                           cfg.rest_velocity_rad_s)
+                           cfg.rest_velocity_rad_s, free_anchors=cfg.free_anchors)
     obj2 = None
     if cfg.refine_window_steps > 0:
         _, obj2 = _objective(trajs, cfg.refine_window_steps, cfg, cfg.refine_velocity_scale_rad_s,
@@ -365,6 +374,7 @@ def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
         bar = tqdm(total=len(starts) * (1 + (len(cfg.refine_solvers) if obj2 else 0)), desc="fit",
                    unit="stage")
     for name, p0 in starts:
+        obj1.reset_anchors()
         p1, solver, status, iters, c1 = _minimise(obj1, p0, sc, lo, hi, cfg.max_iter, cfg)
         rec: dict[str, Any] = {"start": name, "stage": 1, "window_steps": cfg.window_steps,
                                "solver": solver, "status": status, "iterations": iters, "cost": c1}

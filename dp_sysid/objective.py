@@ -179,6 +179,22 @@ def _step_syms() -> tuple[Any, ...]:
 
 
 @cache
+def anchor_step_function() -> ca.Function:
+    """anchor: (x, S0, d, p, s) -> (x+, S0+, r, J0) with S0 = dx/dx0 (4, 4), J0 = dr/dx0 (4, 4):
+    the sensitivities of a window's residuals to its initial state (``Objective.fit_anchors``)."""
+    x, d, p, s, xn, r = _step_syms()
+    S0 = ca.SX.sym("S0", NX, NX)
+    fa = ([x, S0, d, p, s], [xn, ca.jacobian(xn, x) @ S0, r, ca.jacobian(r, x) @ S0])
+    opts = _jit_options()
+    if opts:
+        try:
+            return ca.Function("sysid_anchor_step", *fa, opts)
+        except RuntimeError:                                           # warned by step_functions
+            pass
+    return ca.Function("sysid_anchor_step", *fa)
+
+
+@cache
 def step_functions() -> tuple[ca.Function, ca.Function, bool]:
     """(cost step, sensitivity step, compiled?).
 
@@ -220,14 +236,47 @@ class _BatchEval:
         ws = ca.Function("sysid_sens_win", [x0, d, p, s], [r, J])
         self.cost_fn = BufferedFunction(wc.map("sysid_cost_wins", "serial", nw, [2, 3], []))
         self.sens_fn = BufferedFunction(ws.map("sysid_sens_wins", "serial", nw, [2, 3], []))
+        self._anchor: BufferedFunction | None = None
         self.batch = b
         self.set_data(b.data)
 
     def set_data(self, data: np.ndarray) -> None:
-        for f in (self.cost_fn, self.sens_fn):
-            f.inputs[0][...] = self.batch.x0.ravel(order="F")
-            f.inputs[1][...] = data.ravel(order="F")
+        self.data = data
+        for f in (self.cost_fn, self.sens_fn, self._anchor):
+            if f is not None:
+                f.inputs[0][...] = self.batch.x0.ravel(order="F")
+                f.inputs[1][...] = data.ravel(order="F")
         self.keep = np.any(data[7:11] > 0, axis=0)
+
+    def set_x0(self, x0: np.ndarray) -> None:
+        self.batch.x0[...] = x0
+        for f in (self.cost_fn, self.sens_fn, self._anchor):
+            if f is not None:
+                f.inputs[0][...] = x0.ravel(order="F")
+
+    def anchor_sens(self, p: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r (nw, L, 4), J0 (nw, L, 4, 4)): every compute step's residuals (0 where not kept) and
+        their derivatives by the window's initial state, J0[w, j, i, k] = d r_i / d x0_k."""
+        if self._anchor is None:
+            fa = anchor_step_function()
+            L, nw = self.batch.length, self.batch.n_windows
+            x0 = ca.MX.sym("x0", NX)
+            d = ca.MX.sym("d", ND, L)
+            p_ = ca.MX.sym("p", NP)
+            s_ = ca.MX.sym("s", NX)
+            _, _, r, J = fa.mapaccum("sysid_anchor_acc", L, [0, 1], [0, 1])(
+                x0, ca.MX.eye(NX), d, ca.repmat(p_, 1, L), ca.repmat(s_, 1, L))
+            wa = ca.Function("sysid_anchor_win", [x0, d, p_, s_], [r, J])
+            self._anchor = BufferedFunction(wa.map("sysid_anchor_wins", "serial", nw, [2, 3], []))
+            self.set_data(self.data)
+        f = self._anchor
+        f.inputs[2][...] = p
+        f.inputs[3][...] = s
+        f()
+        L, nw = self.batch.length, self.batch.n_windows
+        r = f.outputs[0].reshape(nw, L, NX)                       # column-major (4, nw L)
+        J = f.outputs[1].reshape(nw, L, NX, NX).transpose(0, 1, 3, 2)  # (4, 4 nw L) -> [w, j, i, k]
+        return r, J
 
     def cost(self, p: np.ndarray, s: np.ndarray) -> float:
         f = self.cost_fn
@@ -247,18 +296,47 @@ class _BatchEval:
         return r, A
 
 
+def _solve_blocks(H: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """H[w]^-1 b[w] for (nw, 4, 4) symmetric H and (nw, 4) or (nw, 4, m) b.  A block that is not
+    finite (a trial point whose rollout diverged) or not positive definite gives 0 (no step)."""
+    vec = b.ndim == 2
+    bb = b[..., None] if vec else b
+    out = np.zeros(bb.shape)
+    ok = np.isfinite(H).all(axis=(1, 2)) & np.isfinite(bb).all(axis=(1, 2))
+    for w in np.flatnonzero(ok):
+        try:
+            c = np.linalg.cholesky(H[w] + 1e-12 * np.trace(H[w]) * np.eye(NX))
+        except np.linalg.LinAlgError:
+            continue
+        out[w] = np.linalg.solve(c.T, np.linalg.solve(c, bb[w]))
+    return out[..., 0] if vec else out
+
+
 class Objective:
     """0.5 |r(p)|^2 of a WindowSet; residuals scaled by 1/scale and 1/sqrt(n_transitions).
 
     ``velocity_scale = inf`` drops the velocity residuals (angles only, like the rollout RMSE).
+
+    ``free_anchors``: each window's initial state is estimated too, not taken as measured.  The
+    spec's windows start at the measured state; a velocity sensor with 0.05-0.1 rad/s noise then
+    starts every window off by that much, and the fitted parameters absorb the resulting drift
+    (errors in variables).  With free anchors the measured initial state is one more residual of
+    its window (the same scales) and the cost is minimised over the 4 initial-state values of
+    every window at each parameter vector (variable projection: ``cost``, ``gauss_newton`` and
+    ``residual_jacobian`` are those of the reduced problem, the Gauss-Newton Hessian the Schur
+    complement of the anchor block).  The anchors are warm-started from the last evaluation.
     """
 
-    def __init__(self, ws: WindowSet, angle_scale_rad: float, velocity_scale: float) -> None:
+    def __init__(self, ws: WindowSet, angle_scale_rad: float, velocity_scale: float,
+                 free_anchors: bool = False, anchor_iterations: int = 2) -> None:
         self.ws = ws
         vs = 0.0 if math.isinf(velocity_scale) else 1.0 / velocity_scale
         self.s = np.array([1 / angle_scale_rad, 1 / angle_scale_rad, vs, vs]) / math.sqrt(
             max(ws.n_transitions, 1))
         self._evals = [_BatchEval(b) for b in ws.batches]
+        self._x0_measured = [b.x0.copy() for b in ws.batches]
+        self.free_anchors = bool(free_anchors)
+        self.anchor_iterations = int(anchor_iterations)
         self.n_cost = 0
         self.n_jac = 0
 
@@ -271,8 +349,85 @@ class Objective:
             data[7:11] *= np.repeat(f.T, b.length, axis=1)
             e.set_data(data)
 
+    # ------------------------------------------------------------------ free anchors
+
+    def _prior(self, k: int) -> np.ndarray:
+        """(nw, 4) scaled anchor residuals s * (x0 - measured x0) of batch k (angles wrapped)."""
+        e0 = self._evals[k].batch.x0 - self._x0_measured[k]
+        e0[:2] = np.arctan2(np.sin(e0[:2]), np.cos(e0[:2]))
+        return (self.s[:, None] * e0).T
+
+    def _window_costs(self, k: int, p: np.ndarray) -> np.ndarray:
+        e = self._evals[k]
+        f = e.cost_fn
+        f.inputs[2][...] = p
+        f.inputs[3][...] = self.s
+        f()
+        return f.outputs[0].reshape(-1) + np.sum(self._prior(k) ** 2, axis=1)
+
+    def fit_anchors(self, p: np.ndarray, iterations: int | None = None, tol: float = 1e-5) -> float:
+        """Gauss-Newton on every window's initial state with the parameters ``p`` fixed (a step
+        that raises its window's cost is halved, then dropped), until the largest step is below
+        ``tol`` (rad, rad/s) or after ``iterations``.  Returns the largest accepted x0 change of
+        the last iteration."""
+        p = np.asarray(p, dtype=float)
+        step = 0.0
+        for k, e in enumerate(self._evals):
+            c_cur = self._window_costs(k, p)
+            for _ in range(self.anchor_iterations if iterations is None else max(int(iterations), 0)):
+                r, J = e.anchor_sens(p, self.s)
+                g = np.einsum("wjik,wji->wk", J, r) + self.s[None, :] * self._prior(k)
+                H = np.einsum("wjik,wjil->wkl", J, J) + np.diag(self.s ** 2)[None]
+                dx = -_solve_blocks(H, g)                                   # (nw, 4)
+                if float(np.abs(dx).max(initial=0.0)) < tol:
+                    break
+                x0 = e.batch.x0.copy()
+                accepted = np.zeros(len(dx), dtype=bool)
+                for frac in (1.0, 0.5):
+                    e.set_x0(np.where(accepted[None, :], e.batch.x0, x0 + frac * dx.T))
+                    c_new = self._window_costs(k, p)
+                    ok = ~accepted & np.isfinite(c_new) & (c_new <= c_cur)
+                    c_cur = np.where(ok, c_new, c_cur)
+                    accepted |= ok
+                    e.set_x0(np.where(accepted[None, :], e.batch.x0, x0))
+                    if accepted.all():
+                        break
+                moved = float(np.abs(e.batch.x0 - x0).max(initial=0.0))
+                step = max(step, moved)
+                if moved < tol:
+                    break
+        return step
+
+    def reset_anchors(self) -> None:
+        """Windows start at the measured states again."""
+        for e, y0 in zip(self._evals, self._x0_measured, strict=True):
+            e.set_x0(y0.copy())
+
+    def _reduced(self, p: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray, np.ndarray]]:
+        """Per batch: (r (m, 4), A (m, 12, 4), J0 (m, 4, 4), window of each row (m,),
+        prior r0 (nw, 4), M (nw, 4, 12) = H00^-1 H0p): the anchor-eliminated GN blocks."""
+        out = []
+        for k, e in enumerate(self._evals):
+            r, A = e.sens(p, self.s)
+            _, J0 = e.anchor_sens(p, self.s)
+            nw, L = e.batch.n_windows, e.batch.length
+            J0 = J0.reshape(nw * L, NX, NX)[e.keep]
+            win = np.flatnonzero(e.keep) // L
+            H00 = np.zeros((nw, NX, NX))
+            np.add.at(H00, win, np.einsum("jik,jil->jkl", J0, J0))
+            H00 += np.diag(self.s ** 2)[None]
+            H0p = np.zeros((nw, NX, NP))
+            np.add.at(H0p, win, np.einsum("jik,jpi->jkp", J0, A))
+            out.append((r, A, J0, win, self._prior(k), _solve_blocks(H00, H0p)))
+        return out
+
+    # ------------------------------------------------------------------ cost and GN terms
+
     def trajectory_mse(self, p: np.ndarray) -> dict[str, np.ndarray]:
         """Unweighted mean squared residuals (4,) per trajectory (angles in rad^2)."""
+        if self.free_anchors:
+            self.fit_anchors(p)
         out: dict[str, list[np.ndarray]] = {}
         for e in self._evals:
             b = e.batch
@@ -288,6 +443,10 @@ class Objective:
     def cost(self, p: np.ndarray) -> float:
         self.n_cost += 1
         p = np.asarray(p, dtype=float)
+        if self.free_anchors:
+            self.fit_anchors(p)
+            return 0.5 * float(sum(self._window_costs(k, p).sum() for k in range(len(self._evals))))
+
         return 0.5 * sum(e.cost(p, self.s) for e in self._evals)
 
     def _sens(self, p: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -296,19 +455,45 @@ class Objective:
         return [e.sens(p, self.s) for e in self._evals]
 
     def residual_jacobian(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(r (m,), J (m, 12)) over the compute steps that end a measured step."""
-        out = self._sens(p)
-        r = np.concatenate([o[0].reshape(-1) for o in out])
-        J = np.vstack([o[1].transpose(0, 2, 1).reshape(-1, NP) for o in out])
-        return r, J
+        """(r (m,), J (m, 12)) over the compute steps that end a measured step (with free
+        anchors: plus the anchor residuals, and J the anchor-projected Jacobian)."""
+        p = np.asarray(p, dtype=float)
+        if not self.free_anchors:
+            out = self._sens(p)
+            r = np.concatenate([o[0].reshape(-1) for o in out])
+            J = np.vstack([o[1].transpose(0, 2, 1).reshape(-1, NP) for o in out])
+            return r, J
+        self.fit_anchors(p)
+        self.n_jac += 1
+        rs, Js = [], []
+        for r, A, J0, win, r0, M in self._reduced(p):
+            rs += [r.reshape(-1), r0.reshape(-1)]
+            Js += [(A.transpose(0, 2, 1) - np.einsum("jik,jkp->jip", J0, M[win])).reshape(-1, NP),
+                   (-self.s[None, :, None] * M).reshape(-1, NP)]
+        return np.concatenate(rs), np.vstack(Js)
 
     def gauss_newton(self, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """(cost, gradient J^T r (12,), Gauss-Newton Hessian J^T J (12, 12))."""
+        p = np.asarray(p, dtype=float)
         cost, g, H = 0.0, np.zeros(NP), np.zeros((NP, NP))
-        for r, A in self._sens(p):
-            cost += 0.5 * float(np.sum(r * r))
-            g += np.einsum("jki,ji->k", A, r)
-            H += np.tensordot(A, A, axes=([0, 2], [0, 2]))
+        if not self.free_anchors:
+            for r, A in self._sens(p):
+                cost += 0.5 * float(np.sum(r * r))
+                g += np.einsum("jki,ji->k", A, r)
+                H += np.tensordot(A, A, axes=([0, 2], [0, 2]))
+            return cost, g, H
+        self.fit_anchors(p)
+        self.n_jac += 1
+        for r, A, J0, win, r0, M in self._reduced(p):
+            cost += 0.5 * float(np.sum(r * r) + np.sum(r0 * r0))
+            # Reduced problem: g = gp - H0p^T H00^-1 g0, H = Hpp - H0p^T H00^-1 H0p.
+            g0 = np.zeros((len(M), NX))
+            np.add.at(g0, win, np.einsum("jik,ji->jk", J0, r))
+            g0 += self.s[None, :] * r0
+            H0p = np.zeros((len(M), NX, NP))
+            np.add.at(H0p, win, np.einsum("jik,jpi->jkp", J0, A))
+            g += np.einsum("jki,ji->k", A, r) - np.einsum("wkp,wk->p", M, g0)
+            H += np.tensordot(A, A, axes=([0, 2], [0, 2])) - np.einsum("wkp,wkq->pq", H0p, M)
         return cost, g, H
 
 

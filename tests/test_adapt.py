@@ -51,9 +51,9 @@ def _cell(c: int) -> tuple[dp_model.BaseParams, dict]:
     return cell_params(c, spec), dict(spec.get("plant") or {})
 
 
-def _closed_loop_log(robot: str, cell: int, duration_s: float):
+def _closed_loop_log(robot: str, cell: int, duration_s: float, seed: int = 3):
     params, plant_cfg = _cell(cell)
-    plant = SimPlant(SimPlantConfig(robot=robot, seed=3, **plant_cfg), params)
+    plant = SimPlant(SimPlantConfig(robot=robot, seed=seed, **plant_cfg), params)
     ctrl = build_recovering_controller(robot, params=P203)
     return run_closed_loop(plant, ctrl, duration_s, VelocityEstimator(EstimatorConfig())), ctrl
 
@@ -89,10 +89,27 @@ def test_identify_closed_loop_data_of_another_cell():
     assert ident is not None and ident.windows >= 10
     true, _ = _cell(202)
     got, want = ident.params.values(), true.values()
+    # Free anchors and 3 RK4 substeps per update: largest error 0.13 % on this log; the spec's
+    # anchored windows with one RK4 step per update gave 0.66 % (P2).
     for name in ("P1", "P2", "P3", "P4", "P5", "P6"):
-        assert got[name] == pytest.approx(want[name], rel=0.03), name
+        assert got[name] == pytest.approx(want[name], rel=0.005), name
     assert ident.latency_steps == 2                                    # cells.yaml: 202 commands 2 late
     assert ident.cost < 0.01 * ident.cost_current
+
+
+def test_identify_the_acrobot_on_cell_202_from_its_first_seconds():
+    """The first identification of benchmark trial acrobot_202_1 (its plant seed, 4.1 s of
+    closed-loop state estimates). Started from the cell-203 model, the free-anchor fit at the
+    true delay fell into a local minimum (cost 8.3 against 0.23 at a wrong delay, which won with
+    1.7 % errors); identify starts it from the anchored fit."""
+    log, _ = _closed_loop_log("acrobot", 202, 4.1, seed=1349424585)
+    ident = identify(log.t, log.x_est, log.u, P203, AdaptationConfig(enabled=True))
+    assert ident is not None and ident.windows >= 8
+    assert ident.latency_steps == 2                                    # cells.yaml: 202 commands 2 late
+    true, _ = _cell(202)
+    got, want = ident.params.values(), true.values()
+    for name in ("P1", "P2", "P3", "P4", "P5", "P6"):
+        assert got[name] == pytest.approx(want[name], rel=0.005), name
 
 
 def test_commission_keeps_a_model_that_already_fits():

@@ -76,3 +76,70 @@ def test_trajectory_weighting_and_lag():
     np.testing.assert_allclose(lag.dq[k], (1 - w) * a.dq[k] + w * a.dq[k + 1])
     np.testing.assert_array_equal(lag.dq[-1], a.dq[-1])
     assert a.velocity_lag_corrected(0.0) is a
+
+
+def _noisy_start_velocities(seed: int = 0) -> tuple[Trajectory, Trajectory]:
+    """A 4-s, 400-Hz swing under a multi-sine elbow torque: the exact trajectory and the same
+    with 0.08 rad/s white noise on the velocities (a CloudPendulum velocity sensor)."""
+    rng = np.random.default_rng(seed)
+    n, dt = 1600, 0.0025
+    k = np.arange(n)
+    tau = np.zeros((n, 2))
+    tau[:, 1] = 0.03 * np.sin(k * dt * 5.0) + 0.02 * np.sin(k * dt * 13.0 + 1.0)
+    x = rollout([1.0, 0.3, 0.0, 0.0], tau[:-1], np.full(n - 1, dt), load_shipped(), substeps=6)
+    t = k * dt
+    exact = Trajectory(t, x[:, :2], x[:, 2:], tau, {"name": "exact", "aborted": False})
+    noisy = Trajectory(t, x[:, :2], x[:, 2:] + 0.08 * rng.standard_normal((n, 2)), tau,
+                       {"name": "noisy", "aborted": False})
+    return exact, noisy
+
+
+def test_free_anchors_gradient_is_that_of_the_projected_cost():
+    exact, noisy = _noisy_start_velocities()
+    ws = build_windows([noisy], 160, 160, 0.0, 0.0009)
+    obj = Objective(ws, math.radians(1.0), 1.0, free_anchors=True)
+    p = load_shipped().scaled(P1=1.003, P4=0.997, cf2=1.05).to_vector()  # small residuals: GN
+    obj.fit_anchors(p, 30, tol=1e-12)
+    c, g, H = obj.gauss_newton(p)
+    r, J = obj.residual_jacobian(p)
+    assert 0.5 * r @ r == pytest.approx(c, rel=1e-9)
+    np.testing.assert_allclose(J.T @ J, H, rtol=1e-5, atol=1e-6 * np.abs(H).max())
+    np.testing.assert_allclose(J.T @ r, g, rtol=1e-5, atol=1e-6 * np.abs(g).max())
+    for j in (0, 3, 9):                                                 # P1, P4, cf2
+        h = 1e-5 * abs(p[j])
+        d = np.zeros_like(p)
+        d[j] = h
+        obj.fit_anchors(p + d, 30, tol=1e-12)
+        cp = obj.cost(p + d)
+        obj.fit_anchors(p - d, 30, tol=1e-12)
+        cm = obj.cost(p - d)
+        assert (cp - cm) / (2 * h) == pytest.approx(g[j], rel=1e-4)
+    # At the true parameters the estimated initial states are the exact ones, not the noisy
+    # measured ones (the noise is 0.08 rad/s).
+    obj.reset_anchors()
+    obj.fit_anchors(load_shipped().to_vector(), 30)
+    x0 = np.hstack([b.x0 for b in ws.batches])
+    x0_true = np.hstack([b.x0 for b in build_windows([exact], 160, 160, 0.0, 0.0009).batches])
+    x0_meas = np.hstack([b.x0 for b in build_windows([noisy], 160, 160, 0.0, 0.0009).batches])
+    assert np.abs(x0_meas[2:] - x0_true[2:]).max() > 0.1
+    assert np.abs(x0[2:] - x0_true[2:]).max() < 0.02
+    assert np.abs(x0[:2] - x0_true[:2]).max() < 1e-3
+
+
+def test_free_anchors_remove_the_bias_of_noisy_start_velocities():
+    from dp_sysid.config import FitConfig
+    from dp_sysid.fit import fit
+
+    _, noisy = _noisy_start_velocities(1)
+    true = load_shipped()
+    init = true.scaled(P1=1.05, P2=0.95, P3=1.05, P4=0.96, P5=1.04, P6=0.95)
+    errs = {}
+    for free in (False, True):
+        cfg = FitConfig(window_steps=160, min_tail_steps=160, refine_window_steps=0, max_iter=60,
+                        print_level=0, max_substep_s=0.0009, velocity_lag_s=0.0,
+                        rest_velocity_rad_s=0.0, free_anchors=free)
+        got = fit([noisy], init, cfg, progress=False).params.values()
+        errs[free] = max(abs(got[n] / true.values()[n] - 1) for n in ("P1", "P2", "P3", "P4", "P5", "P6"))
+    print("max inertia/gravity error, fixed vs free anchors:", errs)
+    assert errs[True] < 0.003, errs
+    assert errs[False] > 3 * errs[True], errs

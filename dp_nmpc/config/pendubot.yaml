@@ -47,7 +47,9 @@ adaptation:
   min_data_s: 4.0
   max_data_s: 30.0
   window_s: 0.4
-  latency_steps: [0, 1, 2, 3]
+  # Command delays tried, in updates. Not 0: a command computed from sample k acts from k + 1
+  # at the earliest; 0 never won on the right cell, and its fits are the slow ones.
+  latency_steps: [1, 2, 3]
   min_improvement: 0.5
   max_adaptations: 4
   max_identifications: 8   # each costs seconds of work; aio3 resets every 4 s would retrigger it

@@ -6,6 +6,12 @@
 # The result is the candidate with the lowest TRAINING score (see `select`); the validation
 # bags given to `dp-sysid fit --valid` are only reported, never used by the fit.
 window_steps: 80          # measured steps per re-anchored window (stage 1)
+free_anchors: false       # false: each window starts at the measured state (the spec). true: each
+                          # window's initial state is estimated too, with the measured one as a
+                          # residual (variable projection, dp_sysid.objective.Objective): removes
+                          # the drift a noisy start velocity causes (errors in variables)
+anchor_iterations: 2      # free anchors: Gauss-Newton iterations on the initial states per cost
+                          # evaluation (warm-started; 4 gave the same fit, 40 % slower)
 min_tail_steps: 10        # a trajectory's last partial window is kept if it has this many steps
 max_substep_s: 0.0025     # measured steps longer than this are split into equal RK4 substeps
                           # (same torque; residuals only at the end of the measured step). The
