@@ -178,20 +178,28 @@ def _step_syms() -> tuple[Any, ...]:
     return x, d, p, s, xn, r
 
 
+def _functions(*specs: tuple[str, list[Any], list[Any]]) -> tuple[list[ca.Function], bool]:
+    """CasADi Functions (name, inputs, outputs), compiled with the system C compiler when one
+    works (else the virtual machine, with a warning); returns them and whether compiled."""
+    opts = _jit_options()
+    if opts:
+        try:
+            return [ca.Function(n, i, o, opts) for n, i, o in specs], True
+        except RuntimeError as e:                                      # no working compiler
+            warnings.warn(f"dp_sysid: C compilation of the fit functions failed ({e}); "
+                          "using the CasADi virtual machine (slower)", stacklevel=3)
+    return [ca.Function(n, i, o) for n, i, o in specs], False
+
+
 @cache
 def anchor_step_function() -> ca.Function:
     """anchor: (x, S0, d, p, s) -> (x+, S0+, r, J0) with S0 = dx/dx0 (4, 4), J0 = dr/dx0 (4, 4):
     the sensitivities of a window's residuals to its initial state (``Objective.fit_anchors``)."""
     x, d, p, s, xn, r = _step_syms()
     S0 = ca.SX.sym("S0", NX, NX)
-    fa = ([x, S0, d, p, s], [xn, ca.jacobian(xn, x) @ S0, r, ca.jacobian(r, x) @ S0])
-    opts = _jit_options()
-    if opts:
-        try:
-            return ca.Function("sysid_anchor_step", *fa, opts)
-        except RuntimeError:                                           # warned by step_functions
-            pass
-    return ca.Function("sysid_anchor_step", *fa)
+    (fa,), _ = _functions(("sysid_anchor_step", [x, S0, d, p, s],
+                           [xn, ca.jacobian(xn, x) @ S0, r, ca.jacobian(r, x) @ S0]))
+    return fa
 
 
 @cache
@@ -206,17 +214,9 @@ def step_functions() -> tuple[ca.Function, ca.Function, bool]:
     S = ca.SX.sym("S", NX, NP)
     Sn = ca.jacobian(xn, x) @ S + ca.jacobian(xn, p)
     J = ca.jacobian(r, x) @ S + ca.jacobian(r, p)
-    fc = ([x, c, d, p, s], [xn, c + ca.sumsqr(r)])
-    fs = ([x, S, d, p, s], [xn, Sn, r, J])
-    opts = _jit_options()
-    if opts:
-        try:
-            return (ca.Function("sysid_cost_step", *fc, opts),
-                    ca.Function("sysid_sens_step", *fs, opts), True)
-        except RuntimeError as e:                                      # no working compiler
-            warnings.warn(f"dp_sysid: C compilation of the fit functions failed ({e}); "
-                          "using the CasADi virtual machine (slower)", stacklevel=2)
-    return ca.Function("sysid_cost_step", *fc), ca.Function("sysid_sens_step", *fs), False
+    (fc, fs), compiled = _functions(("sysid_cost_step", [x, c, d, p, s], [xn, c + ca.sumsqr(r)]),
+                                    ("sysid_sens_step", [x, S, d, p, s], [xn, Sn, r, J]))
+    return fc, fs, compiled
 
 
 class _BatchEval:
@@ -278,12 +278,16 @@ class _BatchEval:
         J = f.outputs[1].reshape(nw, L, NX, NX).transpose(0, 1, 3, 2)  # (4, 4 nw L) -> [w, j, i, k]
         return r, J
 
-    def cost(self, p: np.ndarray, s: np.ndarray) -> float:
+    def window_costs(self, p: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """(nw,) sum of squared residuals of each window."""
         f = self.cost_fn
         f.inputs[2][...] = p
         f.inputs[3][...] = s
         f()
-        return float(f.outputs[0].sum())
+        return f.outputs[0].reshape(-1)
+
+    def cost(self, p: np.ndarray, s: np.ndarray) -> float:
+        return float(self.window_costs(p, s).sum())
 
     def sens(self, p: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r (m, 4), A (m, 12, 4)) at the kept steps: A[j, k, i] = d r_i(step j) / d p_k."""
@@ -358,12 +362,8 @@ class Objective:
         return (self.s[:, None] * e0).T
 
     def _window_costs(self, k: int, p: np.ndarray) -> np.ndarray:
-        e = self._evals[k]
-        f = e.cost_fn
-        f.inputs[2][...] = p
-        f.inputs[3][...] = self.s
-        f()
-        return f.outputs[0].reshape(-1) + np.sum(self._prior(k) ** 2, axis=1)
+        """(nw,) squared residuals of batch k's windows, anchor residuals included."""
+        return self._evals[k].window_costs(p, self.s) + np.sum(self._prior(k) ** 2, axis=1)
 
     def fit_anchors(self, p: np.ndarray, iterations: int | None = None, tol: float = 1e-5) -> float:
         """Gauss-Newton on every window's initial state with the parameters ``p`` fixed (a step
@@ -406,7 +406,8 @@ class Objective:
     def _reduced(self, p: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                                      np.ndarray, np.ndarray]]:
         """Per batch: (r (m, 4), A (m, 12, 4), J0 (m, 4, 4), window of each row (m,),
-        prior r0 (nw, 4), M (nw, 4, 12) = H00^-1 H0p): the anchor-eliminated GN blocks."""
+        prior r0 (nw, 4), H0p (nw, 4, 12), M (nw, 4, 12) = H00^-1 H0p): the blocks of the
+        anchor-eliminated Gauss-Newton problem."""
         out = []
         for k, e in enumerate(self._evals):
             r, A = e.sens(p, self.s)
@@ -419,7 +420,7 @@ class Objective:
             H00 += np.diag(self.s ** 2)[None]
             H0p = np.zeros((nw, NX, NP))
             np.add.at(H0p, win, np.einsum("jik,jpi->jkp", J0, A))
-            out.append((r, A, J0, win, self._prior(k), _solve_blocks(H00, H0p)))
+            out.append((r, A, J0, win, self._prior(k), H0p, _solve_blocks(H00, H0p)))
         return out
 
     # ------------------------------------------------------------------ cost and GN terms
@@ -466,7 +467,7 @@ class Objective:
         self.fit_anchors(p)
         self.n_jac += 1
         rs, Js = [], []
-        for r, A, J0, win, r0, M in self._reduced(p):
+        for r, A, J0, win, r0, _, M in self._reduced(p):
             rs += [r.reshape(-1), r0.reshape(-1)]
             Js += [(A.transpose(0, 2, 1) - np.einsum("jik,jkp->jip", J0, M[win])).reshape(-1, NP),
                    (-self.s[None, :, None] * M).reshape(-1, NP)]
@@ -484,14 +485,12 @@ class Objective:
             return cost, g, H
         self.fit_anchors(p)
         self.n_jac += 1
-        for r, A, J0, win, r0, M in self._reduced(p):
+        for r, A, J0, win, r0, H0p, M in self._reduced(p):
             cost += 0.5 * float(np.sum(r * r) + np.sum(r0 * r0))
             # Reduced problem: g = gp - H0p^T H00^-1 g0, H = Hpp - H0p^T H00^-1 H0p.
             g0 = np.zeros((len(M), NX))
             np.add.at(g0, win, np.einsum("jik,ji->jk", J0, r))
             g0 += self.s[None, :] * r0
-            H0p = np.zeros((len(M), NX, NP))
-            np.add.at(H0p, win, np.einsum("jik,jpi->jkp", J0, A))
             g += np.einsum("jki,ji->k", A, r) - np.einsum("wkp,wk->p", M, g0)
             H += np.tensordot(A, A, axes=([0, 2], [0, 2])) - np.einsum("wkp,wkq->pq", H0p, M)
         return cost, g, H
