@@ -103,6 +103,8 @@ class AdaptationConfig:
     # absorb it: 1-3 % inertia/gravity errors (acrobot), up to 7 % (pendubot) from 4 s of data.
     # Free anchors estimate each window's initial state too (dp_sysid.objective.Objective).
     free_anchors: bool = True
+    free_anchor_delays: int = 2       # delays (the best by the anchored fit) refitted with them:
+                                      # the same result as all 3 on 4 benchmark logs, 15-40 % less CPU
     # RK4 substep of the fit: the plant's smoothed Coulomb term (eps 0.05 rad/s) is stiff at
     # rest, 1074 1/s on cell 203, 2387 1/s with the cell-204 friction (dp_model.friction_stiffness);
     # one 2.5-ms RK4 step per update is unstable above 1114 1/s and the fit then models an
@@ -133,6 +135,9 @@ class AdaptationConfig:
                              f"in (0.5, 2), got {self.gravity_factors!r}")
         if self.max_windows < 3:
             raise ValueError(f"AdaptationConfig.max_windows must be >= 3, got {self.max_windows}")
+        if self.free_anchor_delays < 1:
+            raise ValueError("AdaptationConfig.free_anchor_delays must be >= 1, "
+                             f"got {self.free_anchor_delays}")
         if self.switch_after_failures < 1:
             raise ValueError("AdaptationConfig.switch_after_failures must be >= 1")
 
@@ -145,7 +150,7 @@ class AdaptationConfig:
         if "gravity_factors" in v:
             v["gravity_factors"] = tuple(float(k) for k in v["gravity_factors"])
         for k in ("max_adaptations", "max_identifications", "fit_max_iter", "ocp_max_iter",
-                  "switch_after_failures", "max_windows"):
+                  "switch_after_failures", "max_windows", "free_anchor_delays"):
             if k in v:
                 v[k] = int(v[k])
         return cls(**v)
@@ -211,7 +216,8 @@ def identify(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
                           rest_velocity_rad_s=0.0, min_tail_steps=length, starts=1,
                           max_iter=config.fit_max_iter, free_anchors=config.free_anchors,
                           fallback=False)
-    best: tuple[float, int, Any, list[Any]] | None = None
+    anchored = dataclasses.replace(cfg, free_anchors=False)
+    fits: list[tuple[float, int, Any, list[Any]]] = []
     for shift in config.latency_steps:
         wins = _windows(t, x, u, int(shift), length, config.moving_rad_s)
         if len(wins) < 3:
@@ -219,19 +225,19 @@ def identify(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
         if len(wins) > config.max_windows:          # evenly over the log: cost grows with windows
             idx = np.unique(np.linspace(0, len(wins) - 1, config.max_windows).round().astype(int))
             wins = [wins[i] for i in idx]
-        # Free anchors cost ~10x a fixed-anchor fit; choosing the delay by fixed-anchor fits picked
-        # 2 instead of 3 updates on a cell-204 pendubot log (4.9 % P2 error), so each delay gets
-        # the full fit, started from the fixed-anchor fit: from the controller's model the
-        # free-anchor fit can end in a local minimum (a cell-202 acrobot log: cost 8.3 at the
-        # true delay against 0.23 at a wrong one).
-        start = current
-        if cfg.free_anchors:
-            start = fit(wins, current, dataclasses.replace(cfg, free_anchors=False), progress=False).params
-        r = fit(wins, start, cfg, progress=False)
-        if best is None or r.cost < best[0]:
-            best = (r.cost, int(shift), r.params, wins)
-    assert best is not None
-    _, shift, p, wins = best
+        r = fit(wins, current, anchored, progress=False)
+        fits.append((r.cost, int(shift), r.params, wins))
+    fits.sort(key=lambda f: f[0])
+    if cfg.free_anchors:
+        # Free anchors cost ~10x an anchored fit, so only the ``free_anchor_delays`` best delays
+        # by the anchored cost get one. Not just the best: that picked 2 instead of 3 updates on
+        # a cell-204 pendubot log (4.9 % P2 error; 3 was second). Each starts from its anchored
+        # fit: from the controller's model the free-anchor fit can end in a local minimum (a
+        # cell-202 acrobot log: cost 8.3 at the true delay against 0.23 at a wrong one).
+        refined = [fit(wins, p0, cfg, progress=False) for _, _, p0, wins in fits[:config.free_anchor_delays]]
+        fits = sorted(((r.cost, shift, r.params, wins) for r, (_, shift, _, wins)
+                       in zip(refined, fits, strict=False)), key=lambda f: f[0])
+    _, shift, p, wins = fits[0]
     # Outliers: windows the fitted model cannot explain (an external push or reset).
     obj = window_objective(wins, cfg)
     mse = obj.trajectory_mse(p.to_vector())
