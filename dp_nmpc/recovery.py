@@ -80,6 +80,8 @@ class RecoveryConfig:
     counter_pump_kp_nm_rad: float = 0.03      # ... PD on the elbow: stiffness
     counter_pump_kd_nm_s: float = 0.002       # ... and damping
     full_brake_above_rad_s: float = 0.0       # |dq_main| beyond this: full torque against it (0: off)
+    hold_stuck_s: float = 0.0            # HOLD lost: outside the upright box this long (0: off)
+    hold_box_rad: float = 0.2            # ... the box: wrapped |q1 - pi| and |q2| below this
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -150,6 +152,7 @@ class RecoveringController:
         self.mode: str | None = None
         self.transitions: list[dict[str, Any]] = []
         self._settled_since: float | None = None
+        self._off_upright_since: float | None = None
         self._brake_since = -math.inf
         self._qp_fail_run = 0
         self._last_mode_rti = False
@@ -163,6 +166,7 @@ class RecoveringController:
     def _enter(self, t: float, mode: str, reason: str) -> None:
         self.transitions.append({"t": float(t), "from": self.mode, "to": mode, "reason": reason})
         self.mode = mode
+        self._off_upright_since = None
         if mode == BRAKE:
             self._brake_since = t
             self._settled_since = None
@@ -212,6 +216,15 @@ class RecoveringController:
             e2 = abs(float(_wrap(x[1])))
             if e1 > c.hold_q1_tol_rad or e2 > c.hold_q2_tol_rad:
                 self._enter(t, BRAKE, f"upright lost: |q1 - pi| = {e1:.2f}, |q2| = {e2:.2f} rad")
+                return
+            if c.hold_stuck_s > 0.0:
+                if e1 < c.hold_box_rad and e2 < c.hold_box_rad:
+                    self._off_upright_since = None
+                elif self._off_upright_since is None:
+                    self._off_upright_since = t
+                elif t - self._off_upright_since >= c.hold_stuck_s - 1e-9:
+                    self._enter(t, BRAKE, f"not back upright for {t - self._off_upright_since:.2f} s: "
+                                          f"|q1 - pi| = {e1:.2f}, |q2| = {e2:.2f} rad")
             return
         if self.mode == BRAKE:
             if self._at_rest(x):

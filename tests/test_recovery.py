@@ -136,6 +136,33 @@ def test_hold_lost_and_settle_to_swing_up():
     assert info["mode"] == SWING_UP and c.rti.t0 == pytest.approx(0.04)
 
 
+def test_hold_gives_up_after_hold_stuck_s_off_upright():
+    c = _controller("acrobot", hold_q1_tol_rad=1.2, hold_q2_tol_rad=3.2, hold_stuck_s=1.0, hold_box_rad=0.2)
+    c.step(0.0, np.zeros(4))
+    c.mode = HOLD                                               # as if the hold were reached
+    bent = np.array([math.pi - 0.34, 1.6, 0.0, 0.0])            # the bent-elbow balance
+    for t in (0.01, 0.5, 1.0):
+        _, info = c.step(t, bent)
+        assert info["mode"] == HOLD
+    _, info = c.step(1.005, np.array([math.pi, 0.05, 0.0, 0.0]))  # back in the box: timer restarts
+    for t in (1.01, 1.5, 2.0):
+        _, info = c.step(t, bent)
+        assert info["mode"] == HOLD
+    _, info = c.step(2.02, bent)
+    assert info["mode"] == BRAKE and "not back upright for 1.01 s" in info["transition"]["reason"]
+
+
+def test_acrobot_hold_rejects_the_passive_pulse():
+    """The protocol's +-15 mN m, 0.1-s shoulder pulse in the hold: the elbow swings out past 0.6 rad
+    and back (the default hold_q2_tol_rad braked there, benchmarks/hold_rejection.py)."""
+    for sign in (1.0, -1.0):
+        log, c = _run("acrobot", {"kind": "pulse", "t": 6.0, "joint": 0, "duration_s": 0.1,
+                                  "torque_nm": 0.015 * sign}, 9.0)
+        _check_recovered("acrobot", log, c, expect_brake=False)
+        assert not any(tr["to"] == BRAKE for tr in c.transitions), c.transitions
+        assert np.abs(log.x_true[log.t > 6.0, 1]).max() > 0.6      # it did swing out
+
+
 def _run(robot: str, disturbance: dict, duration: float, start: list[float] | None = None):
     plant = SimPlant(SimPlantConfig(robot=robot, disturbances=disturbances_json(disturbance),
                                     initial_state=start or [0.0, 0.0, 0.0, 0.0]))

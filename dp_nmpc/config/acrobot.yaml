@@ -58,6 +58,18 @@ recovery:
   settle_pos_rad: 0.2
   settle_vel_rad_s: 0.6
   settle_time_s: 0.1
+  # The hold gives up on the shoulder angle (|q1 - pi| > 1.2 rad) or after 1 s outside the
+  # organisers' upright box (0.2 rad), not on the elbow angle (3.2 > pi: never). Catching the
+  # protocol's passive pulse swings the elbow out past 0.6 rad and back; the default tolerances
+  # (0.5 / 0.6 rad) braked there. After most small pushes the hold's RTI settles instead into
+  # a bent-elbow balance near (0.34, 1.6) rad and stays: the 1-s timer brakes it. Measured:
+  # benchmarks/hold_rejection.py 1/22 -> 6/22 disturbances rejected (both pulses); benchmark
+  # (default protocol, 16 trials, --seed 0, same disturbances) mean uptime 222.2 -> 239.4 s,
+  # pulse recovery median 6.25 -> 0.73 s, push 5.77 -> 6.61 s; no exception, peak |dq| 34.2.
+  hold_q1_tol_rad: 1.2
+  hold_q2_tol_rad: 3.2
+  hold_stuck_s: 1.0
+  hold_box_rad: 0.2
 # Online identification and re-planning (dp_nmpc/adapt.py, AdaptationConfig; SI units). After a
 # lost swing-up the controller fits the 12 base parameters to its own logged data and plans a
 # new swing-up for them. Off here; `dp-bringup sim|hardware|benchmark` switch it with --adapt.
