@@ -27,6 +27,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import shlex
 import sys
 import time
 from dataclasses import dataclass, field
@@ -597,10 +598,14 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
                   file=sys.stderr)
     summaries = {rb: summarise([r for r in results if r["robot"] == rb], duration_s) for rb in robots}
     table = format_table(summaries, run_cells, prot["name"], duration_s)
+    adapt_extra = {k: v for k, v in (adaptation or {}).items() if k != "enabled"}
     cmd = " ".join(["dp-bringup", "benchmark", "--robot", ",".join(robots), "--cells",
                     ",".join(map(str, cells)), "--trials", str(trials), "--duration", f"{duration_s:g}",
                     "--protocol", protocol, "--jobs", str(jobs), "--seed", str(seed),
-                    "--adapt" if adapt_on else "--no-adapt", "-o", str(out_dir)])
+                    "--adapt" if adapt_on else "--no-adapt"]
+                   + (["--recovery", shlex.quote(json.dumps(recovery))] if recovery else [])
+                   + (["--adaptation", shlex.quote(json.dumps(adapt_extra))] if adapt_extra else [])
+                   + ["-o", str(out_dir)])
     summary = {
         "command": cmd, "protocol": dict(prot), "cells": run_cells, "skipped_cells": skipped,
         "trials_per_cell": trials, "duration_s": duration_s, "seed": seed,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
 
 import numpy as np
 import pytest
@@ -102,7 +103,8 @@ def _independent_uptime(npz) -> float:
 def test_benchmark_cli_60s_one_trial(tmp_path):
     out = tmp_path / "bench"
     rc = cli_main(["benchmark", "--robot", "pendubot", "--cells", "203", "--trials", "1",
-                   "--duration", "60", "--jobs", "1", "--seed", "1", "-o", str(out), "--quiet"])
+                   "--duration", "60", "--jobs", "1", "--seed", "1", "-o", str(out), "--quiet",
+                   "--recovery", '{"hold_stuck_s": 0.0}'])   # the pendubot's own value: no change
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     (trial,) = s["trials"]
@@ -120,6 +122,8 @@ def test_benchmark_cli_60s_one_trial(tmp_path):
     # Online identification is on by default and its records are kept per trial
     # (tests/test_adapt.py checks what it does on the other cells).
     assert s["adaptation"]["enabled"] is True and "--adapt" in s["command"]
+    args = shlex.split(s["command"])               # the printed command reproduces the run
+    assert json.loads(args[args.index("--recovery") + 1]) == {"hold_stuck_s": 0.0}
     assert isinstance(meta["adaptations"], list) and "adaptations" in trial
     report = (out / "report.txt").read_text()
     assert report.startswith("Simulated benchmark")
