@@ -36,6 +36,7 @@ import dp_model
 from dp_estimator import EstimatorConfig, VelocityEstimator
 from dp_hardware_bridge.cloudpendulum import BridgeConfig, BridgeLoop, CloudPendulumSession, Secret
 from dp_hardware_bridge.sim_plant import SimPlantConfig
+from dp_model import wrap_angle
 from dp_nmpc.config import load_config
 from dp_nmpc.rti import RtiController
 from dp_reference.reference_file import shipped_reference_path
@@ -103,8 +104,7 @@ def run(seed: int, grid_offset_s: float, a: argparse.Namespace) -> tuple[bool, f
     loop = BridgeLoop(session, command, sleep=sleep, on_live=lambda r: live.__setitem__(0, True))
     loop.run()
     x = client.plant.x
-    e1 = abs((x[0] - math.pi + math.pi) % (2 * math.pi) - math.pi)
-    e2 = abs((x[1] + math.pi) % (2 * math.pi) - math.pi)
+    e1, e2 = abs(float(wrap_angle(x[0] - math.pi))), abs(float(wrap_angle(x[1])))
     ok = loop.reason == "end_of_booking" and e1 < 0.1 and e2 < 0.1 and float(np.max(np.abs(x[2:]))) < 1.0
     L = np.array(log)
     tt = L[:, 0] - L[0, 0]

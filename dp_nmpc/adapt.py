@@ -234,9 +234,10 @@ def identify(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
         # a cell-204 pendubot log (4.9 % P2 error; 3 was second). Each starts from its anchored
         # fit: from the controller's model the free-anchor fit can end in a local minimum (a
         # cell-202 acrobot log: cost 8.3 at the true delay against 0.23 at a wrong one).
-        refined = [fit(wins, p0, cfg, progress=False) for _, _, p0, wins in fits[:config.free_anchor_delays]]
+        best = fits[:config.free_anchor_delays]
+        refined = [fit(wins, p0, cfg, progress=False) for _, _, p0, wins in best]
         fits = sorted(((r.cost, shift, r.params, wins) for r, (_, shift, _, wins)
-                       in zip(refined, fits, strict=False)), key=lambda f: f[0])
+                       in zip(refined, best, strict=True)), key=lambda f: f[0])
     _, shift, p, wins = fits[0]
     # Outliers: windows the fitted model cannot explain (an external push or reset).
     obj = window_objective(wins, cfg)

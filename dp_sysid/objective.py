@@ -29,7 +29,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from dp_model import NP, NX, rk4_expr
+from dp_model import NP, NX, rk4_expr, wrap_angle
 from dp_model.dynamics import BufferedFunction
 
 from .trajectory import SysidError, Trajectory
@@ -358,7 +358,7 @@ class Objective:
     def _prior(self, k: int) -> np.ndarray:
         """(nw, 4) scaled anchor residuals s * (x0 - measured x0) of batch k (angles wrapped)."""
         e0 = self._evals[k].batch.x0 - self._x0_measured[k]
-        e0[:2] = np.arctan2(np.sin(e0[:2]), np.cos(e0[:2]))
+        e0[:2] = wrap_angle(e0[:2])
         return (self.s[:, None] * e0).T
 
     def _window_costs(self, k: int, p: np.ndarray) -> np.ndarray:
@@ -403,8 +403,7 @@ class Objective:
         for e, y0 in zip(self._evals, self._x0_measured, strict=True):
             e.set_x0(y0.copy())
 
-    def _reduced(self, p: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                     np.ndarray, np.ndarray]]:
+    def _reduced(self, p: np.ndarray) -> list[tuple[np.ndarray, ...]]:
         """Per batch: (r (m, 4), A (m, 12, 4), J0 (m, 4, 4), window of each row (m,),
         prior r0 (nw, 4), H0p (nw, 4, 12), M (nw, 4, 12) = H00^-1 H0p): the blocks of the
         anchor-eliminated Gauss-Newton problem."""

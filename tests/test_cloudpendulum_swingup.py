@@ -28,9 +28,8 @@ from pathlib import Path
 
 import numpy as np
 from conftest import unless_host_stole
-from rosbags.rosbag2 import Reader
-from rosbags.typesys import Stores, get_typestore
 
+from dp_bringup.bagdata import read_run
 from dp_bringup.benchmark import upright_mask
 from dp_hardware_bridge.fake_client import VALID_TOKEN
 from dp_model.robots import get_robot
@@ -65,23 +64,6 @@ def test_longest_upright_s_counts_consecutive_samples():
     assert longest_upright_s(t, np.zeros((10, 2))) == 0.0
 
 
-def _bag(bag: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(/joint_states stamps s, positions (n, 2), /command efforts (m, 2) in log order)."""
-    ts = get_typestore(Stores.ROS2_JAZZY)
-    t, q, cmd = [], [], []
-    with Reader(bag) as r:
-        conns = [c for c in r.connections if c.topic in ("/joint_states", "/command")]
-        for conn, _, raw in r.messages(connections=conns):
-            msg = ts.deserialize_cdr(raw, conn.msgtype)
-            if conn.topic == "/joint_states":
-                t.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
-                q.append(list(msg.position))
-            else:
-                cmd.append(list(msg.effort))
-    order = np.argsort(t)
-    return np.array(t)[order], np.array(q)[order], np.array(cmd)
-
-
 def test_hardware_dry_run_swings_up_and_holds_with_zero_passive_torque(tmp_path):
     run = tmp_path / "run"
     domain = 1 + (os.getpid() + 13) % 100
@@ -97,7 +79,9 @@ def test_hardware_dry_run_swings_up_and_holds_with_zero_passive_torque(tmp_path)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-3000:]
     rep = json.loads((run / "report.json").read_text())
-    t, q, cmd = _bag(run / "bag")
+    data = read_run(run / "bag")
+    t, q = data.joint_states.t, data.joint_states.position
+    cmd = data.command.effort[np.argsort(data.command.log, kind="stable")]   # in receive order
     passive = get_robot(ROBOT).passive
     longest = longest_upright_s(t, q)
     summary = (f"longest upright {longest:.2f} s; first upright {rep['first_upright_s']} s; "
