@@ -86,10 +86,13 @@ def _hardware_parser(sub) -> None:
                                                     "(default: $CLOUDPENDULUM_TOKEN)")
     p.add_argument("--fake-client", action="store_true",
                    help="dry run against dp_hardware_bridge.fake_client (SimPlant, wall clock)")
+    p.add_argument("--realtime-priority", type=int, default=50, metavar="N",
+                   help="SCHED_FIFO priority 1..99 of every control-path process (bridge, "
+                        "estimator, reference server, NMPC, supervisor; the recorder N-10); falls "
+                        "back to nice -10, then normal, and says so; 0 = normal (default 50)")
     _output_args(p)
     p.add_argument("--timeout", type=float, default=0.0, help="wall-clock limit, s (0: none)")
-    p.set_defaults(plant_params="", disturbance=[], lockstep=False, in_process=False, seed=0,
-                   realtime_priority=0)
+    p.set_defaults(plant_params="", disturbance=[], lockstep=False, in_process=False, seed=0)
 
 
 def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:

@@ -217,6 +217,7 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
         bridge = {"experiment_type": opts.robot.capitalize(), "cell_id": int(opts.cell_id),
                   "experiment_time_s": opts.resolved_duration_s(), "record": True,
                   "control_period_s": opts.period_s,
+                  "realtime_priority": opts.effective_realtime_priority,
                   "require_publishers": ["/command", "/nmpc/command"],
                   "require_subscribers": ["/joint_states", "/state"], **opts.bridge_overrides}
         specs[0] = NodeSpec("cloudpendulum_bridge", "dp-cloudpendulum-bridge", bridge)

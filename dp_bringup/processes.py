@@ -197,7 +197,9 @@ def run_processes(opts: SimOptions, specs: list[NodeSpec], run_dir: Path,
                 if s.name == "nmpc":
                     need = {topics.JOINT_STATES: specs[0].name, topics.STATE: "estimator",
                             topics.COMMAND: "safety_supervisor"}
-                    spin_until(ex, lambda need=need: flag["stop"] or all(
+                    # (a node that already exited, e.g. a bridge without a token, ends the wait)
+                    spin_until(ex, lambda need=need: flag["stop"] or any(
+                        not c.alive() for c in children.values()) or all(
                         n in nodes_of(t, pubs=True) for t, n in need.items()), 60.0)
                 spawn(s.name, [executable(s.executable), *s.ros_args()])
             if on_started is not None:

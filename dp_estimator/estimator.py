@@ -91,24 +91,30 @@ class EstimatorConfig:
 
 
 @cache
-def _ekf_function(substeps: int) -> ca.Function:
-    """One EKF step: (x, P, tau, h, z, qn, rn, lag, p) -> (x+, P+, innovation, normalised innovation).
-
-    x (4,), P (4, 4), tau (2,) N m, h substep s (``substeps`` RK4 steps of h), z = [q, dq_hw],
-    qn (2,) acceleration noise SD rad/s^2, rn (4,) measurement noise SD, lag s, p (12,).
-    """
+def _rk4_step_jacobian() -> ca.Function:
+    """One RK4 step and its Jacobian: (x, tau, h, p) -> (x+, d x+ / d x)."""
     x = ca.SX.sym("x", NX)
-    P = ca.SX.sym("P", NX, NX)
     tau = ca.SX.sym("tau", 2)
     h = ca.SX.sym("h")
+    p = ca.SX.sym("p", 12)
+    xn = multi_step_function(1)(x, tau, h, p)
+    return ca.Function("rk4_step_jac", [x, tau, h, p], [xn, ca.jacobian(xn, x)])
+
+
+@cache
+def _ekf_correction() -> ca.Function:
+    """Propagate P with the prediction's Jacobian F over dt and correct with z:
+    (x_pred, F, P, tau, dt, z, qn, rn, lag, p) -> (x+, P+, innovation, normalised innovation)."""
+    x_pred = ca.SX.sym("x_pred", NX)
+    F = ca.SX.sym("F", NX, NX)
+    P = ca.SX.sym("P", NX, NX)
+    tau = ca.SX.sym("tau", 2)
+    dt = ca.SX.sym("dt")
     z = ca.SX.sym("z", NX)
     qn = ca.SX.sym("qn", 2)
     rn = ca.SX.sym("rn", NX)
     lag = ca.SX.sym("lag")
     p = ca.SX.sym("p", 12)
-    x_pred = multi_step_function(substeps)(x, tau, h, p)
-    F = ca.jacobian(x_pred, x)
-    dt = substeps * h
     Q = ca.SX.zeros(NX, NX)
     for j in range(2):           # continuous white acceleration on joint j, integrated over dt
         s2 = qn[j] ** 2
@@ -128,8 +134,40 @@ def _ekf_function(substeps: int) -> ca.Function:
     P_post = IKH @ P_pred @ IKH.T + K @ ca.diag(rn**2) @ K.T
     P_post = 0.5 * (P_post + P_post.T)
     nis = innov / ca.sqrt(ca.diag(S))   # normalised innovation per component
-    return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p],
+    return ca.Function("ekf_correction", [x_pred, F, P, tau, dt, z, qn, rn, lag, p],
                        [x_post, P_post, innov, nis])
+
+
+@cache
+def _ekf_function(substeps: int) -> ca.Function:
+    """One EKF step: (x, P, tau, h, z, qn, rn, lag, p) -> (x+, P+, innovation, normalised innovation).
+
+    x (4,), P (4, 4), tau (2,) N m, h substep s (``substeps`` RK4 steps of h), z = [q, dq_hw],
+    qn (2,) acceleration noise SD rad/s^2, rn (4,) measurement noise SD, lag s, p (12,).
+
+    The prediction's Jacobian is the product of the substeps' Jacobians (the chain rule, so the
+    same F as differentiating the composed map), chained at run time: building it costs about
+    the same for any ``substeps``.  Differentiating the expanded n-step expression instead took
+    ~13 ms per substep, in the control loop the first time a long sample interval came (a 40-ms
+    interval cost 0.2 s there, which made the next interval long too: the estimator stalls seen
+    in the real-time dry runs of 2026-12-13).
+    """
+    x = ca.MX.sym("x", NX)
+    P = ca.MX.sym("P", NX, NX)
+    tau = ca.MX.sym("tau", 2)
+    h = ca.MX.sym("h")
+    z = ca.MX.sym("z", NX)
+    qn = ca.MX.sym("qn", 2)
+    rn = ca.MX.sym("rn", NX)
+    lag = ca.MX.sym("lag")
+    p = ca.MX.sym("p", 12)
+    step = _rk4_step_jacobian()
+    xk, F = x, ca.MX.eye(NX)
+    for _ in range(int(substeps)):
+        xk, J = step(xk, tau, h, p)
+        F = J @ F
+    out = _ekf_correction()(xk, F, P, tau, substeps * h, z, qn, rn, lag, p)
+    return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p], out)
 
 
 def _load_model(spec: str | BaseParams) -> BaseParams:
@@ -180,6 +218,7 @@ class VelocityEstimator:
         if self.config.method == "kalman":
             self._use_model(_load_model(params if params is not None else self.config.params))
         self._fns: dict[int, BufferedFunction] = {}
+        self._build_steps()
         c = self.config
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
         self._gated = 0
@@ -205,6 +244,7 @@ class VelocityEstimator:
             self._use_model(params)
             for f in self._fns.values():      # the compiled prediction steps read it from input 8
                 f.inputs[8][...] = self._p
+            self._build_steps()               # its friction may need shorter substeps
 
     def _use_model(self, params: BaseParams) -> None:
         # RK4 substeps no longer than the model's stiff friction allows near rest (an unstable
@@ -301,12 +341,7 @@ class VelocityEstimator:
         """
         cfg = self.config
         n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
-        fn = self._fns.get(n)
-        if fn is None:
-            fn = self._fns[n] = BufferedFunction(_ekf_function(n))
-            fn.inputs[5][...] = cfg.sigma_acc_rad_s2
-            fn.inputs[7][...] = cfg.hw_lag_s
-            fn.inputs[8][...] = self._p
+        fn = self._ekf_step(n)
         ins, out = fn.inputs, fn.outputs
         ins[0][...] = self._x
         ins[1][...] = self._P.reshape(-1, order="F")
@@ -330,6 +365,23 @@ class VelocityEstimator:
         self._x[...] = out[0]
         self._P[...] = out[1].reshape(NX, NX, order="F")
         return False
+
+    def _build_steps(self) -> None:
+        """Build every substep count a step up to ``gap_s`` can need now, not in the loop."""
+        if self.config.method == "kalman":
+            for n in range(1, math.ceil(self.config.gap_s / self._max_substep_s - 1e-9) + 1):
+                self._ekf_step(n)
+
+    def _ekf_step(self, n: int) -> BufferedFunction:
+        """The EKF step of ``n`` substeps, its constant inputs set."""
+        fn = self._fns.get(n)
+        if fn is None:
+            cfg = self.config
+            fn = self._fns[n] = BufferedFunction(_ekf_function(n))
+            fn.inputs[5][...] = cfg.sigma_acc_rad_s2
+            fn.inputs[7][...] = cfg.hw_lag_s
+            fn.inputs[8][...] = self._p
+        return fn
 
     def _reinit(self, q: np.ndarray, dqh: np.ndarray) -> bool:
         self.counters.resets += 1

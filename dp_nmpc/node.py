@@ -20,6 +20,10 @@ mode, params_sha256), both transient-local. When both have arrived, the info is 
 this node's robot, mode and the sha256 of its parameters; a mismatch is refused with an error
 log line naming the field, and the node then publishes nothing at all. An accepted reference
 builds the ``RtiController`` once (compiling or loading the cached .so; seconds the first time).
+The ``/nmpc/command`` publisher is created only then, so its appearance in the graph means "the
+controller is ready": the CloudPendulum bridge (``require_publishers``) books the cell only
+after it, and the build does not compete with a running control loop for the CPU (it took
+1.1 s and starved the estimator in a real-time dry run of 2026-12-13 that booked earlier).
 
 Per /state (lock-step contract: every output carries the /state stamp):
 ``feedback`` -> publish ``/nmpc/command`` -> publish ``/nmpc/diagnostics`` -> ``prepare``.
@@ -120,7 +124,7 @@ class NmpcNode(Node):
         self._info: dict[str, Any] | None = None
         self._prep_time_s = 0.0
         self._gc_was_enabled = gc.isenabled()
-        self._cmd_pub = self.create_publisher(JointState, topics.NMPC_COMMAND, qos.CONTROL)
+        self._cmd_pub: Any = None                # created once the controller is ready
         self._diag_pub = self.create_publisher(Float64MultiArray, topics.NMPC_DIAGNOSTICS, qos.RELIABLE)
         self._mode_pub = self.create_publisher(String, topics.CONTROLLER_MODE, qos.RELIABLE)
         self._model_pub = self.create_publisher(String, topics.CONTROLLER_MODEL, qos.LATCHED)
@@ -188,7 +192,7 @@ class NmpcNode(Node):
         self.refused = None
         t0 = time.perf_counter()
         try:
-            self.controller = RtiController(self.params, X, U, dt, self.nmpc_config)
+            ctrl: Any = RtiController(self.params, X, U, dt, self.nmpc_config)
             if self.node_config.recovery:
                 from .recovery import RecoveringController, load_recovery_config
 
@@ -204,13 +208,14 @@ class NmpcNode(Node):
                     ad = load_adaptation_config(self.node_config.robot, **{
                         "executor": executor,
                         **json.loads(self.node_config.adaptation_overrides or "{}"), "enabled": True})
-                    self.controller = AdaptiveController(self.controller, self.node_config.robot, rec,
-                                                         adaptation=ad)
+                    ctrl = AdaptiveController(ctrl, self.node_config.robot, rec, adaptation=ad)
                 else:
-                    self.controller = RecoveringController(self.controller, self.node_config.robot, rec)
+                    ctrl = RecoveringController(ctrl, self.node_config.robot, rec)
         except Exception as e:  # noqa: BLE001 - a bad reference must not kill the node
             self._refuse(f"controller construction failed: {type(e).__name__}: {e}")
             return
+        self.controller = ctrl
+        self._cmd_pub = self.create_publisher(JointState, topics.NMPC_COMMAND, qos.CONTROL)
         self.get_logger().info(f"controller ready in {time.perf_counter() - t0:.2f} s: "
                                f"{X.shape[1]} nodes of {dt * 1e3:.0f} ms, hold from node "
                                f"{self.controller.hold_start}")

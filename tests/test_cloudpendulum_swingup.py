@@ -16,6 +16,14 @@ jitter; the first swing-up then succeeded in 5 of 12 runs at 200 Hz (the CI fail
 day).  ``benchmarks/bridge_replica.py`` reproduces it in virtual time (README, "Sample times").
 Measured on 2026-12-13 with this command (11 runs, 15-20 s bookings): upright within 1.8 s and
 held for 5 s or more in every run; in 3 the hold was lost later.
+
+The CI failure of that evening (velocity abort after a lost hold; the warm-up never saw 20
+answers in time in a row) had two causes, both fixed: only the bridge ran under SCHED_FIFO, so
+a loaded host delayed the other three processes of the answer path (``--realtime-priority``
+now covers all of them); and the estimator built a CasADi function for each new substep count
+inside the loop (13 ms per substep), so one late sample stalled it for 50-270 ms (the
+prediction is now chained, every count built at start).  After the fix (2026-12-13, 5 runs of
+this test): longest upright 9.8-18.2 s, latency p99 2.4-4.8 ms, max 14-22 ms (before: 150-430).
 """
 
 from __future__ import annotations
@@ -77,7 +85,8 @@ def test_hardware_dry_run_swings_up_and_holds_with_zero_passive_torque(tmp_path)
                                "--domain-id", str(domain), "--no-plot"],
                               env=env, capture_output=True, text=True, timeout=BOOKING_S + 120)
     out = proc.stdout + proc.stderr
-    assert proc.returncode == 0, out[-3000:]
+    # A crash writes no report; a velocity abort (a physics outcome) does, and is judged below.
+    assert (run / "report.json").is_file(), out[-3000:]
     rep = json.loads((run / "report.json").read_text())
     data = read_run(run / "bag")
     t, q = data.joint_states.t, data.joint_states.position
@@ -94,6 +103,7 @@ def test_hardware_dry_run_swings_up_and_holds_with_zero_passive_torque(tmp_path)
     assert np.all(cmd[:, passive] == 0.0), summary
     assert cmd[-1].tolist() == [0.0, 0.0], summary
     with unless_host_stole(steal):
+        assert proc.returncode == 0, summary + "\n" + out[-2000:]
         assert not rep["aborted"], summary
         assert not rep["supervisor_tripped"], summary
         assert rep["achieved_rate_hz"] > 0.9 * RATE_HZ, summary

@@ -179,3 +179,62 @@ def test_prediction_substeps_follow_the_model_friction_stiffness():
     assert split[1] < 0.8 * single[1], (split, single)
     # the shipped cell-203 model keeps one step per 400-Hz update (no extra cost)
     assert VelocityEstimator(EstimatorConfig())._max_substep_s > 0.0025
+
+
+@pytest.mark.parametrize("substeps", [1, 3, 12])
+def test_chained_prediction_jacobian_equals_the_differentiated_composed_map(substeps):
+    """The EKF step chains the substeps' Jacobians at run time; an independent computation,
+    CasADi's Jacobian of the expanded ``substeps``-step RK4 map, gives the same prediction and
+    covariance (the same Q(dt) and correction written out here)."""
+    import casadi as ca
+
+    from dp_estimator.estimator import _ekf_function
+    from dp_model import multi_step_function, xdot_function
+
+    p = load_shipped("cell203").to_vector()
+    rng = np.random.default_rng(substeps)
+    x = np.array([2.0, -0.4, 3.0, -5.0]) + rng.normal(0, 0.1, 4)
+    A = rng.normal(0, 0.05, (4, 4))
+    P = A @ A.T + 1e-4 * np.eye(4)
+    tau, h, qn = np.array([0.04, 0.0]), 0.001, np.array([10.0, 30.0])
+    z = x + rng.normal(0, 0.01, 4)
+    rn, lag = np.array([0.002, 0.002, 1.2, 1.2]), 0.003
+    x_post, P_post, innov, _ = (np.array(v) for v in _ekf_function(substeps)(x, P, tau, h, z, qn, rn, lag, p))
+
+    xs = ca.SX.sym("x", 4)
+    m = multi_step_function(substeps)(xs, tau, h, p)
+    x_pred = np.array(ca.Function("f", [xs], [m])(x)).ravel()
+    F = np.array(ca.Function("J", [xs], [ca.jacobian(m, xs)])(x))
+    dt = substeps * h
+    Q = np.zeros((4, 4))
+    for j in range(2):
+        s2 = qn[j] ** 2
+        Q[j, j], Q[j + 2, j + 2] = s2 * dt**3 / 3, s2 * dt
+        Q[j, j + 2] = Q[j + 2, j] = s2 * dt**2 / 2
+    Pp = F @ P @ F.T + Q
+    zs = ca.vertcat(xs[0:2], xs[2:4] - lag * xdot_function()(xs, tau, p)[2:4])
+    z_pred = np.array(ca.Function("h", [xs], [zs])(x_pred)).ravel()
+    H = np.array(ca.Function("H", [xs], [ca.jacobian(zs, xs)])(x_pred))
+    S = H @ Pp @ H.T + np.diag(rn**2)
+    K = np.linalg.solve(S, H @ Pp).T
+    np.testing.assert_allclose(innov.ravel(), z - z_pred, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(x_post.ravel(), x_pred + K @ (z - z_pred), rtol=1e-9, atol=1e-12)
+    IKH = np.eye(4) - K @ H
+    P_ref = IKH @ Pp @ IKH.T + K @ np.diag(rn**2) @ K.T
+    np.testing.assert_allclose(P_post, 0.5 * (P_ref + P_ref.T), rtol=1e-8, atol=1e-14)
+
+
+def test_every_step_up_to_the_gap_is_built_before_the_first_sample():
+    """A long sample interval (a stalled graph) must not build a CasADi function inside the
+    control loop: that cost ~13 ms per substep and made the next interval long too."""
+    e = VelocityEstimator(EstimatorConfig())
+    built = set(e._fns)
+    n_gap = math.ceil(e.config.gap_s / e._max_substep_s - 1e-9)
+    assert built == set(range(1, n_gap + 1))
+    e.update(0.0, np.array([0.1, 0.0]), np.zeros(2), np.zeros(2))
+    t = 0.0
+    for dt in (0.0025, 0.0025, 0.01, 0.049, 0.0025, 0.03):
+        t += dt
+        e.update(t, np.array([0.1, 0.0]), np.zeros(2), np.zeros(2))
+        assert e.status == "ok"
+    assert set(e._fns) == built
