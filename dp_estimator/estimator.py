@@ -244,7 +244,8 @@ class VelocityEstimator:
             self._use_model(params)
             for f in self._fns.values():      # the compiled prediction steps read it from input 8
                 f.inputs[8][...] = self._p
-            self._build_steps()               # its friction may need shorter substeps
+            # Its friction may need shorter substeps: those counts are built at first use
+            # (1-5 ms each, chained), not all here at once inside the callback.
 
     def _use_model(self, params: BaseParams) -> None:
         # RK4 substeps no longer than the model's stiff friction allows near rest (an unstable
