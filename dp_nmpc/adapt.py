@@ -447,6 +447,19 @@ def adopted_nmpc_overrides(ident: Identification, reference_params: BaseParams, 
     return out
 
 
+def warm_up() -> bool:
+    """Build the identification's compiled functions in this process (child-process safe)."""
+    from dp_sysid.objective import build_step_functions
+
+    return build_step_functions()
+
+
+def _identification_pool() -> ProcessPoolExecutor:
+    import multiprocessing as mp
+
+    return ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+
+
 def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams, robot: str,
                mode: str, X: np.ndarray, U: np.ndarray, swing_up_nodes: int, dt: float,
                reference_params: BaseParams, config: AdaptationConfig, nmpc_config: Any = None,
@@ -559,6 +572,15 @@ class AdaptiveController(RecoveringController):
         self._cap = int(math.ceil(self.adaptation.max_data_s / period)) + 1
         self._pool: ProcessPoolExecutor | None = None
         super().__init__(rti, robot, config, start_mode)
+        if self.adaptation.enabled:
+            # Compile the fit now, before the run: in the first identification it cost ~2.6 s
+            # (in real time: 2.6 s later adopted; in lock-step simulation it was charged to the
+            # first trial of each benchmark worker only).
+            if self.adaptation.executor == "process":
+                self._pool = _identification_pool()
+                self._pool.submit(warm_up)
+            else:
+                warm_up()
 
     def reset(self) -> None:
         if getattr(self, "_base_rti", None) is not None and self.rti is not self._base_rti:
@@ -661,9 +683,7 @@ class AdaptiveController(RecoveringController):
         self.adaptations.append({"t_launch": float(t), "state": "running"})
         if c.executor == "process":
             if self._pool is None:
-                import multiprocessing as mp
-
-                self._pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+                self._pool = _identification_pool()
             self._pending = self._pool.submit(commission, *args)
             self._ready_at = t
         else:
@@ -746,4 +766,4 @@ class AdaptiveController(RecoveringController):
 __all__ = ["AdaptationConfig", "AdaptiveController", "Candidate", "Identification", "Replan",
            "adopted_nmpc_overrides", "commission", "identify", "load_adaptation_config", "replan",
            "replan_by_simulation", "scaled_reference", "similarity_scales",
-           "simulate_tracking"]
+           "simulate_tracking", "warm_up"]

@@ -219,6 +219,14 @@ def step_functions() -> tuple[ca.Function, ca.Function, bool]:
     return fc, fs, compiled
 
 
+def build_step_functions() -> bool:
+    """Build (JIT-compile) the fit's step functions now; True if compiled.  They are cached per
+    process; the first fit otherwise pays the compilation (about 2.6 s on this machine), which
+    is time a controller identifying its cell online does not have (``dp_nmpc.adapt``)."""
+    anchor_step_function()
+    return step_functions()[2]
+
+
 class _BatchEval:
     """The cost and sensitivity functions of one batch, called on preallocated NumPy buffers."""
 

@@ -284,3 +284,16 @@ def test_process_executor_adopts_in_real_time_order():
     assert log.exception is None and np.all(log.u[:, 1] == 0.0)
     e1, e2 = log.final_error()
     assert e1 < 0.05 and e2 < 0.05
+
+
+def test_adaptive_controller_compiles_the_fit_before_the_run():
+    """The fit's step functions are built when the controller is, not inside the first
+    identification (whose CPU time delays the adoption)."""
+    from dp_sysid import objective
+
+    objective.step_functions.cache_clear()
+    objective.anchor_step_function.cache_clear()
+    ctrl = build_recovering_controller("acrobot", params=P203, adaptation={"enabled": True})
+    assert isinstance(ctrl, AdaptiveController)
+    assert objective.step_functions.cache_info().currsize == 1
+    assert objective.anchor_step_function.cache_info().currsize == 1
