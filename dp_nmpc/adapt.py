@@ -463,13 +463,14 @@ def _identification_pool() -> ProcessPoolExecutor:
 def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams, robot: str,
                mode: str, X: np.ndarray, U: np.ndarray, swing_up_nodes: int, dt: float,
                reference_params: BaseParams, config: AdaptationConfig, nmpc_config: Any = None,
-               failing: bool = False) -> dict[str, Any]:
+               failing: bool = False, alternatives: bool = True) -> dict[str, Any]:
     """Identify, and re-plan if the identified model is clearly better (child-process safe).
 
     ``failing``: the controller's current swing-ups keep failing; then any identified model that
     explains the data better than the current one is adopted (a fit from more data, its
     re-planned references differ), without the ``min_improvement`` and ``min_param_change``
-    margins.
+    margins.  ``alternatives`` false: only the first gravity factor's reference is planned (the
+    controller adopts it at once and plans the others with ``plan_alternatives`` meanwhile).
     """
     t_start, cpu_start = time.perf_counter(), time.process_time()
     if nmpc_config is None:
@@ -502,19 +503,15 @@ def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
             overrides = adopted_nmpc_overrides(ident, reference_params, nmpc_config, config)
             out["nmpc_overrides"] = overrides
             nmpc_config = dataclasses.replace(nmpc_config, **overrides)
-            rps = []
-            for k in config.gravity_factors:
-                pk = ident.params if k == 1.0 else ident.params.scaled(P4=k, P5=k)
-                if config.replan == "simulation":
-                    rps.append((pk, replan_by_simulation(pk, ident.latency_steps, X, U, swing_up_nodes,
-                                                         dt, reference_params, nmpc_config)))
-                else:
-                    rps.append((pk, replan(pk, robot, mode, X, U, swing_up_nodes, dt, reference_params,
-                                           config.ocp_max_iter)))
+            factors = tuple(config.gravity_factors)
+            planned = factors if alternatives else factors[:1]
+            rps = [_plan_candidate(ident.params, k, ident.latency_steps, robot, mode, X, U,
+                                   swing_up_nodes, dt, reference_params, nmpc_config, config)
+                   for k in planned]
             rp = rps[0][1]
-            out["alternatives"] = [{"X": r.X, "U": r.U, "params": pk.values(), "gravity_factor": k,
-                                    "replan_status": r.status, "sigma": r.sigma}
-                                   for k, (pk, r) in zip(config.gravity_factors[1:], rps[1:], strict=True)]
+            out["alternatives"] = [_alternative(k, pk, r) for k, (pk, r)
+                                   in zip(planned[1:], rps[1:], strict=True)]
+            out["alternatives_pending"] = list(factors[len(planned):])
             out.update({"X": rp.X, "U": rp.U, "replan": config.replan,
                         "replan_converged": rp.converged, "replan_status": rp.status,
                         "sigma": rp.sigma, "torque_scale": rp.torque_scale,
@@ -522,6 +519,38 @@ def commission(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
     out["wall_s"] = time.perf_counter() - t_start
     out["cpu_s"] = time.process_time() - cpu_start
     return out
+
+
+def _plan_candidate(params: BaseParams, k: float, latency_steps: int, robot: str, mode: str,
+                    X: np.ndarray, U: np.ndarray, swing_up_nodes: int, dt: float,
+                    reference_params: BaseParams, nmpc_config: Any, config: AdaptationConfig
+                    ) -> tuple[BaseParams, Replan]:
+    """The identified model with its gravity terms x ``k``, and its re-planned reference."""
+    pk = params if k == 1.0 else params.scaled(P4=k, P5=k)
+    if config.replan == "simulation":
+        return pk, replan_by_simulation(pk, latency_steps, X, U, swing_up_nodes, dt,
+                                        reference_params, nmpc_config)
+    return pk, replan(pk, robot, mode, X, U, swing_up_nodes, dt, reference_params, config.ocp_max_iter)
+
+
+def _alternative(k: float, pk: BaseParams, r: Replan) -> dict[str, Any]:
+    return {"X": r.X, "U": r.U, "params": pk.values(), "gravity_factor": k,
+            "replan_status": r.status, "sigma": r.sigma}
+
+
+def plan_alternatives(params: dict[str, float], factors: list[float], latency_steps: int, robot: str,
+                      mode: str, X: np.ndarray, U: np.ndarray, swing_up_nodes: int, dt: float,
+                      reference_params: BaseParams, nmpc_config: Any, config: AdaptationConfig
+                      ) -> dict[str, Any]:
+    """The references of the other gravity factors of an adopted identification (``params``:
+    its values; ``nmpc_config``: with its overrides), as ``commission``'s ``alternatives``;
+    child-process safe."""
+    cpu_start = time.process_time()
+    p = BaseParams(**params)
+    alts = [_alternative(k, *_plan_candidate(p, k, latency_steps, robot, mode, X, U, swing_up_nodes,
+                                             dt, reference_params, nmpc_config, config))
+            for k in factors]
+    return {"alternatives": alts, "cpu_s": time.process_time() - cpu_start}
 
 
 # ---------------------------------------------------------------------- the controller
@@ -599,6 +628,11 @@ class AdaptiveController(RecoveringController):
         self._lost_swing_ups = 0
         self._pending: Future | dict[str, Any] | None = None
         self._ready_at = math.inf
+        self._alt_pending: Future | dict[str, Any] | None = None
+        self._alt_ready_at = math.inf
+        self._alt_labels: list[str] = []
+        self._alt_record: dict[str, Any] = {}
+        self._alt_overrides: dict[str, Any] = {}
         self._last_launch = -math.inf
         self.adaptations: list[dict[str, Any]] = []
         self._adopted = 0
@@ -637,7 +671,8 @@ class AdaptiveController(RecoveringController):
         """After ``switch_after_failures`` lost swing-ups in a row, the best other candidate by its
         Laplace success estimate (the newest among equals) takes over; if no other candidate has
         succeeded more often than failed, the controller also identifies again."""
-        if self.mode != BRAKE or not self.failing or len(self.candidates) < 2:
+        if (self.mode != BRAKE or not self.failing or len(self.candidates) < 2
+                or self._alt_pending is not None):     # the alternatives are coming: wait for them
             return
         others = [i for i in range(len(self.candidates)) if i != self._current]
         if not any(self.candidates[i].successes and self.candidates[i].score >= 0.5 for i in others):
@@ -684,12 +719,57 @@ class AdaptiveController(RecoveringController):
         if c.executor == "process":
             if self._pool is None:
                 self._pool = _identification_pool()
-            self._pending = self._pool.submit(commission, *args)
+            self._pending = self._pool.submit(commission, *args, alternatives=False)
             self._ready_at = t
         else:
-            res = commission(*args)
+            res = commission(*args, alternatives=False)
             self._pending = res
             self._ready_at = t + float(res["cpu_s"])
+
+    def _launch_alternatives(self, t: float, res: dict[str, Any], labels: list[str]) -> None:
+        """Plan the other gravity factors' references of the adopted ``res`` (adopted already
+        with its first): they are needed only after ``switch_after_failures`` lost swing-ups,
+        and planning them first delayed the adoption by 2-3 s of CPU each."""
+        base = self._base_rti
+        cfg = dataclasses.replace(base.config, **dict(res.get("nmpc_overrides", {})))
+        args = (res["params"], list(res["alternatives_pending"]), int(res["latency_steps"]),
+                self.robot.name, base.config.mode, base.X_ref, base.U_ref, self._base_nodes,
+                base.dt, base.params, cfg, self.adaptation)
+        self._alt_labels = labels
+        if self.adaptation.executor == "process":
+            if self._pool is None:
+                self._pool = _identification_pool()
+            self._alt_pending = self._pool.submit(plan_alternatives, *args)
+            self._alt_ready_at = t
+        else:
+            out = plan_alternatives(*args)
+            self._alt_pending = out
+            self._alt_ready_at = t + float(out["cpu_s"])
+
+    def _poll_alternatives(self, t: float) -> None:
+        if self._alt_pending is None or t < self._alt_ready_at:
+            return
+        if isinstance(self._alt_pending, Future):
+            if not self._alt_pending.done():
+                return
+            try:
+                out = self._alt_pending.result()
+            except Exception as e:            # the adopted candidate stays; no alternatives
+                out = {"alternatives": [], "error": f"{type(e).__name__}: {e}"}
+        else:
+            out = self._alt_pending
+        self._alt_pending = None
+        rec = self._alt_record
+        for label, r in zip(self._alt_labels, out["alternatives"], strict=False):
+            pj = BaseParams(**r["params"], provenance={
+                "source": f"online identification, gravity terms x {r['gravity_factor']:g}",
+                "t": float(t)})
+            self.candidates.append(Candidate(label, pj, r["X"], r["U"], dict(self._alt_overrides)))
+        rec["candidates"] = rec.get("candidates", 1) + len(out["alternatives"])
+        rec["alternatives_t_ready"] = float(t)
+        rec["alternatives_cpu_s"] = out.get("cpu_s")
+        if "error" in out:
+            rec["alternatives_error"] = out["error"]
 
     def _poll(self, t: float) -> None:
         """Adopt a finished identification (only while braking: the RTI is idle then)."""
@@ -706,7 +786,8 @@ class AdaptiveController(RecoveringController):
             res = self._pending
         self._pending = None
         rec = self.adaptations[-1]
-        rec.update({k: v for k, v in res.items() if k not in ("X", "U", "alternatives")})
+        rec.update({k: v for k, v in res.items() if k not in ("X", "U", "alternatives",
+                                                              "alternatives_pending")})
         rec.update({"state": "done", "t_ready": float(t), "adopted": False})
         self._just_done = rec
         if res.get("adopt"):
@@ -728,6 +809,11 @@ class AdaptiveController(RecoveringController):
             rec["adopted"] = True
             rec["candidates"] = len(refs)
             rec["replaced"] = prev.record()
+            pending = res.get("alternatives_pending") or []
+            if pending:
+                self._alt_record, self._alt_overrides = rec, ov
+                self._launch_alternatives(t, res, [f"id{self._adopted}.{len(refs) + j}"
+                                                   for j in range(len(pending))])
 
     def _maybe_launch(self, t: float) -> None:
         """Identify after the first lost swing-up; once a model is adopted, only when the candidate
@@ -747,6 +833,7 @@ class AdaptiveController(RecoveringController):
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         if self.adaptation.enabled:
             self._poll(t)
+            self._poll_alternatives(t)
             self._maybe_switch(t)
         u, info = super().feedback(t, x)
         info["adaptation"], self._just_done = self._just_done, None   # once, for /controller/mode
@@ -764,6 +851,7 @@ class AdaptiveController(RecoveringController):
 
 
 __all__ = ["AdaptationConfig", "AdaptiveController", "Candidate", "Identification", "Replan",
-           "adopted_nmpc_overrides", "commission", "identify", "load_adaptation_config", "replan",
+           "adopted_nmpc_overrides", "commission", "identify", "load_adaptation_config",
+           "plan_alternatives", "replan",
            "replan_by_simulation", "scaled_reference", "similarity_scales",
            "simulate_tracking", "warm_up"]

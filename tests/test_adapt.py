@@ -297,3 +297,32 @@ def test_adaptive_controller_compiles_the_fit_before_the_run():
     assert isinstance(ctrl, AdaptiveController)
     assert objective.step_functions.cache_info().currsize == 1
     assert objective.anchor_step_function.cache_info().currsize == 1
+
+
+def test_adopted_first_then_the_gravity_alternatives_planned_meanwhile():
+    """The controller adopts the first candidate as soon as it is planned; the other gravity
+    factors' references follow (plan_alternatives), each with the adopted NMPC settings, and
+    equal what commission plans for them in one go."""
+    from dp_nmpc.adapt import plan_alternatives
+
+    log, _ = _closed_loop_log("pendubot", 203, 8.0)
+    ref = load_shipped_reference("pendubot", params=P203)
+    cfg = AdaptationConfig(enabled=True, gravity_factors=(1.0, 1.03, 0.97))
+    first = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
+                       ref.swing_up_nodes, ref.dt, P203, cfg, failing=True, alternatives=False)
+    assert first["adopt"] and first["alternatives"] == [] and first["alternatives_pending"] == [1.03, 0.97]
+    full = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
+                      ref.swing_up_nodes, ref.dt, P203, cfg, failing=True)
+    np.testing.assert_array_equal(first["X"], full["X"])
+    import dataclasses
+
+    from dp_nmpc.config import load_config
+    nmpc = dataclasses.replace(load_config("pendubot", "compliant"), **first["nmpc_overrides"])
+    later = plan_alternatives(first["params"], first["alternatives_pending"], first["latency_steps"],
+                              "pendubot", "compliant", ref.X, ref.U, ref.swing_up_nodes, ref.dt, P203,
+                              nmpc, cfg)
+    assert later["cpu_s"] > 0
+    for a, b in zip(later["alternatives"], full["alternatives"], strict=True):
+        assert a["gravity_factor"] == b["gravity_factor"]
+        np.testing.assert_array_equal(a["X"], b["X"])
+        np.testing.assert_array_equal(a["U"], b["U"])
