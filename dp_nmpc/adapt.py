@@ -33,7 +33,9 @@ lets the controller commission the cell it runs on from its own closed-loop data
    is 1-4 % off, and the acrobot's swing-up fails on 1.5 %.  Every swing-up is credited to the
    candidate in use; after ``switch_after_failures`` lost swing-ups in a row the best other
    candidate by its Laplace success estimate takes over, and while nothing has worked the
-   controller identifies again from the longer log.
+   controller identifies again from the longer log.  The first candidate (factor 1) is planned
+   and adopted first; the others (``plan_alternatives``, 2-3 s of CPU each) are planned while
+   it is tried and join the list when done (no switch while they are pending).
 
 Timing: with ``executor: process`` the work runs in a child process and is adopted when it is
 done.  In lock-step simulation (``executor: inline``) it runs inside the update (the plant
