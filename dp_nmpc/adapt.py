@@ -718,15 +718,37 @@ class AdaptiveController(RecoveringController):
                 base.U_ref, self._base_nodes, base.dt, base.params, c, base.config, failing)
         self._last_launch = t
         self.adaptations.append({"t_launch": float(t), "state": "running"})
-        if c.executor == "process":
+        self._pending, self._ready_at = self._run(t, commission, *args, alternatives=False)
+
+    def _run(self, t: float, fn: Any, *args: Any, **kw: Any) -> tuple[Future | dict[str, Any], float]:
+        """``fn(*args, **kw)`` in the identification process (ready when done) or inline (ready
+        once its CPU time ``cpu_s`` has passed in simulated time): (pending, ready at)."""
+        if self.adaptation.executor == "process":
             if self._pool is None:
                 self._pool = _identification_pool()
-            self._pending = self._pool.submit(commission, *args, alternatives=False)
-            self._ready_at = t
-        else:
-            res = commission(*args, alternatives=False)
-            self._pending = res
-            self._ready_at = t + float(res["cpu_s"])
+            return self._pool.submit(fn, *args, **kw), t
+        out = fn(*args, **kw)
+        return out, t + float(out["cpu_s"])
+
+    @staticmethod
+    def _take(pending: Future | dict[str, Any], failed: Any) -> dict[str, Any] | None:
+        """The result of ``pending``; None while its process still works; ``failed(error)`` if
+        it raised (a failed identification never stops the loop)."""
+        if not isinstance(pending, Future):
+            return pending
+        if not pending.done():
+            return None
+        try:
+            return pending.result()
+        except Exception as e:
+            return failed(f"{type(e).__name__}: {e}")
+
+    def _alternative_candidate(self, label: str, r: dict[str, Any], t: float,
+                               overrides: dict[str, Any]) -> Candidate:
+        pj = BaseParams(**r["params"], provenance={
+            "source": f"online identification, gravity terms x {r.get('gravity_factor', 1.0):g}",
+            "t": float(t)})
+        return Candidate(label, pj, r["X"], r["U"], overrides)
 
     def _launch_alternatives(self, t: float, res: dict[str, Any], labels: list[str]) -> None:
         """Plan the other gravity factors' references of the adopted ``res`` (adopted already
@@ -738,35 +760,19 @@ class AdaptiveController(RecoveringController):
                 self.robot.name, base.config.mode, base.X_ref, base.U_ref, self._base_nodes,
                 base.dt, base.params, cfg, self.adaptation)
         self._alt_labels = labels
-        if self.adaptation.executor == "process":
-            if self._pool is None:
-                self._pool = _identification_pool()
-            self._alt_pending = self._pool.submit(plan_alternatives, *args)
-            self._alt_ready_at = t
-        else:
-            out = plan_alternatives(*args)
-            self._alt_pending = out
-            self._alt_ready_at = t + float(out["cpu_s"])
+        self._alt_pending, self._alt_ready_at = self._run(t, plan_alternatives, *args)
 
     def _poll_alternatives(self, t: float) -> None:
         if self._alt_pending is None or t < self._alt_ready_at:
             return
-        if isinstance(self._alt_pending, Future):
-            if not self._alt_pending.done():
-                return
-            try:
-                out = self._alt_pending.result()
-            except Exception as e:            # the adopted candidate stays; no alternatives
-                out = {"alternatives": [], "error": f"{type(e).__name__}: {e}"}
-        else:
-            out = self._alt_pending
+        # A failure leaves the adopted candidate in use, without alternatives.
+        out = self._take(self._alt_pending, lambda err: {"alternatives": [], "error": err})
+        if out is None:
+            return
         self._alt_pending = None
         rec = self._alt_record
         for label, r in zip(self._alt_labels, out["alternatives"], strict=False):
-            pj = BaseParams(**r["params"], provenance={
-                "source": f"online identification, gravity terms x {r['gravity_factor']:g}",
-                "t": float(t)})
-            self.candidates.append(Candidate(label, pj, r["X"], r["U"], dict(self._alt_overrides)))
+            self.candidates.append(self._alternative_candidate(label, r, t, dict(self._alt_overrides)))
         rec["candidates"] = rec.get("candidates", 1) + len(out["alternatives"])
         rec["alternatives_t_ready"] = float(t)
         rec["alternatives_cpu_s"] = out.get("cpu_s")
@@ -777,15 +783,9 @@ class AdaptiveController(RecoveringController):
         """Adopt a finished identification (only while braking: the RTI is idle then)."""
         if self._pending is None or t < self._ready_at or self.mode != BRAKE:
             return
-        if isinstance(self._pending, Future):
-            if not self._pending.done():
-                return
-            try:
-                res = self._pending.result()
-            except Exception as e:            # a failed identification never stops the loop
-                res = {"identified": False, "reason": f"{type(e).__name__}: {e}"}
-        else:
-            res = self._pending
+        res = self._take(self._pending, lambda err: {"identified": False, "reason": err})
+        if res is None:
+            return
         self._pending = None
         rec = self.adaptations[-1]
         rec.update({k: v for k, v in res.items() if k not in ("X", "U", "alternatives",
@@ -800,10 +800,9 @@ class AdaptiveController(RecoveringController):
             first = len(self.candidates)
             refs = [{"X": res["X"], "U": res["U"], "params": None}, *res.get("alternatives", [])]
             for j, r in enumerate(refs):
-                pj = params if r["params"] is None else BaseParams(**r["params"], provenance={
-                    "source": "online identification, gravity terms x "
-                              f"{r.get('gravity_factor', 1.0):g}", "t": float(t)})
-                self.candidates.append(Candidate(f"id{self._adopted}.{j}", pj, r["X"], r["U"], ov))
+                label = f"id{self._adopted}.{j}"
+                self.candidates.append(Candidate(label, params, r["X"], r["U"], ov) if r["params"] is None
+                                       else self._alternative_candidate(label, r, t, ov))
             prev = self.candidates[self._current]
             self._use_candidate(first)
             self._want_identification = False
