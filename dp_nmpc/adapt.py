@@ -218,6 +218,9 @@ def identify(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
                           rest_velocity_rad_s=0.0, min_tail_steps=length, starts=1,
                           max_iter=config.fit_max_iter, free_anchors=config.free_anchors,
                           fallback=False)
+    # No link-length prior online: the simulated cells derive from the spec's cell-203 parameters,
+    # whose P2 / P5 imply l1 = 54.3 mm, not the hardware's 50 mm (the prior would bias P2 there).
+    cfg = dataclasses.replace(cfg, link1_length_m=None)
     anchored = dataclasses.replace(cfg, free_anchors=False)
     fits: list[tuple[float, int, Any, list[Any]]] = []
     for shift in config.latency_steps:

@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
+
+import numpy as np
 
 from dp_model import (
     PARAM_NAMES,
@@ -20,7 +22,9 @@ from dp_model import (
 
 from .bags import read_trajectory, write_trajectory
 from .config import load_fit_config
+from .objective import link1_length_m
 from .trajectory import SysidError
+from .uncertainty import MIN_JACKKNIFE_TRAJECTORIES
 
 
 def expand_bags(paths: list[str]) -> list[Path]:
@@ -71,10 +75,19 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     cfg = load_fit_config(args.config, window_steps=args.window_steps, solver=args.solver,
                           starts=args.starts, max_iter=args.max_iter,
                           print_level=0 if args.quiet else None)
+    if args.link1_length is not None:
+        if not (args.link1_length >= 0):
+            raise SysidError(f"--link1-length must be >= 0 m (0: no prior), got {args.link1_length}")
+        cfg = replace(cfg, link1_length_m=args.link1_length or None)
     train_bags = expand_bags(args.bags)
     valid_bags = expand_bags(args.valid or [])
     train = [read_trajectory(b, min_transitions=1) for b in train_bags]
     valid = [read_trajectory(b, min_transitions=1) for b in valid_bags]
+    if args.jackknife and len(train) < MIN_JACKKNIFE_TRAJECTORIES:       # before the long fit
+        raise SysidError(f"--jackknife needs at least {MIN_JACKKNIFE_TRAJECTORIES} training bags "
+                         f"(one is left out per refit), got {len(train)}")
+    if args.jobs < 1:
+        raise SysidError(f"--jobs must be >= 1, got {args.jobs}")
     inits = [load_init(f) for f in args.params_init] if args.params_init else [load_shipped("cell203")]
     init_src = list(args.params_init) if args.params_init else ["cell203 (shipped)"]
     print(f"fitting {len(train)} bags ({sum(t.n_transitions for t in train)} transitions), "
@@ -87,7 +100,9 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                   + (f"{cfg.refine_window_steps}-step windows ({cfg.refine_objective}, "
                      f"{cfg.refine_weighting} weighting) from the stage-1 result with each of "
                      f"{', '.join(cfg.refine_solvers)}; candidate selection: {cfg.select}"
-                     if cfg.refine_window_steps else "off"),
+                     if cfg.refine_window_steps else "off")
+                  + (f"; prior l1 = g P2 / P5 = {cfg.link1_length_m:g} +- {cfg.link1_length_sd_m:g} m "
+                     "in both stages" if cfg.link1_length_m else "; no prior"),
         "selection": res.selected,
         "solver": res.solver, "solver_status": res.status, "iterations": res.iterations,
         "fit_time_s": round(res.fit_time_s, 3), "cost": res.cost, "cost_init": res.cost_init,
@@ -99,6 +114,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                             "abort (bags stop there or carry abort_t; later samples are dropped)",
         "init": [{"source": src, "sha256": p.sha256()} for src, p in zip(init_src, inits, strict=True)],
         "train_rollout_rmse_deg": res.train_rollout_rmse_deg,
+        "link1_length": {"fitted_m": link1_length_m(res.params.to_vector()),
+                         "prior_m": cfg.link1_length_m,
+                         "prior_sd_m": cfg.link1_length_sd_m if cfg.link1_length_m else None,
+                         "note": "l1 = g P2 / P5 (g = 9.81 m/s^2); the prior is one residual "
+                                 "(l1 - prior_m) / prior_sd_m in both stages"},
         "fisher": res.fisher, "config": asdict(cfg), "history": res.history,
     }
     if args.cell is not None:
@@ -107,17 +127,43 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         prov["validation"] = {v.name: {k: val for k, val in validate_trajectory(v, res.params)
                                        .to_json().items() if k != "bag"} for v in valid}
     prov["one_step_train"] = pooled_one_step(train, res.params)
+    jk = None
+    if args.jackknife:
+        from .uncertainty import jackknife, percentiles
+        from .validate import rollout_rmse
+
+        print(f"jackknife: {len(train)} refits, {args.jobs} job(s)", file=sys.stderr)
+        jk = jackknife(train, inits[0], cfg, jobs=args.jobs, progress=not args.quiet,
+                       extra_inits=inits[1:])
+        prov["jackknife"] = jk.to_json(res.params)
+        spread = {}
+        for v in valid:
+            vals = np.array([rollout_rmse(v, BaseParams.from_vector(p))[0] for p in jk.params])
+            spread[v.name] = {"rollout_rmse_deg": vals.tolist(), **percentiles(vals)}
+        prov["jackknife"]["validation_rollout_rmse_deg"] = spread
     save_params(args.output, res.params, prov)
     print(f"wrote {args.output}: cost {res.cost_init:.4g} -> {res.cost:.4g}, {res.solver} "
           f"({res.status}), {res.fit_time_s:.1f} s")
     for n, v in res.params.values().items():
         print(f"  {n:4s} = {v: .4e}")
+    l1 = prov["link1_length"]
+    print(f"link-1 length g P2 / P5 = {1e3 * l1['fitted_m']:.2f} mm" + (
+        f" (prior {1e3 * cfg.link1_length_m:.2f} +- {1e3 * cfg.link1_length_sd_m:.2f} mm)"
+        if cfg.link1_length_m else " (no prior)"))
     fi = res.fisher
     print(f"normalised Fisher condition number {fi['normalized_condition_number']:.3g}; weakly "
           f"identifiable: {', '.join(fi['weak_parameters']) or 'none'}")
     for name, m in prov.get("validation", {}).items():
         q1, q2 = m["rollout_rmse_deg"]
         print(f"  valid {name}: rollout RMSE q1 {q1:.3f} deg, q2 {q2:.3f} deg")
+    if jk is not None:
+        rel = prov["jackknife"]["relative_se"]
+        print(f"jackknife standard errors ({jk.fit_time_s:.1f} s): " + ", ".join(
+            f"{n} {100 * r:.1f} %" if r is not None else f"{n} -" for n, r in rel.items()))
+        for name, sp in prov["jackknife"]["validation_rollout_rmse_deg"].items():
+            print(f"  valid {name} over the {len(jk.left_out)} refits: rollout RMSE q1 p10/p50/p90 "
+                  + "/".join(f"{sp[k][0]:.2f}" for k in ("p10", "p50", "p90")) + " deg, q2 "
+                  + "/".join(f"{sp[k][1]:.2f}" for k in ("p10", "p50", "p90")) + " deg")
     return 0
 
 
@@ -128,9 +174,17 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     bags = expand_bags(args.bags)
     trajs = [read_trajectory(b) for b in bags]
     results = [validate_trajectory(t, params) for t in trajs]
+    perturbed: list[dict] = [{} for _ in trajs]
+    if args.perturb is not None:
+        from .uncertainty import percentiles, perturbed_rollout_rmse
+
+        vals = perturbed_rollout_rmse(trajs, params, args.perturb, args.draws, args.seed)
+        perturbed = [{"rollout_rmse_perturbed_deg": {"spread": args.perturb, "draws": args.draws,
+                                                     "seed": args.seed, **percentiles(vals[:, j])}}
+                     for j in range(len(trajs))]
     if args.json:
-        for r in results:
-            print(json.dumps(r.to_json()))
+        for r, extra in zip(results, perturbed, strict=True):
+            print(json.dumps({**r.to_json(), **extra}))
     else:
         hz = list(results[0].horizon_angle_p95_deg) if results else []
         print(f"{'bag':34s} {'n':>5s} {'1-step med/p95 deg':>19s} {'dq p95':>7s} "
@@ -140,6 +194,13 @@ def _cmd_validate(args: argparse.Namespace) -> int:
                   f"{r.one_step_angle_p95_deg:<9.3f} {r.one_step_velocity_p95_rad_s:7.3f} "
                   + " ".join(f"{r.horizon_angle_p95_deg[h]:9.2f}" for h in hz)
                   + f"   {r.rollout_rmse_deg[0]:7.3f} / {r.rollout_rmse_deg[1]:7.3f}")
+        for r, extra in zip(results, perturbed, strict=True):
+            if extra:
+                m = extra["rollout_rmse_perturbed_deg"]
+                print(f"{r.name:34s} rollout RMSE at parameters x exp(N(0, {args.perturb:g}^2)), "
+                      f"{args.draws} draws: q1 p10/p50/p90 "
+                      + "/".join(f"{m[k][0]:.2f}" for k in ("p10", "p50", "p90")) + " deg, q2 "
+                      + "/".join(f"{m[k][1]:.2f}" for k in ("p10", "p50", "p90")) + " deg")
         pooled = pooled_one_step(trajs, params)
         print(f"pooled one-step ({pooled['n_transitions']} transitions): angle median "
               f"{pooled['angle_median_deg']:.3f} deg, p95 {pooled['angle_p95_deg']:.3f} deg, "
@@ -253,8 +314,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=("ipopt", "trf"))
     p.add_argument("--starts", type=int)
     p.add_argument("--max-iter", type=int)
+    p.add_argument("--link1-length", type=float, metavar="M",
+                   help="prior on the link-1 length g P2 / P5, m (default: the config's, 0.05 for "
+                        "CloudPendulum; 0: no prior)")
     p.add_argument("--cell", type=int, help="cell number for the provenance")
     p.add_argument("-q", "--quiet", action="store_true", help="no solver log")
+    p.add_argument("--jackknife", action="store_true",
+                   help="also refit once per training bag without it: each parameter's jackknife "
+                        "standard error and the spread of the validation RMSE, in the provenance")
+    p.add_argument("--jobs", type=int, default=1, help="--jackknife: refits in parallel processes")
     p.add_argument("-o", "--output", required=True, help="output parameter YAML")
     p.set_defaults(func=_cmd_fit)
 
@@ -263,6 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bags", nargs="+")
     p.add_argument("--json", action="store_true", help="one JSON object per bag")
     p.add_argument("--plot", help="figure of measured vs simulated angles (PNG)")
+    p.add_argument("--perturb", type=float, metavar="SPREAD",
+                   help="also the rollout RMSE at the parameters x exp(N(0, SPREAD^2)) (e.g. 0.01: "
+                        "1 %% log-normal): p10/p50/p90 over --draws draws")
+    p.add_argument("--draws", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_validate)
 
     p = sub.add_parser("excite", help="run an excitation on the simulated plant or a CloudPendulum "

@@ -10,6 +10,7 @@ from typing import Any
 
 import yaml
 
+from .objective import LinkLengthPrior
 from .trajectory import SysidError
 
 
@@ -47,6 +48,8 @@ class FitConfig:
     seed: int = 0
     select: str = "train_rollout"
     weak_vif: float = 50.0
+    link1_length_m: float | None = None
+    link1_length_sd_m: float = 0.0005
     print_level: int = 5
 
     def __post_init__(self) -> None:
@@ -75,6 +78,13 @@ class FitConfig:
             raise SysidError("fit config: field 'friction_upper' needs 6 values (b1 b2 cf1 cf2 d1 d2)")
         if not 0 < self.lower_factor < 1 < self.upper_factor:
             raise SysidError("fit config: need 0 < lower_factor < 1 < upper_factor")
+        self.link1_prior()                                             # checks the values
+
+    def link1_prior(self) -> LinkLengthPrior | None:
+        """The ``LinkLengthPrior`` of this config, or None (``link1_length_m`` null)."""
+        if self.link1_length_m is None:
+            return None
+        return LinkLengthPrior(float(self.link1_length_m), float(self.link1_length_sd_m))
 
     def with_overrides(self, **kw: Any) -> FitConfig:
         return replace(self, **{k: v for k, v in kw.items() if v is not None})

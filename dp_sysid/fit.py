@@ -26,6 +26,13 @@ drifts, and the parameters absorb the drift; with 0.08 rad/s velocity noise on a
 log, the largest P1..P6 error is 1.0 % anchored and 0.005 % with free anchors
 (``tests/test_sysid_objective.py``).
 
+``link1_length_m`` (0.05 m in the shipped config, off in ``FitConfig()``): a Gaussian prior on
+the link-1 length l1 = g P2 / P5 (``objective.LinkLengthPrior``), one more residual in both
+stages. The data fix P2 only through the fastest motion. On cell 202 without the aborted
+37-rad/s free swing the fit gives l1 = 43.7 mm and free_03's rollout error doubles; with it
+the fit gives 50.5 mm. With the prior, the jackknife standard error of P2 drops from 20 % to
+4 % (``benchmarks/sysid_fit.py --authors-14 --jackknife``).
+
 The fit uses the hardware velocities advanced by ``velocity_lag_s`` (they lag the true ones by
 about 3 ms); the training score below uses the recordings as they are.
 
@@ -319,7 +326,8 @@ def fisher_summary(jtj: np.ndarray, weak_vif: float = 10.0) -> dict[str, Any]:
             "vif": {PARAM_NAMES[i]: float(vif[i]) for i in range(NP)},
             "weak_parameters": weak, "weak_vif_threshold": float(weak_vif),
             "note": "normalised Fisher-information collinearity diagnostic of the stage-1 (80-step) "
-                    "objective at the returned parameters; not a confidence interval"}
+                    "objective's data terms (without the link-length prior) at the returned "
+                    "parameters; not a confidence interval"}
 
 
 def _objective(trajs: list[Trajectory], length: int, cfg: FitConfig, velocity_scale: float,
@@ -328,7 +336,7 @@ def _objective(trajs: list[Trajectory], length: int, cfg: FitConfig, velocity_sc
     ws = build_windows(trajs, length, cfg.min_tail_steps, rest,
                        cfg.max_substep_s if max_substep_s is None else max_substep_s, weighting)
     return ws, Objective(ws, math.radians(cfg.angle_scale_deg), velocity_scale, free_anchors,
-                         cfg.anchor_iterations)
+                         cfg.anchor_iterations, prior=cfg.link1_prior())
 
 
 def window_objective(trajs: list[Trajectory], cfg: FitConfig) -> Objective:
@@ -410,7 +418,7 @@ def fit(trajs: list[Trajectory], init: BaseParams, cfg: FitConfig | None = None,
     key = "train_rollout_score_deg" if cfg.select == "train_rollout" else "stage1_cost"
     best = min(cands, key=lambda c: c[key])
     p_hat = best["p"]
-    _, _, jtj = obj1.gauss_newton(p_hat)
+    _, _, jtj = obj1.gauss_newton(p_hat, prior=False)          # what the data alone determine
     rel = np.maximum(np.abs(p_hat), SCALE_FLOOR)
     fisher = fisher_summary(jtj * np.outer(rel, rel), cfg.weak_vif)
     elapsed = time.perf_counter() - t_start

@@ -324,10 +324,52 @@ def _solve_blocks(H: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out[..., 0] if vec else out
 
 
+#: Gravitational acceleration (m/s^2) inside P4, P5 (the link-1 length prior's l1 = g P2 / P5).
+GRAVITY_M_S2 = 9.81
+
+
+def link1_length_m(p: np.ndarray) -> float:
+    """Shoulder-to-elbow axis distance implied by base parameters: l1 = g P2 / P5.
+
+    P2 = l1 (m2 r2) and P5 = g (m2 r2) hold for any mass distribution of link 2 whose centre of
+    mass lies on the link's axis (the base-parameter model's assumption), so their ratio is
+    geometry alone.
+    """
+    return GRAVITY_M_S2 * float(p[1]) / float(p[4])
+
+
+@dataclass(frozen=True)
+class LinkLengthPrior:
+    """Gaussian prior on the link-1 length: one residual (g P2 / P5 - length_m) / sd_m."""
+
+    length_m: float
+    sd_m: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.length_m) and self.length_m > 0):
+            raise SysidError(f"fit config: field 'link1_length_m' must be > 0, got {self.length_m}")
+        if not (math.isfinite(self.sd_m) and self.sd_m > 0):
+            raise SysidError(f"fit config: field 'link1_length_sd_m' must be > 0, got {self.sd_m}")
+
+    def residual(self, p: np.ndarray) -> tuple[float, np.ndarray]:
+        """(r, dr/dp (12,))."""
+        g, p2, p5 = GRAVITY_M_S2, float(p[1]), float(p[4])
+        r = (g * p2 / p5 - self.length_m) / self.sd_m
+        jac = np.zeros(NP)
+        jac[1] = g / (p5 * self.sd_m)
+        jac[4] = -g * p2 / (p5 * p5 * self.sd_m)
+        return r, jac
+
+
 class Objective:
     """0.5 |r(p)|^2 of a WindowSet; residuals scaled by 1/scale and 1/sqrt(n_transitions).
 
     ``velocity_scale = inf`` drops the velocity residuals (angles only, like the rollout RMSE).
+
+    ``prior``: a ``LinkLengthPrior`` adds its residual (the link-1 length, from the drawing, in
+    standard deviations) to the cost, the gradient, the Gauss-Newton Hessian and the residual
+    vector; ``trajectory_mse`` and the data-only terms (``gauss_newton(..., prior=False)``)
+    leave it out.
 
     ``free_anchors``: each window's initial state is estimated too, not taken as measured.  The
     spec's windows start at the measured state; a velocity sensor with 0.05-0.1 rad/s noise then
@@ -340,8 +382,10 @@ class Objective:
     """
 
     def __init__(self, ws: WindowSet, angle_scale_rad: float, velocity_scale: float,
-                 free_anchors: bool = False, anchor_iterations: int = 2) -> None:
+                 free_anchors: bool = False, anchor_iterations: int = 2,
+                 prior: LinkLengthPrior | None = None) -> None:
         self.ws = ws
+        self.prior = prior
         vs = 0.0 if math.isinf(velocity_scale) else 1.0 / velocity_scale
         self.s = np.array([1 / angle_scale_rad, 1 / angle_scale_rad, vs, vs]) / math.sqrt(
             max(ws.n_transitions, 1))
@@ -448,14 +492,17 @@ class Objective:
                 out.setdefault(nm, []).append(rk)
         return {nm: np.mean(np.vstack(v) ** 2, axis=0) for nm, v in out.items()}
 
+    def _prior_cost(self, p: np.ndarray) -> float:
+        return 0.5 * self.prior.residual(p)[0] ** 2 if self.prior is not None else 0.0
+
     def cost(self, p: np.ndarray) -> float:
         self.n_cost += 1
         p = np.asarray(p, dtype=float)
         if self.free_anchors:
             self.fit_anchors(p)
-            return 0.5 * float(sum(self._window_costs(k, p).sum() for k in range(len(self._evals))))
-
-        return 0.5 * sum(e.cost(p, self.s) for e in self._evals)
+            return 0.5 * float(sum(self._window_costs(k, p).sum() for k in range(len(self._evals)))) \
+                + self._prior_cost(p)
+        return 0.5 * sum(e.cost(p, self.s) for e in self._evals) + self._prior_cost(p)
 
     def _sens(self, p: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         self.n_jac += 1
@@ -466,23 +513,35 @@ class Objective:
         """(r (m,), J (m, 12)) over the compute steps that end a measured step (with free
         anchors: plus the anchor residuals, and J the anchor-projected Jacobian)."""
         p = np.asarray(p, dtype=float)
-        if not self.free_anchors:
-            out = self._sens(p)
-            r = np.concatenate([o[0].reshape(-1) for o in out])
-            J = np.vstack([o[1].transpose(0, 2, 1).reshape(-1, NP) for o in out])
-            return r, J
-        self.fit_anchors(p)
-        self.n_jac += 1
         rs, Js = [], []
-        for r, A, J0, win, r0, _, M in self._reduced(p):
-            rs += [r.reshape(-1), r0.reshape(-1)]
-            Js += [(A.transpose(0, 2, 1) - np.einsum("jik,jkp->jip", J0, M[win])).reshape(-1, NP),
-                   (-self.s[None, :, None] * M).reshape(-1, NP)]
+        if not self.free_anchors:
+            for r, A in self._sens(p):
+                rs.append(r.reshape(-1))
+                Js.append(A.transpose(0, 2, 1).reshape(-1, NP))
+        else:
+            self.fit_anchors(p)
+            self.n_jac += 1
+            for r, A, J0, win, r0, _, M in self._reduced(p):
+                rs += [r.reshape(-1), r0.reshape(-1)]
+                Js += [(A.transpose(0, 2, 1) - np.einsum("jik,jkp->jip", J0, M[win])).reshape(-1, NP),
+                       (-self.s[None, :, None] * M).reshape(-1, NP)]
+        if self.prior is not None:
+            r_p, j_p = self.prior.residual(p)
+            rs.append(np.array([r_p]))
+            Js.append(j_p[None, :])
         return np.concatenate(rs), np.vstack(Js)
 
-    def gauss_newton(self, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        """(cost, gradient J^T r (12,), Gauss-Newton Hessian J^T J (12, 12))."""
+    def gauss_newton(self, p: np.ndarray, prior: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+        """(cost, gradient J^T r (12,), Gauss-Newton Hessian J^T J (12, 12)); ``prior=False``:
+        the data terms alone (without the link-length prior)."""
         p = np.asarray(p, dtype=float)
+        cost, g, H = self._data_gauss_newton(p)
+        if prior and self.prior is not None:
+            r_p, j_p = self.prior.residual(p)
+            cost, g, H = cost + 0.5 * r_p * r_p, g + r_p * j_p, H + np.outer(j_p, j_p)
+        return cost, g, H
+
+    def _data_gauss_newton(self, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         cost, g, H = 0.0, np.zeros(NP), np.zeros((NP, NP))
         if not self.free_anchors:
             for r, A in self._sens(p):
@@ -503,4 +562,5 @@ class Objective:
         return cost, g, H
 
 
-__all__ = ["Batch", "WindowSet", "Objective", "build_windows", "step_functions", "substeps_for"]
+__all__ = ["Batch", "GRAVITY_M_S2", "LinkLengthPrior", "Objective", "WindowSet", "build_windows",
+           "link1_length_m", "step_functions", "substeps_for"]

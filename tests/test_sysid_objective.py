@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from dp_model import load_shipped, rollout, wrap_angle
-from dp_sysid.objective import Objective, build_windows, substeps_for
+from dp_sysid.objective import (
+    GRAVITY_M_S2,
+    LinkLengthPrior,
+    Objective,
+    build_windows,
+    link1_length_m,
+    substeps_for,
+)
 from dp_sysid.trajectory import SysidError, Trajectory
 
 
@@ -143,3 +150,38 @@ def test_free_anchors_remove_the_bias_of_noisy_start_velocities():
     print("max inertia/gravity error, fixed vs free anchors:", errs)
     assert errs[True] < 0.003, errs
     assert errs[False] > 3 * errs[True], errs
+
+
+def test_link_length_prior_terms_against_the_formula_and_finite_differences():
+    tr = _sim()
+    p = load_shipped().to_vector()                     # cell 203: g P2 / P5 = 54.3 mm
+    ws = build_windows([tr], 80, 10, 0.0, 0.0025)
+    plain = Objective(ws, math.radians(1.0), 1.0)
+    prior = LinkLengthPrior(0.050, 0.0005)
+    obj = Objective(ws, math.radians(1.0), 1.0, prior=prior)
+    assert link1_length_m(p) == pytest.approx(GRAVITY_M_S2 * 1.75e-4 / 3.16e-2)
+
+    def z(v):                                          # the prior's residual, written out
+        return (9.81 * v[1] / v[4] - 0.050) / 0.0005
+
+    assert obj.cost(p) == pytest.approx(plain.cost(p) + 0.5 * z(p) ** 2, rel=1e-12)
+    c0, g0, h0 = plain.gauss_newton(p)
+    c, g, H = obj.gauss_newton(p)
+    dz = np.zeros_like(p)
+    for j in (1, 4):                                   # only P2 and P5 enter
+        d = np.zeros_like(p)
+        d[j] = 1e-6 * p[j]
+        dz[j] = (z(p + d) - z(p - d)) / (2 * d[j])
+    assert c == pytest.approx(c0 + 0.5 * z(p) ** 2, rel=1e-12)
+    np.testing.assert_allclose(g - g0, z(p) * dz, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(H - h0, np.outer(dz, dz), rtol=1e-6, atol=1e-6 * np.abs(dz).max() ** 2)
+    cd, gd, hd = obj.gauss_newton(p, prior=False)      # data alone, as the Fisher summary uses
+    assert cd == c0 and np.array_equal(gd, g0) and np.array_equal(hd, h0)
+    r, J = obj.residual_jacobian(p)
+    r0, J0 = plain.residual_jacobian(p)
+    assert r.size == r0.size + 1 and r[-1] == pytest.approx(z(p), rel=1e-12)
+    np.testing.assert_allclose(J[-1], dz, rtol=1e-6, atol=1e-9)
+    with pytest.raises(SysidError, match="link1_length_sd_m"):
+        LinkLengthPrior(0.05, 0.0)
+    with pytest.raises(SysidError, match="link1_length_m"):
+        LinkLengthPrior(-0.05, 0.001)

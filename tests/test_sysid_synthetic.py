@@ -7,9 +7,11 @@ import pytest
 
 from dp_model import load_shipped
 from dp_sysid.bags import read_trajectory, write_trajectory
-from dp_sysid.config import FitConfig
+from dp_sysid.config import FitConfig, load_fit_config
 from dp_sysid.excite import ExciteConfig, run_excitation
 from dp_sysid.fit import fit
+from dp_sysid.objective import link1_length_m
+from dp_sysid.trajectory import SysidError
 
 pytest.importorskip("dp_hardware_bridge.sim_plant")
 
@@ -55,3 +57,24 @@ def test_recovers_well_identified_parameters(synthetic_bags):
     errs = {n: abs(got[n] / want[n] - 1) for n in WELL_IDENTIFIED}
     assert max(errs.values()) < 0.03, str({n: round(e, 4) for n, e in errs.items()})
     assert res.fisher["normalized_condition_number"] > 1
+
+
+def test_link_length_prior_binds_in_the_fit(synthetic_bags, tmp_path):
+    true, bags = synthetic_bags
+    trajs = [read_trajectory(b) for b in bags]
+    l1_true = link1_length_m(true.to_vector())                    # 54.3 mm for cell 203
+    init = true.scaled(P1=1.1, P2=0.9, P3=1.1, P4=0.93, P5=1.08, P6=0.9, b1=1.5, cf2=0.7)
+    base = dict(refine_window_steps=0, max_iter=30, print_level=0, max_substep_s=0.0025)
+    right = fit(trajs, init, FitConfig(**base, link1_length_m=l1_true), progress=False)
+    got, want = right.params.values(), true.values()
+    assert max(abs(got[n] / want[n] - 1) for n in WELL_IDENTIFIED) < 0.03
+    assert abs(link1_length_m(right.params.to_vector()) - l1_true) < 3e-4
+    # A prior much tighter than the data wins over them: the fit's l1 is the prior's.
+    wrong = fit(trajs, init, FitConfig(**base, link1_length_m=0.050, link1_length_sd_m=1e-5),
+                progress=False)
+    assert abs(link1_length_m(wrong.params.to_vector()) - 0.050) < 5e-5
+    assert FitConfig().link1_length_m is None and load_fit_config().link1_length_m == 0.05
+    bad = tmp_path / "fit.yaml"
+    bad.write_text("link1_length_m: -0.05\n")
+    with pytest.raises(SysidError, match="link1_length_m"):
+        load_fit_config(bad)

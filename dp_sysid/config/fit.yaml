@@ -1,8 +1,9 @@
-# Defaults of dp_sysid.fit.FitConfig.
+# Defaults of `dp-sysid fit` (load_fit_config; the fields of dp_sysid.config.FitConfig, whose own
+# defaults are these except link1_length_m: null there).
 # Stage 1 is the spec's method: 80-step re-anchored RK4 simulation-error minimisation over the
 # measured steps, all 12 parameters, IPOPT (bounds, scaling, Gauss-Newton Hessian), trf fallback.
 # Stage 2 refines from the stage-1 result with full open-loop rollouts of the training data,
-# once with each solver of `refine_solvers`.
+# once with each solver of `refine_solvers`. Both stages add the link-1 length prior (below).
 # The result is the candidate with the lowest TRAINING score (see `select`); the validation
 # bags given to `dp-sysid fit --valid` are only reported, never used by the fit.
 window_steps: 80          # measured steps per re-anchored window (stage 1)
@@ -54,4 +55,14 @@ select: train_rollout     # train_rollout: lowest mean full-rollout angle RMSE o
                           # trajectories and both joints (the validation metric on training
                           # data); cost: lowest stage-1 cost
 weak_vif: 50.0            # parameters with a Fisher variance-inflation factor above this are weak
+link1_length_m: 0.05      # Gaussian prior on the shoulder-to-elbow axis distance l1 = g P2 / P5
+                          # (exact for the base-parameter model: P2 = l1 m2 r2, P5 = g m2 r2), in
+                          # both stages: one residual (g P2 / P5 - l1) / link1_length_sd_m. 0.05 m
+                          # is the CloudPendulum's link length (organisers' tutorials
+                          # cloudpendulum/dp_sysid and dp_fwd_inv_dynamics: length [0.05, 0.05]).
+                          # Without it P2 is fixed by the fastest data only: on cell 202 the fit
+                          # without the aborted 37-rad/s free_04 gives l1 = 43.7 mm, with it
+                          # 50.5 mm, and free_03's rollout error doubles. null: no prior
+link1_length_sd_m: 0.0005 # 0.5 mm: the prior is much tighter than the data along P2 (jackknife
+                          # standard error of P2 12-20 %, i.e. 6-10 mm of l1)
 print_level: 5            # IPOPT verbosity (0 = silent)
