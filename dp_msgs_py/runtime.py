@@ -281,6 +281,9 @@ def run_nodes(factories: Sequence[Callable[..., Node]], args: list[str] | None =
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
+    # Ctrl-C / SIGINT -> KeyboardInterrupt even when the parent left SIGINT ignored (a background
+    # job of a non-interactive shell does: the process would not stop on SIGINT at all).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     nodes: list[Node] = []
     code = 0
     gc_ctl: GcControl | None = None

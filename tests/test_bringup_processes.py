@@ -96,3 +96,21 @@ def test_dp_echo_once_prints_a_joint_state(tmp_path):
     pos = lines.index("position:")
     assert [float(x[2:]) for x in lines[pos + 1:pos + 3]] == [0.0, 0.0]
     json.dumps(text)  # printable
+
+
+def test_node_stops_on_sigint_even_if_started_with_sigint_ignored():
+    """A background job of a non-interactive shell inherits SIGINT ignored; the node must still
+    stop on it (zero torque, files closed), not hang until SIGKILL."""
+    env = _env(_domain(17))
+    plant = subprocess.Popen([str(BIN / "dp-sim-plant"), "--ros-args", "-p", "robot:=pendubot"],
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        time.sleep(3.0)                                  # past start-up, spinning
+        assert plant.poll() is None, plant.stdout.read()
+        plant.send_signal(signal.SIGINT)
+        assert plant.wait(timeout=15) == 0
+    finally:
+        if plant.poll() is None:
+            plant.kill()
+            plant.wait()
