@@ -118,7 +118,7 @@ def main() -> None:
         rel = jk.to_json(res.params)["relative_se"]
         print(f"\njackknife: {len(train)} leave-one-out refits, {jk.fit_time_s:.1f} s wall with "
               f"{args.jobs} job(s); standard error relative to the fit: " + ", ".join(
-                  f"{n} {100 * r:.1f} %" for n, r in rel.items() if r is not None and abs(r) < 10))
+                  f"{n} {100 * r:.1f} %" for n, r in rel.items() if r is not None))
         vals = np.array([[rollout_rmse(tr, BaseParams.from_vector(p))[0] for tr in valid]
                          for p in jk.params])
         for name, v in zip(jk.left_out, vals, strict=True):

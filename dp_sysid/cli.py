@@ -157,9 +157,9 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         q1, q2 = m["rollout_rmse_deg"]
         print(f"  valid {name}: rollout RMSE q1 {q1:.3f} deg, q2 {q2:.3f} deg")
     if jk is not None:
-        rel = prov["jackknife"]["relative_se"]
+        rel, se = prov["jackknife"]["relative_se"], prov["jackknife"]["se"]
         print(f"jackknife standard errors ({jk.fit_time_s:.1f} s): " + ", ".join(
-            f"{n} {100 * r:.1f} %" if r is not None else f"{n} -" for n, r in rel.items()))
+            f"{n} {100 * r:.1f} %" if r is not None else f"{n} {se[n]:.1e}" for n, r in rel.items()))
         for name, sp in prov["jackknife"]["validation_rollout_rmse_deg"].items():
             print(f"  valid {name} over the {len(jk.left_out)} refits: rollout RMSE q1 p10/p50/p90 "
                   + "/".join(f"{sp[k][0]:.2f}" for k in ("p10", "p50", "p90")) + " deg, q2 "

@@ -24,6 +24,7 @@ import numpy as np
 from dp_model import NP, PARAM_NAMES, BaseParams, ParamsError
 
 from .config import FitConfig
+from .fit import SCALE_FLOOR
 from .trajectory import SysidError, Trajectory
 
 #: Fewest training trajectories for a jackknife (each refit leaves one out).
@@ -57,13 +58,16 @@ class Jackknife:
         return jackknife_se(self.params)
 
     def to_json(self, estimate: BaseParams) -> dict[str, Any]:
-        """Standard errors, absolute and relative to ``estimate`` (the all-data fit)."""
+        """Standard errors, absolute and relative to ``estimate`` (the all-data fit; relative
+        only where the estimate is at least ``fit.SCALE_FLOOR``)."""
         p = estimate.to_vector()
         se = self.se
         return {"n": len(self.left_out), "left_out": list(self.left_out),
                 "se": {n: float(s) for n, s in zip(PARAM_NAMES, se, strict=True)},
-                "relative_se": {n: (float(s / abs(v)) if v != 0 else None)
-                                for n, s, v in zip(PARAM_NAMES, se, p, strict=True)},
+                # null where the estimate is below the fit's scale floor (a friction term at its
+                # zero bound: a relative error means nothing there; se gives the absolute one)
+                "relative_se": {n: (float(s / abs(v)) if abs(v) >= floor else None)
+                                for n, s, v, floor in zip(PARAM_NAMES, se, p, SCALE_FLOOR, strict=True)},
                 "fit_time_s": round(self.fit_time_s, 3),
                 "refits": [{"left_out": nm, **{k: float(v) for k, v in zip(PARAM_NAMES, row, strict=True)}}
                            for nm, row in zip(self.left_out, self.params, strict=True)],
