@@ -79,8 +79,16 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         if not (args.link1_length >= 0):
             raise SysidError(f"--link1-length must be >= 0 m (0: no prior), got {args.link1_length}")
         cfg = replace(cfg, link1_length_m=args.link1_length or None)
-    train_bags = expand_bags(args.bags)
     valid_bags = expand_bags(args.valid or [])
+    # A bag given for validation is never fitted, also when the training list names it too
+    # (``fit bags/* --valid bags/free_03_*``).
+    held_out = {b.resolve() for b in valid_bags}
+    train_bags = [b for b in expand_bags(args.bags) if b.resolve() not in held_out]
+    if not train_bags:
+        raise SysidError("fit: no training bag left: every bag given is also a --valid bag")
+    n_dropped = len(expand_bags(args.bags)) - len(train_bags)
+    if n_dropped:
+        print(f"{n_dropped} bag(s) given for training and --valid: validation only", file=sys.stderr)
     train = [read_trajectory(b, min_transitions=1) for b in train_bags]
     valid = [read_trajectory(b, min_transitions=1) for b in valid_bags]
     if args.jackknife and len(train) < MIN_JACKKNIFE_TRAJECTORIES:       # before the long fit

@@ -37,7 +37,7 @@ def free_swing_bags(tmp_path_factory):
     true = load_shipped("cell203")
     out = tmp_path_factory.mktemp("jackknife")
     bags = []
-    for i, q in enumerate((0.9, 1.5, 2.1)):
+    for i, q in enumerate((0.9, 1.5, 2.1, 1.2)):                  # the last one: validation
         traj = run_excitation(ExciteConfig(kind="free-swing", q1_0=q, duration_s=2.0, seed=i), true)
         bags.append(write_trajectory(out / f"free_{i}", traj))
     cfg_file = out / "fit.yaml"
@@ -48,10 +48,14 @@ def free_swing_bags(tmp_path_factory):
 def test_fit_jackknife_refits_equal_direct_fits_without_each_bag(free_swing_bags, tmp_path):
     bags, cfg_file = free_swing_bags
     out = tmp_path / "p.yaml"
-    assert main(["fit", *map(str, bags), "--valid", str(bags[0]), "--config", str(cfg_file),
+    # All four bags given for training, one of them also for validation: that one is held out.
+    assert main(["fit", *map(str, bags), "--valid", str(bags[3]), "--config", str(cfg_file),
                  "--jackknife", "--jobs", "2", "-q", "-o", str(out)]) == 0
-    jk = load_params(out).provenance["jackknife"]
-    trajs = [read_trajectory(b) for b in bags]
+    prov = load_params(out).provenance
+    jk = prov["jackknife"]
+    trajs = [read_trajectory(b) for b in bags[:3]]
+    valid = read_trajectory(bags[3])
+    assert prov["split"] == {"train": [t.name for t in trajs], "valid": [valid.name]}
     assert jk["n"] == 3 and jk["left_out"] == [t.name for t in trajs]
     refits = np.array([[r[n] for n in PARAM_NAMES] for r in jk["refits"]])
     for i, r in enumerate(jk["refits"]):
@@ -65,19 +69,22 @@ def test_fit_jackknife_refits_equal_direct_fits_without_each_bag(free_swing_bags
     np.testing.assert_allclose([jk["se"][k] for k in PARAM_NAMES], se, rtol=1e-12, atol=1e-30)
     est = load_params(out).values()
     assert jk["relative_se"]["P4"] == pytest.approx(jk["se"]["P4"] / est["P4"])
-    spread = jk["validation_rollout_rmse_deg"][trajs[0].name]
-    want = [rollout_rmse(trajs[0], BaseParams.from_vector(p))[0] for p in refits]
+    spread = jk["validation_rollout_rmse_deg"][valid.name]
+    want = [rollout_rmse(valid, BaseParams.from_vector(p))[0] for p in refits]
     np.testing.assert_allclose(spread["rollout_rmse_deg"], want, rtol=1e-12)
     assert spread["p10"][0] <= spread["p50"][0] <= spread["p90"][0]
 
 
-def test_fit_jackknife_needs_three_bags_and_writes_nothing(free_swing_bags, tmp_path, capsys):
+def test_fit_bad_jackknife_and_split_arguments_write_nothing(free_swing_bags, tmp_path, capsys):
     bags, cfg_file = free_swing_bags
     out = tmp_path / "p.yaml"
     assert main(["fit", *map(str, bags[:2]), "--config", str(cfg_file), "--jackknife", "-q",
                  "-o", str(out)]) == 2
     assert "--jackknife needs at least 3 training bags" in capsys.readouterr().err
     assert not out.exists()
+    assert main(["fit", str(bags[0]), "--valid", str(bags[0]), "--config", str(cfg_file), "-q",
+                 "-o", str(out)]) == 2
+    assert "every bag given is also a --valid bag" in capsys.readouterr().err and not out.exists()
     assert main(["fit", *map(str, bags), "--config", str(cfg_file), "--jackknife", "--jobs", "0",
                  "-q", "-o", str(out)]) == 2
     assert "--jobs must be >= 1" in capsys.readouterr().err and not out.exists()
