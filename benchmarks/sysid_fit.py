@@ -28,7 +28,7 @@ from dp_sysid.fit import fit
 from dp_sysid.npz import load_archive
 from dp_sysid.objective import link1_length_m
 from dp_sysid.uncertainty import jackknife, perturbed_rollout_rmse
-from dp_sysid.validate import rollout_rmse, validate_trajectory
+from dp_sysid.validate import validate_trajectory
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "cloudpendulum" / "cell202"
 VALID = ("free_03_free_q1=1.9", "exc_09_oid_hi_long_09")
@@ -85,9 +85,9 @@ def main() -> None:
         print(f"  stage {h['stage']} from {h['start']}: {h['solver']} {h['status']}, "
               f"{h['iterations']} it, 80-step cost {h.get('cost', float('nan')):.4f}, training score "
               f"{h.get('train_rollout_score_deg', float('nan')):.3f} deg")
-    prior = (f"prior {1e3 * cfg.link1_length_m:.2f} +- {1e3 * cfg.link1_length_sd_m:.2f} mm"
-             if cfg.link1_length_m else "no prior")
-    print(f"link-1 length g P2 / P5 = {1e3 * link1_length_m(res.params.to_vector()):.2f} mm ({prior})")
+    prior = cfg.link1_prior()
+    print(f"link-1 length g P2 / P5 = {1e3 * link1_length_m(res.params.to_vector()):.2f} mm "
+          f"({f'prior {prior}' if prior else 'no prior'})")
     print(f"normalised Fisher condition number {res.fisher['normalized_condition_number']:.3g}, weak: "
           f"{', '.join(res.fisher['weak_parameters']) or 'none'}")
     print("parameters: " + ", ".join(f"{n}={v:.4e}" for n, v in res.params.values().items()))
@@ -119,8 +119,7 @@ def main() -> None:
         print(f"\njackknife: {len(train)} leave-one-out refits, {jk.fit_time_s:.1f} s wall with "
               f"{args.jobs} job(s); standard error relative to the fit: " + ", ".join(
                   f"{n} {100 * r:.1f} %" for n, r in rel.items() if r is not None))
-        vals = np.array([[rollout_rmse(tr, BaseParams.from_vector(p))[0] for tr in valid]
-                         for p in jk.params])
+        vals = jk.rollout_rmse(valid)
         for name, v in zip(jk.left_out, vals, strict=True):
             print(f"  without {name:26s} " + "   ".join(
                 f"{tr.name[:14]} {v[j, 0]:6.2f} / {v[j, 1]:6.2f}" for j, tr in enumerate(valid)))

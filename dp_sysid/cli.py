@@ -8,8 +8,6 @@ import sys
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import numpy as np
-
 from dp_model import (
     PARAM_NAMES,
     BaseParams,
@@ -83,10 +81,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     # A bag given for validation is never fitted, also when the training list names it too
     # (``fit bags/* --valid bags/free_03_*``).
     held_out = {b.resolve() for b in valid_bags}
-    train_bags = [b for b in expand_bags(args.bags) if b.resolve() not in held_out]
+    given = expand_bags(args.bags)
+    train_bags = [b for b in given if b.resolve() not in held_out]
     if not train_bags:
         raise SysidError("fit: no training bag left: every bag given is also a --valid bag")
-    n_dropped = len(expand_bags(args.bags)) - len(train_bags)
+    n_dropped = len(given) - len(train_bags)
     if n_dropped:
         print(f"{n_dropped} bag(s) given for training and --valid: validation only", file=sys.stderr)
     train = [read_trajectory(b, min_transitions=1) for b in train_bags]
@@ -138,26 +137,23 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     jk = None
     if args.jackknife:
         from .uncertainty import jackknife, percentiles
-        from .validate import rollout_rmse
 
         print(f"jackknife: {len(train)} refits, {args.jobs} job(s)", file=sys.stderr)
         jk = jackknife(train, inits[0], cfg, jobs=args.jobs, progress=not args.quiet,
                        extra_inits=inits[1:])
         prov["jackknife"] = jk.to_json(res.params)
-        spread = {}
-        for v in valid:
-            vals = np.array([rollout_rmse(v, BaseParams.from_vector(p))[0] for p in jk.params])
-            spread[v.name] = {"rollout_rmse_deg": vals.tolist(), **percentiles(vals)}
-        prov["jackknife"]["validation_rollout_rmse_deg"] = spread
+        vals = jk.rollout_rmse(valid)
+        prov["jackknife"]["validation_rollout_rmse_deg"] = {
+            v.name: {"rollout_rmse_deg": vals[:, j].tolist(), **percentiles(vals[:, j])}
+            for j, v in enumerate(valid)}
     save_params(args.output, res.params, prov)
     print(f"wrote {args.output}: cost {res.cost_init:.4g} -> {res.cost:.4g}, {res.solver} "
           f"({res.status}), {res.fit_time_s:.1f} s")
     for n, v in res.params.values().items():
         print(f"  {n:4s} = {v: .4e}")
-    l1 = prov["link1_length"]
-    print(f"link-1 length g P2 / P5 = {1e3 * l1['fitted_m']:.2f} mm" + (
-        f" (prior {1e3 * cfg.link1_length_m:.2f} +- {1e3 * cfg.link1_length_sd_m:.2f} mm)"
-        if cfg.link1_length_m else " (no prior)"))
+    prior = cfg.link1_prior()
+    print(f"link-1 length g P2 / P5 = {1e3 * prov['link1_length']['fitted_m']:.2f} mm "
+          f"({f'prior {prior}' if prior else 'no prior'})")
     fi = res.fisher
     print(f"normalised Fisher condition number {fi['normalized_condition_number']:.3g}; weakly "
           f"identifiable: {', '.join(fi['weak_parameters']) or 'none'}")
@@ -169,10 +165,15 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         print(f"jackknife standard errors ({jk.fit_time_s:.1f} s): " + ", ".join(
             f"{n} {100 * r:.1f} %" if r is not None else f"{n} {se[n]:.1e}" for n, r in rel.items()))
         for name, sp in prov["jackknife"]["validation_rollout_rmse_deg"].items():
-            print(f"  valid {name} over the {len(jk.left_out)} refits: rollout RMSE q1 p10/p50/p90 "
-                  + "/".join(f"{sp[k][0]:.2f}" for k in ("p10", "p50", "p90")) + " deg, q2 "
-                  + "/".join(f"{sp[k][1]:.2f}" for k in ("p10", "p50", "p90")) + " deg")
+            print(f"  valid {name} over the {len(jk.left_out)} refits: rollout RMSE "
+                  f"{_percentile_text(sp)}")
     return 0
+
+
+def _percentile_text(m: dict) -> str:
+    """'q1 p10/p50/p90 a/b/c deg, q2 ...' of a ``uncertainty.percentiles`` dict."""
+    q1, q2 = ("/".join(f"{m[k][j]:.2f}" for k in ("p10", "p50", "p90")) for j in range(2))
+    return f"q1 p10/p50/p90 {q1} deg, q2 {q2} deg"
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
@@ -206,9 +207,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
             if extra:
                 m = extra["rollout_rmse_perturbed_deg"]
                 print(f"{r.name:34s} rollout RMSE at parameters x exp(N(0, {args.perturb:g}^2)), "
-                      f"{args.draws} draws: q1 p10/p50/p90 "
-                      + "/".join(f"{m[k][0]:.2f}" for k in ("p10", "p50", "p90")) + " deg, q2 "
-                      + "/".join(f"{m[k][1]:.2f}" for k in ("p10", "p50", "p90")) + " deg")
+                      f"{args.draws} draws: {_percentile_text(m)}")
         pooled = pooled_one_step(trajs, params)
         print(f"pooled one-step ({pooled['n_transitions']} transitions): angle median "
               f"{pooled['angle_median_deg']:.3f} deg, p95 {pooled['angle_p95_deg']:.3f} deg, "

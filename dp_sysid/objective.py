@@ -351,10 +351,13 @@ class LinkLengthPrior:
         if not (math.isfinite(self.sd_m) and self.sd_m > 0):
             raise SysidError(f"fit config: field 'link1_length_sd_m' must be > 0, got {self.sd_m}")
 
+    def __str__(self) -> str:
+        return f"{1e3 * self.length_m:.2f} +- {1e3 * self.sd_m:.2f} mm"
+
     def residual(self, p: np.ndarray) -> tuple[float, np.ndarray]:
         """(r, dr/dp (12,))."""
         g, p2, p5 = GRAVITY_M_S2, float(p[1]), float(p[4])
-        r = (g * p2 / p5 - self.length_m) / self.sd_m
+        r = (link1_length_m(p) - self.length_m) / self.sd_m
         jac = np.zeros(NP)
         jac[1] = g / (p5 * self.sd_m)
         jac[4] = -g * p2 / (p5 * p5 * self.sd_m)

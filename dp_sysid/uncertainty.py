@@ -57,6 +57,13 @@ class Jackknife:
         """(12,) jackknife standard errors in SI units (PARAM_NAMES order)."""
         return jackknife_se(self.params)
 
+    def rollout_rmse(self, trajs: list[Trajectory]) -> np.ndarray:
+        """(n refits, len(trajs), 2) full-rollout RMSE (deg) of each refit on ``trajs``."""
+        from .validate import rollout_rmse
+
+        return np.array([[rollout_rmse(tr, BaseParams.from_vector(p))[0] for tr in trajs]
+                         for p in self.params]).reshape(len(self.params), len(trajs), 2)
+
     def to_json(self, estimate: BaseParams) -> dict[str, Any]:
         """Standard errors, absolute and relative to ``estimate`` (the all-data fit; relative
         only where the estimate is at least ``fit.SCALE_FLOOR``)."""
