@@ -1,6 +1,6 @@
 """Which pushes and pulses the upright hold rejects (lock-step, shipped cell-203 plant and model).
 
-The shipped controller (``build_recovering_controller``: NMPC + recovery) swings up; at 6 s,
+The shipped controller (``dp_nmpc.factory.build_controller``: NMPC + recovery) swings up; at 6 s,
 in the hold, one disturbance of the ``default`` protocol's kinds: a velocity push of 0.25-3
 rad/s on either joint (both signs) or the passive-joint pulse (+-15 mN m, 0.1 s).  A case is
 ``ok`` when the hold never gave up (no BRAKE) and the pendulum is upright 3 s later (wrapped
@@ -31,7 +31,7 @@ from dp_bringup.closed_loop import run_closed_loop
 from dp_estimator import EstimatorConfig, VelocityEstimator
 from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
 from dp_model.robots import get_robot
-from dp_nmpc.recovery import build_recovering_controller
+from dp_nmpc.factory import build_controller
 
 T_DISTURBANCE_S = 6.0
 AFTER_S = 3.0
@@ -65,8 +65,8 @@ def main() -> None:
     for name, d in all_cases:
         plant = SimPlant(SimPlantConfig(robot=a.robot, seed=a.seed, disturbances=json.dumps([d])),
                          dp_model.load_shipped())
-        ctrl = build_recovering_controller(a.robot, "compliant", dp_model.load_shipped(),
-                                           recovery=recovery, **nmpc)
+        ctrl = build_controller(a.robot, "compliant", dp_model.load_shipped(), recovery=recovery,
+                                nmpc=nmpc)
         log = run_closed_loop(plant, ctrl, T_DISTURBANCE_S + AFTER_S, VelocityEstimator(EstimatorConfig()))
         braked = any(tr["to"] == "BRAKE" for tr in ctrl.transitions)
         e1, e2 = log.final_error()

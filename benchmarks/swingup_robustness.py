@@ -1,6 +1,6 @@
 """Swing-up success of the shipped controller against plant variations (no ROS, lock-step).
 
-The controller is what the benchmark runs (``build_recovering_controller``: shipped cell-203
+The controller is what the benchmark runs (``dp_nmpc.factory.build_controller``: shipped cell-203
 model, reference, NMPC and recovery config); the plant varies: nominal, one group of base
 parameters scaled (inertias P1 P2 P3 P6, gravity terms P4 P5, friction b cf d), and the
 benchmark cells of ``dp_bringup/protocols/cells.yaml`` with their sensor settings.  A run is a
@@ -21,7 +21,7 @@ from dp_bringup.benchmark import CellUnavailable, cell_params, load_cells
 from dp_bringup.closed_loop import run_closed_loop
 from dp_estimator import EstimatorConfig, VelocityEstimator
 from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
-from dp_nmpc.recovery import build_recovering_controller
+from dp_nmpc.factory import build_controller
 
 SCALED = {
     "nominal": {},
@@ -44,7 +44,7 @@ def run_case(robot: str, spec: dict, seeds: int, nmpc: dict) -> tuple[int, int, 
     ok, why = 0, []
     for seed in range(seeds):
         plant = SimPlant(SimPlantConfig(robot=robot, seed=seed, **(spec.get("plant") or {})), plant_params)
-        ctrl = build_recovering_controller(robot, "compliant", dp_model.load_shipped(), **nmpc)
+        ctrl = build_controller(robot, "compliant", dp_model.load_shipped(), nmpc=nmpc)
         duration = ctrl.hold_start * ctrl.rti.dt + 3.0
         log = run_closed_loop(plant, ctrl, duration, VelocityEstimator(EstimatorConfig()))
         e1, e2 = log.final_error()

@@ -245,24 +245,21 @@ class TrialSpec:
         return f"{self.robot}_{self.cell}_{self.trial}"
 
 
-class _Tap:
-    """Controller wrapper recording the mode code per update and reporting progress."""
+class _Progress:
+    """Controller wrapper reporting progress every ``every`` updates."""
 
-    def __init__(self, inner: Any, n: int, progress: Any = None, every: int = 2000) -> None:
+    def __init__(self, inner: Any, progress: Any = None, every: int = 2000) -> None:
         self.inner = inner
-        self.mode = np.zeros(n, dtype=np.int8)
         self.k = 0
         self.progress = progress
         self.every = every
 
-    def step(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        u, info = self.inner.step(t, x)
-        if self.k < len(self.mode):
-            self.mode[self.k] = int(info.get("mode_code", -1))
+    def step(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Any]:
+        out = self.inner.step(t, x)
         self.k += 1
         if self.progress is not None and self.k % self.every == 0:
             self.progress(self.every)
-        return u, info
+        return out
 
 
 def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
@@ -270,7 +267,7 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
     import dp_model
     from dp_estimator import EstimatorConfig, VelocityEstimator
     from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
-    from dp_nmpc.recovery import build_recovering_controller
+    from dp_nmpc.factory import build_controller
 
     from .closed_loop import run_closed_loop
 
@@ -282,14 +279,17 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
     pcfg = SimPlantConfig(robot=spec.robot, seed=int(ss_plant.generate_state(1)[0]),
                           disturbances=json.dumps(dist), **(spec.cell_spec.get("plant") or {}))
     plant = SimPlant(pcfg, plant_params)
-    ctrl = build_recovering_controller(spec.robot, "compliant", dp_model.load_shipped(),
-                                       spec.recovery, spec.adaptation)
-    n = int(round(spec.duration_s / pcfg.period_s))
-    tap = _Tap(ctrl, n, progress)
-    log = run_closed_loop(plant, tap, spec.duration_s, VelocityEstimator(EstimatorConfig()))
+    ctrl = build_controller(spec.robot, "compliant", dp_model.load_shipped(), recovery=spec.recovery,
+                            adaptation=spec.adaptation)
+    tap = _Progress(ctrl, progress)
+    try:
+        log = run_closed_loop(plant, tap, spec.duration_s, VelocityEstimator(EstimatorConfig()))
+    finally:
+        ctrl.close()
     if progress is not None:
         progress(tap.k % tap.every)
-    mode = tap.mode[:len(log.t)]
+    mode = log.mode
+    record = ctrl.record()
     end_s = float(log.t[-1] + pcfg.period_s) if len(log.t) else 0.0
     up = upright_mask(log.q_meas)
     score = uptime_s(log.t, log.q_meas, pcfg.period_s)
@@ -310,16 +310,15 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
         "max_abs_u_nm": float(np.abs(log.u).max()) if len(log.t) else 0.0,
         "max_abs_u_passive_nm": float(np.abs(log.u[:, 1 if spec.robot == "pendubot" else 0]).max())
         if len(log.t) else 0.0,
-        "swing_ups": ctrl.swing_ups, "mode_transitions": len(ctrl.transitions),
-        "adaptations": [{k: v for k, v in a.items() if k != "params"}
-                        for a in getattr(ctrl, "adaptations", [])],
-        "candidate_switches": getattr(ctrl, "switches", []),
-        "candidates": [c.record() for c in getattr(ctrl, "candidates", [])],
+        "swing_ups": record.swing_ups, "mode_transitions": len(record.transitions),
+        "adaptations": [{k: v for k, v in a.items() if k != "params"} for a in record.adaptations],
+        "candidate_switches": record.switches,
+        "candidates": record.candidates,
         "recoveries": rec, "disturbances": dist, "wall_s": time.perf_counter() - t_wall,
         "npz": str(base.with_suffix(".npz")),
     }
-    meta = {**result, "events": plant.events, "transitions": ctrl.transitions,
-            "adaptations": getattr(ctrl, "adaptations", []),
+    meta = {**result, "events": plant.events, "transitions": record.transitions,
+            "adaptations": record.adaptations,
             "plant_config": {k: getattr(pcfg, k) for k in pcfg.__dataclass_fields__ if k != "disturbances"},
             "plant_params": plant_params.values()}
     base.with_suffix(".json").write_text(json.dumps(meta, indent=1, default=float))

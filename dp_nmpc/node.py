@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import gc
 import json
-import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -75,7 +74,8 @@ from dp_msgs_py import (
 from dp_msgs_py.runtime import declare_dataclass, run_nodes
 
 from .config import NmpcConfig, load_config
-from .rti import RtiController
+from .factory import build_controller
+from .interface import Controller, Diagnostics, Status
 
 #: Collect GC generation 0 after ``prepare`` once it holds this many objects.
 GC_GEN0_THRESHOLD = 2000
@@ -112,7 +112,7 @@ class NmpcNode(Node):
             overrides["control_period_s"] = cfg.control_period_s
         self.nmpc_config: NmpcConfig = load_config(cfg.robot, cfg.mode, cfg.config_file or None,
                                                    **overrides)
-        self.controller: RtiController | None = None
+        self.controller: Controller | None = None
         self.refused: str | None = None          # reason, once a reference was refused
         self.started = False
         self.torque_live = False
@@ -191,26 +191,19 @@ class NmpcNode(Node):
             return
         self.refused = None
         t0 = time.perf_counter()
+        cfg = self.node_config
         try:
-            ctrl: Any = RtiController(self.params, X, U, dt, self.nmpc_config)
-            if self.node_config.recovery:
-                from .recovery import RecoveringController, load_recovery_config
-
-                rec = load_recovery_config(self.node_config.robot,
-                                           **json.loads(self.node_config.recovery_overrides or "{}"))
-                if self.node_config.adaptation:
-                    from .adapt import AdaptiveController, load_adaptation_config
-
-                    # Real time: identification and re-planning in a child process; with
-                    # simulated time the update runs them inline (the lock-step plant waits) and
-                    # adopts the result only after their wall time has passed in simulated time.
-                    executor = "inline" if self.get_parameter("use_sim_time").value else "process"
-                    ad = load_adaptation_config(self.node_config.robot, **{
-                        "executor": executor,
-                        **json.loads(self.node_config.adaptation_overrides or "{}"), "enabled": True})
-                    ctrl = AdaptiveController(ctrl, self.node_config.robot, rec, adaptation=ad)
-                else:
-                    ctrl = RecoveringController(ctrl, self.node_config.robot, rec)
+            adaptation: bool | dict[str, Any] = False
+            if cfg.recovery and cfg.adaptation:
+                # Real time: the work runs in a child process; with simulated time inline (the
+                # lock-step plant waits), adopted after its modelled compute time.
+                executor = "inline" if self.get_parameter("use_sim_time").value else "process"
+                adaptation = {"executor": executor, **json.loads(cfg.adaptation_overrides or "{}"),
+                              "enabled": True}
+            ctrl = build_controller(cfg.robot, cfg.mode, self.params, reference=(X, U, dt),
+                                    nmpc=self.nmpc_config,
+                                    recovery=json.loads(cfg.recovery_overrides or "{}") if cfg.recovery
+                                    else False, adaptation=adaptation)
         except Exception as e:  # noqa: BLE001 - a bad reference must not kill the node
             self._refuse(f"controller construction failed: {type(e).__name__}: {e}")
             return
@@ -258,49 +251,44 @@ class NmpcNode(Node):
             self._cmd_pub.publish(command_to_joint_state(stamp, (0.0, 0.0)))
             return
         t = time_to_seconds(stamp)
-        u = np.zeros(2)
-        info: dict[str, Any] = {}
+        t_start = time.perf_counter()
         try:
             _, q, dq, _ = joint_state_to_arrays(msg)
             x = np.concatenate([q, dq]) if q is not None and dq is not None else np.full(4, np.nan)
-            u, info = ctrl.feedback(t, x)
+            u, d = ctrl.feedback(t, x)
         except Exception as e:  # noqa: BLE001 - zero torque, keep the node alive
             self.errors += 1
-            u = np.zeros(2)
-            info = {"status": -1}
+            u, d = np.zeros(2), Diagnostics(Status.ERROR)
             self.get_logger().error(f"feedback failed at t = {t:.4f} s: {type(e).__name__}: {e}",
                                     throttle_duration_sec=1.0)
+        fb = time.perf_counter() - t_start
         self._cmd_pub.publish(command_to_joint_state(stamp, u))
         self.updates += 1
-        status = int(info.get("status", -1))
-        if status != 0:
+        if d.status != Status.OK:
             self.failures += 1
-        fb = float(info.get("feedback_time_s", math.nan))
-        ref_index = int(info.get("ref_index", -1))
         self._diag_pub.publish(diagnostics_to_msg({
             "state_stamp_s": t, "feedback_time_s": fb, "preparation_time_s": self._prep_time_s,
-            "solve_time_s": fb + self._prep_time_s, "status": status,
-            "qp_iterations": info.get("qp_iterations", math.nan), "ref_index": ref_index,
-            "cost": info.get("cost", math.nan), "tau1_nm": u[0], "tau2_nm": u[1],
-            "mode": float(info["mode_code"] if "mode_code" in info else ref_index >= ctrl.hold_start)}))
-        tr = info.get("transition")
-        if tr is not None:
+            "solve_time_s": fb + self._prep_time_s, "status": int(d.status),
+            "qp_iterations": d.qp_iterations, "ref_index": d.ref_index,
+            "cost": d.cost, "tau1_nm": u[0], "tau2_nm": u[1], "mode": float(d.mode.code)}))
+        for tr in d.transitions:
             self._mode_pub.publish(String(data=json.dumps(tr)))
-        ad = info.get("adaptation")
-        if ad is not None:
-            self._mode_pub.publish(String(data=json.dumps({"adaptation": ad}, default=float)))
-            if ad.get("adopted"):
-                self._model_pub.publish(String(data=json.dumps(
-                    {"t": t, "params": ad["params"],
-                     "source": "candidate switch" if ad.get("event") == "switch"
-                     else "online identification"})))
+        if d.adaptation is not None:
+            self._mode_pub.publish(String(data=json.dumps({"adaptation": d.adaptation}, default=float)))
+        if d.adopted_params is not None:
+            self._model_pub.publish(String(data=json.dumps(
+                {"t": t, "params": d.adopted_params,
+                 "source": "candidate switch" if (d.adaptation or {}).get("event") == "switch"
+                 else "online identification"})))
+        t_prep = time.perf_counter()
         try:
-            self._prep_time_s = ctrl.prepare() if status != 2 else 0.0
+            if d.status not in (Status.NAN_STATE, Status.ERROR):
+                ctrl.prepare()
         except Exception as e:  # noqa: BLE001
             self.errors += 1
-            self._prep_time_s = 0.0
             self.get_logger().error(f"preparation failed at t = {t:.4f} s: {type(e).__name__}: {e}",
                                     throttle_duration_sec=1.0)
+        self._prep_time_s = time.perf_counter() - t_prep
         if gc.get_count()[0] > GC_GEN0_THRESHOLD:
             gc.collect(0)
 
@@ -308,6 +296,8 @@ class NmpcNode(Node):
         """Called by ``run_nodes``: log the counters, give GC back."""
         self.get_logger().info(f"nmpc stopped: {self.updates} updates, {self.failures} failed, "
                                f"{self.errors} errors")
+        if self.controller is not None:
+            self.controller.close()
         if self._gc_was_enabled:
             gc.enable()
 

@@ -34,29 +34,25 @@ consecutive failed QPs also switch to ``BRAKE``.  A non-finite state gives a zer
 transition.  The passive joint's command is always exactly 0.0 in compliant mode.
 
 ``transitions`` lists every mode change as a dict ``{t, from, to, reason}`` (the node publishes
-them on ``/controller/mode``); ``info["mode"]`` (name) and ``info["mode_code"]`` (0/1/2) come with
-every command.
+them on ``/controller/mode``); each update's diagnostics carry its mode and the changes it made.
 """
 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
 
-from dp_model.robots import get_robot
+from dp_model.robots import PLATFORM_TORQUE_LIMIT_NM, get_robot, wrap_angle
+from dp_reference.rescale import reference_at
 
 from .config import check_fields
-from .rti import STATUS_NAN_STATE, STATUS_OK, RtiController
+from .interface import ControllerBase, Diagnostics, Mode, RunRecord, Status
+from .rti import RtiController
 
-SWING_UP = "SWING_UP"
-HOLD = "HOLD"
-BRAKE = "BRAKE"
-#: Numeric mode codes (the diagnostics' ``mode`` field: 0 swing-up, 1 hold, as without recovery).
-MODE_CODES: dict[str, int] = {SWING_UP: 0, HOLD: 1, BRAKE: 2}
+SWING_UP, HOLD, BRAKE = Mode.SWING_UP, Mode.HOLD, Mode.BRAKE
 
 
 @dataclass(frozen=True)
@@ -88,8 +84,9 @@ class RecoveryConfig:
             v = getattr(self, f.name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"RecoveryConfig.{f.name} must be a finite number >= 0, got {v!r}")
-        if self.torque_limit_nm > 0.15:
-            raise ValueError("RecoveryConfig.torque_limit_nm above the platform's 0.15 N m")
+        if self.torque_limit_nm > PLATFORM_TORQUE_LIMIT_NM:
+            raise ValueError("RecoveryConfig.torque_limit_nm above the platform's "
+                             f"{PLATFORM_TORQUE_LIMIT_NM} N m")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> RecoveryConfig:
@@ -97,22 +94,7 @@ class RecoveryConfig:
         return cls(**{k: float(v) if k != "max_qp_failures" else int(v) for k, v in values.items()})
 
 
-def _wrap(a: Any) -> Any:
-    return (np.asarray(a, dtype=float) + math.pi) % (2 * math.pi) - math.pi
-
-
-def reference_at(X: np.ndarray, dt: float, tau: float) -> np.ndarray:
-    """State (4,) of the reference X (4, n) on the ``dt`` grid at ``tau`` s, linearly
-    interpolated between nodes; before the start the first node, after the end the last."""
-    f = max(tau, 0.0) / dt
-    n = X.shape[1]
-    i = min(int(math.floor(f)), n - 1)
-    if i >= n - 1:
-        return X[:, -1].copy()
-    return X[:, i] + (f - i) * (X[:, i + 1] - X[:, i])
-
-
-class RecoveringController:
+class RecoveringController(ControllerBase):
     """``RtiController`` + recovery state machine (see the module docstring).
 
     Parameters
@@ -149,7 +131,7 @@ class RecoveringController:
 
     def reset(self) -> None:
         """Back to the state before the first update (the start mode is decided again)."""
-        self.mode: str | None = None
+        self.mode: Mode | None = None
         self.transitions: list[dict[str, Any]] = []
         self._settled_since: float | None = None
         self._off_upright_since: float | None = None
@@ -159,12 +141,9 @@ class RecoveringController:
         self.swing_ups = 0
         self.rti.reset()
 
-    @property
-    def mode_code(self) -> int:
-        return MODE_CODES.get(self.mode or SWING_UP, 0)
-
-    def _enter(self, t: float, mode: str, reason: str) -> None:
-        self.transitions.append({"t": float(t), "from": self.mode, "to": mode, "reason": reason})
+    def _enter(self, t: float, mode: Mode, reason: str) -> None:
+        self.transitions.append({"t": float(t), "from": None if self.mode is None else str(self.mode),
+                                 "to": str(mode), "reason": reason})
         self.mode = mode
         self._off_upright_since = None
         if mode == BRAKE:
@@ -177,7 +156,7 @@ class RecoveringController:
 
     def _at_rest(self, x: np.ndarray) -> bool:
         c = self.config
-        return bool(np.all(np.abs(_wrap(x[:2])) < c.settle_pos_rad)
+        return bool(np.all(np.abs(wrap_angle(x[:2])) < c.settle_pos_rad)
                     and np.all(np.abs(x[2:]) < c.settle_vel_rad_s))
 
     def reference_state(self, t: float) -> np.ndarray:
@@ -205,15 +184,15 @@ class RecoveringController:
                 self._enter(t, HOLD, "reference reached the upright hold")
             else:
                 r = self.reference_state(t)
-                ep = np.abs(_wrap(x[:2] - r[:2]))
+                ep = np.abs(wrap_angle(x[:2] - r[:2]))
                 ev = np.abs(x[2:] - r[2:])
                 if ep.max() > c.track_pos_tol_rad or ev.max() > c.track_vel_tol_rad_s:
                     self._enter(t, BRAKE, f"tracking lost: position error {ep.max():.2f} rad, "
                                           f"velocity error {ev.max():.1f} rad/s")
                     return
         if self.mode == HOLD:
-            e1 = abs(float(_wrap(x[0] - math.pi)))
-            e2 = abs(float(_wrap(x[1])))
+            e1 = abs(float(wrap_angle(x[0] - math.pi)))
+            e2 = abs(float(wrap_angle(x[1])))
             if e1 > c.hold_q1_tol_rad or e2 > c.hold_q2_tol_rad:
                 self._enter(t, BRAKE, f"upright lost: |q1 - pi| = {e1:.2f}, |q2| = {e2:.2f} rad")
                 return
@@ -244,7 +223,7 @@ class RecoveringController:
         if c.counter_pump_amplitude_rad > 0.0 and a == 1:
             q2_target = -c.counter_pump_amplitude_rad * (2.0 / math.pi) * math.atan(
                 float(x[2]) / max(c.counter_pump_velocity_rad_s, 1e-6))
-            e = float(_wrap(float(x[1]) - q2_target))
+            e = float(wrap_angle(float(x[1]) - q2_target))
             v = -c.counter_pump_kp_nm_rad * e - c.counter_pump_kd_nm_s * float(x[3])
         else:
             v = -c.brake_gain_nm_s * float(x[2 + a])
@@ -255,76 +234,36 @@ class RecoveringController:
 
     # ------------------------------------------------------------------ the loop
 
-    def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """State in, command out: (u (2,) N m, info with 'mode' and 'mode_code')."""
-        t_start = time.perf_counter()
+    def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
+        """State in, command out: (u (2,) N m, diagnostics with this update's mode)."""
         x = np.asarray(x, dtype=float).reshape(-1)
         if x.shape != (4,) or not np.isfinite(x).all():
             self._last_mode_rti = False
-            return np.zeros(2), {"status": STATUS_NAN_STATE, "solve_time_s": 0.0, "feedback_time_s": 0.0,
-                                 "ref_index": -1, "cost": math.nan, "qp_iterations": 0,
-                                 "mode": self.mode or BRAKE, "mode_code": MODE_CODES[self.mode or BRAKE]}
+            return np.zeros(2), Diagnostics(Status.NAN_STATE, self.mode or BRAKE, qp_iterations=0)
         n_tr = len(self.transitions)
         self._check(t, x)
         if self.mode == BRAKE:
             u = self.brake_command(x)
-            info: dict[str, Any] = {"status": STATUS_OK, "ref_index": -1, "cost": math.nan,
-                                    "qp_iterations": 0}
+            d = Diagnostics(Status.OK, BRAKE, qp_iterations=0)
             self._last_mode_rti = False
         else:
-            u, info = self.rti.feedback(t, x)
+            u, d = self.rti.feedback(t, x)
             u = np.array(u, dtype=float)
             u[self.robot.passive] = 0.0 if self.rti.config.mode == "compliant" else u[self.robot.passive]
-            self._qp_fail_run = self._qp_fail_run + 1 if info.get("status", 0) != STATUS_OK else 0
-            self._last_mode_rti = info.get("status") != STATUS_NAN_STATE
-        fb = time.perf_counter() - t_start
-        info["feedback_time_s"] = fb
-        info["solve_time_s"] = fb
-        info["mode"] = self.mode
-        info["mode_code"] = MODE_CODES[self.mode]
-        info["transition"] = self.transitions[-1] if len(self.transitions) > n_tr else None
-        return u, info
+            self._qp_fail_run = self._qp_fail_run + 1 if d.status != Status.OK else 0
+            self._last_mode_rti = d.status != Status.NAN_STATE
+            d.mode = self.mode
+        if len(self.transitions) > n_tr:
+            d.transitions = tuple(self.transitions[n_tr:])
+        return u, d
 
-    def prepare(self) -> float:
-        """The RTI's preparation while it is in charge (s); 0 while braking."""
-        return self.rti.prepare() if self._last_mode_rti else 0.0
+    def prepare(self) -> None:
+        """The RTI's preparation while it is in charge; nothing while braking."""
+        if self._last_mode_rti:
+            self.rti.prepare()
 
-    def step(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """One update: feedback then preparation (same contract as ``RtiController.step``)."""
-        t_start = time.perf_counter()
-        u, info = self.feedback(t, x)
-        info["preparation_time_s"] = self.prepare()
-        info["solve_time_s"] = time.perf_counter() - t_start
-        return u, info
-
-
-def build_recovering_controller(robot: str, mode: str = "compliant", params: Any = None,
-                                recovery: RecoveryConfig | dict[str, Any] | None = None,
-                                adaptation: Any = None, **nmpc_overrides: Any) -> RecoveringController:
-    """Shipped reference + per-robot NMPC config (+ overrides) wrapped in recovery.
-
-    ``adaptation``: an ``adapt.AdaptationConfig`` or a dict of overrides of the robot file's
-    ``adaptation:`` section; when enabled the result is an ``adapt.AdaptiveController``
-    (online identification and re-planning), else a plain ``RecoveringController``.
-    """
-    import dp_model
-    from dp_reference.reference_file import load_shipped_reference
-
-    from .config import load_config
-
-    params = params or dp_model.load_shipped()
-    ref = load_shipped_reference(robot, mode, params=params)
-    rti = RtiController(params, ref.X, ref.U, ref.dt, load_config(robot, mode, **nmpc_overrides))
-    if not isinstance(recovery, RecoveryConfig):
-        recovery = load_recovery_config(robot, **(recovery or {}))
-    from .adapt import AdaptationConfig, AdaptiveController, load_adaptation_config
-
-    if not isinstance(adaptation, AdaptationConfig):
-        adaptation = load_adaptation_config(robot, **(adaptation or {}))
-    if adaptation.enabled:
-        return AdaptiveController(rti, robot, recovery, adaptation=adaptation,
-                                  swing_up_nodes=ref.swing_up_nodes)
-    return RecoveringController(rti, robot, recovery)
+    def record(self) -> RunRecord:
+        return RunRecord(swing_ups=self.swing_ups, transitions=list(self.transitions))
 
 
 def load_recovery_config(robot: str, path: str | None = None, **overrides: Any) -> RecoveryConfig:
@@ -334,5 +273,5 @@ def load_recovery_config(robot: str, path: str | None = None, **overrides: Any) 
     return load_section(robot, "recovery", RecoveryConfig.from_dict, path, **overrides)
 
 
-__all__ = ["BRAKE", "HOLD", "MODE_CODES", "SWING_UP", "RecoveringController", "RecoveryConfig",
-           "build_recovering_controller", "load_recovery_config"]
+__all__ = ["BRAKE", "HOLD", "SWING_UP", "RecoveringController", "RecoveryConfig", "load_recovery_config",
+           "reference_at"]

@@ -8,7 +8,6 @@ compiled call that linearises all stages and condenses).  ``step`` does both.
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -28,14 +27,11 @@ from dp_model.robots import get_robot
 from .codegen import compiled
 from .condensing import QpLayout, build_feedback_setup, build_preparation, qp_structure
 from .config import NmpcConfig, load_config
+from .interface import ControllerBase, Diagnostics, Mode, Status
 from .terminal import hold_start_index, upright_lqr_cost
 
-STATUS_OK = 0
-STATUS_QP_FAILED = 1
-STATUS_NAN_STATE = 2
 
-
-class RtiController:
+class RtiController(ControllerBase):
     """SQP-RTI tracking controller.
 
     Parameters
@@ -358,17 +354,14 @@ class RtiController:
 
     # ------------------------------------------------------------------ the loop
 
-    def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """State in, command out: (u (2,) N m, info). Runs only the feedback QP when prepared."""
-        t_start = time.perf_counter()
+    def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
+        """State in, command out: (u (2,) N m, diagnostics). Runs only the feedback QP when prepared."""
         x = np.asarray(x, dtype=float)
         # Scalar checks: numpy reductions on 4 numbers cost microseconds each in this path.
         if x.shape != (4,) or not math.isfinite(x[0] + x[1] + x[2] + x[3]):
             self.failures += 1
             self._last_ok = False
-            return np.zeros(2), {"status": STATUS_NAN_STATE, "solve_time_s": 0.0,
-                                 "feedback_time_s": 0.0, "ref_index": self.ref_index,
-                                 "cost": float("nan"), "qp_iterations": 0}
+            return np.zeros(2), Diagnostics(Status.NAN_STATE, ref_index=self.ref_index, qp_iterations=0)
         if self.t0 is None:
             self.t0 = t
         tau = t - self.t0
@@ -407,10 +400,10 @@ class RtiController:
                 if not lo - 1e-9 <= ua <= hi + 1e-9:
                     ok = False
                 u[j] = min(max(ua, lo), hi)
-        status = STATUS_OK
+        status = Status.OK
         if not ok:
             u[:] = 0.0
-            status = STATUS_QP_FAILED
+            status = Status.QP_FAILED
             self.failures += 1
             self.consecutive_failures += 1
         else:
@@ -425,22 +418,15 @@ class RtiController:
             j = self.active[0] if self.nu == 1 else get_robot(self.config.robot).active
             u[j] = min(max(u[j] + math.copysign(self.config.hold_dither_nm, phase),
                            -self._ub_full[j]), self._ub_full[j])
-        t_fb = time.perf_counter() - t_start
         self._last_t = t
         self._last_ok = ok
         self.u_prev = u
         self.updates += 1
-        info = {"status": status, "feedback_time_s": t_fb, "solve_time_s": t_fb,
-                "ref_index": i, "cost": float(self._qp_cost[0]), "qp_iterations": -1,
-                "late_preparation": late_prep, "mode": "hold" if in_hold else "swing_up"}
-        return u, info
+        return u, Diagnostics(status, Mode.HOLD if in_hold else Mode.SWING_UP, i,
+                              float(self._qp_cost[0]), -1, late_prep)
 
-    def prepare(self) -> float:
-        """Iterate update, shift to the expected next update time, linearise + condense.
-
-        Returns the preparation time in s.
-        """
-        t_start = time.perf_counter()
+    def prepare(self) -> None:
+        """Iterate update, shift to the expected next update time, linearise + condense."""
         N, nu = self.N, self.nu
         if self._last_ok:
             du = self._qp_x[:self.layout.n_du]
@@ -461,16 +447,6 @@ class RtiController:
         pr()
         self._xbar[:, 0] = pr.outputs[0]
         self._run_preparation()
-        return time.perf_counter() - t_start
-
-    def step(self, t: float, x: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """One update: feedback (command) then preparation for the next one."""
-        t_start = time.perf_counter()
-        u, info = self.feedback(t, x)
-        if info["status"] != STATUS_NAN_STATE:
-            info["preparation_time_s"] = self.prepare()
-        info["solve_time_s"] = time.perf_counter() - t_start
-        return u, info
 
     def predicted_trajectory(self) -> np.ndarray:
         """The current iterate xbar (4, N+1) (node 0 = linearisation state)."""

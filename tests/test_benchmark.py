@@ -131,3 +131,41 @@ def test_benchmark_cli_60s_one_trial(tmp_path):
     assert s["host_steal_fraction"] is None or 0.0 <= s["host_steal_fraction"] <= 1.0
     assert "host steal" in report
     assert (out / "figure.png").stat().st_size > 0
+
+
+def _burn(stop) -> None:  # noqa: ANN001 - a multiprocessing Event
+    x = 0
+    while not stop.is_set():
+        x = (x * 1103515245 + 12345) % 2147483648
+
+
+def test_adaptive_trial_is_the_same_on_a_loaded_machine(tmp_path):
+    """Same seed, same trial: the adoption waits for the work's modelled compute time, not a
+    clock reading, so two CPU-bound processes beside the second run change nothing."""
+    import multiprocessing as mp
+
+    spec = dict(robot="acrobot", cell=201, trial=0, duration_s=60.0, protocol=bm.load_protocol("default"),
+                seed=0, cell_spec=bm.load_cells()[201], adaptation={"enabled": True})
+    first = bm.run_trial(bm.TrialSpec(out_dir=str(tmp_path / "a"), **spec))
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    burners = [ctx.Process(target=_burn, args=(stop,)) for _ in range(2)]
+    for b in burners:
+        b.start()
+    try:
+        second = bm.run_trial(bm.TrialSpec(out_dir=str(tmp_path / "b"), **spec))
+    finally:
+        stop.set()
+        for b in burners:
+            b.join()
+
+    def adoptions(r: dict) -> list[tuple]:
+        return [(a["t_launch"], a["t_ready"], a.get("alternatives_t_ready")) for a in r["adaptations"]
+                if a.get("adopted")]
+
+    assert adoptions(first), "no identification was adopted: the check would be empty"
+    assert adoptions(second) == adoptions(first)
+    assert second["uptime_s"] == first["uptime_s"] and second["swing_ups"] == first["swing_ups"]
+    a, b = np.load(first["npz"]), np.load(second["npz"])
+    np.testing.assert_array_equal(a["x_true"], b["x_true"])
+    np.testing.assert_array_equal(a["u"], b["u"])

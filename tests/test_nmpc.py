@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import dp_model
-from dp_nmpc import STATUS_NAN_STATE, STATUS_OK, RtiController, load_config
+from dp_nmpc import RtiController, Status, load_config
 from dp_nmpc.condensing import build_preparation, build_stage_linearisation
 from dp_reference.reference_file import ReferenceFileError, shipped_reference_path
 
@@ -90,7 +90,7 @@ def test_feedback_qp_matches_reference_solver(robot):
                          a=qi["a"].reshape(L.nc, L.nv, order="F"), lba=qi["lba"], uba=qi["uba"],
                          lbx=qi["lbx"], ubx=qi["ubx"])
         np.testing.assert_allclose(c._qp_x, np.array(sol["x"]).ravel(), atol=1e-7)
-        assert info["status"] == STATUS_OK
+        assert info.status == Status.OK
         c.prepare()
 
 
@@ -119,7 +119,7 @@ def test_branch_cut_state_shifted_by_two_pi_gives_same_command():
         # And -pi + 0.02 (just across the cut) is the mirror state, not a 2 pi error.
         c = RtiController(P, X, U, 0.02, cfg)
         u_cut, info = c.step(0.0, np.array([-np.pi + 0.02, 0.0, 0.0, 0.0]))
-        assert info["status"] == STATUS_OK
+        assert info.status == Status.OK
         assert np.abs(u_cut).max() < cfg.main_torque_limit_nm + 1e-12
 
 
@@ -127,7 +127,7 @@ def test_nan_state_gives_zero_command_and_status():
     X, U = _upright_reference()
     c = RtiController(P, X, U, 0.02, load_config("pendubot"))
     u, info = c.step(0.0, np.array([np.nan, 0, 0, 0]))
-    assert np.array_equal(u, np.zeros(2)) and info["status"] == STATUS_NAN_STATE
+    assert np.array_equal(u, np.zeros(2)) and info.status == Status.NAN_STATE
     assert c.failures == 1
 
 
@@ -135,23 +135,22 @@ def test_ill_posed_qp_from_a_diverged_iterate_is_a_failed_update_not_a_crash():
     """A diverged iterate (seen once in a benchmark trial) gave velocity-row bounds of -2.6e21,
     which the QP solver rejects with an exception: the update reports a failed QP with a zero
     command, and the next preparation is well posed again."""
-    from dp_nmpc import STATUS_QP_FAILED
 
     X, U = _upright_reference()
     rti = RtiController(P, X, U, 0.02, load_config("acrobot", "compliant"))
     x = np.array([np.pi, 0.01, 0.0, 0.0])
     for k in range(3):
         u, info = rti.step(0.0025 * k, x)
-        assert info["status"] == STATUS_OK
+        assert info.status == Status.OK
     rti._Vs[...] = 1e22                        # prepared velocity rows of a diverged iterate
     with pytest.raises(RuntimeError, match="Ill-posed"):
         rti._qp_fn(h=np.eye(rti._qp_fn.size1_in(0)), lba=-1e20, uba=-2.6e21,
                    a=np.zeros(rti._qp_fn.sparsity_in(2).shape), g=0.0, lbx=-1, ubx=1)
     u, info = rti.feedback(0.0075, x)
-    assert info["status"] == STATUS_QP_FAILED and np.all(u == 0.0) and rti.failures == 1
+    assert info.status == Status.QP_FAILED and np.all(u == 0.0) and rti.failures == 1
     rti.prepare()
     u, info = rti.step(0.01, x)
-    assert info["status"] == STATUS_OK and np.abs(u).max() > 0.0
+    assert info.status == Status.OK and np.abs(u).max() > 0.0
 
 
 def test_from_files_refuses_reference_of_other_parameters(tmp_path):
@@ -211,7 +210,7 @@ def test_step_counts_follow_the_model_stiffness_and_keep_the_hold_alive(monkeypa
     for _ in range(int(4.0 / 0.0025)):
         s = plant.measure()
         u, info = rti.step(s.t, np.concatenate([s.q, s.dq]))
-        assert info["status"] == STATUS_OK
+        assert info.status == Status.OK
         commands.append(u[1])
         plant.step(u)
     assert plant.exception is None and u[0] == 0.0

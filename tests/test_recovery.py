@@ -18,14 +18,14 @@ import pytest
 import dp_model
 from dp_bringup.closed_loop import run_closed_loop
 from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig, disturbances_json
+from dp_nmpc import Status
+from dp_nmpc.factory import build_controller
 from dp_nmpc.recovery import (
     BRAKE,
     HOLD,
-    MODE_CODES,
     SWING_UP,
     RecoveringController,
     RecoveryConfig,
-    build_recovering_controller,
     load_recovery_config,
 )
 
@@ -34,7 +34,7 @@ P = dp_model.load_shipped()
 
 @functools.cache
 def _rti(robot: str):
-    return build_recovering_controller(robot, params=P).rti
+    return build_controller(robot, params=P, recovery=False)
 
 
 def _controller(robot: str, **kw) -> RecoveringController:
@@ -112,15 +112,15 @@ def test_config_validation():
 def test_start_mode_transitions_and_nan_state():
     c = _controller("pendubot")
     u, info = c.step(0.0, np.array([2.0, 1.0, 0.0, 0.0]))     # not hanging: brake first
-    assert info["mode"] == BRAKE and info["mode_code"] == MODE_CODES[BRAKE]
-    assert c.transitions[0]["to"] == BRAKE and info["transition"] is not None
+    assert info.mode == BRAKE and info.mode.code == 2
+    assert c.transitions[0]["to"] == BRAKE and info.transitions == (c.transitions[0],)
     u, info = c.step(0.0025, np.array([np.nan, 0, 0, 0]))
-    assert np.all(u == 0) and info["status"] == 2 and len(c.transitions) == 1
+    assert np.all(u == 0) and info.status == Status.NAN_STATE and len(c.transitions) == 1
     c.reset()
     _, info = c.step(0.0, np.zeros(4))                          # hanging at rest: swing up
-    assert info["mode"] == SWING_UP and info["transition"]["reason"] == "start"
+    assert info.mode == SWING_UP and info.transitions[-1]["reason"] == "start"
     _, info = c.step(0.0025, np.zeros(4))
-    assert info["transition"] is None
+    assert info.transitions == ()
 
 
 def test_hold_lost_and_settle_to_swing_up():
@@ -128,12 +128,12 @@ def test_hold_lost_and_settle_to_swing_up():
     c.step(0.0, np.zeros(4))
     c.mode = HOLD                                               # as if the hold were reached
     _, info = c.step(0.01, np.array([math.pi + 0.6, 0.0, 0.0, 0.0]))
-    assert info["mode"] == BRAKE and "upright lost" in info["transition"]["reason"]
+    assert info.mode == BRAKE and "upright lost" in info.transitions[-1]["reason"]
     # hanging at rest two turns away: settles and restarts the swing-up (RTI clock reset)
     x = np.array([4 * math.pi + 0.01, -0.02, 0.05, 0.1])
     c.step(0.02, x)
     _, info = c.step(0.04, x)
-    assert info["mode"] == SWING_UP and c.rti.t0 == pytest.approx(0.04)
+    assert info.mode == SWING_UP and c.rti.t0 == pytest.approx(0.04)
 
 
 def test_hold_gives_up_after_hold_stuck_s_off_upright():
@@ -143,13 +143,13 @@ def test_hold_gives_up_after_hold_stuck_s_off_upright():
     bent = np.array([math.pi - 0.34, 1.6, 0.0, 0.0])            # the bent-elbow balance
     for t in (0.01, 0.5, 1.0):
         _, info = c.step(t, bent)
-        assert info["mode"] == HOLD
+        assert info.mode == HOLD
     _, info = c.step(1.005, np.array([math.pi, 0.05, 0.0, 0.0]))  # back in the box: timer restarts
     for t in (1.01, 1.5, 2.0):
         _, info = c.step(t, bent)
-        assert info["mode"] == HOLD
+        assert info.mode == HOLD
     _, info = c.step(2.02, bent)
-    assert info["mode"] == BRAKE and "not back upright for 1.01 s" in info["transition"]["reason"]
+    assert info.mode == BRAKE and "not back upright for 1.01 s" in info.transitions[-1]["reason"]
 
 
 def test_acrobot_hold_rejects_the_passive_pulse():

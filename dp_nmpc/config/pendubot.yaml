@@ -42,7 +42,6 @@ recovery:
 # lost swing-up the controller fits the 12 base parameters to its own logged data and plans a
 # new swing-up for them. Off here; `dp-bringup sim|hardware|benchmark` switch it with --adapt.
 adaptation:
-  enabled: false
   executor: inline
   min_data_s: 4.0
   max_data_s: 30.0

@@ -1,4 +1,5 @@
-"""Online identification and re-planning (dp_nmpc/adapt.py).
+"""Online identification (dp_sysid.online), re-planning (dp_reference.rescale) and the adaptive
+controller (dp_nmpc.adaptive, dp_nmpc.commissioning).
 
 - The similarity transform is exact: a model with inertias x a and gravity terms x g (no
   friction) follows the time-scaled, torque-scaled reference (checked by an independent RK4
@@ -29,20 +30,17 @@ from dp_bringup.benchmark import cell_params, load_cells, uptime_s
 from dp_bringup.closed_loop import run_closed_loop
 from dp_estimator import EstimatorConfig, VelocityEstimator
 from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
-from dp_nmpc.adapt import (
-    AdaptationConfig,
-    AdaptiveController,
-    Candidate,
-    commission,
-    identify,
-    load_adaptation_config,
-    scaled_reference,
-    similarity_scales,
-)
-from dp_nmpc.recovery import build_recovering_controller
+from dp_nmpc.adaptive import AdaptiveController
+from dp_nmpc.candidates import Candidate
+from dp_nmpc.commissioning import AdaptationConfig, commission, load_adaptation_config
+from dp_nmpc.config import load_config
+from dp_nmpc.factory import build_controller
 from dp_reference.reference_file import load_shipped_reference
+from dp_reference.rescale import scaled_reference, similarity_scales
+from dp_sysid.online import identify
 
 P203 = dp_model.load_shipped()
+NMPC_PENDUBOT = load_config("pendubot", "compliant")
 
 
 @functools.cache
@@ -54,7 +52,7 @@ def _cell(c: int) -> tuple[dp_model.BaseParams, dict]:
 def _closed_loop_log(robot: str, cell: int, duration_s: float, seed: int = 3):
     params, plant_cfg = _cell(cell)
     plant = SimPlant(SimPlantConfig(robot=robot, seed=seed, **plant_cfg), params)
-    ctrl = build_recovering_controller(robot, params=P203)
+    ctrl = build_controller(robot, params=P203)
     return run_closed_loop(plant, ctrl, duration_s, VelocityEstimator(EstimatorConfig())), ctrl
 
 
@@ -115,11 +113,12 @@ def test_identify_the_acrobot_on_cell_202_from_its_first_seconds():
 def test_commission_keeps_a_model_that_already_fits():
     log, _ = _closed_loop_log("pendubot", 203, 8.0)
     ref = load_shipped_reference("pendubot", params=P203)
-    out = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
-                     ref.swing_up_nodes, ref.dt, P203, AdaptationConfig(enabled=True))
-    assert out["identified"] and out["adopt"] is False
+    res = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
+                     ref.swing_up_nodes, ref.dt, P203, AdaptationConfig(enabled=True), NMPC_PENDUBOT)
+    out = res.record
+    assert out["identified"] and out["adopt"] is False and not res.adopt
     assert out["max_inertia_gravity_change"] < 0.03
-    assert "X" not in out and "not clearly different" in out["reason"]
+    assert not res.candidates and "not clearly different" in out["reason"]
 
 
 def test_commission_while_failing_adopts_a_better_fit_with_gravity_candidates():
@@ -128,30 +127,32 @@ def test_commission_while_failing_adopts_a_better_fit_with_gravity_candidates():
     log, _ = _closed_loop_log("pendubot", 203, 8.0)
     ref = load_shipped_reference("pendubot", params=P203)
     cfg = AdaptationConfig(enabled=True, gravity_factors=(1.0, 1.03, 0.97))
-    out = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
-                     ref.swing_up_nodes, ref.dt, P203, cfg, failing=True)
-    assert out["identified"] and out["failing"] and out["adopt"] is True
+    res = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
+                     ref.swing_up_nodes, ref.dt, P203, cfg, NMPC_PENDUBOT, failing=True)
+    out = res.record
+    assert out["identified"] and out["failing"] and out["adopt"] is True and res.adopt
     assert out["cost"] < out["cost_current"] and out["max_inertia_gravity_change"] < 0.03
-    alts = out["alternatives"]
-    assert [a["gravity_factor"] for a in alts] == [1.03, 0.97]
+    first, *alts = res.candidates
+    assert first.gravity_factor == 1.0 and first.params == res.params
+    assert [a.gravity_factor for a in alts] == [1.03, 0.97]
     for a in alts:
-        for name, v in a["params"].items():
-            k = a["gravity_factor"] if name in ("P4", "P5") else 1.0
-            assert v == pytest.approx(out["params"][name] * k, rel=1e-12)
-        assert a["X"].shape[0] == 4 and a["U"].shape[1] == a["X"].shape[1] - 1
-    assert out["X"].shape[0] == 4
+        for name, v in a.params.items():
+            k = a.gravity_factor if name in ("P4", "P5") else 1.0
+            assert v == pytest.approx(res.params[name] * k, rel=1e-12)
+        assert a.X.shape[0] == 4 and a.U.shape[1] == a.X.shape[1] - 1
+    assert first.X.shape[0] == 4 and res.compute_s == pytest.approx(3.5 + 3 * 1.1)
 
 
 def test_adaptive_pendubot_swings_up_on_cell_202():
     params, plant_cfg = _cell(202)
     plant = SimPlant(SimPlantConfig(robot="pendubot", seed=0, **plant_cfg), params)
-    ctrl = build_recovering_controller("pendubot", params=P203, adaptation={"enabled": True})
+    ctrl = build_controller("pendubot", params=P203, adaptation=True)
     assert isinstance(ctrl, AdaptiveController)
     log = run_closed_loop(plant, ctrl, 30.0, VelocityEstimator(EstimatorConfig()))
     assert log.exception is None
     assert np.all(log.u[:, 1] == 0.0)
     done = [a for a in ctrl.adaptations if a.get("state") == "done"]
-    assert done and done[0]["adopted"] and done[0]["t_ready"] >= done[0]["t_launch"] + done[0]["cpu_s"]
+    assert done and done[0]["adopted"] and done[0]["t_ready"] >= done[0]["t_launch"] + done[0]["compute_s"]
     t_adopt = done[0]["t_ready"]
     assert uptime_s(log.t, log.q_meas, 0.0025) > 10.0
     up = log.t[(np.abs((log.q_meas[:, 0] - math.pi + math.pi) % (2 * math.pi) - math.pi) < 0.2)
@@ -161,14 +162,13 @@ def test_adaptive_pendubot_swings_up_on_cell_202():
     assert e1 < 0.05 and e2 < 0.05
     # Without adaptation the same plant is never upright.
     plant = SimPlant(SimPlantConfig(robot="pendubot", seed=0, **plant_cfg), params)
-    base = build_recovering_controller("pendubot", params=P203)
+    base = build_controller("pendubot", params=P203)
     log0 = run_closed_loop(plant, base, 15.0, VelocityEstimator(EstimatorConfig()))
     assert uptime_s(log0.t, log0.q_meas, 0.0025) < 1.0
 
 
 def test_candidate_switch_after_lost_swing_ups():
-    ctrl = build_recovering_controller("pendubot", params=P203,
-                                       adaptation={"enabled": True, "switch_after_failures": 3})
+    ctrl = build_controller("pendubot", params=P203, adaptation={"switch_after_failures": 3})
     base = ctrl.rti
     other = P203.scaled(P4=1.05, P5=1.05)
     ctrl.candidates.append(Candidate("other", other, base.X_ref, base.U_ref,
@@ -182,9 +182,10 @@ def test_candidate_switch_after_lost_swing_ups():
     def run(x: np.ndarray, n: int) -> None:
         nonlocal t, switch
         for _ in range(n):
-            _, info = ctrl.step(t, x)
-            if info.get("adaptation") is not None:
-                switch = info["adaptation"]
+            _, d = ctrl.step(t, x)
+            if d.adaptation is not None:
+                switch = d.adaptation
+                assert d.adopted_params == switch["params"]
             t += period
 
     run(rest, 1)
@@ -207,7 +208,7 @@ def test_candidate_switch_after_lost_swing_ups():
     assert ctrl.mode == "SWING_UP"
     t0 = ctrl.rti.t0
     while ctrl.mode == "SWING_UP" and t - t0 < 4.0:
-        run(ctrl.reference_state(t), 1)
+        run(ctrl.inner.reference_state(t), 1)
     assert ctrl.mode == "HOLD"
     assert (ctrl.candidates[1].tries, ctrl.candidates[1].successes, ctrl.candidates[1].streak) == (1, 1, 0)
     assert (ctrl.candidates[0].tries, ctrl.candidates[0].successes) == (3, 0)
@@ -269,13 +270,12 @@ def test_process_executor_adopts_in_real_time_order():
 
     params, plant_cfg = _cell(202)
     plant = SimPlant(SimPlantConfig(robot="pendubot", seed=1, **plant_cfg), params)
-    ctrl = build_recovering_controller("pendubot", params=P203,
-                                       adaptation={"enabled": True, "executor": "process"})
+    ctrl = build_controller("pendubot", params=P203, adaptation={"executor": "process"})
     try:
         run_closed_loop(plant, ctrl, 8.0, VelocityEstimator(EstimatorConfig()))
-        assert isinstance(ctrl._pending, Future)                 # launched, not yet adopted
+        assert isinstance(ctrl._work.pending, Future)            # launched, not yet adopted
         assert ctrl.adaptations[0]["state"] == "running"
-        ctrl._pending.result(timeout=240)
+        ctrl._work.pending.result(timeout=240)
         log = run_closed_loop(plant, ctrl, 12.0, VelocityEstimator(EstimatorConfig()))
     finally:
         ctrl.close()
@@ -293,7 +293,7 @@ def test_adaptive_controller_compiles_the_fit_before_the_run():
 
     objective.step_functions.cache_clear()
     objective.anchor_step_function.cache_clear()
-    ctrl = build_recovering_controller("acrobot", params=P203, adaptation={"enabled": True})
+    ctrl = build_controller("acrobot", params=P203, adaptation=True)
     assert isinstance(ctrl, AdaptiveController)
     assert objective.step_functions.cache_info().currsize == 1
     assert objective.anchor_step_function.cache_info().currsize == 1
@@ -303,26 +303,26 @@ def test_adopted_first_then_the_gravity_alternatives_planned_meanwhile():
     """The controller adopts the first candidate as soon as it is planned; the other gravity
     factors' references follow (plan_alternatives), each with the adopted NMPC settings, and
     equal what commission plans for them in one go."""
-    from dp_nmpc.adapt import plan_alternatives
+    from dp_nmpc.commissioning import plan_alternatives
 
     log, _ = _closed_loop_log("pendubot", 203, 8.0)
     ref = load_shipped_reference("pendubot", params=P203)
     cfg = AdaptationConfig(enabled=True, gravity_factors=(1.0, 1.03, 0.97))
     first = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
-                       ref.swing_up_nodes, ref.dt, P203, cfg, failing=True, alternatives=False)
-    assert first["adopt"] and first["alternatives"] == [] and first["alternatives_pending"] == [1.03, 0.97]
+                       ref.swing_up_nodes, ref.dt, P203, cfg, NMPC_PENDUBOT, failing=True,
+                       alternatives=False)
+    assert first.adopt and len(first.candidates) == 1 and first.pending_factors == (1.03, 0.97)
     full = commission(log.t, log.x_est, log.u, P203, "pendubot", "compliant", ref.X, ref.U,
-                      ref.swing_up_nodes, ref.dt, P203, cfg, failing=True)
-    np.testing.assert_array_equal(first["X"], full["X"])
+                      ref.swing_up_nodes, ref.dt, P203, cfg, NMPC_PENDUBOT, failing=True)
+    np.testing.assert_array_equal(first.candidates[0].X, full.candidates[0].X)
     import dataclasses
 
-    from dp_nmpc.config import load_config
-    nmpc = dataclasses.replace(load_config("pendubot", "compliant"), **first["nmpc_overrides"])
-    later = plan_alternatives(first["params"], first["alternatives_pending"], first["latency_steps"],
+    nmpc = dataclasses.replace(NMPC_PENDUBOT, **first.nmpc_overrides)
+    later = plan_alternatives(first.params, first.pending_factors, first.latency_steps,
                               "pendubot", "compliant", ref.X, ref.U, ref.swing_up_nodes, ref.dt, P203,
                               nmpc, cfg)
-    assert later["cpu_s"] > 0
-    for a, b in zip(later["alternatives"], full["alternatives"], strict=True):
-        assert a["gravity_factor"] == b["gravity_factor"]
-        np.testing.assert_array_equal(a["X"], b["X"])
-        np.testing.assert_array_equal(a["U"], b["U"])
+    assert later.cpu_s > 0 and later.compute_s == pytest.approx(2 * 1.1)
+    for a, b in zip(later.candidates, full.candidates[1:], strict=True):
+        assert a.gravity_factor == b.gravity_factor
+        np.testing.assert_array_equal(a.X, b.X)
+        np.testing.assert_array_equal(a.U, b.U)
