@@ -168,14 +168,14 @@ def rollout(x0: Any, taus: Any, dts: Any, p: BaseParams | Any, substeps: int = 1
     out = np.empty((n + 1, NX))
     out[0] = np.asarray(x0, dtype=float)
     step = BufferedFunction(fn)
-    step.inputs[2][...] = 0.0
-    step.inputs[3][...] = pv
+    step.input("h")[...] = 0.0
+    step.input("p")[...] = pv
     for k in range(n):
-        step.inputs[0][...] = out[k]
-        step.inputs[1][...] = taus[k]
-        step.inputs[2][...] = dts[k] / substeps
+        step.input("x")[...] = out[k]
+        step.input("tau")[...] = taus[k]
+        step.input("h")[...] = dts[k] / substeps
         step()
-        out[k + 1] = step.outputs[0]
+        out[k + 1] = step.output("x_next")
     return out
 
 
@@ -243,8 +243,8 @@ def stable_rk4_substeps(duration_s: float, p: Any, eps: float = EPS_RAD_S, minim
 class BufferedFunction:
     """Call a CasADi Function on preallocated NumPy arrays (no per-call conversion).
 
-    Write into ``inputs[i][...]``, call, read ``outputs[j]``. Arrays are column-major
-    flattened views of the dense inputs/outputs.
+    Write into ``input(name)[...]`` (or ``inputs[i]``), call, read ``output(name)``. Arrays
+    are column-major flattened views of the dense inputs/outputs.
     """
 
     def __init__(self, fn: ca.Function) -> None:
@@ -252,10 +252,35 @@ class BufferedFunction:
         self._buf, self._trigger = fn.buffer()
         self.inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
         self.outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        self._in = {n: i for i, n in enumerate(fn.name_in())}
+        self._out = {n: i for i, n in enumerate(fn.name_out())}
         for i, a in enumerate(self.inputs):
             self._buf.set_arg(i, memoryview(a))
         for j, a in enumerate(self.outputs):
             self._buf.set_res(j, memoryview(a))
+
+    def input(self, name: str) -> np.ndarray:
+        """The buffer of input ``name`` (KeyError names the function's inputs)."""
+        return self.inputs[self._index(self._in, name, "input")]
+
+    def output(self, name: str) -> np.ndarray:
+        return self.outputs[self._index(self._out, name, "output")]
+
+    def bind_input(self, name: str, arr: np.ndarray) -> None:
+        """Make ``arr`` (e.g. another function's output buffer) input ``name``: shared memory,
+        no copy in the loop."""
+        i = self._index(self._in, name, "input")
+        if arr.shape != self.inputs[i].shape or arr.dtype != np.float64 or not arr.flags.c_contiguous:
+            raise ValueError(f"{self.fn.name()}: input {name!r} needs a contiguous float64 array of "
+                             f"shape {self.inputs[i].shape}, got {arr.dtype} {arr.shape}")
+        self.inputs[i] = arr
+        self._buf.set_arg(i, memoryview(arr))
+
+    def _index(self, table: dict[str, int], name: str, kind: str) -> int:
+        try:
+            return table[name]
+        except KeyError:
+            raise KeyError(f"{self.fn.name()} has no {kind} {name!r}; it has {sorted(table)}") from None
 
     def __call__(self) -> None:
         self._trigger()

@@ -30,6 +30,10 @@ from .config import NmpcConfig, load_config
 from .interface import ControllerBase, Diagnostics, Mode, Status
 from .terminal import hold_start_index, upright_lqr_cost
 
+#: The terminal weight (4 x 4, column-major) inside the preparation's weight vector ``w``:
+#: [Q (4), W_terminal (16), R (nu), Z, z, vmax, dt] (``condensing.build_preparation``).
+_W_TERMINAL = slice(4, 20)
+
 
 class RtiController(ControllerBase):
     """SQP-RTI tracking controller.
@@ -124,20 +128,20 @@ class RtiController(ControllerBase):
             self._w_hold = self._w_track.copy()
         if config.terminal_cost_hold == "lqr_always":
             self._w_track = self._w_hold
-        self._prep.inputs[5][...] = self._w_track
+        self._weights[...] = self._w_track
         self._hold_weights = False
         pv = params.to_vector()
-        self._prep.inputs[4][...] = pv
-        fi = self._fb_in
-        self._fb.inputs[fi["p"]][...] = pv
-        self._fb.inputs[fi["vmax"]][...] = config.velocity_max_rad_s
-        self._fb.inputs[fi["z"]][...] = config.slack_z
-        self._fb.inputs[fi["lbu"]][...] = self._lbu
-        self._fb.inputs[fi["ubu"]][...] = self._ubu
-        self._fb.inputs[fi["slew"]][...] = self._slew
-        self._fb.inputs[fi["tau_lat"]][...] = config.latency_compensation_s
+        self._prep.input("p")[...] = pv
+        fb = self._fb
+        fb.input("p")[...] = pv
+        fb.input("vmax")[...] = config.velocity_max_rad_s
+        fb.input("z")[...] = config.slack_z
+        fb.input("lbu")[...] = self._lbu
+        fb.input("ubu")[...] = self._ubu
+        fb.input("slew")[...] = self._slew
+        fb.input("tau_lat")[...] = config.latency_compensation_s
         self._predict = BufferedFunction(multi_step_function(self.predict_substeps))
-        self._predict.inputs[3][...] = pv
+        self._predict.input("p")[...] = pv
         self.reset()
 
     # ------------------------------------------------------------------ construction helpers
@@ -162,56 +166,45 @@ class RtiController(ControllerBase):
     def _wire_buffers(self) -> None:
         """Share memory between producer outputs and consumer inputs (no copies in the loop)."""
         P, Fb, Qp = self._prep, self._fb, self._qp
-        qp_in = {n: i for i, n in enumerate(self._qp_fn.name_in())}
-        fb_in = {n: i for i, n in enumerate(Fb.fn.name_in())}
-        prep_out = {n: i for i, n in enumerate(P.fn.name_out())}
-        fb_out = {n: i for i, n in enumerate(Fb.fn.name_out())}
-
-        def bind(dst: BufferedFunction, in_idx: int, arr: np.ndarray) -> None:
-            """Make ``arr`` (another function's buffer) input ``in_idx`` of ``dst``."""
-            dst.inputs[in_idx] = arr
-            dst._buf.set_arg(in_idx, memoryview(arr))
-
         for name in ("g0", "F"):
-            bind(Fb, fb_in[name], P.outputs[prep_out[name]])
+            Fb.bind_input(name, P.output(name))
         for name in ("g", "lba", "uba", "lbx", "ubx"):
-            bind(Qp, qp_in[name], Fb.outputs[fb_out[name]])
+            Qp.bind_input(name, Fb.output(name))
         # The feedback reads ubar straight from the preparation's input.
-        bind(Fb, fb_in["ubar"], P.inputs[1])
+        Fb.bind_input("ubar", P.input("ubar"))
         L = self.layout
+        N, nu = L.N, L.nu
         # QP matrices: constant slack blocks once, torque blocks copied after each preparation.
-        self._qp_h = Qp.inputs[qp_in["h"]].reshape((L.nv, L.nv), order="F")
-        self._qp_a = Qp.inputs[qp_in["a"]].reshape((L.nc, L.nv), order="F")
+        self._qp_h = Qp.input("h").reshape((L.nv, L.nv), order="F")
+        self._qp_a = Qp.input("a").reshape((L.nc, L.nv), order="F")
         self._qp_h[...] = self._H_const
         self._qp_a[...] = self._A_const
-        self._Huu = P.outputs[prep_out["H"]].reshape((L.n_du, L.n_du), order="F")
-        self._Gv = P.outputs[prep_out["Gv"]].reshape((L.n_vel, L.n_du), order="F")
-        self._Vc = P.outputs[prep_out["Vc"]]
-        self._CV = P.outputs[prep_out["CV"]].reshape((L.n_vel, 4), order="F")
-        self._Vs = Fb.inputs[fb_in["Vs"]]
-        self._CVs = Fb.inputs[fb_in["CVs"]].reshape((L.m, 4), order="F")
+        self._Huu = P.output("H").reshape((L.n_du, L.n_du), order="F")
+        self._Gv = P.output("Gv").reshape((L.n_vel, L.n_du), order="F")
+        self._Vc = P.output("Vc")
+        self._CV = P.output("CV").reshape((L.n_vel, 4), order="F")
+        self._Vs = Fb.input("Vs")
+        self._CVs = Fb.input("CVs").reshape((L.m, 4), order="F")
         self.soft_rows = np.arange(L.m)
-        self._fb_in = fb_in
-        self._qp_x = Qp.outputs[self._qp_fn.name_out().index("x")]
-        self._qp_cost = Qp.outputs[self._qp_fn.name_out().index("cost")]
-        self._d = Fb.outputs[fb_out["d"]]
-        self._x0 = Fb.outputs[fb_out["x0"]]
-        o = prep_out
-        self._Phi = P.outputs[o["Phi"]]
-        self._Gam = P.outputs[o["Gam"]]
-        self._c = P.outputs[o["c"]]
-        self._xbar_sim = P.outputs[o["xbar_sim"]].reshape((4, self.layout.N + 1), order="F")
-        self._Phi_m = self._Phi.reshape((4 * L.N, 4), order="F")
-        self._Gam_m = self._Gam.reshape((4 * L.N, L.n_du), order="F")
+        self._qp_x = Qp.output("x")
+        self._qp_cost = Qp.output("cost")
+        self._d = Fb.output("d")
+        self._x0 = Fb.output("x0")
+        self._Phi = P.output("Phi")
+        self._Gam = P.output("Gam")
+        self._c = P.output("c")
+        self._xbar_sim = P.output("xbar_sim").reshape((4, N + 1), order="F")
+        self._Phi_m = self._Phi.reshape((4 * N, 4), order="F")
+        self._Gam_m = self._Gam.reshape((4 * N, L.n_du), order="F")
         # Views of the preparation inputs (column-major (4, N+1) etc.).
-        N, nu = L.N, L.nu
-        self._xbar = P.inputs[0].reshape((4, N + 1), order="F")
-        self._ubar = P.inputs[1].reshape((nu, N), order="F")
-        self._xref = P.inputs[2].reshape((4, N + 1), order="F")
-        self._uref = P.inputs[3].reshape((nu, N), order="F")
-        self._fb_xmeas = Fb.inputs[fb_in["x_meas"]]
-        self._fb_uprev = Fb.inputs[fb_in["u_prev"]]
-        self._fb_xbar0 = Fb.inputs[fb_in["xbar0"]]
+        self._xbar = P.input("xbar").reshape((4, N + 1), order="F")
+        self._ubar = P.input("ubar").reshape((nu, N), order="F")
+        self._xref = P.input("xref").reshape((4, N + 1), order="F")
+        self._uref = P.input("uref").reshape((nu, N), order="F")
+        self._weights = P.input("w")
+        self._fb_xmeas = Fb.input("x_meas")
+        self._fb_uprev = Fb.input("u_prev")
+        self._fb_xbar0 = Fb.input("xbar0")
 
     # ------------------------------------------------------------------ state
 
@@ -261,14 +254,14 @@ class RtiController(ControllerBase):
         xr, ur = np.empty_like(self._xref), np.empty_like(self._uref)
         saved = self._hold_weights
         self._window_at(tau, xr, ur)
-        W = self._prep.inputs[5][4:20].reshape((4, 4), order="F").copy()
+        W = self._weights[_W_TERMINAL].reshape((4, 4), order="F").copy()
         self._set_terminal_weight(saved)
         return xr, ur, W
 
     def _set_terminal_weight(self, hold: bool) -> None:
         """LQR terminal cost once the horizon ends inside the upright hold (see terminal.py)."""
         if hold != self._hold_weights:
-            self._prep.inputs[5][...] = self._w_hold if hold else self._w_track
+            self._weights[...] = self._w_hold if hold else self._w_track
             self._hold_weights = hold
 
     def _init_iterate(self, tau: float) -> None:
@@ -441,11 +434,11 @@ class RtiController(ControllerBase):
         self._advance(tau_next)
         # Linearise the first stage at the state expected at the next update.
         pr = self._predict
-        pr.inputs[0][...] = self._x0
-        pr.inputs[1][...] = self.u_prev
-        pr.inputs[2][...] = self.config.control_period_s / self.predict_substeps
+        pr.input("x")[...] = self._x0
+        pr.input("tau")[...] = self.u_prev
+        pr.input("h")[...] = self.config.control_period_s / self.predict_substeps
         pr()
-        self._xbar[:, 0] = pr.outputs[0]
+        self._xbar[:, 0] = pr.output("x_next")
         self._run_preparation()
 
     def predicted_trajectory(self) -> np.ndarray:
