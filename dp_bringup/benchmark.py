@@ -37,6 +37,9 @@ from typing import Any
 import numpy as np
 import yaml
 
+from dp_hardware_bridge import disturbances
+from dp_model import wrap_angle
+
 PROTOCOL_DIR = Path(__file__).resolve().parent / "protocols"
 REPO_ROOT = Path(__file__).resolve().parents[1]
 UPRIGHT_TOL_RAD = 0.2
@@ -66,9 +69,7 @@ def load_protocol(name_or_path: str) -> dict[str, Any]:
     for key in ("schedule", "kinds", "nominal_duration_s"):
         if key not in doc:
             raise ValueError(f"{p}: protocol needs '{key}'")
-    unknown = sorted(set(doc["kinds"]) - {"reset", "push", "pulse"})
-    if unknown:
-        raise ValueError(f"{p}: unknown disturbance kind(s) {unknown}")
+    disturbances.check_protocol_kinds(doc["kinds"], str(p))
     doc.setdefault("name", p.stem)
     doc["path"] = str(p)
     return doc
@@ -102,38 +103,11 @@ def event_times(protocol: dict[str, Any], duration_s: float, rng: np.random.Gene
 
 def make_disturbances(protocol: dict[str, Any], duration_s: float, robot: str,
                       seed_seq: np.random.SeedSequence) -> list[dict[str, Any]]:
-    """The SimPlant disturbance list of one trial (deterministic for ``seed_seq``)."""
-    from dp_model.robots import get_robot
-
+    """The SimPlant disturbance list of one trial (deterministic for ``seed_seq``): times, then
+    per time the kind (protocol weights) and its draws (``Disturbance.sample`` of the kind)."""
     rng = np.random.default_rng(seed_seq)
     times = event_times(protocol, duration_s, rng)
-    kinds = protocol["kinds"]
-    names = sorted(kinds)
-    w = np.array([float(kinds[k].get("weight", 1.0)) for k in names])
-    out: list[dict[str, Any]] = []
-    for t in times:
-        kind = names[int(rng.choice(len(names), p=w / w.sum()))]
-        k = kinds[kind]
-        if kind == "reset":
-            lo, hi = k.get("position_range", [-math.pi, math.pi])
-            vlo, vhi = k.get("velocity_range", [0.0, 0.0])
-            state = [*rng.uniform(lo, hi, 2), *rng.uniform(vlo, vhi, 2)]
-            out.append({"kind": "reset", "t": float(t), "state": [float(v) for v in state],
-                        "hold_s": float(k.get("hold_s", 1.0))})
-        elif kind == "push":
-            joint = int(rng.choice(k.get("joints", [0, 1])))
-            lo, hi = k.get("magnitude_range_rad_s", [0.0, 3.0])
-            dq = [0.0, 0.0]
-            dq[joint] = float(rng.uniform(lo, hi) * rng.choice([-1.0, 1.0]))
-            out.append({"kind": "push", "t": float(t), "dq": dq})
-        else:
-            j = k.get("joint", "passive")
-            joint = get_robot(robot).passive if j == "passive" else (
-                get_robot(robot).active if j == "active" else int(j))
-            out.append({"kind": "pulse", "t": float(t), "joint": joint,
-                        "duration_s": float(k.get("duration_s", 0.1)),
-                        "torque_nm": float(k["torque_nm"]) * float(rng.choice([-1.0, 1.0]))})
-    return out
+    return [d.as_dict() for d in disturbances.sample_protocol(protocol["kinds"], times, robot, rng)]
 
 
 # ---------------------------------------------------------------- cells
@@ -174,8 +148,8 @@ def cell_params(cell: int, spec: dict[str, Any]) -> Any:
 
 def upright_mask(q: np.ndarray, tol: float = UPRIGHT_TOL_RAD) -> np.ndarray:
     """(n,) bool: wrapped |q1 - pi| < tol and |q2| < tol for positions q (n, 2)."""
-    e1 = np.abs((q[:, 0] - math.pi + math.pi) % (2 * math.pi) - math.pi)
-    e2 = np.abs((q[:, 1] + math.pi) % (2 * math.pi) - math.pi)
+    e1 = np.abs(wrap_angle(q[:, 0] - math.pi))
+    e2 = np.abs(wrap_angle(q[:, 1]))
     return (e1 < tol) & (e2 < tol)
 
 
@@ -193,8 +167,7 @@ def uptime_s(t: np.ndarray, q: np.ndarray, period_s: float) -> float:
 def recovery_times(t: np.ndarray, up: np.ndarray, events: list[dict[str, Any]], end_s: float,
                    hold_s: float = RECOVERED_HOLD_S) -> list[dict[str, Any]]:
     """Per disturbance: time from its end (reset release, pulse end, push) to a lasting upright."""
-    dist = [e for e in events
-            if e.get("kind") == "disturbance" and e.get("type") in ("reset", "push", "pulse")]
+    dist = [e for e in events if disturbances.is_disturbance_event(e)]
     starts = [float(e.get("t_applied", e["t"])) for e in dist]
     period = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
     edges = np.flatnonzero(np.diff(np.concatenate([[0], up.astype(np.int8), [0]])))
@@ -202,11 +175,7 @@ def recovery_times(t: np.ndarray, up: np.ndarray, events: list[dict[str, Any]], 
                  for a, b in zip(edges[::2], edges[1::2], strict=True)]
     out = []
     for i, e in enumerate(dist):
-        t_end = starts[i]
-        if e["type"] == "reset":
-            t_end += float(e.get("hold_s", 0.0))
-        elif e["type"] == "pulse":
-            t_end += float(e.get("duration_s", 0.0))
+        t_end = disturbances.event_end_s(e)
         nxt = min(starts[i + 1] if i + 1 < len(starts) else end_s, end_s)
         rec = None
         for a, b in intervals:
@@ -360,7 +329,7 @@ def summarise(results: list[dict[str, Any]], duration_s: float) -> dict[str, Any
     cells = sorted({r["cell"] for r in ok})
     rec = [x["recovery_s"] for r in ok for x in r["recoveries"] if x["type"] == "reset"]
     by_type: dict[str, Any] = {}
-    for typ in ("reset", "push", "pulse"):
+    for typ in disturbances.sampled_kinds():
         items = [x for r in ok for x in r["recoveries"] if x["type"] == typ]
         vals = np.array([x["recovery_s"] for x in items if x["recovery_s"] is not None])
         by_type[typ] = {

@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from dp_hardware_bridge.disturbances import shorthand_forms
+
 from .graph import SimOptions, default_domain_id, node_specs, params_yaml
 
 
@@ -54,7 +56,7 @@ def _sim_parser(sub) -> None:
     p.add_argument("--plant-params", default="", help="plant model YAML (default: the controller's)")
     p.add_argument("--reference", default="", help="reference .npz (default: shipped for robot/mode)")
     p.add_argument("--disturbance", action="append", default=[],
-                   help="jump@T, pulse@T[:mNm], pulses, jump, or a JSON object (repeatable)")
+                   help=f"{', '.join(shorthand_forms())}, or a JSON object (repeatable)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", dest="lockstep", action="store_true", default=True)
     g.add_argument("--realtime", dest="lockstep", action="store_false")

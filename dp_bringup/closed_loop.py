@@ -39,8 +39,8 @@ class ClosedLoopLog:
     def final_error(self) -> tuple[float, float]:
         """(|q1 - pi| wrapped, |q2| wrapped) of the true state at the end, rad."""
         q = self.x_true[-1, :2]
-        e1 = abs((q[0] - np.pi + np.pi) % (2 * np.pi) - np.pi)
-        e2 = abs((q[1] + np.pi) % (2 * np.pi) - np.pi)
+        e1 = abs(dp_model.wrap_angle(q[0] - np.pi))
+        e2 = abs(dp_model.wrap_angle(q[1]))
         return float(e1), float(e2)
 
 

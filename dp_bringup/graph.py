@@ -4,7 +4,8 @@
 per node (name, console script, parameters) in start order; the in-process and the
 multi-process runners both start exactly these.
 
-Disturbance presets (``--disturbance``, spec "Disturbance Tests"):
+Disturbance presets (``--disturbance``, spec "Disturbance Tests"; the shorthands of the kinds in
+``dp_hardware_bridge.disturbances``):
 
 ``jump@T``   position jump to [pi - 0.25, 0.25] rad at T s, velocities set to 0 (the spec gives
              positions only);
@@ -13,25 +14,22 @@ Disturbance presets (``--disturbance``, spec "Disturbance Tests"):
              (+, -, +, ...), so ``pulse@7 pulse@9`` is the spec's +15 / -15 mN m pair;
 ``pulse@T:MNM`` the same with an explicit signed torque in mN m;
 ``pulses``   = ``pulse@7 pulse@9``; ``jump`` = ``jump@5``;
-a JSON object is passed through as one ``disturbances`` entry of the plant.
+a JSON object (any kind) is checked and passed through as one ``disturbances`` entry of the plant.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dp_model.robots import ASSIST_LIMIT_NM, get_robot
+from dp_hardware_bridge import disturbances
+from dp_model.robots import ASSIST_LIMIT_NM
 from dp_msgs_py import topics
 
-PULSE_NM = 0.015
-PULSE_S = 0.1
-JUMP_STATE = (math.pi - 0.25, 0.25, 0.0, 0.0)
 #: Node names, in start order.
 NODE_ORDER = ("sim_plant", "estimator", "safety_supervisor", "reference_server", "nmpc")
 EXECUTABLES = {"sim_plant": "dp-sim-plant", "estimator": "dp-estimator",
@@ -41,37 +39,7 @@ EXECUTABLES = {"sim_plant": "dp-sim-plant", "estimator": "dp-estimator",
 
 def parse_disturbances(items: Sequence[str], robot: str) -> list[dict[str, Any]]:
     """Preset strings (module docstring) -> the plant's ``disturbances`` list."""
-    passive = get_robot(robot).passive
-    out: list[dict[str, Any]] = []
-    sign = 1.0
-    expanded: list[str] = []
-    for it in items:
-        it = it.strip()
-        expanded.extend({"pulses": ["pulse@7", "pulse@9"], "jump": ["jump@5"]}.get(it, [it]))
-    for it in expanded:
-        if it.startswith("{"):
-            out.append(json.loads(it))
-            continue
-        kind, _, rest = it.partition("@")
-        if not rest:
-            raise ValueError(f"disturbance '{it}': expected jump@T, pulse@T[:mNm], pulses or JSON")
-        t_text, _, torque_text = rest.partition(":")
-        try:
-            t = float(t_text)
-        except ValueError:
-            raise ValueError(f"disturbance '{it}': time '{t_text}' is not a number (s)") from None
-        if kind == "jump":
-            out.append({"kind": "jump", "t": t, "state": list(JUMP_STATE)})
-        elif kind == "pulse":
-            if torque_text:
-                torque = float(torque_text) * 1e-3
-            else:
-                torque, sign = sign * PULSE_NM, -sign
-            out.append({"kind": "pulse", "t": t, "joint": passive, "duration_s": PULSE_S,
-                        "torque_nm": torque})
-        else:
-            raise ValueError(f"disturbance '{it}': unknown kind '{kind}' (jump, pulse)")
-    return sorted(out, key=lambda d: float(d["t"]))
+    return disturbances.parse_shorthand(items, robot)
 
 
 @dataclass
@@ -126,7 +94,7 @@ class SimOptions:
         dist = self.disturbance_list()
         if dist:
             after = 10.0 if self.recovery else 3.0
-            d = max(d, max(float(x["t"]) + float(x.get("duration_s", 0.0)) for x in dist) + after)
+            d = max(d, max(disturbances.from_dict(x).end_s for x in dist) + after)
         return d
 
     def summary(self) -> dict[str, Any]:

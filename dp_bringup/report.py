@@ -32,15 +32,12 @@ from typing import Any
 import numpy as np
 
 import dp_model
+from dp_hardware_bridge import disturbances
 from dp_model.robots import get_robot
 
 from .bagdata import RunData, read_run
 
 UPRIGHT_BOX_RAD = 0.2
-
-
-def wrap(a: Any) -> np.ndarray:
-    return (np.asarray(a, dtype=float) + math.pi) % (2 * math.pi) - math.pi
 
 
 def _stats_ms(x: np.ndarray) -> dict[str, float]:
@@ -55,6 +52,7 @@ def _stats_ms(x: np.ndarray) -> dict[str, float]:
 
 
 def upright_mask(q: np.ndarray, box: float = UPRIGHT_BOX_RAD) -> np.ndarray:
+    wrap = dp_model.wrap_angle
     return (np.abs(wrap(q[:, 0] - math.pi)) < box) & (np.abs(wrap(q[:, 1])) < box)
 
 
@@ -80,7 +78,7 @@ def one_step_errors(run: RunData, params: dp_model.BaseParams, nominal_period_s:
     if x.shape[0] == 0:
         return np.zeros(0), np.zeros(0)
     pred = np.atleast_2d(dp_model.rk4_step(x, tau[ok], dt[ok], params))
-    e_q = np.abs(wrap(pred[:, :2] - js.position[1:][ok])).ravel()
+    e_q = np.abs(dp_model.wrap_angle(pred[:, :2] - js.position[1:][ok])).ravel()
     e_dq = np.abs(pred[:, 2:] - js.velocity[1:][ok]).ravel()
     return e_q, e_dq
 
@@ -120,8 +118,8 @@ def compute_report(run: RunData, params: dp_model.BaseParams | None = None) -> d
     }
     if len(js):
         q_end = js.position[-1]
-        rep["final_abs_q1_minus_pi_rad"] = float(abs(wrap(q_end[0] - math.pi)))
-        rep["final_abs_q2_rad"] = float(abs(wrap(q_end[1])))
+        rep["final_abs_q1_minus_pi_rad"] = float(abs(dp_model.wrap_angle(q_end[0] - math.pi)))
+        rep["final_abs_q2_rad"] = float(abs(dp_model.wrap_angle(q_end[1])))
         rep["peak_abs_dq_raw_rad_s"] = float(np.nanmax(np.abs(js.velocity)))
     if len(st):
         rep["peak_abs_dq_filtered_rad_s"] = float(np.nanmax(np.abs(st.velocity)))
@@ -178,7 +176,7 @@ def _latencies(run: RunData) -> np.ndarray:
 
 def _disturbances(run: RunData, t_start: float) -> list[dict[str, Any]]:
     js = run.joint_states
-    evs = [e for e in run.events if e.get("kind") == "disturbance" and e.get("type") != "reset_released"]
+    evs = [e for e in run.events if disturbances.is_disturbance_event(e)]
     out: list[dict[str, Any]] = []
     up = upright_mask(js.position) if len(js) else np.zeros(0, dtype=bool)
     times = [float(e.get("t_applied", e.get("t", 0.0))) for e in evs]
@@ -195,9 +193,9 @@ def _disturbances(run: RunData, t_start: float) -> list[dict[str, Any]]:
                 bad = np.flatnonzero(~ok)
                 first_good = idx[bad[-1] + 1] if bad.size else idx[0]
                 rec = float(js.t[first_good] - t0)
+        fields = disturbances.kind_class(e["type"]).field_names()[1:]      # all but t
         out.append({"type": e.get("type"), "t_s": t0, "recovered": rec is not None,
-                    "recovery_s": rec, **{k: e[k] for k in ("joint", "torque_nm", "duration_s", "state")
-                                          if k in e}})
+                    "recovery_s": rec, **{k: e[k] for k in fields if k in e}})
     return out
 
 
@@ -250,12 +248,8 @@ def format_report(rep: dict[str, Any]) -> str:
     if rep["disturbances"]:
         lines += ["", "Disturbances (Table V; errors above cover the full run):"]
         for d in rep["disturbances"]:
-            what = d["type"]
-            if what == "pulse":
-                what += (f" {d.get('torque_nm', 0) * 1e3:+.0f} mN m on joint {d.get('joint')} "
-                         f"for {d.get('duration_s')} s")
-            elif what == "jump":
-                what += f" to {np.round(d.get('state', []), 3).tolist()}"
+            cls = disturbances.REGISTRY.get(d["type"])
+            what = cls.describe(d) if cls else str(d["type"])
             rec = f"recovered after {d['recovery_s']:.2f} s" if d["recovered"] else "NOT recovered"
             lines.append(f"  t = {d['t_s']:.3f} s  {what}: {rec}")
     return "\n".join(lines)

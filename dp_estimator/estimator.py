@@ -47,6 +47,7 @@ from dp_model import (
     load_shipped,
     multi_step_function,
     stable_rk4_step_s,
+    wrap_angle,
     xdot_function,
 )
 
@@ -292,7 +293,7 @@ class VelocityEstimator:
             self.rejected = False
             self.status = "repeat"
             return self.estimate
-        q = self._q + _wrap(qr - self._q_raw)
+        q = self._q + wrap_angle(qr - self._q_raw)
         if dt > cfg.gap_s:
             self.counters.gaps += 1
             self._init(t, qr, q, dqh)
@@ -388,11 +389,6 @@ class VelocityEstimator:
         self.counters.resets += 1
         self._init(self._t if self._t is not None else 0.0, self._q_raw, q, dqh)
         return True
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """Wrap to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 __all__ = ["EstimatorConfig", "VelocityEstimator", "METHODS"]

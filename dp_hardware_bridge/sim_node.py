@@ -50,7 +50,8 @@ its answer received), ``late_answers``, ``unanswered``, ``start_late_p99_ms``/``
 (slot start vs schedule), ``overruns``, ``missed_periods``, ``samples``, ``priority``.
 
 Events on ``/plant/events`` (one JSON object per message, always with ``kind``, ``t`` [s], ``k``):
-``disturbance`` (``type`` jump / push / pulse / reset / reset_released, its fields, ``t_applied``),
+``disturbance`` (``type`` a kind of ``dp_hardware_bridge.disturbances`` (jump / reset / push / pulse)
+with its fields and ``t_applied``, or ``<kind>_released`` when a reset's hold ends),
 ``exception`` (``type``/``reason`` velocity or torque, ``joint``, ``value``, ``limit``, ``message``),
 ``missed_deadline`` (``waited_s``, ``missed_deadlines``), ``end`` (``reason`` duration or
 exception, counters) and ``shutdown`` (counters, ``exception``).

@@ -22,19 +22,13 @@ One control period of the plant, from sample k (time t_k, true state x_k) to sam
 stamp is t_k but its values are those taken at t_(k-m) (t_0 values for k < m).
 Disturbances resolve to period boundaries: an event at time t acts at the first t_k >= t.
 
-Disturbances (``disturbances``: a JSON list, see ``disturbances_json``):
-``{"kind": "jump", "t": s, "state": [q1, q2, dq1, dq2]}``: true state set instantly;
-``{"kind": "push", "t": s, "dq": [dq1, dq2]}``: velocity jump added;
-``{"kind": "pulse", "t": s, "joint": 0|1, "duration_s": s, "torque_nm": N m}``: torque added
-on a joint for the periods starting in [t, t + duration_s);
-``{"kind": "reset", "t": s, "state": [4], "hold_s": s}``: organiser reset: positions forced to
-the target and held at rest (zero velocity, controller torque ignored) for hold_s, then
-released from ``state``.
+Disturbances (``disturbances``: a JSON list, see ``disturbances_json``): the kinds of
+``dp_hardware_bridge.disturbances`` (jump, reset, push, pulse, and any registered there); a
+kind's phase says whether it changes the state at a sample (4. above) or adds torque (2.).
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections import deque
 from dataclasses import dataclass, field, fields, replace
@@ -48,19 +42,16 @@ import yaml
 import dp_model
 from dp_model.robots import ASSIST_LIMIT_NM, get_robot
 
+from . import disturbances as dist
+from .disturbances import TIME_TOL_S as _TIME_TOL_S
+from .disturbances import Disturbance
+
 #: Shipped defaults (ROS params-file layout, node name ``sim_plant``).
 CONFIG_PATH = Path(str(resources.files("dp_hardware_bridge") / "config" / "sim_plant.yaml"))
 NODE_NAME = "sim_plant"
 
-DISTURBANCE_KINDS: dict[str, tuple[str, ...]] = {
-    "jump": ("t", "state"),
-    "push": ("t", "dq"),
-    "pulse": ("t", "joint", "duration_s", "torque_nm"),
-    "reset": ("t", "state", "hold_s"),
-}
-
-#: Two times closer than this (s) count as equal when matching events to period boundaries.
-_TIME_TOL_S = 1e-9
+#: kind name -> ``Disturbance`` class (the live registry of ``dp_hardware_bridge.disturbances``).
+DISTURBANCE_KINDS = dist.REGISTRY
 
 
 @dataclass(frozen=True)
@@ -138,58 +129,15 @@ def yaml_defaults(path: str | Path | None = None, node_name: str = NODE_NAME) ->
 # ---------------------------------------------------------------- disturbances
 
 
-@dataclass(frozen=True)
-class Disturbance:
-    """One scheduled disturbance; ``values`` holds the kind-specific fields (see module doc)."""
-
-    kind: str
-    t: float
-    values: dict[str, Any]
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "t": self.t, **self.values}
-
-
-def _disturbance(d: dict[str, Any]) -> Disturbance:
-    if not isinstance(d, dict) or d.get("kind") not in DISTURBANCE_KINDS:
-        raise ValueError(f"disturbance {d!r}: 'kind' must be one of {sorted(DISTURBANCE_KINDS)}")
-    need = DISTURBANCE_KINDS[d["kind"]]
-    missing = [k for k in need if k not in d]
-    extra = sorted(set(d) - set(need) - {"kind"})
-    if missing or extra:
-        raise ValueError(f"disturbance {d!r}: missing fields {missing}, unknown fields {extra}")
-    vals: dict[str, Any] = {}
-    for k in need[1:]:
-        if k in ("state", "dq"):
-            v = [float(a) for a in d[k]]
-            if len(v) != (4 if k == "state" else 2):
-                raise ValueError(f"disturbance {d!r}: '{k}' has {len(v)} values")
-        elif k == "joint":
-            v = int(d[k])
-            if v not in (0, 1):
-                raise ValueError(f"disturbance {d!r}: 'joint' must be 0 (shoulder) or 1 (elbow)")
-        else:
-            v = float(d[k])
-        vals[k] = v
-    return Disturbance(d["kind"], float(d["t"]), vals)
-
-
 def parse_disturbances(text: str) -> list[Disturbance]:
     """JSON list of disturbance dicts -> validated ``Disturbance`` list, sorted by time."""
-    try:
-        raw = json.loads(text or "[]")
-    except json.JSONDecodeError as e:
-        raise ValueError(f"disturbances is not valid JSON: {e}") from None
-    if not isinstance(raw, list):
-        raise ValueError("disturbances must be a JSON list of dicts")
-    return sorted((_disturbance(d) for d in raw), key=lambda d: d.t)
+    return dist.parse_json(text)
 
 
-def disturbances_json(*items: dict[str, Any]) -> str:
-    """Build the ``disturbances`` parameter from dicts, e.g. ``{"kind": "push", "t": 1, "dq": [0, 2]}``."""
-    text = json.dumps([dict(d) for d in items])
-    parse_disturbances(text)
-    return text
+def disturbances_json(*items: dict[str, Any] | Disturbance) -> str:
+    """Build the ``disturbances`` parameter from dicts or disturbances, e.g.
+    ``{"kind": "push", "t": 1, "dq": [0, 2]}``."""
+    return dist.to_json(items)
 
 
 # ---------------------------------------------------------------- plant
@@ -246,9 +194,10 @@ class SimPlant:
         self._jitter_rng = np.random.default_rng(jitter_seq)
         self._commands: deque[np.ndarray] = deque([np.zeros(2)] * c.command_latency_steps)
         self._pending = list(self._disturbances)
-        self._pulses: list[Disturbance] = []
+        self._torque_disturbances: list[Disturbance] = []      # phase "torque", active
         self._hold_until: float | None = None
         self._hold_release: np.ndarray | None = None
+        self._hold_kind = ""
         self._samples: deque[Sample] = deque(maxlen=c.measurement_latency_steps + 1)
         self._apply_instant_disturbances()
         self._take_sample(np.zeros(2))
@@ -257,6 +206,13 @@ class SimPlant:
     def holding(self) -> bool:
         """True while an organiser reset holds the pendulum."""
         return self._hold_until is not None
+
+    def hold(self, until_s: float, release_state: Any, kind: str) -> None:
+        """Hold the pendulum (state frozen, torque zero) until ``until_s`` [s], then set
+        ``release_state`` (4,) and log ``<kind>_released`` (disturbances call this)."""
+        self._hold_until = float(until_s)
+        self._hold_release = np.array(release_state, dtype=float).reshape(dp_model.NX)
+        self._hold_kind = kind
 
     def measure(self) -> Sample:
         """The sample of time ``t`` (values from ``measurement_latency_steps`` samples earlier)."""
@@ -290,7 +246,8 @@ class SimPlant:
         if self._hold_until is not None and self.t >= self._hold_until - _TIME_TOL_S:
             self.x = self._hold_release.copy()
             self._hold_until = self._hold_release = None
-            self._event({"kind": "disturbance", "type": "reset_released", "state": self.x.tolist()})
+            self._event({"kind": "disturbance", "type": f"{self._hold_kind}_released",
+                         "state": self.x.tolist()})
         self._apply_instant_disturbances()
         self._take_sample(tau)
         return self.measure()
@@ -304,40 +261,32 @@ class SimPlant:
         tau[p] = min(max(tau_cmd[p], -lim), lim) if lim > 0 else 0.0
         return tau
 
-    def _due(self, pulses: bool) -> list[Disturbance]:
-        """Remove and return the pending (pulse or instantaneous) disturbances due at ``t``."""
-        due = [d for d in self._pending if (d.kind == "pulse") == pulses and d.t <= self.t + _TIME_TOL_S]
+    def _due(self, phase: str) -> list[Disturbance]:
+        """Remove and return the pending disturbances of ``phase`` due at ``t``."""
+        due = [d for d in self._pending if d.phase == phase and d.t <= self.t + _TIME_TOL_S]
         self._pending = [d for d in self._pending if not any(d is e for e in due)]
         return due
 
+    def _disturbance_event(self, d: Disturbance) -> None:
+        self._event({"kind": "disturbance", "type": d.kind, **d.values, "t": d.t, "t_applied": self.t})
+
     def _pulse_torque(self) -> np.ndarray:
-        """Torque pulses acting over the period that starts at ``t``, (2,) N m."""
-        for d in self._due(pulses=True):
-            self._pulses.append(d)
-            self._event({"kind": "disturbance", "type": d.kind, **d.values, "t": d.t, "t_applied": self.t})
+        """Torque disturbances (pulses) acting over the period that starts at ``t``, (2,) N m."""
+        for d in self._due("torque"):
+            self._torque_disturbances.append(d)
+            self._disturbance_event(d)
         tau = np.zeros(2)
-        self._pulses = [d for d in self._pulses if self.t < d.t + d.values["duration_s"] - _TIME_TOL_S]
-        for d in self._pulses:
-            tau[d.values["joint"]] += d.values["torque_nm"]
+        self._torque_disturbances = [d for d in self._torque_disturbances if self.t < d.end_s - _TIME_TOL_S]
+        for d in self._torque_disturbances:
+            tau += d.torque_at(self.t)
         return tau
 
     def _apply_instant_disturbances(self) -> None:
-        """Jumps, pushes and resets due at ``t`` (pulses act from the period starting at ``t``)."""
-        for d in self._due(pulses=False):
-            v = d.values
-            if d.kind == "jump":
-                self.x = np.array(v["state"], dtype=float)
-            elif d.kind == "push":
-                self.x[2:4] += v["dq"]
-            elif d.kind == "reset":
-                target = np.array(v["state"], dtype=float)
-                if v["hold_s"] > _TIME_TOL_S:
-                    self.x = np.concatenate([target[:2], np.zeros(2)])
-                    self._hold_until = self.t + v["hold_s"]
-                    self._hold_release = target
-                else:
-                    self.x = target
-            self._event({"kind": "disturbance", "type": d.kind, **v, "t": d.t, "t_applied": self.t})
+        """State disturbances (jumps, pushes, resets) due at ``t``; torque ones act from the period
+        starting at ``t``."""
+        for d in self._due("state"):
+            d.apply(self)
+            self._disturbance_event(d)
 
     def _take_sample(self, effort: np.ndarray) -> None:
         """Sample of the true state at ``t``; check the platform's safety limits."""

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+
+from .angles import wrap_angle  # noqa: F401 - re-exported (dp_model.wrap_angle)
 
 RobotName = Literal["acrobot", "pendubot"]
 Mode = Literal["compliant", "assisted"]
@@ -57,8 +58,3 @@ def torque_bounds(robot: str, mode: str = "compliant",
     ub[r.active] = main_nm
     ub[r.passive] = 0.0 if mode == "compliant" else assist_nm
     return ub
-
-
-def wrap_angle(a):
-    """Wrap to [-pi, pi)."""
-    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi

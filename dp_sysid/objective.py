@@ -163,10 +163,6 @@ def _jit_options() -> dict[str, Any]:
                             "flags": ["-O2"], "verbose": False}}
 
 
-def _wrap(e: Any) -> Any:
-    return ca.atan2(ca.sin(e), ca.cos(e))
-
-
 def _step_syms() -> tuple[Any, ...]:
     x = ca.SX.sym("x", NX)
     d = ca.SX.sym("d", ND)
@@ -174,7 +170,7 @@ def _step_syms() -> tuple[Any, ...]:
     s = ca.SX.sym("s", NX)
     xn = rk4_expr(x, d[0:2], d[2], p)
     e = xn - d[3:7]
-    r = ca.vertcat(_wrap(e[0]), _wrap(e[1]), e[2], e[3]) * s * d[7:11]
+    r = ca.vertcat(wrap_angle(e[0]), wrap_angle(e[1]), e[2], e[3]) * s * d[7:11]
     return x, d, p, s, xn, r
 
 
