@@ -15,7 +15,8 @@ def wrap_angle(a: Any) -> Any:
     """Angle(s) ``a`` [rad] wrapped to one turn around 0.
 
     NumPy arrays, NumPy / Python scalars -> ``(a + pi) mod 2 pi - pi`` (NumPy array or scalar,
-    float), range [-pi, pi): exactly +-pi both give -pi.
+    float), range [-pi, pi): exactly +-pi both give -pi (rounding can still give +pi for an input
+    within an ulp below an odd multiple of pi, e.g. ``nextafter(-pi, -inf)``).
 
     CasADi ``SX`` / ``MX`` / ``DM`` -> ``atan2(sin a, cos a)`` (same type), range [-pi, pi]:
     smooth with derivative 1 everywhere, which the NLPs (dp_sysid residuals, NMPC stage cost)
