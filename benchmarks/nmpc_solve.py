@@ -58,8 +58,7 @@ def ipopt_baseline(ctrl: RtiController):
         lbg += [0.0] * 4
         ubg += [0.0] * 4
         e = X[:, k + 1] - xr[:, k + 1]
-        e = ca.vertcat(ca.atan2(ca.sin(e[0]), ca.cos(e[0])), ca.atan2(ca.sin(e[1]), ca.cos(e[1])),
-                       e[2:])
+        e = ca.vertcat(dp_model.wrap_angle(e[0]), dp_model.wrap_angle(e[1]), e[2:])
         Wk = ca.reshape(W, 4, 4) if k == N - 1 else Q
         J += 0.5 * ca.mtimes([e.T, Wk, e])
         eu = U[:, k] - ur[:, k]

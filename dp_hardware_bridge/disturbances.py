@@ -136,6 +136,8 @@ class Disturbance:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Disturbance:
         """This kind from its JSON dict (``kind`` optional here); ValueError naming the field."""
+        if d.get("kind", cls.kind) != cls.kind:
+            raise ValueError(f"disturbance {dict(d)!r}: 'kind' is not {cls.kind!r}")
         names = cls.field_names()
         missing = [k for k in names if k not in d]
         extra = sorted(set(d) - set(names) - {"kind"})
