@@ -124,8 +124,10 @@ class Disturbance:
     protocol_keys: ClassVar[tuple[str, ...] | None] = None
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            object.__setattr__(self, f.name, f.metadata["conv"](f.name, getattr(self, f.name)))
+        for f in fields(self):                      # number() / vector() / joint() fields validate
+            conv = f.metadata.get("conv")
+            if conv is not None:
+                object.__setattr__(self, f.name, conv(f.name, getattr(self, f.name)))
 
     # -------------------------------------------------------- parse
 
