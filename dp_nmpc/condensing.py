@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from dp_model import EPS_RAD_S, NP, NX, rk4_expr
+from dp_model import EPS_RAD_S, NP, NX, rk4_expr, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -63,10 +63,6 @@ def _selection(active: list[int]) -> ca.DM:
     for col, j in enumerate(active):
         E[j, col] = 1.0
     return E
-
-
-def _wrap(a: ca.SX) -> ca.SX:
-    return ca.atan2(ca.sin(a), ca.cos(a))
 
 
 def build_stage_linearisation(active: list[int], substeps: int, eps: float = EPS_RAD_S) -> ca.Function:
@@ -134,7 +130,7 @@ def build_preparation(N: int, active: list[int], substeps: int = 8, eps: float =
     e = []
     for k in range(N + 1):
         dk = xbar[:, k] - xref[:, k]
-        e.append(ca.vertcat(_wrap(dk[0]), _wrap(dk[1]), dk[2], dk[3]))
+        e.append(ca.vertcat(wrap_angle(dk[0]), wrap_angle(dk[1]), dk[2], dk[3]))
     eu = [ubar[:, k] - uref[:, k] for k in range(N)]
 
     def backward(v: list[ca.SX], start: int) -> list[ca.SX | None]:

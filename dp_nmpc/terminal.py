@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from dp_model import BaseParams, rk4_expr
+from dp_model import BaseParams, rk4_expr, wrap_angle
 
 X_UPRIGHT = np.array([np.pi, 0.0, 0.0, 0.0])
 
@@ -37,7 +37,7 @@ def upright_lqr_cost(params: BaseParams, active: list[int], Q: np.ndarray, R: np
 
 def hold_start_index(X_ref: np.ndarray, tol: float = 1e-9) -> int:
     """First node from which the reference stays at rest upright (n if it never does)."""
-    q1_err = np.abs(np.remainder(X_ref[0] - np.pi + np.pi, 2 * np.pi) - np.pi)
+    q1_err = np.abs(wrap_angle(X_ref[0] - np.pi))
     at_rest = (q1_err <= tol) & (np.abs(X_ref[1:]) <= tol).all(axis=0)
     k = X_ref.shape[1]
     while k > 0 and at_rest[k - 1]:

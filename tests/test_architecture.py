@@ -24,7 +24,14 @@ def _imports(path: Path) -> set[str]:
     mod = _module_name(path)
     pkg = mod if path.name == "__init__.py" else mod.rsplit(".", 1)[0]
     out: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    # Imports for type checkers only (``if TYPE_CHECKING:``) are not run: not edges.
+    typing_only = {id(n) for blk in ast.walk(tree) if isinstance(blk, ast.If)
+                   and isinstance(blk.test, ast.Name) and blk.test.id == "TYPE_CHECKING"
+                   for stmt in blk.body for n in ast.walk(stmt)}
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names if a.name.startswith("dp_")}
         elif isinstance(node, ast.ImportFrom):
