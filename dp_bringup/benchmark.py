@@ -421,7 +421,7 @@ def format_table(summaries: dict[str, dict[str, Any]], cells: list[int], protoco
                              f"p90 {f2(b['p90_s'])} s, max {f2(b['max_s'])} s")
     ads = {r: summaries[r].get("adaptation") or {} for r in robots}
     if any(a.get("identifications") for a in ads.values()):
-        lines += ["", "Online identification (dp_nmpc/adapt.py; adopted only while braking):"]
+        lines += ["", "Online identification (dp_nmpc/adaptive.py; adopted only while braking):"]
         for r, a in ads.items():
             lines.append(f"  {r:<9} {a['identifications']} identifications, {a['adopted']} adopted, in "
                          f"{a['trials_adopted']} of {n[r]} trials; first adoption at median "
@@ -490,7 +490,7 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--recovery", default="{}", help="JSON object of RecoveryConfig overrides")
     p.add_argument("--adapt", action=argparse.BooleanOptionalAction, default=True,
                    help="online identification and re-planning after a lost swing-up "
-                        "(dp_nmpc/adapt.py; the controller starts from the shipped cell-203 model "
+                        "(dp_nmpc/adaptive.py; the controller starts from the shipped cell-203 model "
                         "either way); --no-adapt: the cell-203 model throughout")
     p.add_argument("--adaptation", default="{}", help="JSON object of AdaptationConfig overrides")
     p.add_argument("-o", "--output", required=True, help="output folder")
@@ -574,15 +574,20 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
                    + (["--recovery", shlex.quote(json.dumps(recovery))] if recovery else [])
                    + (["--adaptation", shlex.quote(json.dumps(adapt_extra))] if adapt_extra else [])
                    + ["-o", str(out_dir)])
+    from .provenance import controller_configs, provenance
+
+    config = {"protocol": prot, "cells": {str(c): cell_specs[c] for c in run_cells},
+              "controllers": {rb: controller_configs(rb, "compliant", recovery, adaptation) for rb in robots}}
     summary = {
-        "command": cmd, "protocol": dict(prot), "cells": run_cells, "skipped_cells": skipped,
+        "command": cmd, "provenance": provenance(config, seed),
+        "protocol": dict(prot), "cells": run_cells, "skipped_cells": skipped,
         "trials_per_cell": trials, "duration_s": duration_s, "seed": seed,
         "runner": "lock-step closed loop without ROS (dp_bringup.closed_loop.run_closed_loop: SimPlant, "
                   "VelocityEstimator, RecoveringController wrapping RtiController), multiprocessing workers",
         "uptime_definition": f"measured positions: |wrap(q1 - pi)| < {UPRIGHT_TOL_RAD} rad and "
                              f"|wrap(q2)| < {UPRIGHT_TOL_RAD} rad; a sample counts until the next one",
         "controller_params": ("shipped cell203 at the start; online identification and re-planning "
-                              "after a lost swing-up (dp_nmpc.adapt)" if adapt_on
+                              "after a lost swing-up (dp_nmpc.adaptive)" if adapt_on
                               else "shipped cell203 throughout"),
         "cell_specs": {str(c): cell_specs[c] for c in run_cells},
         "recovery_overrides": recovery or {}, "adaptation": adaptation,
@@ -597,7 +602,10 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
     summary["uptime_s_mean"] = float(np.mean([r["uptime_s"] for r in ok])) if ok else None
     summary["uptime_fraction_mean"] = float(np.mean([r["uptime_fraction"] for r in ok])) if ok else None
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
-    report = table + f"\n\ncommand: {cmd}\nwall time: {summary['wall_s']:.0f} s ({steal.describe()})\n"
+    pv = summary["provenance"]
+    report = table + (f"\n\ncommand: {cmd}\ncommit {pv['git_commit']}, config sha256 "
+                      f"{pv['config_sha256'][:16]}, seed {seed}\n"
+                      f"wall time: {summary['wall_s']:.0f} s ({steal.describe()})\n")
     if skipped:
         report += "".join(f"skipped: {m}\n" for m in skipped.values())
     (out_dir / "report.txt").write_text(report)

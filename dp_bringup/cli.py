@@ -44,7 +44,7 @@ def _output_args(p: argparse.ArgumentParser) -> None:
                    help="NMPC recovery: brake and swing up again when the upright is lost")
     p.add_argument("--adapt", action=argparse.BooleanOptionalAction, default=False,
                    help="with recovery: identify the plant online after a lost swing-up and "
-                        "re-plan the reference for it (dp_nmpc/adapt.py)")
+                        "re-plan the reference for it (dp_nmpc/adaptive.py)")
 
 
 def _sim_parser(sub) -> None:
@@ -152,10 +152,13 @@ def run_sim(opts: SimOptions, run_dir: Path, report: bool = True, plot: bool = T
         bar.close()
     out: dict[str, Any] = {"run_dir": run_dir, "result": result, "bag": result.bag_dir}
     if result.bag_dir is not None and report:
+        from .provenance import provenance
         from .report import write_report_files
 
+        # Every node's parameters (params.yaml) are the run's configuration.
         out.update(write_report_files(result.bag_dir, run_dir, plot=plot,
-                                      params_file=opts.params_file or None))
+                                      params_file=opts.params_file or None,
+                                      provenance=provenance(params_yaml(specs), opts.seed)))
     return out
 
 

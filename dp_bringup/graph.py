@@ -67,7 +67,7 @@ class SimOptions:
     cell_id: int = 203
     bridge_overrides: dict[str, Any] = field(default_factory=dict)
     recovery: bool = True              # NMPC recovery state machine (dp_nmpc.recovery)
-    adapt: bool = False                # with recovery: online identification + re-planning (dp_nmpc.adapt)
+    adapt: bool = False                # with recovery: online identification + re-planning (dp_nmpc.adaptive)
     realtime_priority: int = 0         # real-time runs: SCHED_FIFO priority of the control path; 0 = normal
 
     @property

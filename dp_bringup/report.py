@@ -262,13 +262,20 @@ def report_bag(bag: str | Path, params_file: str | None = None, progress: bool =
 
 
 def write_report_files(bag: str | Path, out_dir: str | Path, plot: bool = True,
-                       params_file: str | None = None) -> dict[str, Path]:
-    """report.txt, report.json (and figure.png) next to the bag."""
+                       params_file: str | None = None, provenance: dict[str, Any] | None = None
+                       ) -> dict[str, Path]:
+    """report.txt, report.json (and figure.png) next to the bag; ``provenance`` ({git_commit,
+    config_sha256, seed}) goes into both."""
     out_dir = Path(out_dir)
     run = read_run(bag, progress=True)
     rep = compute_report(run, dp_model.load_params(params_file) if params_file else None)
+    text = format_report(rep)
+    if provenance is not None:
+        rep["provenance"] = provenance
+        text += (f"\ncommit {provenance['git_commit']}, config sha256 {provenance['config_sha256'][:16]}, "
+                 f"seed {provenance['seed']}")
     paths = {"report_txt": out_dir / "report.txt", "report_json": out_dir / "report.json"}
-    paths["report_txt"].write_text(format_report(rep) + "\n")
+    paths["report_txt"].write_text(text + "\n")
     paths["report_json"].write_text(json.dumps(rep, indent=2, sort_keys=True, default=str) + "\n")
     if plot:
         from .figure import plot_run

@@ -13,7 +13,7 @@ the supervisor's freshness rule zeroes the torque if rejections persist.
 
 With ``follow_controller_model`` (default true) the Kalman prediction switches to a model the
 NMPC adopted online (``/controller/model``, std_msgs/String JSON ``{t, params, source}``,
-latched; see dp_nmpc/adapt.py).
+latched; see dp_nmpc/adaptive.py).
 """
 
 from __future__ import annotations

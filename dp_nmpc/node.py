@@ -92,7 +92,7 @@ class NmpcNodeConfig:
     start_on_first_state: bool = True
     recovery: bool = False           # wrap in RecoveringController (brake and restart on loss)
     recovery_overrides: str = "{}"   # JSON object of RecoveryConfig fields
-    adaptation: bool = False         # with recovery: online identification + re-planning (adapt.py)
+    adaptation: bool = False         # with recovery: online identification + re-planning (adaptive.py)
     adaptation_overrides: str = "{}"  # JSON object of AdaptationConfig fields
     torque_live_topic: str = ""      # "" = off; std_msgs/Bool: start the clock when torque is live
     realtime_priority: int = 0       # SCHED_FIFO priority of the executor thread (run_nodes)

@@ -169,3 +169,15 @@ def test_adaptive_trial_is_the_same_on_a_loaded_machine(tmp_path):
     a, b = np.load(first["npz"]), np.load(second["npz"])
     np.testing.assert_array_equal(a["x_true"], b["x_true"])
     np.testing.assert_array_equal(a["u"], b["u"])
+
+
+def test_provenance_names_commit_config_and_seed():
+    from dp_bringup.provenance import config_sha256, controller_configs, git_commit, provenance
+
+    a = controller_configs("pendubot")
+    assert config_sha256(a) == config_sha256(controller_configs("pendubot"))          # stable
+    assert config_sha256(a) != config_sha256(controller_configs("pendubot", recovery={"settle_time_s": 1.0}))
+    assert config_sha256({"x": 1, "y": [1, 2]}) == config_sha256({"y": (1, 2), "x": 1})   # key order free
+    p = provenance(a, 7)
+    assert p["seed"] == 7 and p["git_commit"] == git_commit() and len(p["config_sha256"]) == 64
+    assert p["git_commit"] == "unknown" or len(p["git_commit"].split("+")[0]) == 40

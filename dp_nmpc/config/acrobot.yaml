@@ -70,7 +70,7 @@ recovery:
   hold_q2_tol_rad: 3.2
   hold_stuck_s: 1.0
   hold_box_rad: 0.2
-# Online identification and re-planning (dp_nmpc/adapt.py, AdaptationConfig; SI units). After a
+# Online identification and re-planning (dp_nmpc/adaptive.py, commissioning.AdaptationConfig; SI units). After a
 # lost swing-up the controller fits the 12 base parameters to its own logged data and plans a
 # new swing-up for them. Off here; `dp-bringup sim|hardware|benchmark` switch it with --adapt.
 adaptation:

@@ -38,7 +38,7 @@ recovery:
   settle_pos_rad: 0.3
   settle_vel_rad_s: 1.0
   settle_time_s: 0.05
-# Online identification and re-planning (dp_nmpc/adapt.py, AdaptationConfig; SI units). After a
+# Online identification and re-planning (dp_nmpc/adaptive.py, commissioning.AdaptationConfig; SI units). After a
 # lost swing-up the controller fits the 12 base parameters to its own logged data and plans a
 # new swing-up for them. Off here; `dp-bringup sim|hardware|benchmark` switch it with --adapt.
 adaptation:

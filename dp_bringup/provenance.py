@@ -1,0 +1,62 @@
+"""Where a result came from: the code's git commit, a hash of the configuration, the seed."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import subprocess
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+_REPO = Path(__file__).resolve().parents[1]
+
+
+@cache
+def git_commit() -> str:
+    """HEAD of the checkout this package runs from, "+dirty" if tracked files differ from it;
+    "unknown" outside a git checkout (an installed wheel)."""
+    try:
+        head = subprocess.run(["git", "-C", str(_REPO), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(_REPO), "diff", "--quiet", "HEAD", "--"],
+                               capture_output=True, timeout=10).returncode != 0
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def _plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def config_sha256(config: Any) -> str:
+    """sha256 of a configuration (dataclasses, dicts, lists, numbers, strings), key order free."""
+    text = json.dumps(_plain(config), sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def provenance(config: Any, seed: int | None) -> dict[str, Any]:
+    """{git_commit, config_sha256, seed}: what reports and benchmark summaries carry."""
+    return {"git_commit": git_commit(), "config_sha256": config_sha256(config), "seed": seed}
+
+
+def controller_configs(robot: str, mode: str = "compliant", recovery: dict[str, Any] | None = None,
+                       adaptation: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The resolved NMPC, recovery and adaptation configs of ``robot`` (the robot file + overrides)."""
+    from dp_nmpc.commissioning import load_adaptation_config
+    from dp_nmpc.config import load_config
+    from dp_nmpc.recovery import load_recovery_config
+
+    return {"nmpc": load_config(robot, mode), "recovery": load_recovery_config(robot, **(recovery or {})),
+            "adaptation": load_adaptation_config(robot, **(adaptation or {}))}
+
+
+__all__ = ["config_sha256", "controller_configs", "git_commit", "provenance"]
