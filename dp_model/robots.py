@@ -1,4 +1,4 @@
-"""Robot configurations (which joint is actuated) and torque-bound conventions."""
+"""Robot configurations (which joint is actuated), platform limits, the control period."""
 
 from __future__ import annotations
 
@@ -16,8 +16,10 @@ PLATFORM_TORQUE_LIMIT_NM = 0.15
 PLATFORM_VELOCITY_LIMIT_RAD_S = 50.0
 #: Development-only passive-joint assist of the spec (forbidden in evaluation).
 ASSIST_LIMIT_NM = 0.005
-#: Deployed main-joint torque bound of the spec.
+#: Deployed main-joint torque bound of the spec (the supervisor's and the NMPC's default).
 MAIN_TORQUE_LIMIT_NM = 0.13
+#: Control period of the stack (400 Hz; spec Table I).
+CONTROL_PERIOD_S = 0.0025
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,9 @@
 """Node plumbing shared by every node: config dataclasses as ROS parameters, and ``run_nodes``.
 
+``declare_dataclass`` declares a config dataclass's fields as ROS parameters with descriptors
+from their ``dp_model.settings`` schema; ``watch_dataclass`` applies or refuses later
+``set_parameters`` calls (validated by rebuilding the frozen config).
+
 ``run_nodes`` is the one way a node process runs: init, one events executor always spun with
 a finite timeout (rclpy 7.1.6's EventsExecutor hangs otherwise), clean shutdown on Ctrl-C,
 SIGTERM and ExternalShutdownException, with each node's ``on_shutdown()`` called while the
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import math
 import os
 import signal
 import typing
@@ -25,11 +30,20 @@ from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 import rclpy
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.context import Context
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
+
+from dp_model import settings
 
 C = TypeVar("C")
 
@@ -52,43 +66,125 @@ def _param_type(tp: Any, default: Any) -> Parameter.Type:
     raise TypeError(f"unsupported parameter type {tp!r}")
 
 
+_INT64 = (-(2**63), 2**63 - 1)
+
+
+def descriptor_for(cls: type, name: str, prefix: str = "") -> ParameterDescriptor:
+    """The ``ParameterDescriptor`` of field ``name`` from its ``dp_model.settings.Setting``:
+    description (with unit and validation), read_only, a range for numbers, a fixed type."""
+    f, s = settings.schema(cls)[name]
+    hint = typing.get_type_hints(cls)[name]
+    ptype = _param_type(hint, settings.field_default(f))
+    d = ParameterDescriptor(name=prefix + name, type=ptype.value, description=s.text(),
+                            read_only=s.read_only, dynamic_typing=False)
+    if s.choices:
+        d.additional_constraints = "one of " + ", ".join(str(c) for c in s.choices)
+    if s.min is not None or s.max is not None:
+        if ptype == Parameter.Type.DOUBLE:
+            d.floating_point_range = [FloatingPointRange(
+                from_value=-math.inf if s.min is None else float(s.min),
+                to_value=math.inf if s.max is None else float(s.max), step=0.0)]
+        elif ptype == Parameter.Type.INTEGER:
+            d.integer_range = [IntegerRange(
+                from_value=_INT64[0] if s.min is None else math.ceil(s.min),
+                to_value=_INT64[1] if s.max is None else math.floor(s.max), step=0)]
+    return d
+
+
+def _ros_value(ptype: Parameter.Type, v: Any) -> Any:
+    if isinstance(v, tuple):
+        v = list(v)
+    if ptype == Parameter.Type.DOUBLE and isinstance(v, int) and not isinstance(v, bool):
+        v = float(v)
+    if ptype == Parameter.Type.DOUBLE_ARRAY:
+        v = [float(x) for x in v]
+    return v
+
+
+def _from_ros(cls: type, name: str, v: Any) -> Any:
+    """A parameter value as the field's type (arrays come back as array.array or lists)."""
+    if not isinstance(v, (str, bytes)) and hasattr(v, "__len__") and not isinstance(v, dict):
+        v = list(v)
+    return settings.coerce(cls, name, v)
+
+
 def declare_dataclass(node: Node, cls: type[C], prefix: str = "", **overrides: Any) -> C:
     """Declare one ROS parameter per dataclass field (default = field default) and read them.
 
-    So ``--ros-args -p name:=value`` and ``--params-file`` configure any node's config.
-    ``overrides`` replace defaults (e.g. values read from the package's YAML file).
+    Each parameter gets the descriptor of the field's ``setting`` (``descriptor_for``), so
+    ``ros2 param describe`` shows description, unit, range and read-only, and a value of the
+    wrong type or out of range is refused.  ``--ros-args -p name:=value`` and
+    ``--params-file`` configure any node's config.  ``overrides`` replace defaults (e.g. a
+    launch description's values).  A bad value raises ValueError naming the node and field.
     """
     hints = typing.get_type_hints(cls)
     values: dict[str, Any] = {}
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-        if f.default is not dataclasses.MISSING:
-            default = f.default
-        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-            default = f.default_factory()  # type: ignore[misc]
-        else:
-            raise TypeError(f"{cls.__name__}.{f.name} needs a default to become a ROS parameter")
+        try:
+            default = settings.field_default(f)
+        except TypeError:
+            raise TypeError(f"{cls.__name__}.{f.name} needs a default to become a ROS parameter") from None
         default = overrides.get(f.name, default)
         ptype = _param_type(hints[f.name], default)
-        if isinstance(default, tuple):
-            default = list(default)
-        if ptype == Parameter.Type.DOUBLE and isinstance(default, int):
-            default = float(default)
-        if ptype == Parameter.Type.DOUBLE_ARRAY:
-            default = [float(v) for v in default]
+        default = _ros_value(ptype, default)
         name = prefix + f.name
         if node.has_parameter(name):
             param = node.get_parameter(name)
         else:
-            param = node.declare_parameter(name, Parameter(name, ptype, default).value)
-        v = param.value
-        if isinstance(hints[f.name], type) and hints[f.name] is float and isinstance(v, int):
-            v = float(v)
-        if typing.get_origin(hints[f.name]) is tuple:
-            v = tuple(v)
-        elif typing.get_origin(hints[f.name]) is list:
-            v = list(v)
-        values[f.name] = v
+            desc = descriptor_for(cls, f.name, prefix)
+            try:
+                if isinstance(default, list) and not default:
+                    # an empty list would be typed BYTE_ARRAY: declare by type, unset = default
+                    param = node.declare_parameter(name, ptype, desc)
+                else:
+                    param = node.declare_parameter(name, default, desc)
+            except (InvalidParameterTypeException, InvalidParameterValueException) as e:
+                raise ValueError(f"{node.get_name()}: parameter '{name}': {e}") from None
+        v = default if param.type_ == Parameter.Type.NOT_SET else param.value
+        values[f.name] = _from_ros(cls, f.name, v)
     return cls(**values)
+
+
+def watch_dataclass(node: Node, cls: type[C], get: Callable[[], C], apply: Callable[[C], None],
+                    prefix: str = "") -> None:
+    """Apply or refuse ``set_parameters`` calls on the fields of ``cls`` (declared with
+    ``declare_dataclass``).
+
+    A change is validated by rebuilding the config (``dataclasses.replace(get(), ...)``, so
+    ranges, choices and cross-field rules of ``__post_init__`` hold) and refused with that
+    error as the reason; a read-only field is refused by rclpy from its descriptor.  Once the
+    parameters are stored, ``apply(new_config)`` hands the config to the library object.
+    """
+    names = {prefix + f.name: f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    table = settings.schema(cls)
+    pending: list[C] = []
+
+    def changes(params: list[Parameter]) -> dict[str, Any]:
+        return {names[p.name]: _from_ros(cls, names[p.name], p.value) for p in params if p.name in names}
+
+    def validate(params: list[Parameter]) -> SetParametersResult:
+        ch = changes(params)
+        if not ch:
+            return SetParametersResult(successful=True)
+        for k in ch:
+            if table[k][1].read_only:   # rclpy refuses these first; kept for direct calls
+                return SetParametersResult(successful=False, reason=(
+                    f"{prefix + k} is read-only: fixed when the node starts"))
+        try:
+            pending[:] = [dataclasses.replace(get(), **ch)]  # type: ignore[type-var]
+        except (TypeError, ValueError) as e:
+            return SetParametersResult(successful=False, reason=f"{prefix}{e}")
+        return SetParametersResult(successful=True)
+
+    def commit(params: list[Parameter]) -> None:
+        if pending and changes(params):
+            new = pending.pop()
+            apply(new)
+            node.get_logger().info("parameters changed: " + ", ".join(
+                f"{prefix + k}={v!r}" for k, v in changes(params).items()))
+
+    node.add_on_set_parameters_callback(validate)
+    node.add_post_set_parameters_callback(commit)
 
 
 def isolated_env_defaults() -> None:
