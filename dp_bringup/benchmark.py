@@ -37,6 +37,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from dp_model.robots import CONTROL_PERIOD_S
+
 PROTOCOL_DIR = Path(__file__).resolve().parent / "protocols"
 REPO_ROOT = Path(__file__).resolve().parents[1]
 UPRIGHT_TOL_RAD = 0.2
@@ -562,9 +564,9 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
     from dp_msgs_py.runtime import CpuSteal
 
     steal = CpuSteal().start()          # reported: the host's share of the CPU time while it ran
-    total_steps = sum(int(round(s.duration_s / 0.0025)) for s in specs)
+    total_steps = sum(int(round(s.duration_s / CONTROL_PERIOD_S)) for s in specs)
     results: list[dict[str, Any]] = []
-    bar = tqdm(total=total_steps * 0.0025, unit="sim s", disable=quiet or None,
+    bar = tqdm(total=total_steps * CONTROL_PERIOD_S, unit="sim s", disable=quiet or None,
                bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]")
     tbar = tqdm(total=len(specs), unit="trial", disable=quiet or None)
     ctx = mp.get_context("spawn")
@@ -572,11 +574,11 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
 
     def drain() -> None:
         while q is not None and not q.empty():
-            bar.update(q.get() * 0.0025)
+            bar.update(q.get() * CONTROL_PERIOD_S)
 
     if jobs <= 1:
         for s in specs:
-            results.append(_worker_inline(s, lambda k: bar.update(k * 0.0025)))
+            results.append(_worker_inline(s, lambda k: bar.update(k * CONTROL_PERIOD_S)))
             tbar.update(1)
     else:
         with ctx.Pool(min(jobs, len(specs)), initializer=_init_worker, initargs=(q,)) as pool:

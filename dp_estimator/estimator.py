@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -49,6 +49,7 @@ from dp_model import (
     stable_rk4_step_s,
     xdot_function,
 )
+from dp_model.settings import check_settings, setting, setting_of
 
 METHODS = ("kalman", "seed")
 _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
@@ -56,38 +57,53 @@ _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Estimator settings (SI units). Defaults are the measured best on cell-202 recordings."""
+    """Estimator settings (SI units). Defaults are the measured best on cell-202 recordings.
 
-    method: str = "kalman"            # "kalman" (default) or "seed" (the spec's filter)
+    Fields marked changeable at run time (``read_only=False``) take effect through ``set_config``
+    on the next update; the others fix the filter's structure.
+    """
+
+    method: str = setting("kalman", "velocity estimator: kalman (EKF on dp_model) or seed "
+                          "(the spec's filter)", choices=METHODS)
     # -- seed
-    w_pos: float = 0.70               # complementary weight of the position difference
-    median_window: int = 3            # samples
-    ema_alpha: float = 0.55           # weight of the newest value
+    w_pos: float = setting(0.70, "seed: complementary weight of the position difference",
+                           min=0.0, max=1.0, read_only=False)
+    median_window: int = setting(3, "seed: median window", unit="samples", min=1)
+    ema_alpha: float = setting(0.55, "seed: EMA weight of the newest value", min=0.0, max=1.0,
+                               min_exclusive=True, read_only=False)
     # -- kalman
-    params: str = "cell203"           # shipped parameter set name or a YAML path
-    sigma_acc_rad_s2: tuple[float, float] = (10.0, 30.0)   # model error as white acceleration
-    sigma_q_rad: float = 0.002        # position measurement noise
-    sigma_dq_hw_rad_s: float = 1.2    # hardware velocity measurement noise
-    hw_lag_s: float = 0.003           # lag of the hardware velocity behind the true one
-    max_substep_s: float = 0.005      # RK4 substep bound of the prediction (lowered to what the
-                                      # model's friction stiffness allows, see _use_model)
-    reset_innovation_rad: float = 0.5  # a larger position innovation re-initialises the filter
-    gate_sigma: float = 8.0           # position innovations beyond this many SDs are not trusted
-    max_gated: int = 3                # more untrusted steps in a row re-initialise the filter
+    params: str = setting("cell203", "kalman: model, a shipped parameter set name or a YAML path")
+    sigma_acc_rad_s2: tuple[float, float] = setting(
+        (10.0, 30.0), "kalman: model error as white acceleration (shoulder, elbow)",
+        unit="rad/s^2", min=0.0, min_exclusive=True, length=2, read_only=False)
+    sigma_q_rad: float = setting(0.002, "kalman: position measurement noise SD", unit="rad",
+                                 min=0.0, min_exclusive=True, read_only=False)
+    sigma_dq_hw_rad_s: float = setting(1.2, "kalman: hardware velocity measurement noise SD",
+                                       unit="rad/s", min=0.0, min_exclusive=True, read_only=False)
+    hw_lag_s: float = setting(0.003, "kalman: lag of the hardware velocity behind the true one",
+                              unit="s", min=0.0, read_only=False)
+    max_substep_s: float = setting(0.005, "kalman: RK4 substep bound of the prediction (lowered "
+                                   "to what the model's friction stiffness allows)", unit="s",
+                                   min=0.0, min_exclusive=True)
+    reset_innovation_rad: float = setting(0.5, "kalman: a larger position innovation "
+                                          "re-initialises the filter", unit="rad", min=0.0,
+                                          min_exclusive=True, read_only=False)
+    gate_sigma: float = setting(8.0, "kalman: position innovations beyond this many SDs are "
+                                "not trusted", unit="SD", min=0.0, min_exclusive=True,
+                                read_only=False)
+    max_gated: int = setting(3, "kalman: more untrusted steps in a row re-initialise the filter",
+                             unit="steps", min=0, read_only=False)
     # -- robustness (both)
-    gap_s: float = 0.05               # longer steps re-initialise the velocity from the hardware
-    max_abs_position_rad: float = 1.0e4   # |q_raw| above this: sample rejected
-    max_abs_velocity_rad_s: float = 100.0  # |dq_hw| above this: sample rejected
+    gap_s: float = setting(0.05, "longer steps re-initialise the velocity from the hardware",
+                           unit="s", min=0.0, min_exclusive=True)
+    max_abs_position_rad: float = setting(1.0e4, "|q_raw| above this: sample rejected",
+                                          unit="rad", min=0.0, min_exclusive=True, read_only=False)
+    max_abs_velocity_rad_s: float = setting(100.0, "|dq_hw| above this: sample rejected",
+                                            unit="rad/s", min=0.0, min_exclusive=True,
+                                            read_only=False)
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"EstimatorConfig.method '{self.method}': expected one of {METHODS}")
-        if self.median_window < 1:
-            raise ValueError("EstimatorConfig.median_window must be >= 1")
-        if not 0.0 < self.ema_alpha <= 1.0:
-            raise ValueError("EstimatorConfig.ema_alpha must be in (0, 1]")
-        if len(self.sigma_acc_rad_s2) != 2:
-            raise ValueError("EstimatorConfig.sigma_acc_rad_s2 needs 2 values (shoulder, elbow)")
+        check_settings(self)
 
 
 @cache
@@ -236,6 +252,19 @@ class VelocityEstimator:
         self._P = np.eye(NX)
         self._hist: deque[np.ndarray] = deque(maxlen=self.config.median_window)
         self._ema = np.zeros(2)
+
+    def set_config(self, config: EstimatorConfig) -> None:
+        """Use ``config`` from the next update on; only its run-time fields may differ
+        (ValueError naming the others). The estimate itself is kept."""
+        fixed = [f.name for f in fields(config) if setting_of(f).read_only
+                 and getattr(config, f.name) != getattr(self.config, f.name)]
+        if fixed:
+            raise ValueError(f"EstimatorConfig: {fixed} cannot change while the estimator runs")
+        self.config = c = config
+        self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
+        for f in self._fns.values():
+            f.inputs[5][...] = c.sigma_acc_rad_s2
+            f.inputs[7][...] = c.hw_lag_s
 
     def set_params(self, params: BaseParams) -> None:
         """Predict with ``params`` from the next update on (a model identified online); the

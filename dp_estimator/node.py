@@ -19,7 +19,7 @@ latched; see dp_nmpc/adapt.py).
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from rclpy.node import Node
@@ -27,33 +27,54 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from dp_model import BaseParams
+from dp_model.settings import check_settings, setting
 from dp_msgs_py import arrays_to_joint_state, joint_state_to_arrays, qos, topics
-from dp_msgs_py.runtime import declare_dataclass, run_nodes
+from dp_msgs_py.runtime import declare_dataclass, run_nodes, watch_dataclass
 
 from .estimator import EstimatorConfig, VelocityEstimator
 
 
+@dataclass(frozen=True)
+class EstimatorNodeConfig:
+    """Node-level parameters of ``EstimatorNode``."""
+
+    params_file: str = setting("", "model file of the Kalman prediction; wins over 'params' "
+                               "(\"\" = use 'params')")
+    torque_source: str = setting("effort", "torque over a step: the sample's measured effort, "
+                                 "or the last /command", choices=("effort", "command"),
+                                 read_only=False)
+    follow_controller_model: bool = setting(True, "predict with the model the NMPC adopted "
+                                            "online (/controller/model)")
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+
+
 class EstimatorNode(Node):
-    """Thin shell around ``VelocityEstimator``; parameters = ``EstimatorConfig`` + ``params_file``."""
+    """Thin shell around ``VelocityEstimator``; parameters = ``EstimatorConfig`` +
+    ``EstimatorNodeConfig``. Run-time fields of either apply on the next sample."""
 
     def __init__(self, **kw) -> None:
         super().__init__("estimator", **kw)
         cfg = declare_dataclass(self, EstimatorConfig)
-        params_file = str(self.declare_parameter("params_file", "").value)
-        self._torque_source = str(self.declare_parameter("torque_source", "effort").value)
-        if self._torque_source not in ("effort", "command"):
-            raise ValueError(f"estimator: parameter 'torque_source' must be 'effort' or "
-                             f"'command', got '{self._torque_source}'")
-        if params_file:
-            cfg = replace(cfg, params=params_file)
+        self.node_config = nc = declare_dataclass(self, EstimatorNodeConfig)
+        self._torque_source = nc.torque_source
+        if nc.params_file:
+            cfg = replace(cfg, params=nc.params_file)
         self.estimator = VelocityEstimator(cfg)
+        watch_dataclass(self, EstimatorConfig, lambda: self.estimator.config, self.estimator.set_config)
+        watch_dataclass(self, EstimatorNodeConfig, lambda: self.node_config, self._set_node_config)
         self._tau = np.zeros(2)
         self._pub = self.create_publisher(JointState, topics.STATE, qos.CONTROL)
         self.create_subscription(JointState, topics.JOINT_STATES, self._on_sample, qos.CONTROL)
         self.create_subscription(JointState, topics.COMMAND, self._on_command, qos.CONTROL)
-        if bool(self.declare_parameter("follow_controller_model", True).value):
+        if nc.follow_controller_model:
             self.create_subscription(String, topics.CONTROLLER_MODEL, self._on_model, qos.LATCHED)
         self.get_logger().info(f"estimator method '{cfg.method}', model '{cfg.params}'")
+
+    def _set_node_config(self, nc: EstimatorNodeConfig) -> None:
+        self.node_config = nc
+        self._torque_source = nc.torque_source
 
     def _on_model(self, msg: String) -> None:
         """A model the NMPC identified online: predict with it from now on."""

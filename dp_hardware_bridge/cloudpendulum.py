@@ -51,14 +51,15 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dp_model.robots import PLATFORM_TORQUE_LIMIT_NM
+from dp_model.robots import CONTROL_PERIOD_S, PLATFORM_TORQUE_LIMIT_NM
+from dp_model.settings import check_settings, setting
 
 CLIENT_MODULE = "cloudpendulumclient.client"
 TOKEN_ENV = "CLOUDPENDULUM_TOKEN"
@@ -188,25 +189,43 @@ class BridgeConfig:
     ``Client`` comes from (tests: ``dp_hardware_bridge.fake_client``).
     """
 
-    experiment_type: str = "Pendubot"
-    cell_id: int = 203
-    experiment_time_s: float = 20.0
-    preparation_time_s: float = 0.0
-    record: bool = True
-    initial_state: list[float] = field(default_factory=lambda: [0.0, 0.0])
-    control_period_s: float = 0.0025
-    command_timeout_periods: float = 4.0
-    answer_wait_periods: float = 0.6
-    fixed_latency: bool = True
-    live_after_answers: int = 20
-    live_timeout_s: float = 2.0
-    torque_limit_nm: float = PLATFORM_TORQUE_LIMIT_NM
-    velocity_abort_rad_s: float = 40.0
-    stall_timeout_s: float = SESSION_TIMEOUT_S
-    end_margin_s: float = 0.05
-    token_file: str = ""
-    client_module: str = CLIENT_MODULE
-    allow_long_booking: bool = False
+    experiment_type: str = setting("Pendubot", "experiment booked", choices=EXPERIMENT_TYPES)
+    cell_id: int = setting(203, "CloudPendulum cell", min=0)
+    experiment_time_s: float = setting(20.0, "booked experiment time (development: at most "
+                                       f"{MAX_DEVELOPMENT_BOOKING_S:g} s)", unit="s", min=0.0,
+                                       min_exclusive=True)
+    preparation_time_s: float = setting(0.0, "organisers' preparation before the experiment",
+                                        unit="s", min=0.0)
+    record: bool = setting(True, "record a video (URL in the log and on /safety/status)")
+    initial_state: list[float] = setting([0.0, 0.0], "[q1, q2] the preparation moves to; [] = "
+                                         "the server's default", unit="rad", length=(0, 2))
+    control_period_s: float = setting(CONTROL_PERIOD_S, "loop period (400 Hz target)", unit="s",
+                                      min=0.0, min_exclusive=True, max=0.5)
+    command_timeout_periods: float = setting(4.0, "/command older than this (vs the current "
+                                             "sample) -> zero torque", unit="periods", min=0.0,
+                                             min_exclusive=True)
+    answer_wait_periods: float = setting(0.6, "wait up to this part of a period for the /command "
+                                         "answering the sample", unit="periods", min=0.0, max=1.0)
+    fixed_latency: bool = setting(True, "send at that deadline even if the answer came earlier: "
+                                  "constant latency")
+    live_after_answers: int = setting(20, "warm-up: zero torque until this many samples in a row "
+                                      "were answered in time", min=0)
+    live_timeout_s: float = setting(2.0, "... or this long (warning), then /hardware/torque_live "
+                                    "goes true", unit="s", min=0.0)
+    torque_limit_nm: float = setting(PLATFORM_TORQUE_LIMIT_NM, "every torque sent is clipped to "
+                                     "this (platform limit)", unit="N m", min=0.0,
+                                     min_exclusive=True, max=PLATFORM_TORQUE_LIMIT_NM)
+    velocity_abort_rad_s: float = setting(40.0, "|hardware velocity| above this -> zero torque, "
+                                          "stop", unit="rad/s", min=0.0, min_exclusive=True)
+    stall_timeout_s: float = setting(SESSION_TIMEOUT_S, "a request / loop gap longer than this -> "
+                                     "the session is dead", unit="s", min=0.0, min_exclusive=True,
+                                     max=SESSION_TIMEOUT_S)
+    end_margin_s: float = setting(0.05, "stop this long before the booked end", unit="s", min=0.0)
+    token_file: str = setting("", "file holding the user token; \"\" = $CLOUDPENDULUM_TOKEN")
+    client_module: str = setting(CLIENT_MODULE, "module providing Client (tests, dry runs: "
+                                 "dp_hardware_bridge.fake_client)")
+    allow_long_booking: bool = setting(False, "true only for organiser-approved bookings over "
+                                       f"{MAX_DEVELOPMENT_BOOKING_S:g} s")
 
     def __post_init__(self) -> None:
         if self.experiment_type not in EXPERIMENT_TYPES:
@@ -234,6 +253,7 @@ class BridgeConfig:
             raise ValueError("velocity_abort_rad_s and command_timeout_periods must be > 0")
         if not 0 < self.stall_timeout_s <= SESSION_TIMEOUT_S:
             raise ValueError(f"stall_timeout_s must be in (0, {SESSION_TIMEOUT_S:g}] s")
+        check_settings(self)
 
     @property
     def command_timeout_s(self) -> float:

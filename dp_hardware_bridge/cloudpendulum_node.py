@@ -31,8 +31,9 @@ The user token comes from ``$CLOUDPENDULUM_TOKEN`` or the file named by ``token_
 a ROS parameter (parameters are visible to the whole graph and recorded in bags), and every log
 line passes through ``cloudpendulum.mask``.
 
-Parameters: every ``BridgeConfig`` and ``BridgeNodeConfig`` field; defaults from
-``dp_hardware_bridge/config/cloudpendulum.yaml``.
+Parameters: every ``BridgeConfig`` and ``BridgeNodeConfig`` field, read-only, with its default
+and description in the dataclass (``dp_hardware_bridge/config/cloudpendulum.yaml`` is generated
+from them: ``python -m dp_bringup.params_files``).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from __future__ import annotations
 import json
 import threading
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -49,6 +50,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension, String
 
+from dp_model.settings import check_settings, setting
 from dp_msgs_py import qos, topics
 from dp_msgs_py.conversions import (
     joint_state_to_arrays,
@@ -58,7 +60,6 @@ from dp_msgs_py.conversions import (
 from dp_msgs_py.runtime import declare_dataclass, run_nodes, set_thread_priority
 
 from .cloudpendulum import (
-    CONFIG_PATH,
     NODE_NAME,
     STOP_REASONS,
     TIMING_FIELDS,
@@ -73,7 +74,6 @@ from .cloudpendulum import (
     mask,
     read_token,
 )
-from .sim_plant import yaml_defaults
 
 BRIDGE_TIMING = "/bridge/timing"
 #: std_msgs/Bool, LATCHED: true while /command is forwarded to the cell.
@@ -84,18 +84,22 @@ TORQUE_LIVE = topics.TORQUE_LIVE
 class BridgeNodeConfig:
     """Node-level parameters (wall-clock seconds)."""
 
-    wait_for_graph_s: float = 60.0        # 0 = book at once
-    require_subscribers: list[str] = field(default_factory=lambda: [topics.JOINT_STATES])
-    require_publishers: list[str] = field(default_factory=lambda: [topics.COMMAND])
-    status_rate_hz: float = 10.0
-    publish_timing: bool = True
-    shutdown_timeout_s: float = 3.0       # on_shutdown waits this long for the loop to stop
-    realtime_priority: int = 50           # SCHED_FIFO priority of the loop thread; 0 = normal
+    wait_for_graph_s: float = setting(60.0, "wait (at most) for the graph below before booking; "
+                                      "0 = book at once", unit="s", min=0.0)
+    require_subscribers: list[str] = setting([topics.JOINT_STATES], "topics that need a "
+                                             "subscriber before booking")
+    require_publishers: list[str] = setting([topics.COMMAND], "topics that need a publisher "
+                                            "before booking")
+    status_rate_hz: float = setting(10.0, "/safety/status heartbeat", unit="Hz", min=0.0,
+                                    min_exclusive=True)
+    publish_timing: bool = setting(True, "/bridge/timing, one Float64MultiArray per iteration")
+    shutdown_timeout_s: float = setting(3.0, "how long on_shutdown waits for the loop to stop",
+                                        unit="s", min=0.0)
+    realtime_priority: int = setting(50, "SCHED_FIFO priority of the loop and executor threads; "
+                                     "0 = normal", min=0, max=99)
 
-
-def _pick(values: dict[str, Any], cls: type) -> dict[str, Any]:
-    names = {f.name for f in fields(cls)}
-    return {k: v for k, v in values.items() if k in names}
+    def __post_init__(self) -> None:
+        check_settings(self)
 
 
 class CloudPendulumBridgeNode(Node):
@@ -107,7 +111,6 @@ class CloudPendulumBridgeNode(Node):
 
     def __init__(self, client: Any = None, token: Secret | None = None, **kw: Any) -> None:
         super().__init__(NODE_NAME, **kw)
-        defaults = yaml_defaults(CONFIG_PATH, NODE_NAME)
         self.done = False
         self.exit_code = 0
         self.setup_error = ""
@@ -118,10 +121,9 @@ class CloudPendulumBridgeNode(Node):
         self._cmd_cond = threading.Condition()
         self._last_status: tuple[str, str] | None = None
         self._t_created = time.monotonic()
-        self.node_config: BridgeNodeConfig = declare_dataclass(
-            self, BridgeNodeConfig, **_pick(defaults, BridgeNodeConfig))
+        self.node_config: BridgeNodeConfig = declare_dataclass(self, BridgeNodeConfig)
         try:
-            self.config: BridgeConfig = declare_dataclass(self, BridgeConfig, **_pick(defaults, BridgeConfig))
+            self.config: BridgeConfig = declare_dataclass(self, BridgeConfig)
             if client is None:
                 client = import_client_class(self.config.client_module)()
             if self._token is None:

@@ -55,8 +55,9 @@ Events on ``/plant/events`` (one JSON object per message, always with ``kind``, 
 ``missed_deadline`` (``waited_s``, ``missed_deadlines``), ``end`` (``reason`` duration or
 exception, counters) and ``shutdown`` (counters, ``exception``).
 
-Parameters: every ``SimPlantConfig`` and ``SimNodeConfig`` field; defaults from
-``dp_hardware_bridge/config/sim_plant.yaml``.  ``-p`` values are parsed as YAML, so give the
+Parameters: every ``SimPlantConfig`` and ``SimNodeConfig`` field, read-only, with its default
+and description in the dataclass (``dp_hardware_bridge/config/sim_plant.yaml`` is generated
+from them: ``python -m dp_bringup.params_files``).  ``-p`` values are parsed as YAML, so give the
 disturbances JSON as a quoted string: ``-p "disturbances:='[{\"kind\": \"push\", ...}]'"``.
 
 Ends (``done`` = True, so ``run_nodes`` exits and no further sample is published) when the
@@ -68,7 +69,7 @@ from __future__ import annotations
 import json
 import threading
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -79,6 +80,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 import dp_model
+from dp_model.settings import check_settings, setting
 from dp_msgs_py import qos, topics
 from dp_msgs_py.conversions import (
     joint_state_to_arrays,
@@ -87,7 +89,7 @@ from dp_msgs_py.conversions import (
 )
 from dp_msgs_py.runtime import GcControl, declare_dataclass, run_nodes, set_thread_priority
 
-from .sim_plant import NODE_NAME, SimPlant, SimPlantConfig, yaml_defaults
+from .sim_plant import NODE_NAME, SimPlant, SimPlantConfig
 
 #: Nanoseconds per second (stamps are compared as integer ns).
 _NS = 1_000_000_000
@@ -97,19 +99,22 @@ _NS = 1_000_000_000
 class SimNodeConfig:
     """Node-level parameters of ``SimPlantNode`` (wall-clock times in s)."""
 
-    lockstep: bool = True
-    lockstep_timeout_s: float = 0.5
-    duration_s: float = 0.0
-    startup_republish_s: float = 0.05
-    stop_on_exception: bool = True
-    realtime_thread: bool = True        # real-time mode: own loop thread (else an executor timer)
-    realtime_priority: int = 0          # SCHED_FIFO priority of the loop and executor threads; 0 = normal
-    realtime_gc: bool = True            # real-time loop thread: GC frozen, young generations in idle time
+    lockstep: bool = setting(True, "publish /clock and advance on the answering /command "
+                             "(else real time)")
+    lockstep_timeout_s: float = setting(0.5, "wall time before a missed deadline", unit="s",
+                                        min=0.0, min_exclusive=True)
+    duration_s: float = setting(0.0, "simulated run length; 0 = forever", unit="s", min=0.0)
+    startup_republish_s: float = setting(0.05, "wall period of sample-0 republishing before the "
+                                         "first command", unit="s", min=0.0, min_exclusive=True)
+    stop_on_exception: bool = setting(True, "a safety exception ends the run (as on the platform)")
+    realtime_thread: bool = setting(True, "real-time mode: own loop thread (else an executor timer)")
+    realtime_priority: int = setting(0, "SCHED_FIFO priority of the loop and executor threads; "
+                                     "0 = normal", min=0, max=99)
+    realtime_gc: bool = setting(True, "real-time loop thread: GC frozen, young generations in "
+                                "idle time")
 
-
-def _pick(values: dict[str, Any], cls: type) -> dict[str, Any]:
-    names = {f.name for f in fields(cls)}
-    return {k: v for k, v in values.items() if k in names}
+    def __post_init__(self) -> None:
+        check_settings(self)
 
 
 class SimPlantNode(Node):
@@ -123,11 +128,8 @@ class SimPlantNode(Node):
 
     def __init__(self, params: dp_model.BaseParams | None = None, **kw: Any) -> None:
         super().__init__(NODE_NAME, **kw)
-        defaults = yaml_defaults()
-        self.config: SimPlantConfig = declare_dataclass(
-            self, SimPlantConfig, **_pick(defaults, SimPlantConfig))
-        self.node_config: SimNodeConfig = declare_dataclass(
-            self, SimNodeConfig, **_pick(defaults, SimNodeConfig))
+        self.config: SimPlantConfig = declare_dataclass(self, SimPlantConfig)
+        self.node_config: SimNodeConfig = declare_dataclass(self, SimNodeConfig)
         self.plant = SimPlant(self.config, params)
         nc = self.node_config
         self.done = False

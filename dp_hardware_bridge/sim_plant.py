@@ -37,7 +37,7 @@ from __future__ import annotations
 import json
 import math
 from collections import deque
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -46,7 +46,15 @@ import numpy as np
 import yaml
 
 import dp_model
-from dp_model.robots import ASSIST_LIMIT_NM, get_robot
+from dp_model.robots import (
+    ASSIST_LIMIT_NM,
+    CONTROL_PERIOD_S,
+    PLATFORM_TORQUE_LIMIT_NM,
+    PLATFORM_VELOCITY_LIMIT_RAD_S,
+    ROBOTS,
+    get_robot,
+)
+from dp_model.settings import check_settings, from_mapping, pick, setting
 
 #: Shipped defaults (ROS params-file layout, node name ``sim_plant``).
 CONFIG_PATH = Path(str(resources.files("dp_hardware_bridge") / "config" / "sim_plant.yaml"))
@@ -65,50 +73,50 @@ _TIME_TOL_S = 1e-9
 
 @dataclass(frozen=True)
 class SimPlantConfig:
-    """Configuration of ``SimPlant``; every field becomes a ROS parameter of the node.
+    """Configuration of ``SimPlant``; every field becomes a (read-only) ROS parameter of the node.
 
     Units: SI (s, rad, rad/s, N m).  ``params_file`` "" means the shipped cell-203 model.
     """
 
-    params_file: str = ""
-    robot: str = "acrobot"
-    passive_assist_nm: float = 0.0
-    initial_state: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
-    period_s: float = 0.0025
-    substeps: int = 5
-    quantisation_rad: float = 2 * math.pi / 65536
-    velocity_noise_rad_s: float = 0.05
-    velocity_lag_s: float = 0.003      # hardware velocity lags the true one (<= one period)
-    measurement_latency_steps: int = 0
-    command_latency_steps: int = 1
-    jitter_s: float = 0.0
-    seed: int = 0
-    wrap_positions: bool = True
-    velocity_limit_rad_s: float = 50.0
-    torque_limit_nm: float = 0.15
-    disturbances: str = "[]"
+    params_file: str = setting("", "plant model file (\"\" = dp_model/params/cell203.yaml)")
+    robot: str = setting("acrobot", "acrobot (elbow driven) or pendubot (shoulder driven)",
+                         choices=tuple(ROBOTS))
+    passive_assist_nm: float = setting(0.0, "development-only passive-joint assist", unit="N m",
+                                       min=0.0, max=ASSIST_LIMIT_NM)
+    initial_state: list[float] = setting([0.0, 0.0, 0.0, 0.0], "initial state q1, q2, dq1, dq2",
+                                         unit="rad, rad/s", length=dp_model.NX)
+    period_s: float = setting(CONTROL_PERIOD_S, "control period", unit="s", min=0.0,
+                              min_exclusive=True)
+    substeps: int = setting(5, "RK4 substeps per period", min=1)
+    quantisation_rad: float = setting(2 * math.pi / 65536, "encoder quantisation (2 pi / 65536); "
+                                      "0 = off", unit="rad", min=0.0)
+    velocity_noise_rad_s: float = setting(0.05, "SD of white noise on the hardware velocity",
+                                          unit="rad/s", min=0.0)
+    velocity_lag_s: float = setting(0.003, "lag of the hardware velocity behind the true one "
+                                    "(<= one period)", unit="s", min=0.0)
+    measurement_latency_steps: int = setting(0, "samples carry values this many periods old",
+                                             unit="periods", min=0)
+    command_latency_steps: int = setting(1, "the command answering sample k acts from period "
+                                         "k + this", unit="periods", min=0)
+    jitter_s: float = setting(0.0, "SD of the actual period", unit="s", min=0.0)
+    seed: int = setting(0, "random seed of noise and jitter")
+    wrap_positions: bool = setting(True, "positions reported in [-pi, pi) as the hardware does")
+    velocity_limit_rad_s: float = setting(PLATFORM_VELOCITY_LIMIT_RAD_S, "platform safety "
+                                          "exception above this |hardware velocity|",
+                                          unit="rad/s", min=0.0, min_exclusive=True)
+    torque_limit_nm: float = setting(PLATFORM_TORQUE_LIMIT_NM, "platform safety exception above "
+                                     "this |measured torque|", unit="N m", min=0.0,
+                                     min_exclusive=True)
+    disturbances: str = setting("[]", "JSON list of disturbances (see dp_hardware_bridge.sim_plant)")
 
     def __post_init__(self) -> None:
-        get_robot(self.robot)
-        if not 0.0 <= self.passive_assist_nm <= ASSIST_LIMIT_NM:
-            raise ValueError(f"passive_assist_nm = {self.passive_assist_nm} outside [0, {ASSIST_LIMIT_NM}] "
-                             "(the spec's development-only assist)")
-        if len(self.initial_state) != dp_model.NX:
-            raise ValueError(f"initial_state needs 4 values [q1, q2, dq1, dq2], got {self.initial_state}")
-        if not self.period_s > 0 or self.substeps < 1:
-            raise ValueError(f"period_s must be > 0 and substeps >= 1, got {self.period_s}, {self.substeps}")
-        for name in ("quantisation_rad", "velocity_noise_rad_s", "velocity_lag_s", "jitter_s",
-                     "measurement_latency_steps", "command_latency_steps"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        check_settings(self)
         parse_disturbances(self.disturbances)
 
     @classmethod
     def from_yaml(cls, path: str | Path | None = None, **overrides: Any) -> SimPlantConfig:
         """Config from a params file (default: the shipped one), then ``overrides``."""
-        values = {k: v for k, v in yaml_defaults(path).items() if k in _field_names(cls)}
-        values.update(overrides)
-        return cls(**values)
+        return from_mapping(cls, pick(cls, yaml_defaults(path)), str(path or CONFIG_PATH), **overrides)
 
     @classmethod
     def ideal(cls, **overrides: Any) -> SimPlantConfig:
@@ -118,10 +126,6 @@ class SimPlantConfig:
                                       command_latency_steps=0, jitter_s=0.0, wrap_positions=False)
         values.update(overrides)
         return cls(**values)
-
-
-def _field_names(cls: type) -> set[str]:
-    return {f.name for f in fields(cls)}
 
 
 def yaml_defaults(path: str | Path | None = None, node_name: str = NODE_NAME) -> dict[str, Any]:

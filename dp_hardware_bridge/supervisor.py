@@ -8,7 +8,7 @@ holds; rules are checked in this order on each command:
 3. a command whose stamp (= the stamp of the /state it answers) is older than that, or NaN -> zero;
 4. passive-joint torque: exactly 0 unless ``allow_passive_assist`` (then clipped to
    ``assist_limit_nm``); main-joint torque clipped to ``torque_limit_nm`` (never above the
-   platform's 0.15 N m); each counted;
+   platform's ``PLATFORM_TORQUE_LIMIT_NM``); each counted;
 5. a velocity above ``soft_velocity_rad_s`` -> brake (torque opposing the active joint's
    velocity, at most ``brake_max_nm``) or zero if ``brake`` is off.
 
@@ -20,41 +20,64 @@ Times are seconds in one time base (message stamps and the node clock).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
-from dp_model.robots import ASSIST_LIMIT_NM, PLATFORM_TORQUE_LIMIT_NM, get_robot
+from dp_model.robots import (
+    ASSIST_LIMIT_NM,
+    CONTROL_PERIOD_S,
+    MAIN_TORQUE_LIMIT_NM,
+    PLATFORM_TORQUE_LIMIT_NM,
+    PLATFORM_VELOCITY_LIMIT_RAD_S,
+    ROBOTS,
+    get_robot,
+)
+from dp_model.settings import check_settings, setting, setting_of
 
 OK, LIMITED, TRIPPED = "ok", "limited", "tripped"
 
 
 @dataclass(frozen=True)
 class SupervisorConfig:
-    """Safety rules (SI units). ``robot`` selects the passive joint (dp_model.ROBOTS)."""
+    """Safety rules (SI units). ``robot`` selects the passive joint (dp_model.ROBOTS).
 
-    robot: str = "acrobot"
-    control_period_s: float = 0.0025
-    max_age_periods: float = 3.0          # state and command freshness
-    watchdog_periods: float = 2.0         # NMPC silent this long -> zero torque
-    torque_limit_nm: float = 0.13         # main joint; capped at the platform's 0.15
-    allow_passive_assist: bool = False
-    assist_limit_nm: float = ASSIST_LIMIT_NM
-    soft_velocity_rad_s: float = 40.0
-    trip_velocity_rad_s: float = 45.0
-    brake: bool = True                    # above the soft limit: brake (True) or zero (False)
-    brake_gain_nm_s_rad: float = 0.002
-    brake_max_nm: float = 0.05
-    status_rate_hz: float = 10.0
+    The limits and the brake are changeable at run time (``SafetySupervisor.set_config``); the
+    robot, the period, the passive-joint assist and the status rate are fixed at start.
+    """
+
+    robot: str = setting("acrobot", "acrobot (shoulder passive) or pendubot (elbow passive)",
+                         choices=tuple(ROBOTS))
+    control_period_s: float = setting(CONTROL_PERIOD_S, "control period (watchdog timer, "
+                                      "freshness unit)", unit="s", min=0.0, min_exclusive=True)
+    max_age_periods: float = setting(3.0, "state and command freshness", unit="periods",
+                                     min=0.0, min_exclusive=True, read_only=False)
+    watchdog_periods: float = setting(2.0, "NMPC silent this long -> zero torque", unit="periods",
+                                      min=0.0, min_exclusive=True, read_only=False)
+    torque_limit_nm: float = setting(MAIN_TORQUE_LIMIT_NM, "main-joint torque clip (capped at "
+                                     f"the platform's {PLATFORM_TORQUE_LIMIT_NM} N m)", unit="N m",
+                                     min=0.0, read_only=False)
+    allow_passive_assist: bool = setting(False, "development only: passive-joint torque up to "
+                                         "assist_limit_nm instead of exactly 0")
+    assist_limit_nm: float = setting(ASSIST_LIMIT_NM, "passive-joint clip when assist is allowed",
+                                     unit="N m", min=0.0, max=ASSIST_LIMIT_NM)
+    soft_velocity_rad_s: float = setting(40.0, "above this |dq|: brake (or zero torque)",
+                                         unit="rad/s", min=0.0, min_exclusive=True, read_only=False)
+    trip_velocity_rad_s: float = setting(45.0, "above this |dq|: trip, zero torque until ~/reset "
+                                         f"(platform limit {PLATFORM_VELOCITY_LIMIT_RAD_S:g})",
+                                         unit="rad/s", min=0.0, min_exclusive=True, read_only=False)
+    brake: bool = setting(True, "above the soft limit: brake (true) or zero torque (false)",
+                          read_only=False)
+    brake_gain_nm_s_rad: float = setting(0.002, "brake torque per active-joint velocity",
+                                         unit="N m s/rad", min=0.0, read_only=False)
+    brake_max_nm: float = setting(0.05, "brake torque bound", unit="N m", min=0.0, read_only=False)
+    status_rate_hz: float = setting(10.0, "/safety/status heartbeat (steady clock)", unit="Hz",
+                                    min=0.0, min_exclusive=True)
 
     def __post_init__(self) -> None:
-        get_robot(self.robot)
-        if self.control_period_s <= 0 or self.max_age_periods <= 0 or self.watchdog_periods <= 0:
-            raise ValueError("SupervisorConfig: periods must be positive")
-        if not 0 <= self.assist_limit_nm <= ASSIST_LIMIT_NM:
-            raise ValueError(f"SupervisorConfig.assist_limit_nm must be in [0, {ASSIST_LIMIT_NM}]")
-        if not 0 < self.soft_velocity_rad_s <= self.trip_velocity_rad_s:
+        check_settings(self)
+        if not self.soft_velocity_rad_s <= self.trip_velocity_rad_s:
             raise ValueError("SupervisorConfig: need 0 < soft_velocity_rad_s <= trip_velocity_rad_s")
 
     @property
@@ -104,6 +127,15 @@ class SafetySupervisor:
         self.last_tau = np.zeros(2)
         self.max_abs_velocity = 0.0
         self._m = _Memory()
+
+    def set_config(self, config: SupervisorConfig) -> None:
+        """Apply new limits from the next call on; only run-time fields may differ (ValueError
+        naming the others). Counters, trip latch and memory are kept."""
+        fixed = [f.name for f in fields(config) if setting_of(f).read_only
+                 and getattr(config, f.name) != getattr(self.config, f.name)]
+        if fixed:
+            raise ValueError(f"SupervisorConfig: {fixed} cannot change while the supervisor runs")
+        self.config = config
 
     # ---------------------------------------------------------------- inputs
 

@@ -5,7 +5,8 @@ answers); zero commands of the watchdog or a trip carry the stamp of the latest 
 the node clock (``use_sim_time`` follows /clock); the watchdog timer runs on it at the control
 rate and is re-armed by every command. /safety/status is published on every change of
 (state, reason) and at ``status_rate_hz`` on the steady clock. ``~/reset`` (std_srvs/Trigger)
-clears a trip.
+clears a trip. Limits and brake settings can be changed while it runs (``set_parameters``);
+the others are read-only (``SupervisorConfig``).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from dp_msgs_py import command_to_joint_state, joint_state_to_arrays, json_msg, qos, time_to_ns, topics
-from dp_msgs_py.runtime import declare_dataclass, run_nodes
+from dp_msgs_py.runtime import declare_dataclass, run_nodes, watch_dataclass
 
 from .supervisor import SafetySupervisor, SupervisorConfig
 
@@ -30,6 +31,7 @@ class SupervisorNode(Node):
         super().__init__("safety_supervisor", **kw)
         self.config = declare_dataclass(self, SupervisorConfig)
         self.sup = SafetySupervisor(self.config)
+        watch_dataclass(self, SupervisorConfig, lambda: self.sup.config, self._set_config)
         self._state_stamp: Time | None = None
         self._last_status: tuple[str, str] | None = None
         self._cmd_pub = self.create_publisher(JointState, topics.COMMAND, qos.CONTROL)
@@ -44,6 +46,10 @@ class SupervisorNode(Node):
         self.get_logger().info(
             f"robot {self.config.robot}, limit {self.config.main_limit_nm} N m, assist "
             f"{'allowed' if self.config.allow_passive_assist else 'forbidden'}")
+
+    def _set_config(self, config: SupervisorConfig) -> None:
+        self.sup.set_config(config)
+        self.config = config
 
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9

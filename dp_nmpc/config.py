@@ -1,17 +1,26 @@
-"""NMPC configuration: horizon, weights, bounds, solver choices; per-robot YAML defaults."""
+"""NMPC configuration: horizon, weights, bounds, solver choices; per-robot YAML overrides."""
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
 
-from dp_model.robots import ASSIST_LIMIT_NM, MAIN_TORQUE_LIMIT_NM, get_robot
+from dp_model.robots import (
+    ASSIST_LIMIT_NM,
+    CONTROL_PERIOD_S,
+    MAIN_TORQUE_LIMIT_NM,
+    PLATFORM_TORQUE_LIMIT_NM,
+    PLATFORM_VELOCITY_LIMIT_RAD_S,
+    ROBOTS,
+    get_robot,
+)
+from dp_model.settings import check_settings, from_mapping, setting
 
 T = TypeVar("T")
 
@@ -21,57 +30,62 @@ class NmpcConfig:
     """Tracking OCP of the spec (section "Online NMPC Formulation") and RTI settings.
 
     Weights are diagonals; ``R`` is (shoulder, elbow).  ``slew_rate_nm_s`` limits u0 around the
-    previous command (pendubot in the spec: [20, 100] N m/s; empty = no limit).
+    previous command (pendubot in the spec: [20, 100] N m/s; empty = no limit).  The defaults
+    here are the only ones: ``dp_nmpc/config/{robot}.yaml`` holds each robot's differences.
     """
 
-    robot: str = "pendubot"
-    mode: str = "compliant"
-    horizon: int = 18                      # N_MPC nodes
-    node_dt_s: float = 0.02                # prediction grid, = reference grid
-    reference_timing: str = "interpolate"  # or "floor" (spec: reference index floor(t / dt))
-    model_coulomb_eps_rad_s: float = 0.05  # Coulomb smoothing of the prediction model only
-    shooting: str = "single"               # "single": re-simulate each preparation (no gaps)
-    rk4_substeps: int = 8                  # RK4 steps per node, at least (stiffer models get more)
-    control_period_s: float = 0.0025       # expected update period (400 Hz)
-    Q: list[float] = field(default_factory=lambda: [120.0, 50.0, 2.0, 2.0])
-    Qf: list[float] = field(default_factory=lambda: [3000.0, 1200.0, 80.0, 80.0])
-    R: list[float] = field(default_factory=lambda: [0.05, 0.1])
-    terminal_cost_hold: str = "lqr"       # "lqr": DARE cost-to-go at upright once the horizon
-                                           # ends in the reference's hold; "diagonal": Qf always
-    slack_Z: float = 1e5                   # quadratic slack weight
-    slack_z: float = 1e3                   # linear slack weight
-    soft_rows: int = 6                     # node velocities kept as soft rows (2N = all)
-    velocity_max_rad_s: float = 20.0       # soft bound on |dq| at nodes 1..N
-    main_torque_limit_nm: float = MAIN_TORQUE_LIMIT_NM
-    assist_limit_nm: float = ASSIST_LIMIT_NM
-    slew_rate_nm_s: list[float] = field(default_factory=list)
-    latency_compensation_s: float = 0.0025  # predict the state this far ahead (command latency)
-    hold_dither_nm: float = 0.0            # square-wave dither on the driven joint in the hold
-    hold_dither_hz: float = 50.0
-    qp_solver: str = "daqp"
-    codegen: bool = True                   # compile the preparation with the system C compiler
-    codegen_flags: list[str] = field(default_factory=lambda: ["-O1", "-fPIC", "-shared"])
-    max_consecutive_failures: int = 3      # then the iterate is re-initialised from the reference
-    iterate_reset_velocity_rad_s: float = 50.0  # multiple shooting: an iterate node faster than
-                                           # this (platform limit) restarts nodes 1..N from the reference
+    robot: str = setting("pendubot", "robot (which joint is driven)", choices=tuple(ROBOTS))
+    mode: str = setting("compliant", "compliant (passive torque exactly 0) or assisted",
+                        choices=("compliant", "assisted"))
+    horizon: int = setting(18, "N_MPC nodes (spec)", min=2)
+    node_dt_s: float = setting(0.02, "prediction grid, = reference grid (spec)", unit="s",
+                               min=0.0, min_exclusive=True)
+    reference_timing: str = setting("interpolate", "reference at the update time, or the spec's "
+                                    "floor(t / dt) node", choices=("interpolate", "floor"))
+    model_coulomb_eps_rad_s: float = setting(0.05, "Coulomb smoothing of the prediction model "
+                                             "only", unit="rad/s", min=0.0, min_exclusive=True)
+    shooting: str = setting("single", "single: re-simulate each preparation (no gaps); multiple: "
+                            "linearise on the previous iterate", choices=("single", "multiple"))
+    rk4_substeps: int = setting(8, "RK4 steps per node, at least (stiffer models get more)", min=1)
+    control_period_s: float = setting(CONTROL_PERIOD_S, "expected update period", unit="s",
+                                      min=0.0, min_exclusive=True)
+    Q: list[float] = setting([120.0, 50.0, 2.0, 2.0], "stage state weight diagonal (spec)",
+                             min=0.0, length=4)
+    Qf: list[float] = setting([3000.0, 1200.0, 80.0, 80.0], "terminal weight diagonal (spec)",
+                              min=0.0, length=4)
+    R: list[float] = setting([0.05, 0.1], "torque weight diagonal (shoulder, elbow; spec)",
+                             min=0.0, length=2)
+    terminal_cost_hold: str = setting("lqr", "lqr: DARE cost-to-go at upright once the horizon "
+                                      "ends in the reference's hold; lqr_always; diagonal: Qf "
+                                      "always", choices=("lqr", "lqr_always", "diagonal"))
+    slack_Z: float = setting(1e5, "quadratic slack weight (spec)", min=0.0)
+    slack_z: float = setting(1e3, "linear slack weight (spec)", min=0.0)
+    soft_rows: int = setting(6, "node velocities kept as soft rows (2N = all)", min=0)
+    velocity_max_rad_s: float = setting(20.0, "soft bound on |dq| at nodes 1..N (spec)",
+                                        unit="rad/s", min=0.0, min_exclusive=True)
+    main_torque_limit_nm: float = setting(MAIN_TORQUE_LIMIT_NM, "driven-joint torque bound (spec)",
+                                          unit="N m", min=0.0, max=PLATFORM_TORQUE_LIMIT_NM)
+    assist_limit_nm: float = setting(ASSIST_LIMIT_NM, "passive-joint bound in assisted mode",
+                                     unit="N m", min=0.0, max=ASSIST_LIMIT_NM)
+    slew_rate_nm_s: list[float] = setting([], "limit of u0 around the previous command "
+                                          "(shoulder, elbow; [] = none)", unit="N m/s", min=0.0,
+                                          length=(0, 2))
+    latency_compensation_s: float = setting(CONTROL_PERIOD_S, "predict the state this far ahead "
+                                            "(command latency)", unit="s", min=0.0)
+    hold_dither_nm: float = setting(0.0, "square-wave dither on the driven joint in the hold",
+                                    unit="N m", min=0.0)
+    hold_dither_hz: float = setting(50.0, "dither frequency", unit="Hz", min=0.0, min_exclusive=True)
+    qp_solver: str = setting("daqp", "casadi.conic plugin of the QP")
+    codegen: bool = setting(True, "compile the preparation with the system C compiler")
+    codegen_flags: list[str] = setting(["-O1", "-fPIC", "-shared"], "C compiler flags")
+    max_consecutive_failures: int = setting(3, "then the iterate is re-initialised from the "
+                                            "reference", min=1)
+    iterate_reset_velocity_rad_s: float = setting(
+        PLATFORM_VELOCITY_LIMIT_RAD_S, "multiple shooting: an iterate node faster than this "
+        "restarts nodes 1..N from the reference", unit="rad/s", min=0.0, min_exclusive=True)
 
     def __post_init__(self) -> None:
-        get_robot(self.robot)
-        if self.mode not in ("compliant", "assisted"):
-            raise ValueError(f"NmpcConfig.mode: unknown mode '{self.mode}'")
-        for name, n in (("Q", 4), ("Qf", 4), ("R", 2)):
-            if len(getattr(self, name)) != n:
-                raise ValueError(f"NmpcConfig.{name}: expected {n} diagonal entries")
-        if self.slew_rate_nm_s and len(self.slew_rate_nm_s) != 2:
-            raise ValueError("NmpcConfig.slew_rate_nm_s: expected [] or 2 entries (N m/s)")
-        if self.reference_timing not in ("interpolate", "floor"):
-            raise ValueError(f"NmpcConfig.reference_timing: unknown '{self.reference_timing}'")
-        if self.terminal_cost_hold not in ("lqr", "lqr_always", "diagonal"):
-            raise ValueError(f"NmpcConfig.terminal_cost_hold: unknown '{self.terminal_cost_hold}'")
-        if self.shooting not in ("single", "multiple"):
-            raise ValueError(f"NmpcConfig.shooting: unknown '{self.shooting}'")
-        if self.horizon < 2:
-            raise ValueError("NmpcConfig.horizon must be >= 2")
+        check_settings(self)
 
     @property
     def active_joints(self) -> list[int]:
@@ -122,16 +136,9 @@ def load_section(robot: str, section: str, factory: Callable[[dict[str, Any]], T
 
 def load_config(robot: str, mode: str = "compliant", path: str | Path | None = None,
                 **overrides: Any) -> NmpcConfig:
-    """Per-robot defaults from ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
+    """``NmpcConfig`` defaults, then the robot's ``nmpc:`` section of ``dp_nmpc/config/{robot}.yaml``
+    (or ``path``), then ``overrides``; a bad key or value raises ValueError naming the file."""
     p, doc = read_config_file(robot, path)
     values = doc.get("nmpc", doc)
     check_fields(NmpcConfig, values, f"{p}: unknown NMPC config field(s)")
-    values = {**values, "robot": robot, "mode": mode, **overrides}
-    hints = {f.name: f.type for f in dataclasses.fields(NmpcConfig)}
-    for k, v in values.items():  # YAML 1.1 reads "1e5" as a string: coerce by field type
-        if hints[k] in ("float", float) and not isinstance(v, bool):
-            try:
-                values[k] = float(v)
-            except (TypeError, ValueError):
-                raise ValueError(f"{p}: field '{k}' must be a number, got {v!r}") from None
-    return NmpcConfig(**values)
+    return from_mapping(NmpcConfig, {**values, "robot": robot, "mode": mode}, str(p), **overrides)

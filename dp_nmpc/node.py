@@ -63,6 +63,8 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 import dp_model
+from dp_model.robots import ROBOTS
+from dp_model.settings import check_settings, setting
 from dp_msgs_py import (
     command_to_joint_state,
     diagnostics_to_msg,
@@ -81,21 +83,40 @@ from .rti import RtiController
 GC_GEN0_THRESHOLD = 2000
 
 
+def _json_object(text: str, name: str) -> None:
+    try:
+        ok = isinstance(json.loads(text or "{}"), dict)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"NmpcNodeConfig.{name}: not JSON ({e})") from None
+    if not ok:
+        raise ValueError(f"NmpcNodeConfig.{name}: expected a JSON object of config fields")
+
+
 @dataclass(frozen=True)
 class NmpcNodeConfig:
-    robot: str = "pendubot"
-    mode: str = "compliant"
-    params_file: str = ""            # "" = dp_model/params/cell203.yaml
-    config_file: str = ""            # "" = dp_nmpc/config/{robot}.yaml
-    control_period_s: float = 0.0    # 0 = the config's control_period_s
-    config_overrides: str = "{}"     # JSON object of NmpcConfig fields
-    start_on_first_state: bool = True
-    recovery: bool = False           # wrap in RecoveringController (brake and restart on loss)
-    recovery_overrides: str = "{}"   # JSON object of RecoveryConfig fields
-    adaptation: bool = False         # with recovery: online identification + re-planning (adapt.py)
-    adaptation_overrides: str = "{}"  # JSON object of AdaptationConfig fields
-    torque_live_topic: str = ""      # "" = off; std_msgs/Bool: start the clock when torque is live
-    realtime_priority: int = 0       # SCHED_FIFO priority of the executor thread (run_nodes)
+    """Parameters of node ``nmpc`` (read-only: the controller is built once)."""
+
+    robot: str = setting("pendubot", "robot", choices=tuple(ROBOTS))
+    mode: str = setting("compliant", "compliant or assisted", choices=("compliant", "assisted"))
+    params_file: str = setting("", "controller model (\"\" = dp_model/params/cell203.yaml)")
+    config_file: str = setting("", "NMPC robot file (\"\" = dp_nmpc/config/{robot}.yaml)")
+    control_period_s: float = setting(0.0, "expected update period; 0 = the config's", unit="s",
+                                      min=0.0)
+    config_overrides: str = setting("{}", "JSON object of NmpcConfig fields")
+    start_on_first_state: bool = setting(True, "start the reference clock on the first /state")
+    recovery: bool = setting(False, "wrap in RecoveringController (brake and restart on loss)")
+    recovery_overrides: str = setting("{}", "JSON object of RecoveryConfig fields")
+    adaptation: bool = setting(False, "with recovery: online identification + re-planning")
+    adaptation_overrides: str = setting("{}", "JSON object of AdaptationConfig fields")
+    torque_live_topic: str = setting("", "std_msgs/Bool topic: start the clock when torque is "
+                                     "live; \"\" = off")
+    realtime_priority: int = setting(0, "SCHED_FIFO priority of the executor thread (run_nodes); "
+                                     "0 = normal", min=0, max=99)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+        for name in ("config_overrides", "recovery_overrides", "adaptation_overrides"):
+            _json_object(getattr(self, name), name)
 
 
 class NmpcNode(Node):

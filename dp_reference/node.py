@@ -15,6 +15,8 @@ from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
 from dp_model import load_params
+from dp_model.robots import ROBOTS
+from dp_model.settings import check_settings, setting
 from dp_msgs_py import json_msg, qos, reference_to_trajectory, topics
 from dp_msgs_py.runtime import declare_dataclass, run_nodes
 
@@ -23,10 +25,18 @@ from .reference_file import Reference, load_reference, shipped_reference_path
 
 @dataclass(frozen=True)
 class ReferenceServerConfig:
-    robot: str = "acrobot"
-    mode: str = "compliant"
-    reference_file: str = ""      # empty: the shipped {robot}_{mode}_cell203.npz
-    params_file: str = ""         # empty: no sha256 check
+    """Parameters of ``reference_server`` (read-only: the reference is published once)."""
+
+    robot: str = setting("acrobot", "robot of the shipped reference", choices=tuple(ROBOTS))
+    mode: str = setting("compliant", "mode of the shipped reference",
+                        choices=("compliant", "assisted"))
+    reference_file: str = setting("", "reference .npz; \"\" = the shipped "
+                                  "{robot}_{mode}_cell203.npz")
+    params_file: str = setting("", "parameter file the reference's sha256 must match; \"\" = "
+                               "no check")
+
+    def __post_init__(self) -> None:
+        check_settings(self)
 
 
 def load_for_config(cfg: ReferenceServerConfig) -> Reference:

@@ -30,6 +30,7 @@ import numpy as np
 import yaml
 
 from dp_model import NU, NX, ROBOTS, BaseParams, rk4_expr
+from dp_model.robots import MAIN_TORQUE_LIMIT_NM
 
 X_STAR = np.array([math.pi, 0.0, 0.0, 0.0])
 #: IPOPT outcomes accepted (the constraint checks of ``OcpSolution.converged`` apply as well).
@@ -59,7 +60,7 @@ class OcpConfig:
     dt_s: float = 0.02
     hold_s: float = 3.0
     dq_max_rad_s: float = 20.0
-    main_torque_nm: float = 0.13
+    main_torque_nm: float = MAIN_TORQUE_LIMIT_NM
     assist_torque_nm: float = 0.005
     terminal_weight: float = 50.0
     r_ref_acrobot: tuple[float, float] = (5.0, 1.0)

@@ -1,18 +1,25 @@
-# dp-estimator defaults (mirror dp_estimator.estimator.EstimatorConfig); use with --params-file.
+# Parameters of node 'estimator' and their defaults, generated from the schema
+# (dp_model.settings; regenerate: python -m dp_bringup.params_files).
 estimator:
   ros__parameters:
-    method: kalman              # kalman (default, measured best) | seed (the spec's filter)
-    w_pos: 0.70
-    median_window: 3
-    ema_alpha: 0.55
-    params: cell203             # shipped parameter set name or YAML path (params_file wins)
-    sigma_acc_rad_s2: [10.0, 30.0]
-    sigma_q_rad: 0.002
-    sigma_dq_hw_rad_s: 1.2
-    hw_lag_s: 0.003
-    max_substep_s: 0.005
-    reset_innovation_rad: 0.5
-    gap_s: 0.05
-    max_abs_position_rad: 10000.0
-    max_abs_velocity_rad_s: 100.0
-    params_file: ""
+    # ---- dp_estimator.estimator.EstimatorConfig
+    method: "kalman"    # velocity estimator: kalman (EKF on dp_model) or seed (the spec's filter); one of kalman, seed
+    w_pos: 0.7    # seed: complementary weight of the position difference; range [0, 1]; changeable at run time
+    median_window: 3    # seed: median window [samples]; range [1, inf]
+    ema_alpha: 0.55    # seed: EMA weight of the newest value; range (0, 1]; changeable at run time
+    params: "cell203"    # kalman: model, a shipped parameter set name or a YAML path
+    sigma_acc_rad_s2: [10.0, 30.0]    # kalman: model error as white acceleration (shoulder, elbow) [rad/s^2]; range (0, inf]; length 2; changeable at run time
+    sigma_q_rad: 0.002    # kalman: position measurement noise SD [rad]; range (0, inf]; changeable at run time
+    sigma_dq_hw_rad_s: 1.2    # kalman: hardware velocity measurement noise SD [rad/s]; range (0, inf]; changeable at run time
+    hw_lag_s: 0.003    # kalman: lag of the hardware velocity behind the true one [s]; range [0, inf]; changeable at run time
+    max_substep_s: 0.005    # kalman: RK4 substep bound of the prediction (lowered to what the model's friction stiffness allows) [s]; range (0, inf]
+    reset_innovation_rad: 0.5    # kalman: a larger position innovation re-initialises the filter [rad]; range (0, inf]; changeable at run time
+    gate_sigma: 8.0    # kalman: position innovations beyond this many SDs are not trusted [SD]; range (0, inf]; changeable at run time
+    max_gated: 3    # kalman: more untrusted steps in a row re-initialise the filter [steps]; range [0, inf]; changeable at run time
+    gap_s: 0.05    # longer steps re-initialise the velocity from the hardware [s]; range (0, inf]
+    max_abs_position_rad: 10000.0    # |q_raw| above this: sample rejected [rad]; range (0, inf]; changeable at run time
+    max_abs_velocity_rad_s: 100.0    # |dq_hw| above this: sample rejected [rad/s]; range (0, inf]; changeable at run time
+    # ---- dp_estimator.node.EstimatorNodeConfig
+    params_file: ""    # model file of the Kalman prediction; wins over 'params' ("" = use 'params')
+    torque_source: "effort"    # torque over a step: the sample's measured effort, or the last /command; one of effort, command; changeable at run time
+    follow_controller_model: true    # predict with the model the NMPC adopted online (/controller/model)

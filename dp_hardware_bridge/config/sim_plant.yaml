@@ -1,29 +1,31 @@
-# Shipped defaults of the simulated CloudPendulum cell (node `sim_plant`, `dp-sim-plant`).
-# Use as `--ros-args --params-file <this file>`; SimPlantConfig and SimNodeConfig mirror these.
-# Units: SI (s, rad, rad/s, N m).
+# Parameters of node 'sim_plant' and their defaults, generated from the schema
+# (dp_model.settings; regenerate: python -m dp_bringup.params_files).
 sim_plant:
   ros__parameters:
-    # ---- plant (SimPlantConfig)
-    params_file: ""                  # "" = dp_model/params/cell203.yaml
-    robot: acrobot                   # acrobot: elbow driven; pendubot: shoulder driven
-    passive_assist_nm: 0.0           # development-only passive-joint assist, <= 0.005
-    initial_state: [0.0, 0.0, 0.0, 0.0]   # q1, q2 [rad], dq1, dq2 [rad/s]
-    period_s: 0.0025                 # control period (400 Hz)
-    substeps: 5                      # RK4 substeps per period
-    quantisation_rad: 9.587379924285257e-05   # 2 pi / 65536 (encoder); 0 = off
-    velocity_noise_rad_s: 0.05       # std of white noise on the hardware velocity
-    velocity_lag_s: 0.003            # lag of the hardware velocity (cell-202 data: ~3 ms)
-    measurement_latency_steps: 0     # samples carry values this many periods old
-    command_latency_steps: 1         # command answering sample k acts from period k+1
-    jitter_s: 0.0                    # std of the actual period
-    seed: 0
-    wrap_positions: true             # positions reported in [-pi, pi) as the hardware does
-    velocity_limit_rad_s: 50.0       # platform safety exception
-    torque_limit_nm: 0.15            # platform safety exception (measured torque)
-    disturbances: "[]"               # JSON list, see dp_hardware_bridge.sim_plant
-    # ---- node (SimNodeConfig)
-    lockstep: true                   # publish /clock, advance on the answering /command
-    lockstep_timeout_s: 0.5          # wall time before a missed deadline
-    duration_s: 0.0                  # simulated run length; 0 = forever
-    startup_republish_s: 0.05        # wall period of sample-0 republishing before the 1st command
-    stop_on_exception: true          # a safety exception ends the run (as on the platform)
+    # ---- dp_hardware_bridge.sim_plant.SimPlantConfig
+    params_file: ""    # plant model file ("" = dp_model/params/cell203.yaml)
+    robot: "acrobot"    # acrobot (elbow driven) or pendubot (shoulder driven); one of acrobot, pendubot
+    passive_assist_nm: 0.0    # development-only passive-joint assist [N m]; range [0, 0.005]
+    initial_state: [0.0, 0.0, 0.0, 0.0]    # initial state q1, q2, dq1, dq2 [rad, rad/s]; length 4
+    period_s: 0.0025    # control period [s]; range (0, inf]
+    substeps: 5    # RK4 substeps per period; range [1, inf]
+    quantisation_rad: 9.587379924285257e-05    # encoder quantisation (2 pi / 65536); 0 = off [rad]; range [0, inf]
+    velocity_noise_rad_s: 0.05    # SD of white noise on the hardware velocity [rad/s]; range [0, inf]
+    velocity_lag_s: 0.003    # lag of the hardware velocity behind the true one (<= one period) [s]; range [0, inf]
+    measurement_latency_steps: 0    # samples carry values this many periods old [periods]; range [0, inf]
+    command_latency_steps: 1    # the command answering sample k acts from period k + this [periods]; range [0, inf]
+    jitter_s: 0.0    # SD of the actual period [s]; range [0, inf]
+    seed: 0    # random seed of noise and jitter
+    wrap_positions: true    # positions reported in [-pi, pi) as the hardware does
+    velocity_limit_rad_s: 50.0    # platform safety exception above this |hardware velocity| [rad/s]; range (0, inf]
+    torque_limit_nm: 0.15    # platform safety exception above this |measured torque| [N m]; range (0, inf]
+    disturbances: "[]"    # JSON list of disturbances (see dp_hardware_bridge.sim_plant)
+    # ---- dp_hardware_bridge.sim_node.SimNodeConfig
+    lockstep: true    # publish /clock and advance on the answering /command (else real time)
+    lockstep_timeout_s: 0.5    # wall time before a missed deadline [s]; range (0, inf]
+    duration_s: 0.0    # simulated run length; 0 = forever [s]; range [0, inf]
+    startup_republish_s: 0.05    # wall period of sample-0 republishing before the first command [s]; range (0, inf]
+    stop_on_exception: true    # a safety exception ends the run (as on the platform)
+    realtime_thread: true    # real-time mode: own loop thread (else an executor timer)
+    realtime_priority: 0    # SCHED_FIFO priority of the loop and executor threads; 0 = normal; range [0, 99]
+    realtime_gc: true    # real-time loop thread: GC frozen, young generations in idle time

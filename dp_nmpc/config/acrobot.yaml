@@ -1,21 +1,14 @@
-# Acrobot (elbow driven) NMPC. Weights, bounds and slack penalty: spec, section "Online NMPC
-# Formulation". The prediction-model settings below are ours (see dp_nmpc/README.md).
+# Acrobot (elbow driven) NMPC: only what differs from the defaults of dp_nmpc.config.NmpcConfig
+# (the spec's weights, bounds and slack penalty; section "Online NMPC Formulation"). The
+# prediction-model settings below are ours (see dp_nmpc/README.md).
 nmpc:
-  horizon: 18
-  node_dt_s: 0.02
-  Q: [120.0, 50.0, 2.0, 2.0]
-  Qf: [3000.0, 1200.0, 80.0, 80.0]
   R: [0.1, 0.05]
-  slack_Z: 1.0e+5
-  slack_z: 1.0e+3
   # Soft velocity bound 22 rad/s, not the spec's 20: the reference itself runs at 20 rad/s
   # (its OCP bound is active), so at 20 any tracking deviation upward pays the slack penalty
   # against the tracking cost in the final approach. Measured (cell-203 plant and sensor settings,
   # 16 seeds, `benchmarks/swingup_robustness.py --robot acrobot --cases 203 --seeds 16`):
   # 13/16 first swing-ups upright at 20 rad/s, 15/16 at 21, 22 and 24.
   velocity_max_rad_s: 22.0
-  main_torque_limit_nm: 0.13
-  slew_rate_nm_s: []
   # Prediction model and shooting, chosen by closed-loop measurement against SimPlant with the
   # estimator in the loop (see dp_nmpc/README.md): single shooting re-simulates 0.36 s of the
   # open-loop-unstable upright from the estimated state, so a 0.01 rad/s velocity error already
@@ -23,11 +16,8 @@ nmpc:
   # shooting keeps the linearisation on the previous iterate. Coulomb smoothing 0.1 rad/s (plant
   # 0.05) softens the friction kink the Gauss-Newton step sees when velocities cross zero.
   model_coulomb_eps_rad_s: 0.1
-  rk4_substeps: 8            # a minimum: stiffer (adopted) models get more, see dp_nmpc/README.md
   terminal_cost_hold: lqr_always
-  reference_timing: interpolate
   shooting: multiple
-  soft_rows: 6
 # Recovery state machine (dp_nmpc/recovery.py, RecoveryConfig; SI units). The brake
 # counter-pumps: the elbow's PD tracks q2* = -a (2/pi) atan(dq1 / v), which removes the passive
 # shoulder's swing energy (measured on cells 201-204 from 3 release states: at rest after 2.9 s

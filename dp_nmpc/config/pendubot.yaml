@@ -1,30 +1,17 @@
-# Pendubot (shoulder driven) NMPC. Weights, bounds, slack penalty and slew limit: spec, section
-# "Online NMPC Formulation". The prediction-model settings below are ours, chosen by closed-loop
+# Pendubot (shoulder driven) NMPC: only what differs from the defaults of dp_nmpc.config.NmpcConfig
+# (the spec's weights, bounds and slack penalty; section "Online NMPC Formulation"). The slew
+# limit is the spec's; the prediction-model settings below are ours, chosen by closed-loop
 # measurement against SimPlant (see dp_nmpc/README.md).
 nmpc:
-  horizon: 18
-  node_dt_s: 0.02
-  Q: [120.0, 50.0, 2.0, 2.0]
-  Qf: [3000.0, 1200.0, 80.0, 80.0]
-  R: [0.05, 0.1]
-  slack_Z: 1.0e+5
-  slack_z: 1.0e+3
-  velocity_max_rad_s: 20.0
-  main_torque_limit_nm: 0.13
   slew_rate_nm_s: [20.0, 100.0]
   # Prediction model: Coulomb smoothing 0.5 rad/s (the plant keeps 0.05) so the Gauss-Newton
   # linearisation does not see the passive joint as locked; 2 RK4 substeps per 20 ms node are
   # then stable.  LQR cost-to-go as terminal weight once the horizon ends in the upright hold.
   model_coulomb_eps_rad_s: 0.5
   rk4_substeps: 2
-  terminal_cost_hold: lqr
-  reference_timing: interpolate
-  shooting: single
-  soft_rows: 6
   # Dither in the upright hold against the passive elbow's Coulomb friction (measured: without
   # it a +-5 % inertia/gravity mismatch leaves the pendulum stuck 0.02-0.04 rad off upright).
   hold_dither_nm: 0.02
-  hold_dither_hz: 50.0
 # Recovery state machine (dp_nmpc/recovery.py, RecoveryConfig; SI units).
 recovery:
   # Tracking is lost on the position error; a velocity error alone up to 25 rad/s is the
