@@ -213,3 +213,33 @@ def test_shutdown_publishes_zero(harness):
     h.sup_node.on_shutdown()
     assert spin_until(h.ex, lambda: len(h.commands) > n, WAIT_S)
     np.testing.assert_array_equal(h.commands[-1][1], [0.0, 0.0])
+
+
+def test_limits_change_live_through_a_parameter_client(harness):
+    """``set_parameters`` (what ``ros2 param set`` sends): an accepted torque limit clips the
+    next /command; read-only, out-of-range and inconsistent changes are refused and change
+    nothing."""
+    from rclpy.parameter_client import AsyncParameterClient
+
+    h = harness()
+    client = AsyncParameterClient(h.node, "safety_supervisor")
+    assert spin_until(h.ex, client.services_are_ready, WAIT_S)
+
+    def set_(name, value):
+        fut = client.set_parameters([Parameter(name, value=value)])
+        assert spin_until(h.ex, fut.done, WAIT_S)
+        return fut.result().results[0]
+
+    np.testing.assert_allclose(h.step([0.0, 0.12]), [0.0, 0.12])
+    r = set_("torque_limit_nm", 0.05)
+    assert r.successful, r.reason
+    np.testing.assert_allclose(h.step([0.0, 0.12]), [0.0, 0.05])
+    for name, value, why in (("robot", "pendubot", "read-only"),
+                             ("control_period_s", 0.01, "read-only"),
+                             ("torque_limit_nm", -0.1, "out of range"),
+                             ("trip_velocity_rad_s", 30.0, "soft_velocity_rad_s <= trip_velocity_rad_s")):
+        r = set_(name, value)
+        assert not r.successful and why in r.reason, (name, r.reason)
+    assert h.sup.config.robot == "acrobot" and h.sup.config.trip_velocity_rad_s == 45.0
+    np.testing.assert_allclose(h.step([0.0, 0.12]), [0.0, 0.05])
+    assert h.sup_node.get_parameter("torque_limit_nm").value == 0.05
