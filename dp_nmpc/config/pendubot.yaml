@@ -27,9 +27,8 @@ recovery:
   settle_time_s: 0.05
 # Online identification and re-planning (dp_nmpc/adapt.py, AdaptationConfig; SI units). After a
 # lost swing-up the controller fits the 12 base parameters to its own logged data and plans a
-# new swing-up for them. Off here; `dp-bringup sim|hardware|benchmark` switch it with --adapt.
+# new swing-up for them. Whether it runs is chosen where the controller is built (--adapt).
 adaptation:
-  enabled: false
   executor: inline
   min_data_s: 4.0
   max_data_s: 30.0
