@@ -61,7 +61,7 @@ def _sim_parser(sub) -> None:
     g2 = p.add_mutually_exclusive_group()
     g2.add_argument("--in-process", dest="in_process", action="store_true", default=True)
     g2.add_argument("--processes", dest="in_process", action="store_false")
-    p.add_argument("--rate", type=float, default=400.0, help="control rate, Hz (plant period)")
+    p.add_argument("--rate", type=float, default=SimOptions.rate_hz, help="control rate, Hz (plant period)")
     p.add_argument("--realtime-priority", type=int, default=50, metavar="N",
                    help="--realtime: SCHED_FIFO priority 1..99 of the plant loop and of every "
                         "control-path executor (the recorder N-10); falls back to nice -10, then "
@@ -81,7 +81,7 @@ def _hardware_parser(sub) -> None:
                    help="booking length, s (0: reference + 1 s; development bookings <= 60 s)")
     p.add_argument("--params", default="", help="controller model YAML (default: shipped cell203)")
     p.add_argument("--reference", default="", help="reference .npz (default: shipped for robot/mode)")
-    p.add_argument("--rate", type=float, default=400.0, help="control rate, Hz")
+    p.add_argument("--rate", type=float, default=SimOptions.rate_hz, help="control rate, Hz")
     p.add_argument("--token-file", default="", help="file holding the user token "
                                                     "(default: $CLOUDPENDULUM_TOKEN)")
     p.add_argument("--fake-client", action="store_true",

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dp_model.robots import ASSIST_LIMIT_NM, get_robot
+from dp_model.robots import ASSIST_LIMIT_NM, CONTROL_PERIOD_S, get_robot
 from dp_msgs_py import topics
 
 PULSE_NM = 0.015
@@ -86,7 +86,7 @@ class SimOptions:
     reference_file: str = ""           # "" = the shipped reference of robot/mode
     disturbances: list[str] = field(default_factory=list)
     lockstep: bool = True
-    rate_hz: float = 400.0
+    rate_hz: float = 1.0 / CONTROL_PERIOD_S
     in_process: bool = True
     bag_dir: Path | None = None
     record: bool = True

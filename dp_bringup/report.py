@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 import dp_model
-from dp_model.robots import get_robot
+from dp_model.robots import CONTROL_PERIOD_S, get_robot
 
 from .bagdata import RunData, read_run
 
@@ -94,7 +94,7 @@ def compute_report(run: RunData, params: dp_model.BaseParams | None = None) -> d
     a, p = robot.active, robot.passive
     names = ("shoulder", "elbow")
     params = params or dp_model.load_params(meta.get("params_file") or dp_model.shipped_params_path())
-    rate = float(meta.get("rate_hz") or 400.0)
+    rate = float(meta.get("rate_hz") or 1.0 / CONTROL_PERIOD_S)
     period = 1.0 / rate
     js, st, cmd, nc = run.joint_states, run.state, run.command, run.nmpc_command
     diag = run.diagnostics
