@@ -55,7 +55,8 @@ class Setting:
             hi = "inf" if self.max is None else f"{self.max:g}"
             parts.append(f"range {'(' if self.min_exclusive else '['}{lo}, {hi}]")
         if self.length is not None:
-            parts.append(f"length {self.length}")
+            lengths = (self.length,) if isinstance(self.length, int) else self.length
+            parts.append("length " + " or ".join(map(str, lengths)))
         if not self.read_only:
             parts.append("changeable at run time")
         return "; ".join(parts)

@@ -142,7 +142,10 @@ def declare_dataclass(node: Node, cls: type[C], prefix: str = "", **overrides: A
                 raise ValueError(f"{node.get_name()}: parameter '{name}': {e}") from None
         v = default if param.type_ == Parameter.Type.NOT_SET else param.value
         values[f.name] = _from_ros(cls, f.name, v)
-    return cls(**values)
+    try:
+        return cls(**values)
+    except ValueError as e:
+        raise ValueError(f"{node.get_name()}: {e}") from e
 
 
 def watch_dataclass(node: Node, cls: type[C], get: Callable[[], C], apply: Callable[[C], None],

@@ -9,7 +9,7 @@ cloudpendulum_bridge:
     experiment_time_s: 20.0    # booked experiment time (development: at most 60 s) [s]; range (0, inf]
     preparation_time_s: 0.0    # organisers' preparation before the experiment [s]; range [0, inf]
     record: true    # record a video (URL in the log and on /safety/status)
-    initial_state: [0.0, 0.0]    # [q1, q2] the preparation moves to; [] = the server's default [rad]; length (0, 2)
+    initial_state: [0.0, 0.0]    # [q1, q2] the preparation moves to; [] = the server's default [rad]; length 0 or 2
     control_period_s: 0.0025    # loop period (400 Hz target) [s]; range (0, 0.5]
     command_timeout_periods: 4.0    # /command older than this (vs the current sample) -> zero torque [periods]; range (0, inf]
     answer_wait_periods: 0.6    # wait up to this part of a period for the /command answering the sample [periods]; range [0, 1]
