@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from dp_hardware_bridge import disturbances
-from dp_model.robots import ASSIST_LIMIT_NM
+from dp_model.robots import ASSIST_LIMIT_NM, CONTROL_PERIOD_S
 from dp_msgs_py import topics
 
 #: Node names, in start order.
@@ -54,7 +54,7 @@ class SimOptions:
     reference_file: str = ""           # "" = the shipped reference of robot/mode
     disturbances: list[str] = field(default_factory=list)
     lockstep: bool = True
-    rate_hz: float = 400.0
+    rate_hz: float = 1.0 / CONTROL_PERIOD_S
     in_process: bool = True
     bag_dir: Path | None = None
     record: bool = True
