@@ -12,15 +12,15 @@ the parameters, so IPOPT converges; with ``max_substep_s = 0`` every measured st
 step (the validation metric).
 
 The per-step work is one CasADi SX function (RK4 step plus forward sensitivities d x / d p)
-compiled with the system C compiler when one is available (``jit``), looped over each window
-with ``mapaccum`` and over windows with ``map``: no Python in the inner loops. Windows are
-grouped into batches of equal padded length (padding steps have h = 0 and weight 0).
+compiled with the system C compiler when one is available (built once into the on-disk cache
+``dp_model.compile_cache``), looped over each window with ``mapaccum`` and over windows with
+``map``: no Python in the inner loops. Windows are grouped into batches of equal padded length
+(padding steps have h = 0 and weight 0).
 """
 
 from __future__ import annotations
 
 import math
-import shutil
 import warnings
 from dataclasses import dataclass
 from functools import cache
@@ -29,7 +29,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from dp_model import NP, NX, rk4_expr, wrap_angle
+from dp_model import NP, NX, compile_cache, rk4_expr, wrap_angle
 from dp_model.dynamics import BufferedFunction
 
 from .trajectory import SysidError, Trajectory
@@ -155,12 +155,10 @@ def build_windows(trajs: list[Trajectory], window_steps: int, min_tail: int = 10
     return WindowSet(window_steps, batches, counts, n_tr, n_cs)
 
 
-def _jit_options() -> dict[str, Any]:
-    if shutil.which("gcc") is None and shutil.which("cc") is None:
-        return {}
-    return {"jit": True, "compiler": "shell", "jit_temp_suffix": True,
-            "jit_options": {"compiler": "gcc" if shutil.which("gcc") else "cc",
-                            "flags": ["-O2"], "verbose": False}}
+#: Compiler flags of the fit's step functions (CasADi's shell JIT compiled them with -O2).
+COMPILE_FLAGS = ("-O2", "-fPIC", "-shared")
+#: Code-generation options: those of CasADi's JIT, so the generated C is the same as its.
+CODEGEN_OPTIONS = {"prefix": "jit"}
 
 
 def _wrap(e: Any) -> Any:
@@ -179,16 +177,18 @@ def _step_syms() -> tuple[Any, ...]:
 
 
 def _functions(*specs: tuple[str, list[Any], list[Any]]) -> tuple[list[ca.Function], bool]:
-    """CasADi Functions (name, inputs, outputs), compiled with the system C compiler when one
-    works (else the virtual machine, with a warning); returns them and whether compiled."""
-    opts = _jit_options()
-    if opts:
-        try:
-            return [ca.Function(n, i, o, opts) for n, i, o in specs], True
-        except RuntimeError as e:                                      # no working compiler
-            warnings.warn(f"dp_sysid: C compilation of the fit functions failed ({e}); "
-                          "using the CasADi virtual machine (slower)", stacklevel=3)
-    return [ca.Function(n, i, o) for n, i, o in specs], False
+    """CasADi Functions (name, inputs, outputs), compiled with the system C compiler into the
+    on-disk cache (``dp_model.compile_cache``; one library per function, built once for all
+    processes and runs) when one works, else the virtual machine with a warning; returns them
+    and whether compiled."""
+    fns = [ca.Function(n, i, o) for n, i, o in specs]
+    try:
+        return [compile_cache.compiled_functions([f], COMPILE_FLAGS, f.name(), CODEGEN_OPTIONS)[0]
+                for f in fns], True
+    except compile_cache.CompileError as e:
+        warnings.warn(f"dp_sysid: C compilation of the fit functions failed ({e}); "
+                      "using the CasADi virtual machine (slower)", stacklevel=3)
+    return fns, False
 
 
 @cache
@@ -220,9 +220,10 @@ def step_functions() -> tuple[ca.Function, ca.Function, bool]:
 
 
 def build_step_functions() -> bool:
-    """Build (JIT-compile) the fit's step functions now; True if compiled.  They are cached per
-    process; the first fit otherwise pays the compilation (about 2.6 s on this machine), which
-    is time a controller identifying its cell online does not have (``dp_nmpc.adapt``)."""
+    """Build (compile, or load from the disk cache) the fit's step functions now; True if
+    compiled.  They are kept per process; the first fit otherwise pays the loading (or, on a
+    cold cache, the compilation), time a controller identifying its cell online does not have
+    (``dp_nmpc.adapt``)."""
     anchor_step_function()
     return step_functions()[2]
 
