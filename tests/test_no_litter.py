@@ -19,7 +19,6 @@ from dp_model import compile_cache
 
 pytestmark = pytest.mark.skipif(compile_cache.find_compiler() is None, reason="no C compiler")
 
-ROOT = Path(__file__).resolve().parents[1]
 LITTER = ("jit_tmp", "tmp_casadi_compiler_shell")
 
 
@@ -164,7 +163,7 @@ def test_cache_dir_overrides(tmp_path, monkeypatch):
 def test_fit_functions_equal_casadis_jit_bit_for_bit(cache, compiles, tmp_path, monkeypatch):
     """The cached step functions compute exactly what CasADi's JIT of the same expressions
     (the former path: -O2 through its shell compiler) computes."""
-    from dp_model import NP, NX
+    from dp_model import NP, NX, load_shipped
     from dp_sysid import objective
     from dp_sysid.objective import ND
 
@@ -193,21 +192,24 @@ def test_fit_functions_equal_casadis_jit_bit_for_bit(cache, compiles, tmp_path, 
                               [xn, ca.jacobian(xn, x) @ S0, r, ca.jacobian(r, x) @ S0], jit),
     }
     rng = np.random.default_rng(3)
-    pv = np.abs(rng.normal(1e-3, 5e-4, NP))
+    p0 = load_shipped().to_vector()
     for _ in range(20):
-        xv, dv, sv = rng.normal(size=NX), rng.normal(size=ND), rng.random(NX)
-        dv[2] = 0.002 * rng.random()
+        pv = p0 * rng.uniform(0.9, 1.1, NP)
+        xv, dv, sv = rng.normal(size=NX) * [3, 3, 10, 10], rng.normal(size=ND), rng.random(NX)
+        dv[0:2] *= 0.1                                              # N m
+        dv[2] = 0.0025 * rng.random()                               # s
         for name, mine, second in (("cost", fc, rng.normal()), ("sens", fs, rng.normal(size=(NX, NP))),
                                    ("anchor", fa, rng.normal(size=(NX, NX)))):
             a = [np.asarray(v) for v in mine(xv, second, dv, pv, sv)]
             b = [np.asarray(v) for v in ref[name](xv, second, dv, pv, sv)]
+            assert all(np.isfinite(u).all() for u in a), name
             assert all(np.array_equal(u, v) for u, v in zip(a, b, strict=True)), name
 
 
 def _run_benchmark(cwd: Path, cache: Path) -> subprocess.CompletedProcess:
-    exe = Path(sys.executable).with_name("dp-bringup")
-    cmd = [str(exe), "benchmark", "--robot", "acrobot", "--cells", "201,203", "--trials", "1",
-           "--duration", "20", "--jobs", "2", "-o", "out", "--quiet"]
+    cmd = [sys.executable, "-m", "dp_bringup.cli", "benchmark", "--robot", "acrobot",
+           "--cells", "201,203", "--trials", "1", "--duration", "20", "--jobs", "2", "-o", "out",
+           "--quiet"]
     env = {**os.environ, "DP_CACHE_DIR": str(cache)}
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=1500)
 
