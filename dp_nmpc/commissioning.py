@@ -5,7 +5,7 @@ if the identified model explains the data clearly better, the re-planned referen
 gravity candidate (``dp_reference.rescale``) tracked by this package's RTI.  ``plan_alternatives``
 plans the other candidates of an adopted identification later.  Both are child-process safe.
 
-Timing (docs/decisions/modelled-compute-time.md): in lock-step simulation a result is adopted
+Timing (docs/decisions/0001-modelled-compute-time.md): in lock-step simulation a result is adopted
 once the simulated time has advanced by the work's *modelled* compute time
 (``compute_time_s``: one figure per work item, stored in ``AdaptationConfig``), never by a
 clock reading, so a seed gives the same trial on any machine and load; the measured CPU time is
@@ -26,6 +26,7 @@ import numpy as np
 
 from dp_model import BaseParams
 from dp_model.robots import PLATFORM_TORQUE_LIMIT_NM
+from dp_model.settings import check_settings, from_mapping, setting
 from dp_reference.rescale import GRAVITY_TERMS, INERTIA_TERMS, Replan, similarity_scales
 
 from .config import NmpcConfig, check_fields
@@ -39,75 +40,67 @@ class AdaptationConfig:
     caller (``factory.build_controller``) decide; False only for a config built in code.
     """
 
-    enabled: bool = False
-    executor: str = "inline"          # inline (lock-step simulation) or process (real time)
-    min_data_s: float = 4.0           # logged moving data needed before identifying
-    max_data_s: float = 30.0          # the most recent data used
-    window_s: float = 0.4             # re-anchored window length (the spec's 80 steps at 5 ms)
-    moving_rad_s: float = 0.5         # a window counts only if some |dq| exceeds this
-    latency_steps: tuple[int, ...] = (1, 2, 3)   # command delays tried, in updates
-    outlier_factor: float = 6.0       # windows with MSE above this x the median are dropped
-    min_improvement: float = 0.5      # adopt only if cost(identified) < this x cost(current) ...
-    min_param_change: float = 0.03    # ... and an inertia or gravity term moved by this much
-    max_adaptations: int = 4          # identifications adopted per run
-    max_identifications: int = 8      # identifications per run (adopted or not)
-    gravity_factors: tuple[float, ...] = (1.0, 1.03, 0.97)   # candidates: P4, P5 x factor
-    switch_after_failures: int = 2    # lost swing-ups in a row before another candidate is tried
-    min_gap_s: float = 10.0           # simulated/real time between two identifications
-    fit_max_iter: int = 30            # IPOPT iterations per fit, no trf fallback
-    max_windows: int = 24             # windows per fit, spread evenly over the log
-    free_anchors: bool = True         # estimate each window's initial state (noisy logged states)
-    free_anchor_delays: int = 2       # delays (best by the anchored fit) refitted with free anchors
-    fit_max_substep_s: float = 0.00084   # RK4 substep of the fit: stable on the stiff friction at rest
-    max_torque_nm: float = 0.145      # cap of the widened NMPC torque bound (platform: 0.15)
-    compensate_latency: bool = True   # the adopted NMPC compensates the identified loop delay
-    replan: str = "simulation"        # simulation (rescale.replan_by_simulation) or ocp (seeded OCP)
-    ocp_max_iter: int = 200           # IPOPT iterations of the seeded swing-up OCP
-    identification_compute_s: float = 3.5   # modelled compute time of one identification, s
-    plan_compute_s: float = 1.1       # ... of one candidate's re-planned reference, s
+    enabled: bool = setting(False, "identify and re-plan online (set where the controller is built)")
+    executor: str = setting("inline", "inline (lock-step simulation) or process (real time)",
+                            choices=("inline", "process"))
+    min_data_s: float = setting(4.0, "logged moving data needed before identifying", unit="s", min=0.0)
+    max_data_s: float = setting(30.0, "the most recent data used", unit="s", min=0.0)
+    window_s: float = setting(0.4, "re-anchored window length (the spec's 80 steps at 5 ms)", unit="s",
+                              min=0.0)
+    moving_rad_s: float = setting(0.5, "a window counts only if some |dq| exceeds this", unit="rad/s",
+                                  min=0.0)
+    latency_steps: tuple[int, ...] = setting(
+        (1, 2, 3), "command delays tried, in updates; not 0: a command computed from sample k acts "
+        "from k + 1 at the earliest", min=0)
+    outlier_factor: float = setting(6.0, "windows with MSE above this x the median are dropped", min=0.0)
+    min_improvement: float = setting(0.5, "adopt only if cost(identified) < this x cost(current) ...",
+                                     min=0.0)
+    min_param_change: float = setting(0.03, "... and an inertia or gravity term moved by this fraction",
+                                      min=0.0)
+    max_adaptations: int = setting(4, "identifications adopted per run", min=0)
+    max_identifications: int = setting(8, "identifications per run, adopted or not (each costs seconds "
+                                       "of work)", min=0)
+    gravity_factors: tuple[float, ...] = setting(
+        (1.0, 1.03, 0.97), "candidates per adopted identification: P4, P5 x factor, each in (0.5, 2)",
+        min=0.5, min_exclusive=True)
+    switch_after_failures: int = setting(2, "lost swing-ups in a row before another candidate is tried",
+                                         min=1)
+    min_gap_s: float = setting(10.0, "simulated/real time between two identifications", unit="s", min=0.0)
+    fit_max_iter: int = setting(30, "IPOPT iterations per fit, no trf fallback", min=0)
+    max_windows: int = setting(24, "windows per fit, spread evenly over the log", min=3)
+    free_anchors: bool = setting(True, "estimate each window's initial state (noisy logged states)")
+    free_anchor_delays: int = setting(2, "delays (best by the anchored fit) refitted with free anchors",
+                                      min=1)
+    fit_max_substep_s: float = setting(0.00084, "RK4 substep of the fit: stable on the stiff friction "
+                                       "at rest", unit="s", min=0.0)
+    max_torque_nm: float = setting(0.145, "cap of the widened NMPC torque bound", unit="N m", min=0.0,
+                                   max=PLATFORM_TORQUE_LIMIT_NM)
+    compensate_latency: bool = setting(True, "the adopted NMPC compensates the identified loop delay")
+    replan: str = setting("simulation", "simulation (rescale.replan_by_simulation) or ocp (seeded OCP)",
+                          choices=("simulation", "ocp"))
+    ocp_max_iter: int = setting(200, "IPOPT iterations of the seeded swing-up OCP", min=0)
+    identification_compute_s: float = setting(3.5, "modelled compute time of one identification "
+                                              "(docs/decisions/0001-modelled-compute-time.md)",
+                                              unit="s", min=0.0)
+    plan_compute_s: float = setting(1.1, "modelled compute time of one candidate's re-planned reference",
+                                    unit="s", min=0.0)
 
     def __post_init__(self) -> None:
-        if self.executor not in ("inline", "process"):
-            raise ValueError("AdaptationConfig.executor must be 'inline' or 'process', "
-                             f"got {self.executor!r}")
-        if self.replan not in ("simulation", "ocp"):
-            raise ValueError(f"AdaptationConfig.replan must be 'simulation' or 'ocp', got {self.replan!r}")
-        for f in fields(self):
+        check_settings(self)
+        for f in fields(self):          # the schema checks ranges; a number must also be finite
             v = getattr(self, f.name)
-            if f.name in ("enabled", "executor", "latency_steps", "replan", "compensate_latency",
-                          "gravity_factors", "free_anchors"):
-                continue
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if f.type in ("int", "float") and not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ValueError(f"AdaptationConfig.{f.name} must be a finite number >= 0, got {v!r}")
         if not self.latency_steps or any(int(k) < 0 for k in self.latency_steps):
             raise ValueError("AdaptationConfig.latency_steps must be a non-empty list of delays >= 0")
         if not self.gravity_factors or not all(0.5 < float(k) < 2.0 for k in self.gravity_factors):
             raise ValueError("AdaptationConfig.gravity_factors must be a non-empty list of factors "
                              f"in (0.5, 2), got {self.gravity_factors!r}")
-        if self.max_windows < 3:
-            raise ValueError(f"AdaptationConfig.max_windows must be >= 3, got {self.max_windows}")
-        if self.free_anchor_delays < 1:
-            raise ValueError("AdaptationConfig.free_anchor_delays must be >= 1, "
-                             f"got {self.free_anchor_delays}")
-        if self.switch_after_failures < 1:
-            raise ValueError("AdaptationConfig.switch_after_failures must be >= 1")
-        if self.max_torque_nm > PLATFORM_TORQUE_LIMIT_NM:
-            raise ValueError("AdaptationConfig.max_torque_nm above the platform's "
-                             f"{PLATFORM_TORQUE_LIMIT_NM} N m")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> AdaptationConfig:
         check_fields(cls, values, "AdaptationConfig: unknown field(s)")
-        v = dict(values)
-        if "latency_steps" in v:
-            v["latency_steps"] = tuple(int(k) for k in v["latency_steps"])
-        if "gravity_factors" in v:
-            v["gravity_factors"] = tuple(float(k) for k in v["gravity_factors"])
-        for k in ("max_adaptations", "max_identifications", "fit_max_iter", "ocp_max_iter",
-                  "switch_after_failures", "max_windows", "free_anchor_delays"):
-            if k in v:
-                v[k] = int(v[k])
-        return cls(**v)
+        return from_mapping(cls, values)
 
     def compute_time_s(self, identifications: int, plans: int) -> float:
         """Modelled compute time of a work item with that many identifications and plans, s."""

@@ -45,7 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from dp_model.robots import PLATFORM_TORQUE_LIMIT_NM, get_robot, wrap_angle
+from dp_model.robots import MAIN_TORQUE_LIMIT_NM, PLATFORM_TORQUE_LIMIT_NM, get_robot, wrap_angle
+from dp_model.settings import check_settings, from_mapping, setting
 from dp_reference.rescale import reference_at
 
 from .config import check_fields
@@ -59,39 +60,50 @@ SWING_UP, HOLD, BRAKE = Mode.SWING_UP, Mode.HOLD, Mode.BRAKE
 class RecoveryConfig:
     """Thresholds and gains of the recovery state machine (SI units: rad, rad/s, s, N m)."""
 
-    torque_limit_nm: float = 0.13        # brake torque bound (main joint), <= deployed bound
-    brake_gain_nm_s: float = 0.01        # k of u_main = -k dq_main
-    hold_q1_tol_rad: float = 0.5         # HOLD lost: wrapped |q1 - pi| beyond this
-    hold_q2_tol_rad: float = 0.6         # HOLD lost: wrapped |q2| beyond this
-    track_pos_tol_rad: float = 0.8       # SWING_UP lost: wrapped position error to the reference
-    track_vel_tol_rad_s: float = 12.0    # SWING_UP lost: velocity error to the reference
-    velocity_guard_rad_s: float = 40.0   # any RTI mode: |dq| beyond this -> BRAKE
-    max_qp_failures: int = 20            # consecutive failed QPs in an RTI mode -> BRAKE
-    settle_pos_rad: float = 0.1          # "hanging": wrapped |q1|, |q2| below this
-    settle_vel_rad_s: float = 0.3        # "at rest": |dq1|, |dq2| below this
-    settle_time_s: float = 0.3           # ... for this long, then SWING_UP
-    min_brake_s: float = 0.0             # stay in BRAKE at least this long
-    counter_pump_amplitude_rad: float = 0.0   # acrobot brake: a of q2* (0: plain damping)
-    counter_pump_velocity_rad_s: float = 2.0  # ... shoulder speed scale of the atan
-    counter_pump_kp_nm_rad: float = 0.03      # ... PD on the elbow: stiffness
-    counter_pump_kd_nm_s: float = 0.002       # ... and damping
-    full_brake_above_rad_s: float = 0.0       # |dq_main| beyond this: full torque against it (0: off)
-    hold_stuck_s: float = 0.0            # HOLD lost: outside the upright box this long (0: off)
-    hold_box_rad: float = 0.2            # ... the box: wrapped |q1 - pi| and |q2| below this
+    torque_limit_nm: float = setting(MAIN_TORQUE_LIMIT_NM, "brake torque bound on the main joint",
+                                     unit="N m", min=0.0, max=PLATFORM_TORQUE_LIMIT_NM)
+    brake_gain_nm_s: float = setting(0.01, "k of the damping brake u_main = -k dq_main", unit="N m s",
+                                     min=0.0)
+    hold_q1_tol_rad: float = setting(0.5, "HOLD lost: wrapped |q1 - pi| beyond this", unit="rad", min=0.0)
+    hold_q2_tol_rad: float = setting(0.6, "HOLD lost: wrapped |q2| beyond this", unit="rad", min=0.0)
+    track_pos_tol_rad: float = setting(0.8, "SWING_UP lost: wrapped position error to the reference "
+                                       "beyond this", unit="rad", min=0.0)
+    track_vel_tol_rad_s: float = setting(12.0, "SWING_UP lost: velocity error to the reference beyond "
+                                         "this", unit="rad/s", min=0.0)
+    velocity_guard_rad_s: float = setting(40.0, "any RTI mode: |dq| beyond this brakes", unit="rad/s",
+                                          min=0.0)
+    max_qp_failures: int = setting(20, "consecutive failed QPs in an RTI mode before braking", min=0)
+    settle_pos_rad: float = setting(0.1, "'hanging': wrapped |q1|, |q2| below this", unit="rad", min=0.0)
+    settle_vel_rad_s: float = setting(0.3, "'at rest': |dq1|, |dq2| below this", unit="rad/s", min=0.0)
+    settle_time_s: float = setting(0.3, "hanging at rest this long, then SWING_UP", unit="s", min=0.0)
+    min_brake_s: float = setting(0.0, "stay in BRAKE at least this long", unit="s", min=0.0)
+    counter_pump_amplitude_rad: float = setting(
+        0.0, "acrobot brake: amplitude a of the elbow target q2* = -a (2/pi) atan(dq1 / v); 0: plain "
+        "damping (docs/decisions/0005-counter-pumping-brake.md)", unit="rad", min=0.0)
+    counter_pump_velocity_rad_s: float = setting(2.0, "counter-pumping: shoulder speed scale v of the "
+                                                 "atan", unit="rad/s", min=0.0)
+    counter_pump_kp_nm_rad: float = setting(0.03, "counter-pumping: stiffness of the elbow's PD",
+                                            unit="N m/rad", min=0.0)
+    counter_pump_kd_nm_s: float = setting(0.002, "counter-pumping: damping of the elbow's PD",
+                                          unit="N m s/rad", min=0.0)
+    full_brake_above_rad_s: float = setting(0.0, "|dq_main| beyond this: full torque against it "
+                                            "(0: off)", unit="rad/s", min=0.0)
+    hold_stuck_s: float = setting(0.0, "HOLD lost: outside the upright box this long (0: off)", unit="s",
+                                  min=0.0)
+    hold_box_rad: float = setting(0.2, "upright box of hold_stuck_s: wrapped |q1 - pi| and |q2| below "
+                                  "this (the organisers' uptime box)", unit="rad", min=0.0)
 
     def __post_init__(self) -> None:
-        for f in fields(self):
+        check_settings(self)
+        for f in fields(self):          # the schema checks ranges; a number must also be finite
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ValueError(f"RecoveryConfig.{f.name} must be a finite number >= 0, got {v!r}")
-        if self.torque_limit_nm > PLATFORM_TORQUE_LIMIT_NM:
-            raise ValueError("RecoveryConfig.torque_limit_nm above the platform's "
-                             f"{PLATFORM_TORQUE_LIMIT_NM} N m")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> RecoveryConfig:
         check_fields(cls, values, "RecoveryConfig: unknown field(s)")
-        return cls(**{k: float(v) if k != "max_qp_failures" else int(v) for k, v in values.items()})
+        return from_mapping(cls, values)
 
 
 class RecoveringController(ControllerBase):
