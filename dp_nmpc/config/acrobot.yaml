@@ -34,9 +34,6 @@ recovery:
   # platform's 50 rad/s is thin on that cell.
   velocity_guard_rad_s: 35.0
   counter_pump_amplitude_rad: 1.0
-  counter_pump_velocity_rad_s: 2.0
-  counter_pump_kp_nm_rad: 0.03
-  counter_pump_kd_nm_s: 0.002
   # Above 25 rad/s on the elbow the brake opposes it with full torque (a reset released near
   # upright made the elbow whip to 48.4 rad/s under the counter-pumping PD alone).
   full_brake_above_rad_s: 25.0
@@ -59,20 +56,6 @@ recovery:
   hold_q1_tol_rad: 1.2
   hold_q2_tol_rad: 3.2
   hold_stuck_s: 1.0
-  hold_box_rad: 0.2
-# Online identification and re-planning (dp_nmpc/adaptive.py, commissioning.AdaptationConfig; SI units). After a
-# lost swing-up the controller fits the 12 base parameters to its own logged data and plans a
-# new swing-up for them. Whether it runs is chosen where the controller is built (--adapt).
-adaptation:
-  executor: inline
-  min_data_s: 4.0
-  max_data_s: 30.0
-  window_s: 0.4
-  # Command delays tried, in updates. Not 0: a command computed from sample k acts from k + 1
-  # at the earliest; 0 never won on the right cell, and its fits are the slow ones.
-  latency_steps: [1, 2, 3]
-  min_improvement: 0.5
-  max_adaptations: 4
-  max_identifications: 8   # each costs seconds of work; aio3 resets every 4 s would retrigger it
-  gravity_factors: [1.0, 1.03, 0.97]   # candidates per adopted identification (see AdaptationConfig)
-  switch_after_failures: 2
+# Online identification and re-planning (dp_nmpc/adaptive.py): every setting at the default of
+# dp_nmpc.commissioning.AdaptationConfig; an `adaptation:` section would hold only overrides.
+# Whether it runs is chosen where the controller is built (--adapt).

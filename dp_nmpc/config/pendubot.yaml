@@ -25,19 +25,6 @@ recovery:
   settle_pos_rad: 0.3
   settle_vel_rad_s: 1.0
   settle_time_s: 0.05
-# Online identification and re-planning (dp_nmpc/adaptive.py, commissioning.AdaptationConfig; SI units). After a
-# lost swing-up the controller fits the 12 base parameters to its own logged data and plans a
-# new swing-up for them. Whether it runs is chosen where the controller is built (--adapt).
-adaptation:
-  executor: inline
-  min_data_s: 4.0
-  max_data_s: 30.0
-  window_s: 0.4
-  # Command delays tried, in updates. Not 0: a command computed from sample k acts from k + 1
-  # at the earliest; 0 never won on the right cell, and its fits are the slow ones.
-  latency_steps: [1, 2, 3]
-  min_improvement: 0.5
-  max_adaptations: 4
-  max_identifications: 8   # each costs seconds of work; aio3 resets every 4 s would retrigger it
-  gravity_factors: [1.0, 1.03, 0.97]   # candidates per adopted identification (see AdaptationConfig)
-  switch_after_failures: 2
+# Online identification and re-planning (dp_nmpc/adaptive.py): every setting at the default of
+# dp_nmpc.commissioning.AdaptationConfig; an `adaptation:` section would hold only overrides.
+# Whether it runs is chosen where the controller is built (--adapt).
