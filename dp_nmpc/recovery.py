@@ -21,13 +21,11 @@ computes the command:
     ``counter_pump_amplitude_rad`` > 0 the acrobot's elbow instead tracks, by PD,
     ``q2* = -a (2/pi) atan(dq1 / counter_pump_velocity_rad_s)``: Spong's swing-up pumping with
     the sign reversed, so the elbow's motion takes energy out of the passive shoulder's swing
-    (measured: hanging at rest after 2.9 s instead of 7.0 s on average over cells 201-204 and
-    three release states; ``tests/test_recovery.py`` checks it settles faster than damping).
-    When
-    the state has stayed near hanging at rest (wrapped |q1|, |q2| < ``settle_pos_rad``,
-    |dq| < ``settle_vel_rad_s``) for ``settle_time_s``, the RTI is ``reset()`` and -> ``SWING_UP``
-    from the start of the reference.  Hanging at q1 = 2 pi k is fine: the RTI moves measured
-    angles onto the branch of its iterate.
+    (docs/decisions/0005-counter-pumping-brake.md; ``tests/test_recovery.py`` checks it settles
+    faster than damping).  When the state has stayed near hanging at rest (wrapped |q1|, |q2|
+    < ``settle_pos_rad``, |dq| < ``settle_vel_rad_s``) for ``settle_time_s``, the RTI is
+    ``reset()`` and -> ``SWING_UP`` from the start of the reference.  Hanging at q1 = 2 pi k is
+    fine: the RTI moves measured angles onto the branch of its iterate.
 
 In every RTI mode a velocity guard (|dq| > ``velocity_guard_rad_s``) and ``max_qp_failures``
 consecutive failed QPs also switch to ``BRAKE``.  A non-finite state gives a zero command and no
