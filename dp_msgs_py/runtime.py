@@ -300,8 +300,8 @@ class CpuSteal:
     hypervisor while the block ran (so far, if still open), from ``/proc/stat`` (None where it
     cannot be read, e.g. not Linux).
 
-    A real-time run in a virtual machine whose host takes 20-35 % of the CPU (measured on this
-    machine's host on a busy day) misses its deadlines at any guest priority.
+    A real-time run in a virtual machine whose host takes a large share of the CPU misses its
+    deadlines at any guest priority (docs/decisions/0014-cpu-steal.md).
     """
 
     def __init__(self, path: str = "/proc/stat") -> None:

@@ -22,8 +22,8 @@ log line naming the field, and the node then publishes nothing at all. An accept
 builds the ``RtiController`` once (compiling or loading the cached .so; seconds the first time).
 The ``/nmpc/command`` publisher is created only then, so its appearance in the graph means "the
 controller is ready": the CloudPendulum bridge (``require_publishers``) books the cell only
-after it, and the build does not compete with a running control loop for the CPU (it took
-1.1 s and starved the estimator in a real-time dry run of 2026-12-13 that booked earlier).
+after it, and the build does not compete with a running control loop for the CPU
+(docs/decisions/0013-controller-before-booking.md).
 
 Per /state (lock-step contract: every output carries the /state stamp):
 ``feedback`` -> publish ``/nmpc/command`` -> publish ``/nmpc/diagnostics`` -> ``prepare``.

@@ -123,7 +123,7 @@ def generate_defaults(params_file: str | Path | None = None, out_dir: str | Path
             cfg = config or load_ocp_config()
             if seed is None and 0 < cfg.seed_substeps < cfg.rk4_substeps:
                 # The cheap coarse-step OCP converges from the cold-start chain; its solution
-                # seeds the fine one (measured: lower-cost optima than a cold fine solve).
+                # seeds the fine one (it reaches lower-cost optima than a cold fine solve).
                 coarse = replace(cfg, rk4_substeps=cfg.seed_substeps)
                 log(f"[dp-reference] {robot}/{mode}: seeding with {cfg.seed_substeps} RK4 substep(s)")
                 cref = generate(robot, mode, params_file, None, coarse, None, print_level, log)

@@ -142,10 +142,8 @@ class OcpSolution:
 
 
 # Bounded: one solver per (structure, n, IPOPT options) holds the expanded SX graph and exact
-# Hessian of n nodes x 8 RK4 substeps, about 0.8 GB and 14 s to build at n = 150 (measured:
-# max RSS 4.85 GB after 3 pendubot OCPs with both solvers). Unbounded, a T search of a hard
-# parameter set grew past 15 GB. Solvers are built on first use (most solves never need the
-# cold one), and at most four are kept.
+# Hessian, close to a gigabyte each; built on first use, at most four kept
+# (docs/decisions/0015-ocp-solver-cache.md).
 @lru_cache(maxsize=4)
 def _solver(robot: str, compliant: bool, n: int, dt: float, r_ref: tuple[float, float],
             substeps: int, max_iter: int, tol: float, constr_viol_tol: float, print_level: int,

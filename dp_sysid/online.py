@@ -99,11 +99,9 @@ def identify(t: np.ndarray, x: np.ndarray, u: np.ndarray, current: BaseParams,
         fits.append((r.cost, int(shift), r.params, wins))
     fits.sort(key=lambda f: f[0])
     if cfg.free_anchors:
-        # Free anchors cost ~10x an anchored fit, so only the ``free_anchor_delays`` best delays
-        # by the anchored cost get one. Not just the best: that picked 2 instead of 3 updates on
-        # a cell-204 pendubot log (4.9 % P2 error; 3 was second). Each starts from its anchored
-        # fit: from the controller's model the free-anchor fit can end in a local minimum (a
-        # cell-202 acrobot log: cost 8.3 at the true delay against 0.23 at a wrong one).
+        # Free anchors cost ~10x an anchored fit: only the ``free_anchor_delays`` best delays by
+        # the anchored cost get one (the best alone can be the wrong delay), each started from its
+        # anchored fit (docs/decisions/0016-free-anchor-delays.md).
         best = fits[:config.free_anchor_delays]
         refined = [fit(wins, p0, cfg, progress=False) for _, _, p0, wins in best]
         fits = sorted(((r.cost, shift, r.params, wins) for r, (_, shift, _, wins)

@@ -12,7 +12,7 @@ free_anchors: false       # false: each window starts at the measured state (the
                           # residual (variable projection, dp_sysid.objective.Objective): removes
                           # the drift a noisy start velocity causes (errors in variables)
 anchor_iterations: 2      # free anchors: Gauss-Newton iterations on the initial states per cost
-                          # evaluation (warm-started; 4 gave the same fit, 40 % slower)
+                          # evaluation (warm-started; more gave the same fit, slower: decision 0017)
 min_tail_steps: 10        # a trajectory's last partial window is kept if it has this many steps
 max_substep_s: 0.0025     # measured steps longer than this are split into equal RK4 substeps
                           # (same torque; residuals only at the end of the measured step). The
@@ -35,10 +35,8 @@ refine_rounds: 3          # IRLS rounds (refine_objective: rmse)
 refine_max_iter: 30       # IPOPT iterations of stage 2 (per IRLS round)
 refine_max_substep_s: 0.0025
 refine_solvers: [ipopt, trf]  # stage 2 runs once per solver from the stage-1 result; each result
-                              # is a candidate for `select`. The full-rollout objective has shallow
-                              # local minima near the stage-1 result: on cell 202 IPOPT stops at
-                              # stage-2 cost 25.857 (training score 4.501 deg), trf reaches 25.842
-                              # (4.494 deg) from the same point
+                              # is a candidate for `select`: the full-rollout objective has shallow
+                              # local minima near the stage-1 result (decision 0018)
 solver: ipopt             # ipopt or trf (scipy least_squares)
 fallback: true            # run trf when IPOPT fails (error status or no decrease)
 max_iter: 100             # IPOPT iterations of stage 1
@@ -60,9 +58,7 @@ link1_length_m: 0.05      # Gaussian prior on the shoulder-to-elbow axis distanc
                           # both stages: one residual (g P2 / P5 - l1) / link1_length_sd_m. 0.05 m
                           # is the CloudPendulum's link length (organisers' tutorials
                           # cloudpendulum/dp_sysid and dp_fwd_inv_dynamics: length [0.05, 0.05]).
-                          # Without it P2 is fixed by the fastest data only: on cell 202 the fit
-                          # without the aborted 37-rad/s free_04 gives l1 = 43.7 mm, with it
-                          # 50.5 mm, and free_03's rollout error doubles. null: no prior
-link1_length_sd_m: 0.0005 # 0.5 mm: the prior is much tighter than the data along P2 (jackknife
-                          # standard error of P2 12-20 %, i.e. 6-10 mm of l1)
+                          # Without it P2 is fixed by the fastest data only (decision 0019).
+                          # null: no prior
+link1_length_sd_m: 0.0005 # 0.5 mm: the prior is much tighter than the data along P2 (decision 0019)
 print_level: 5            # IPOPT verbosity (0 = silent)
