@@ -13,7 +13,8 @@ context is still valid (so a torque-owning node can publish zero first).
 CloudPendulum bridge's loop thread; on a machine shared with CPU-heavy work a normal-priority
 200-400 Hz Python loop waits milliseconds for a core), ``restore_thread_priority`` undoes it.
 ``GcControl`` keeps the garbage collector out of a real-time loop (freeze + disable, collect
-the young generations when the loop is idle; a full collection costs 7-10 ms on this machine).
+the young generations when the loop is idle; a full collection costs several control periods,
+docs/decisions/0020-gc-off-the-control-path.md).
 ``CpuSteal`` measures the share of CPU time a virtual machine's host gave to other guests
 over a span (``/proc/stat`` "steal"): no thread priority inside the guest gets that time back.
 """

@@ -42,8 +42,9 @@ QP this feedback solved (run after the previous update), so ``solve_time_s`` = t
 reference index is in the upright hold (with ``recovery``: the recovery mode code, 2 = braking).
 
 Garbage collection: automatic GC is disabled and the heap frozen once the controller is built
-(GC pauses are 7-10 ms on this machine); generation 0 is collected after ``prepare`` when it has
-grown, which is off the measurement-to-command path.
+(a GC pause costs several control periods: docs/decisions/0020-gc-off-the-control-path.md);
+generation 0 is collected after ``prepare`` when it has grown, which is off the
+measurement-to-command path.
 """
 
 from __future__ import annotations

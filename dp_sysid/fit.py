@@ -14,10 +14,9 @@ windows of ``refine_window_steps`` steps (the default is longer than any traject
 window per trajectory, i.e. full open-loop rollouts, angle residuals only, each trajectory
 weighted alike), which weights the long-horizon error that the 80-step windows only see in
 pieces. The full-rollout objective is not convex: it has several shallow local minima close to
-the stage-1 result (on the cell-202 data IPOPT from the stage-1 result stops in one with stage-2
-cost 25.857, trf reaches 25.842 from the same point, and log-normal perturbations of the start
-land in either). Stage 2 therefore runs once per solver in ``refine_solvers`` (IPOPT, trf) from
-the stage-1 result, and each run is a candidate for the training-score selection below.
+the stage-1 result (docs/decisions/0018-stage2-two-solvers.md). Stage 2 therefore runs once
+per solver in ``refine_solvers`` (IPOPT, trf) from the stage-1 result, and each run is a
+candidate for the training-score selection below.
 
 ``free_anchors`` (off by default, on in the controller's online identification): each stage-1
 window's initial state is estimated with the parameters, the measured state being one more
@@ -28,10 +27,8 @@ log, the largest P1..P6 error is 1.0 % anchored and 0.005 % with free anchors
 
 ``link1_length_m`` (0.05 m in the shipped config, off in ``FitConfig()``): a Gaussian prior on
 the link-1 length l1 = g P2 / P5 (``objective.LinkLengthPrior``), one more residual in both
-stages. The data fix P2 only through the fastest motion. On cell 202 without the aborted
-37-rad/s free swing the fit gives l1 = 43.7 mm and free_03's rollout error doubles; with it
-the fit gives 50.5 mm. With the prior, the jackknife standard error of P2 drops from 20 % to
-4 % (``benchmarks/sysid_fit.py --authors-14 --jackknife``).
+stages. The data fix P2 only through the fastest motion; the prior keeps l1 near the drawing's
+value without them (docs/decisions/0019-link1-length-prior.md).
 
 The fit uses the hardware velocities advanced by ``velocity_lag_s`` (they lag the true ones by
 about 3 ms); the training score below uses the recordings as they are.
