@@ -38,13 +38,15 @@ def case_spec(name: str, cells: dict[int, dict]) -> dict:
     return cells[int(name)]
 
 
-def run_case(robot: str, spec: dict, seeds: int, nmpc: dict) -> tuple[int, int, list[str]]:
+def run_case(robot: str, spec: dict, seeds: int, nmpc: dict, recovery: dict | None = None
+             ) -> tuple[int, int, list[str]]:
     """(successes, runs, failure reasons) over ``seeds`` plant seeds."""
     plant_params = cell_params(0, spec)
     ok, why = 0, []
     for seed in range(seeds):
         plant = SimPlant(SimPlantConfig(robot=robot, seed=seed, **(spec.get("plant") or {})), plant_params)
-        ctrl = build_controller(robot, "compliant", dp_model.load_shipped(), nmpc=nmpc)
+        ctrl = build_controller(robot, "compliant", dp_model.load_shipped(), nmpc=nmpc,
+                                recovery=recovery or {})
         duration = ctrl.hold_start * ctrl.rti.dt + 3.0
         log = run_closed_loop(plant, ctrl, duration, VelocityEstimator(EstimatorConfig()))
         e1, e2 = log.final_error()
@@ -63,6 +65,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--cases", nargs="+", default=DEFAULT_CASES)
     ap.add_argument("--nmpc", default="{}", help="JSON object of NmpcConfig overrides")
+    ap.add_argument("--recovery", default="{}", help="JSON object of RecoveryConfig overrides")
     ap.add_argument("--verbose", action="store_true", help="print each failure's reason")
     a = ap.parse_args()
     nmpc = json.loads(a.nmpc)
@@ -74,7 +77,7 @@ def main() -> None:
         row = f"{name:<13}"
         for robot in a.robot:
             try:
-                ok, n, why = run_case(robot, case_spec(name, cells), a.seeds, nmpc)
+                ok, n, why = run_case(robot, case_spec(name, cells), a.seeds, nmpc, json.loads(a.recovery))
             except CellUnavailable as e:
                 row += f"{'n/a':>12}"
                 print(f"  ({e})")
