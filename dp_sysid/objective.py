@@ -37,6 +37,8 @@ from .trajectory import SysidError, Trajectory
 #: Rows of the per-step data matrix: tau1, tau2, h, y (4: measured state after the step) and
 #: w (4: residual weights of q1, q2, dq1, dq2; 0 at substeps that do not end a measured step).
 ND = 11
+#: Inputs of the window functions: initial states, data, parameters, residual scale.
+_IN = ["x0", "data", "p", "scale"]
 #: Padded window lengths are rounded up to a multiple of this (fewer distinct batch shapes).
 PAD_QUANTUM = 32
 
@@ -237,8 +239,8 @@ class _BatchEval:
         pr, sr = ca.repmat(p, 1, L), ca.repmat(s, 1, L)
         _, c = fc.mapaccum("sysid_cost_acc", L, [0, 1], [0, 1])(x0, 0, d, pr, sr)
         _, _, r, J = fs.mapaccum("sysid_sens_acc", L, [0, 1], [0, 1])(x0, ca.MX.zeros(NX, NP), d, pr, sr)
-        wc = ca.Function("sysid_cost_win", [x0, d, p, s], [c[:, -1]])
-        ws = ca.Function("sysid_sens_win", [x0, d, p, s], [r, J])
+        wc = ca.Function("sysid_cost_win", [x0, d, p, s], [c[:, -1]], _IN, ["cost"])
+        ws = ca.Function("sysid_sens_win", [x0, d, p, s], [r, J], _IN, ["r", "J"])
         self.cost_fn = BufferedFunction(wc.map("sysid_cost_wins", "serial", nw, [2, 3], []))
         self.sens_fn = BufferedFunction(ws.map("sysid_sens_wins", "serial", nw, [2, 3], []))
         self._anchor: BufferedFunction | None = None
@@ -249,15 +251,15 @@ class _BatchEval:
         self.data = data
         for f in (self.cost_fn, self.sens_fn, self._anchor):
             if f is not None:
-                f.inputs[0][...] = self.batch.x0.ravel(order="F")
-                f.inputs[1][...] = data.ravel(order="F")
+                f.input("x0")[...] = self.batch.x0.ravel(order="F")
+                f.input("data")[...] = data.ravel(order="F")
         self.keep = np.any(data[7:11] > 0, axis=0)
 
     def set_x0(self, x0: np.ndarray) -> None:
         self.batch.x0[...] = x0
         for f in (self.cost_fn, self.sens_fn, self._anchor):
             if f is not None:
-                f.inputs[0][...] = x0.ravel(order="F")
+                f.input("x0")[...] = x0.ravel(order="F")
 
     def anchor_sens(self, p: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r (nw, L, 4), J0 (nw, L, 4, 4)): every compute step's residuals (0 where not kept) and
@@ -271,25 +273,25 @@ class _BatchEval:
             s_ = ca.MX.sym("s", NX)
             _, _, r, J = fa.mapaccum("sysid_anchor_acc", L, [0, 1], [0, 1])(
                 x0, ca.MX.eye(NX), d, ca.repmat(p_, 1, L), ca.repmat(s_, 1, L))
-            wa = ca.Function("sysid_anchor_win", [x0, d, p_, s_], [r, J])
+            wa = ca.Function("sysid_anchor_win", [x0, d, p_, s_], [r, J], _IN, ["r", "J0"])
             self._anchor = BufferedFunction(wa.map("sysid_anchor_wins", "serial", nw, [2, 3], []))
             self.set_data(self.data)
         f = self._anchor
-        f.inputs[2][...] = p
-        f.inputs[3][...] = s
+        f.input("p")[...] = p
+        f.input("scale")[...] = s
         f()
         L, nw = self.batch.length, self.batch.n_windows
-        r = f.outputs[0].reshape(nw, L, NX)                       # column-major (4, nw L)
-        J = f.outputs[1].reshape(nw, L, NX, NX).transpose(0, 1, 3, 2)  # (4, 4 nw L) -> [w, j, i, k]
+        r = f.output("r").reshape(nw, L, NX)                       # column-major (4, nw L)
+        J = f.output("J0").reshape(nw, L, NX, NX).transpose(0, 1, 3, 2)  # (4, 4 nw L) -> [w, j, i, k]
         return r, J
 
     def window_costs(self, p: np.ndarray, s: np.ndarray) -> np.ndarray:
         """(nw,) sum of squared residuals of each window."""
         f = self.cost_fn
-        f.inputs[2][...] = p
-        f.inputs[3][...] = s
+        f.input("p")[...] = p
+        f.input("scale")[...] = s
         f()
-        return f.outputs[0].reshape(-1)
+        return f.output("cost").reshape(-1)
 
     def cost(self, p: np.ndarray, s: np.ndarray) -> float:
         return float(self.window_costs(p, s).sum())
@@ -297,11 +299,11 @@ class _BatchEval:
     def sens(self, p: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r (m, 4), A (m, 12, 4)) at the kept steps: A[j, k, i] = d r_i(step j) / d p_k."""
         f = self.sens_fn
-        f.inputs[2][...] = p
-        f.inputs[3][...] = s
+        f.input("p")[...] = p
+        f.input("scale")[...] = s
         f()
-        r = f.outputs[0].reshape(-1, NX)[self.keep]
-        A = f.outputs[1].reshape(-1, NP, NX)[self.keep]
+        r = f.output("r").reshape(-1, NX)[self.keep]
+        A = f.output("J").reshape(-1, NP, NX)[self.keep]
         return r, A
 
 
