@@ -22,8 +22,9 @@ sys.path.insert(0, str(ROOT))
 
 from dp_estimator import EstimatorConfig, VelocityEstimator  # noqa: E402
 from dp_estimator.evaluation import iter_recordings, replay, velocity_p95  # noqa: E402
+from dp_sysid.recordings import cell_dir  # noqa: E402
 
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "cloudpendulum" / "cell202"
+DEFAULT_DATA = cell_dir(202)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,7 +13,6 @@ Usage: .venv/bin/python benchmarks/sysid_fit.py [--data DIR] [--out params.yaml]
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from dataclasses import replace
@@ -21,16 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
-from dp_model import PARAM_NAMES, BaseParams, load_shipped
+from dp_model import load_shipped
 from dp_sysid.bags import read_trajectory, write_trajectory
 from dp_sysid.config import load_fit_config
 from dp_sysid.fit import fit
 from dp_sysid.npz import load_archive
 from dp_sysid.objective import link1_length_m
+from dp_sysid.recordings import cell_dir
 from dp_sysid.uncertainty import jackknife, perturbed_rollout_rmse
 from dp_sysid.validate import validate_trajectory
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "cloudpendulum" / "cell202"
+DATA = cell_dir(202)
 VALID = ("free_03_free_q1=1.9", "exc_09_oid_hi_long_09")
 #: The authors' 14 training sets leave out the aborted free_04 too (17 - 2 - 1; their 10,586
 #: fitting transitions are exactly the other 14 sets'). We keep it (samples up to the abort);
@@ -58,8 +58,7 @@ def main() -> None:
                     "shipped config's 0.05; 0: none)")
     args = ap.parse_args()
     data = Path(args.data)
-    authors_doc = json.loads(next(data.glob("identified_params_202_fit_*.json")).read_text())
-    authors = BaseParams(**{n: authors_doc[n] for n in PARAM_NAMES})
+    authors = load_shipped("cell202")       # the authors' fit, shipped (provenance in the file)
     with tempfile.TemporaryDirectory() as tmp:
         for f in sorted(data.glob("system_id_data_202_*.npz")):
             for tr in load_archive(f):

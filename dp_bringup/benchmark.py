@@ -52,7 +52,7 @@ _FRICTION = ("b1", "b2", "cf1", "cf2", "d1", "d2")
 
 
 class CellUnavailable(RuntimeError):
-    """A cell's plant parameters are not available (e.g. the cell-202 fit outside the repo)."""
+    """A cell's plant parameters are not available (a ``params`` path in cells.yaml that is absent)."""
 
 
 # ---------------------------------------------------------------- protocol
@@ -124,8 +124,8 @@ def cell_params(cell: int, spec: dict[str, Any]) -> Any:
     import dp_model
 
     src = str(spec.get("params", "shipped"))
-    if src == "shipped":
-        p = dp_model.load_shipped()
+    if src == "shipped" or src.startswith("shipped:"):
+        p = dp_model.load_shipped(src.partition(":")[2] or "cell203")
     else:
         path = (REPO_ROOT / src).resolve()
         if not path.is_file():

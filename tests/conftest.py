@@ -1,4 +1,4 @@
-"""Shared fixtures: an isolated in-process ROS context, paths to shared data."""
+"""Shared fixtures: an isolated in-process ROS context, the recordings' folder, test layers."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
+from dp_sysid.recordings import cell_dir, missing_reason
+
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
-CELL202 = SHARED / "data" / "cloudpendulum" / "cell202"
 # Above this share of CPU time taken by the VM's host, a failed real-time test is skipped as
 # "not a real-time run".  Quiet days measure 0-1 %; the busy day that prompted this, 22-35 %
 # (the bridge loop at SCHED_FIFO 50 then started up to 83 ms late).
@@ -35,10 +35,12 @@ def ros():
 
 
 def need_cell202() -> Path:
-    """The cell-202 recordings, or skip with the reason."""
-    if not CELL202.is_dir():
-        pytest.skip(f"real CloudPendulum data not found at {CELL202} (shared/ is absent)")
-    return CELL202
+    """The cell-202 recordings (``dp_sysid.recordings``), or skip naming the missing path."""
+    folder = cell_dir(202)
+    reason = missing_reason(folder)
+    if reason is not None:
+        pytest.skip(reason)
+    return folder
 
 
 @contextlib.contextmanager

@@ -60,10 +60,18 @@ def test_cells():
     assert p204.P6 == pytest.approx(0.9 * p203.P6) and p204.P5 == pytest.approx(1.1 * p203.P5)
 
 
-def test_cell202_missing_is_skipped(monkeypatch, tmp_path):
+def test_cell202_is_the_shipped_authors_fit_and_needs_no_shared_data(monkeypatch, tmp_path):
+    monkeypatch.setattr(bm, "REPO_ROOT", tmp_path / "repo")    # nothing beside the package
+    p202 = bm.cell_params(202, bm.load_cells()[202])
+    assert p202 == dp_model.load_shipped("cell202")
+    assert p202.P1 == 0.0007466478088077695 and p202.d2 == 1.1266104422919006e-08   # the JSON's values
+    assert p202.provenance["repository"] == "Sichen-L/cloudpendulum"
+
+
+def test_cell_with_missing_params_file_is_unavailable(monkeypatch, tmp_path):
     monkeypatch.setattr(bm, "REPO_ROOT", tmp_path / "repo")
     with pytest.raises(bm.CellUnavailable, match="not found"):
-        bm.cell_params(202, bm.load_cells()[202])
+        bm.cell_params(205, {"params": "no/such/fit.json"})
 
 
 def test_uptime_and_recovery_on_synthetic_data():

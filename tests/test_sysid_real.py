@@ -32,8 +32,16 @@ def bags(tmp_path_factory):
 
 
 def _authors() -> BaseParams:
+    return load_shipped("cell202")
+
+
+def test_shipped_cell202_is_the_authors_json():
     doc = json.loads(next(need_cell202().glob("identified_params_202_fit_*.json")).read_text())
-    return BaseParams(**{n: doc[n] for n in PARAM_NAMES})
+    assert _authors() == BaseParams(**{n: doc[n] for n in PARAM_NAMES})
+    prov = _authors().provenance
+    assert prov["source"].startswith(next(need_cell202().glob("identified_params_202_fit_*.json")).name)
+    for k, v in doc["_meta"]["valid_rmse_deg"].items():
+        assert prov["validation"][k]["identified_rmse_q1_q2_deg"] == v["identified"]
 
 
 def test_import_layout(bags):
