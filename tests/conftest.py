@@ -16,10 +16,24 @@ ROOT = Path(__file__).resolve().parents[1]
 # "not a real-time run".  Quiet days measure 0-1 %; the busy day that prompted this, 22-35 %
 # (the bridge loop at SCHED_FIFO 50 then started up to 83 ms late).
 MAX_HOST_STEAL = 0.05
+#: Test layers (pyproject markers): each test has at least one; ``unit`` excludes the others.
+LAYERS = ("unit", "closed_loop", "ros", "realtime")
 
 # Nodes sharing a Context talk without discovery; nothing leaves the machine.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "OFF"
 os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Refuse a test without a layer marker, or marked ``unit`` and a slower layer too."""
+    bad = []
+    for item in items:
+        layers = {m.name for m in item.iter_markers()} & set(LAYERS)
+        if not layers or ("unit" in layers and len(layers) > 1):
+            bad.append(f"{item.nodeid} ({', '.join(sorted(layers)) or 'no layer'})")
+    if bad:
+        raise pytest.UsageError(f"tests need exactly one of unit or some of {', '.join(LAYERS[1:])} "
+                                f"(pytestmark or @pytest.mark.<layer>): " + "; ".join(bad))
 
 
 @pytest.fixture

@@ -39,6 +39,8 @@ from dp_reference.reference_file import load_shipped_reference
 from dp_reference.rescale import scaled_reference, similarity_scales
 from dp_sysid.online import identify
 
+pytestmark = pytest.mark.closed_loop
+
 P203 = dp_model.load_shipped()
 NMPC_PENDUBOT = load_config("pendubot", "compliant")
 
@@ -228,6 +230,7 @@ def test_bad_adaptation_settings_name_file_and_field(tmp_path: Path):
     assert load_adaptation_config("acrobot").enabled is False          # shipped: off unless asked
 
 
+@pytest.mark.ros
 def test_graph_with_adaptation_on_a_cell_202_plant(tmp_path: Path):
     """dp-bringup sim --adapt: the node graph (in-process, lock-step) on a cell-202 plant; the
     adaptation is published on /controller/mode, recorded, and the run ends upright."""

@@ -15,6 +15,7 @@ from dp_bringup.cli import main as cli_main
 from dp_hardware_bridge.sim_plant import parse_disturbances
 
 
+@pytest.mark.unit
 def test_default_protocol_schedule():
     prot = bm.load_protocol("default")
     for seed in range(20):
@@ -38,6 +39,7 @@ def test_default_protocol_schedule():
     assert len(bm.make_disturbances(prot, 60.0, "pendubot", np.random.SeedSequence(3))) == 2
 
 
+@pytest.mark.unit
 def test_aio3_protocol_scaled():
     prot = bm.load_protocol("aio3")
     d60 = bm.make_disturbances(prot, 60.0, "acrobot", np.random.SeedSequence(0))
@@ -48,6 +50,7 @@ def test_aio3_protocol_scaled():
     assert np.all(np.abs(t - 3.75 * np.arange(1, 16)) <= 1.0 + 1e-9)
 
 
+@pytest.mark.unit
 def test_cells():
     cells = bm.load_cells()
     assert sorted(cells) == [201, 202, 203, 204]
@@ -60,6 +63,7 @@ def test_cells():
     assert p204.P6 == pytest.approx(0.9 * p203.P6) and p204.P5 == pytest.approx(1.1 * p203.P5)
 
 
+@pytest.mark.unit
 def test_cell202_is_the_shipped_authors_fit_and_needs_no_shared_data(monkeypatch, tmp_path):
     monkeypatch.setattr(bm, "REPO_ROOT", tmp_path / "repo")    # nothing beside the package
     p202 = bm.cell_params(202, bm.load_cells()[202])
@@ -68,12 +72,14 @@ def test_cell202_is_the_shipped_authors_fit_and_needs_no_shared_data(monkeypatch
     assert p202.provenance["repository"] == "Sichen-L/cloudpendulum"
 
 
+@pytest.mark.unit
 def test_cell_with_missing_params_file_is_unavailable(monkeypatch, tmp_path):
     monkeypatch.setattr(bm, "REPO_ROOT", tmp_path / "repo")
     with pytest.raises(bm.CellUnavailable, match="not found"):
         bm.cell_params(205, {"params": "no/such/fit.json"})
 
 
+@pytest.mark.unit
 def test_uptime_and_recovery_on_synthetic_data():
     t = np.arange(0, 10, 0.01)
     q = np.zeros((t.size, 2))
@@ -86,6 +92,7 @@ def test_uptime_and_recovery_on_synthetic_data():
     assert r[0]["recovery_s"] == pytest.approx(1.0) and r[0]["was_upright"]
 
 
+@pytest.mark.unit
 def test_table_counts_a_trial_that_raised():
     """A trial whose controller raised is not scored, and the table says so (not 'FAILED 0')."""
     ok = {"name": "acrobot_204_1", "robot": "acrobot", "cell": 204, "uptime_s": 150.0,
@@ -108,6 +115,7 @@ def _independent_uptime(npz) -> float:
     return float(dt[(np.abs(d1) < 0.2) & (np.abs(d2) < 0.2)].sum())
 
 
+@pytest.mark.closed_loop
 def test_benchmark_cli_60s_one_trial(tmp_path):
     out = tmp_path / "bench"
     rc = cli_main(["benchmark", "--robot", "pendubot", "--cells", "203", "--trials", "1",

@@ -50,6 +50,8 @@ def nominal(request, tmp_path_factory):
     return request.param, _run(tmp_path_factory.mktemp(f"run_{request.param}"), request.param)
 
 
+@pytest.mark.ros
+@pytest.mark.closed_loop
 def test_run_completes_with_files(nominal):
     robot, out = nominal
     # "exception": the plant's safety limit ended the run early (judged by test_upright_at_the_end)
@@ -63,6 +65,8 @@ def test_run_completes_with_files(nominal):
     assert info["robot"] == robot and info["params_sha256"] == dp_model.load_shipped().sha256()
 
 
+@pytest.mark.ros
+@pytest.mark.closed_loop
 def test_supervisor_never_tripped_and_passive_zero(nominal):
     robot, out = nominal
     status = [json.loads(m.data) for _, m in out["msgs"]["/safety/status"]]
@@ -77,6 +81,8 @@ def test_supervisor_never_tripped_and_passive_zero(nominal):
     assert list(last.effort) == [0.0, 0.0]
 
 
+@pytest.mark.ros
+@pytest.mark.closed_loop
 def test_report_agrees_with_raw_messages(nominal):
     robot, out = nominal
     rep, msgs = out["report"], out["msgs"]
@@ -117,6 +123,8 @@ def test_report_agrees_with_raw_messages(nominal):
     assert rep["one_step_dq_p95_rad_s"] == pytest.approx(np.percentile(edq, 95), rel=1e-6)
 
 
+@pytest.mark.ros
+@pytest.mark.closed_loop
 def test_upright_at_the_end(nominal):
     robot, out = nominal
     rep = out["report"]
@@ -127,6 +135,8 @@ def test_upright_at_the_end(nominal):
 
 @pytest.mark.parametrize("robot,presets", [("acrobot", ["jump@5"]),
                                             ("pendubot", ["jump@5", "pulse@7", "pulse@9"])])
+@pytest.mark.ros
+@pytest.mark.closed_loop
 def test_disturbance_presets_recover(tmp_path, robot, presets):
     """The spec's disturbance tests: the graph gets back upright by itself after each preset.
 
@@ -157,6 +167,7 @@ def test_disturbance_presets_recover(tmp_path, robot, presets):
     assert any(m.get("to") == "BRAKE" for m in modes) and modes[-1]["to"] == "HOLD", modes
 
 
+@pytest.mark.unit
 def test_presets_and_parameters():
     d = parse_disturbances(["jump@5", "pulse@7", "pulse@9"], "pendubot")
     assert d[0] == {"kind": "jump", "t": 5.0, "state": [math.pi - 0.25, 0.25, 0.0, 0.0]}

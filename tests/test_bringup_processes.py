@@ -11,8 +11,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
+
+pytestmark = pytest.mark.ros
 
 BIN = Path(sys.executable).parent
 TS = get_typestore(Stores.ROS2_JAZZY)

@@ -48,6 +48,7 @@ def run_loop(client: FakeClient, command=None, watchdog: bool = False, **cfg) ->
     return loop, logs
 
 
+@pytest.mark.unit
 def test_missing_client_gives_the_clear_message():
     with pytest.raises(ClientMissingError) as e:
         import_client_class()
@@ -56,6 +57,7 @@ def test_missing_client_gives_the_clear_message():
         assert word in text
 
 
+@pytest.mark.ros
 def test_missing_client_console_script_exits_with_the_message(tmp_path):
     env = {**os.environ, "CLOUDPENDULUM_TOKEN": "tok-" + "x" * 20, "ROS_AUTOMATIC_DISCOVERY_RANGE": "OFF"}
     out = subprocess.run([sys.executable, "-m", "dp_hardware_bridge.cloudpendulum_node"], env=env,
@@ -65,6 +67,7 @@ def test_missing_client_console_script_exits_with_the_message(tmp_path):
     assert "tok-" + "x" * 20 not in out.stdout + out.stderr
 
 
+@pytest.mark.unit
 def test_token_from_env_or_file_and_masked(tmp_path):
     s = read_token(env={"CLOUDPENDULUM_TOKEN": " abc-123-secret \n"})
     assert s.reveal() == "abc-123-secret" and str(s) == "***" and "abc" not in repr(s) and "abc" not in f"{s}"
@@ -78,6 +81,7 @@ def test_token_from_env_or_file_and_masked(tmp_path):
     assert mask("error for file-token-42 at x", Secret("file-token-42")) == "error for *** at x"
 
 
+@pytest.mark.unit
 def test_config_limits():
     with pytest.raises(ValueError, match="60"):
         BridgeConfig(experiment_time_s=90)
@@ -87,6 +91,7 @@ def test_config_limits():
         BridgeConfig(experiment_type="Cartpole")
 
 
+@pytest.mark.unit
 def test_booking_pure_torque_clip_and_end_of_booking():
     client = FakeClient(SimPlantConfig(), robot="pendubot")
     k = iter(range(10**6))
@@ -104,6 +109,7 @@ def test_booking_pure_torque_clip_and_end_of_booking():
     assert any("video https://fake" in t for _, t in logs)
 
 
+@pytest.mark.unit
 def test_stale_or_missing_command_sends_zero():
     client = FakeClient(SimPlantConfig(), robot="acrobot")
     logs: list = []
@@ -122,6 +128,7 @@ def test_stale_or_missing_command_sends_zero():
     assert np.count_nonzero(taus[:, 1]) <= 4
 
 
+@pytest.mark.unit
 def test_server_runtime_error_mid_run_zero_torque_and_clean_stop():
     client = FakeClient(SimPlantConfig(), robot="acrobot", fail_at={"get_velocity": 0.2})
     loop, logs = run_loop(client, command=lambda r: [0.0, 0.05], experiment_type="Acrobot",
@@ -134,6 +141,7 @@ def test_server_runtime_error_mid_run_zero_torque_and_clean_stop():
     assert any(lv == "error" and "server_error" in t for lv, t in logs)
 
 
+@pytest.mark.unit
 def test_two_second_stall_is_detected_while_the_call_hangs():
     client = FakeClient(SimPlantConfig(), robot="acrobot", stall_at={"get_torque": (0.2, 2.5)})
     t0 = time.monotonic()
@@ -150,12 +158,14 @@ def test_two_second_stall_is_detected_while_the_call_hangs():
     assert loop.session.stop_errors                              # ... and the dead session said so
 
 
+@pytest.mark.unit
 def test_stall_detected_by_the_loop_itself_without_watchdog():
     client = FakeClient(SimPlantConfig(), robot="acrobot", stall_at={"get_position": (0.1, 2.2)})
     loop, _ = run_loop(client, command=lambda r: [0.0, 0.0], experiment_type="Acrobot", experiment_time_s=5.0)
     assert loop.reason == "stall" and "get_position took" in loop.detail
 
 
+@pytest.mark.unit
 def test_velocity_abort():
     client = FakeClient(SimPlantConfig(), robot="pendubot")
     loop, _ = run_loop(client, command=lambda r: [0.05, 0.0], experiment_type="Pendubot",
@@ -164,6 +174,7 @@ def test_velocity_abort():
     assert client.torque_log[-1][1:] == (0.0, 0.0) and client.stopped_by_client
 
 
+@pytest.mark.unit
 def test_stop_request_during_loop_and_rejected_token_masked():
     client = FakeClient(SimPlantConfig(), robot="acrobot")
     config = BridgeConfig(experiment_type="Acrobot", experiment_time_s=5.0, record=False)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import rclpy
 from rcl_interfaces.msg import Log, ParameterEvent
 from rclpy.parameter import Parameter
@@ -19,6 +20,8 @@ from dp_hardware_bridge.fake_client import FakeClient
 from dp_hardware_bridge.sim_plant import SimPlantConfig
 from dp_msgs_py import command_to_joint_state, qos, topics
 from dp_msgs_py.runtime import make_executor, spin_until
+
+pytestmark = pytest.mark.ros
 
 TOKEN = "tok-SECRET-7f3a9c1e55d2"
 RELIABLE_TOPICS = {"/rosout": Log, topics.SAFETY_STATUS: String, BRIDGE_TIMING: Float64MultiArray,

@@ -6,6 +6,7 @@ import json
 import time
 
 import numpy as np
+import pytest
 from conftest import unless_host_stole
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -48,6 +49,7 @@ def _loop(source, client=None, **cfg):
     return loop, client, lived, logs
 
 
+@pytest.mark.unit
 def test_zero_torque_until_the_graph_answers_then_live_once():
     loop, client, lived, logs = _loop(lambda r, d: ([0.0, 0.002], r.stamp_ns), live_after_answers=10)
     assert loop.reason == "end_of_booking" and loop.live and loop.live_iteration == 10
@@ -58,6 +60,7 @@ def test_zero_torque_until_the_graph_answers_then_live_once():
     assert loop.stale == 0 and any("torque live after 10 samples" in t for _, t in logs)
 
 
+@pytest.mark.unit
 def test_a_silent_graph_goes_live_after_the_timeout_with_a_warning():
     loop, client, lived, logs = _loop(lambda r, d: None, live_after_answers=10, live_timeout_s=0.1)
     assert loop.live and len(lived) == 1 and loop.stale == loop.iterations
@@ -65,6 +68,7 @@ def test_a_silent_graph_goes_live_after_the_timeout_with_a_warning():
     assert np.all(np.array([t[1:] for t in client.torque_log]) == 0.0)
 
 
+@pytest.mark.realtime
 def test_fixed_latency_sends_at_the_deadline_on_the_absolute_schedule():
     period, wait = 0.005, 0.6
     client = FakeClient(SimPlantConfig(period_s=0.001, substeps=2), robot="acrobot")
@@ -113,6 +117,7 @@ class _Harness(Node):
         self.info_pub.publish(String(data=json.dumps(ref.summary())))
 
 
+@pytest.mark.ros
 def test_nmpc_reference_clock_starts_when_torque_is_live(ros):
     node = NmpcNode(context=ros, parameter_overrides=[Parameter("torque_live_topic", value=TORQUE_LIVE)])
     h = _Harness(ros)
@@ -145,6 +150,7 @@ def test_nmpc_reference_clock_starts_when_torque_is_live(ros):
         ex.shutdown(timeout_sec=1.0)
 
 
+@pytest.mark.ros
 def test_bridge_publishes_torque_live_false_true_false(ros):
     client = FakeClient(SimPlantConfig(period_s=0.001, substeps=2), robot="acrobot")
     bridge = CloudPendulumBridgeNode(

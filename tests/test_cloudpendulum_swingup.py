@@ -35,6 +35,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from conftest import unless_host_stole
 
 from dp_bringup.bagdata import read_run
@@ -42,6 +43,8 @@ from dp_bringup.benchmark import upright_mask
 from dp_hardware_bridge.fake_client import VALID_TOKEN
 from dp_model.robots import get_robot
 from dp_msgs_py.runtime import CpuSteal
+
+pytestmark = [pytest.mark.realtime, pytest.mark.ros]
 
 BIN = Path(sys.executable).parent
 ROBOT = "pendubot"

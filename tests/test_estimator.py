@@ -10,6 +10,8 @@ import pytest
 from dp_estimator import EstimatorConfig, VelocityEstimator
 from dp_model import load_shipped, rollout, wrap_angle
 
+pytestmark = pytest.mark.unit
+
 METHODS = ("kalman", "seed")
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import rclpy
 from sensor_msgs.msg import JointState
 
@@ -12,6 +13,8 @@ from dp_estimator.node import EstimatorNode
 from dp_msgs_py import arrays_to_joint_state, command_to_joint_state, qos, topics
 from dp_msgs_py.conversions import time_to_ns
 from dp_msgs_py.runtime import make_executor, spin_until
+
+pytestmark = pytest.mark.ros
 
 
 def test_state_keeps_input_stamp_unwraps_and_carries_torque(ros):

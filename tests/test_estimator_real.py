@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import need_cell202
 
 from dp_estimator import EstimatorConfig, VelocityEstimator
 from dp_estimator.evaluation import iter_recordings, replay, velocity_p95
+
+pytestmark = [pytest.mark.data, pytest.mark.closed_loop]
 
 
 def test_default_beats_raw_and_seed_on_cell202():

@@ -9,6 +9,8 @@ import pytest
 import dp_model
 from dp_model import BaseParams
 
+pytestmark = pytest.mark.unit
+
 EPS = 0.05   # rad/s, spec
 V0 = 0.5     # rad/s, spec
 

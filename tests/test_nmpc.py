@@ -23,6 +23,7 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("shooting", ["single", "multiple"])
 def test_condensed_qp_equals_direct_linearised_problem(shooting):
     """Condensed H, g, F and velocity rows reproduce the stage-wise linearised OCP exactly."""
@@ -71,6 +72,7 @@ def test_condensed_qp_equals_direct_linearised_problem(shooting):
             np.testing.assert_allclose(xs[:, k + 1], f_prev, atol=1e-12)
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("robot", ["acrobot", "pendubot"])
 def test_feedback_qp_matches_reference_solver(robot):
     """Each DAQP solution equals qpOASES on the same QP (solvers can fail silently)."""
@@ -94,6 +96,7 @@ def test_feedback_qp_matches_reference_solver(robot):
         c.prepare()
 
 
+@pytest.mark.closed_loop
 def test_branch_cut_state_shifted_by_two_pi_gives_same_command():
     """Continuous angles near q1 = +-pi: x and x + 2 pi k give identical commands."""
     X, U = _upright_reference()
@@ -123,6 +126,7 @@ def test_branch_cut_state_shifted_by_two_pi_gives_same_command():
         assert np.abs(u_cut).max() < cfg.main_torque_limit_nm + 1e-12
 
 
+@pytest.mark.unit
 def test_nan_state_gives_zero_command_and_status():
     X, U = _upright_reference()
     c = RtiController(P, X, U, 0.02, load_config("pendubot"))
@@ -131,6 +135,7 @@ def test_nan_state_gives_zero_command_and_status():
     assert c.failures == 1
 
 
+@pytest.mark.unit
 def test_ill_posed_qp_from_a_diverged_iterate_is_a_failed_update_not_a_crash():
     """A diverged iterate (seen once in a benchmark trial) gave velocity-row bounds of -2.6e21,
     which the QP solver rejects with an exception: the update reports a failed QP with a zero
@@ -153,6 +158,7 @@ def test_ill_posed_qp_from_a_diverged_iterate_is_a_failed_update_not_a_crash():
     assert info.status == Status.OK and np.abs(u).max() > 0.0
 
 
+@pytest.mark.unit
 def test_from_files_refuses_reference_of_other_parameters(tmp_path):
     other = P.scaled(P1=1.01)
     path = dp_model.save_params(tmp_path / "other.yaml", other)
@@ -161,6 +167,7 @@ def test_from_files_refuses_reference_of_other_parameters(tmp_path):
                                  "pendubot", "compliant")
 
 
+@pytest.mark.unit
 def test_config_rejects_unknown_fields(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("nmpc:\n  horizon: 18\n  Qx: [1, 2]\n")
@@ -175,6 +182,7 @@ def _cell204_model() -> dp_model.BaseParams:
     return cell_params(204, load_cells()[204])
 
 
+@pytest.mark.closed_loop
 def test_step_counts_follow_the_model_stiffness_and_keep_the_hold_alive(monkeypatch):
     """On the cell-204 model (fastest mode 1194 1/s at eps 0.1) the configured 8 RK4 steps per
     node and one 5-ms latency step are unstable near rest: node sensitivities of 1e17 froze the

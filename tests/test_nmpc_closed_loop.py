@@ -16,6 +16,8 @@ from dp_model.robots import get_robot
 from dp_nmpc import RtiController, load_config
 from dp_reference.reference_file import load_shipped_reference
 
+pytestmark = pytest.mark.closed_loop
+
 PARAMS = dp_model.load_shipped()
 INERTIA_GRAVITY = ("P1", "P2", "P3", "P4", "P5", "P6")
 

@@ -26,6 +26,8 @@ from dp_msgs_py.runtime import make_executor, spin_until
 from dp_nmpc.node import NmpcNode
 from dp_reference.reference_file import load_shipped_reference
 
+pytestmark = pytest.mark.ros
+
 
 class Harness(Node):
     """Publishes a reference (+ info) and states, collects what the NMPC publishes."""

@@ -10,6 +10,8 @@ import yaml
 import dp_model
 from dp_model import BaseParams, ParamsError
 
+pytestmark = pytest.mark.unit
+
 
 def test_shipped_cell203_is_table_iii():
     p = dp_model.load_shipped()

@@ -29,6 +29,7 @@ def no_rt(monkeypatch):
     monkeypatch.setattr(os, "setpriority", _refuse)
 
 
+@pytest.mark.unit
 def test_priority_falls_back_to_nice(monkeypatch):
     monkeypatch.setattr(os, "sched_setscheduler", _refuse)
     calls = []
@@ -38,22 +39,26 @@ def test_priority_falls_back_to_nice(monkeypatch):
     assert calls and calls[0][2] == -5 and prev is not None
 
 
+@pytest.mark.unit
 def test_priority_falls_back_to_normal(no_rt):
     what, prev = set_thread_priority(50)
     assert what.startswith("normal priority") and "not permitted" in what
     runtime.restore_thread_priority(prev)          # must not raise either
 
 
+@pytest.mark.unit
 def test_priority_zero_changes_nothing(no_rt):
     assert set_thread_priority(0) == ("normal priority", None)
 
 
+@pytest.mark.unit
 def test_realtime_priority_from_env(monkeypatch):
     for text, want in (("", 0), ("40", 40), ("x", 0), ("-3", 0)):
         monkeypatch.setenv("DP_REALTIME_PRIORITY", text)
         assert runtime.realtime_priority_from_env() == want
 
 
+@pytest.mark.unit
 def test_gc_control_restores_and_collects():
     was = gc.isenabled()
     gc.enable()
@@ -77,6 +82,7 @@ def test_gc_control_restores_and_collects():
             gc.disable()
 
 
+@pytest.mark.ros
 def test_plant_loop_thread_runs_when_priority_refused(ros, no_rt):
     plant = plant_node(ros, lockstep=False, realtime_priority=50, duration_s=0.1, **IDEAL)
     resp = Responder(ros)
@@ -97,6 +103,7 @@ def test_plant_loop_thread_runs_when_priority_refused(ros, no_rt):
     assert plant.plant.k == plant.samples - 1 + plant.missed_periods
 
 
+@pytest.mark.ros
 def test_plant_timer_mode_still_available(ros):
     plant = plant_node(ros, lockstep=False, realtime_thread=False, **IDEAL)
     resp = Responder(ros)
@@ -106,6 +113,7 @@ def test_plant_timer_mode_still_available(ros):
     assert plant.timing_stats() == {}
 
 
+@pytest.mark.unit
 def test_bringup_priority_plumbing():
     from dp_bringup.processes import child_priority_env
 
@@ -120,6 +128,7 @@ def test_bringup_priority_plumbing():
     assert child_priority_env(env, rt, "nmpc")["A"] == "1"
 
 
+@pytest.mark.ros
 def test_cli_realtime_priority(tmp_path):
     import argparse
 
@@ -135,6 +144,7 @@ def test_cli_realtime_priority(tmp_path):
     assert cli.options_from_args(a)[0].realtime_priority == 0
 
 
+@pytest.mark.unit
 def test_cpu_steal_reads_the_aggregate_line_of_proc_stat(tmp_path):
     stat = tmp_path / "stat"
     #                user nice system idle iowait irq softirq steal guest guest_nice
@@ -146,6 +156,7 @@ def test_cpu_steal_reads_the_aggregate_line_of_proc_stat(tmp_path):
     assert steal.describe() == "host steal 25.0 % of CPU time"
 
 
+@pytest.mark.unit
 def test_cpu_steal_is_unknown_without_proc_stat(tmp_path):
     with runtime.CpuSteal(str(tmp_path / "absent")) as steal:
         pass
@@ -156,6 +167,7 @@ def test_cpu_steal_is_unknown_without_proc_stat(tmp_path):
     assert steal.fraction is None
 
 
+@pytest.mark.unit
 def test_a_failed_real_time_check_is_skipped_only_when_the_host_stole_the_cpu(tmp_path):
     from conftest import unless_host_stole
 

@@ -48,6 +48,7 @@ def _wrapped_error(x: np.ndarray) -> tuple[float, float]:
     return e1, e2
 
 
+@pytest.mark.unit
 def test_brake_command_saturates_and_leaves_passive_zero():
     c = _controller("pendubot", brake_gain_nm_s=0.05)
     u = c.brake_command(np.array([1.0, 2.0, 10.0, -30.0]))
@@ -58,6 +59,7 @@ def test_brake_command_saturates_and_leaves_passive_zero():
     assert a[0] == 0.0 and a[1] == pytest.approx(0.02)
 
 
+@pytest.mark.closed_loop
 def test_acrobot_counter_pumping_brake_law_and_settling():
     """Elbow PD to q2* = -a (2/pi) atan(dq1 / v); settles hanging faster than plain damping."""
     c = _controller("acrobot")
@@ -88,6 +90,7 @@ def test_acrobot_counter_pumping_brake_law_and_settling():
     assert pumped < 0.7 * damped, (pumped, damped)
 
 
+@pytest.mark.unit
 def test_recovery_config_file_errors(tmp_path):
     bad = tmp_path / "r.yaml"
     bad.write_text("recovery:\n  counter_pump_amplitude_rad: -1.0\n")
@@ -100,6 +103,7 @@ def test_recovery_config_file_errors(tmp_path):
         load_recovery_config("acrobot", path=str(tmp_path / "missing.yaml"))
 
 
+@pytest.mark.unit
 def test_config_validation():
     with pytest.raises(ValueError, match="torque_limit_nm"):
         RecoveryConfig(torque_limit_nm=0.2)
@@ -109,6 +113,7 @@ def test_config_validation():
         RecoveryConfig(settle_time_s=-1)
 
 
+@pytest.mark.unit
 def test_start_mode_transitions_and_nan_state():
     c = _controller("pendubot")
     u, info = c.step(0.0, np.array([2.0, 1.0, 0.0, 0.0]))     # not hanging: brake first
@@ -123,6 +128,7 @@ def test_start_mode_transitions_and_nan_state():
     assert info.transitions == ()
 
 
+@pytest.mark.closed_loop
 def test_hold_lost_and_settle_to_swing_up():
     c = _controller("pendubot", settle_time_s=0.01)
     c.step(0.0, np.zeros(4))
@@ -136,6 +142,7 @@ def test_hold_lost_and_settle_to_swing_up():
     assert info.mode == SWING_UP and c.rti.t0 == pytest.approx(0.04)
 
 
+@pytest.mark.closed_loop
 def test_hold_gives_up_after_hold_stuck_s_off_upright():
     c = _controller("acrobot", hold_q1_tol_rad=1.2, hold_q2_tol_rad=3.2, hold_stuck_s=1.0, hold_box_rad=0.2)
     c.step(0.0, np.zeros(4))
@@ -152,6 +159,7 @@ def test_hold_gives_up_after_hold_stuck_s_off_upright():
     assert info.mode == BRAKE and "not back upright for 1.01 s" in info.transitions[-1]["reason"]
 
 
+@pytest.mark.closed_loop
 def test_acrobot_hold_rejects_the_passive_pulse():
     """The protocol's +-15 mN m, 0.1-s shoulder pulse in the hold: the elbow swings out past 0.6 rad
     and back (the default hold_q2_tol_rad braked there, benchmarks/hold_rejection.py)."""
@@ -187,12 +195,14 @@ def _check_recovered(robot: str, log, c: RecoveringController, expect_brake: boo
 ROBOTS = ["pendubot", "acrobot"]
 
 
+@pytest.mark.closed_loop
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_recovery_from_reset_to_hanging_at_rest(robot):
     log, c = _run(robot, {"kind": "reset", "t": 4.0, "state": [0.0, 0.0, 0.0, 0.0], "hold_s": 1.0}, 11.0)
     _check_recovered(robot, log, c)
 
 
+@pytest.mark.closed_loop
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_recovery_from_reset_to_random_state(robot):
     rng = np.random.default_rng(7)
@@ -201,6 +211,7 @@ def test_recovery_from_reset_to_random_state(robot):
     _check_recovered(robot, log, c)
 
 
+@pytest.mark.closed_loop
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_recovery_from_push_at_upright(robot):
     # 20 s: the acrobot brakes from the upright's energy for ~3.7 s (counter-pumping elbow);

@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from std_msgs.msg import String
 from test_nmpc_node import _graph, _teardown
 
 from dp_msgs_py import arrays_to_joint_state, joint_state_to_arrays, msg_to_diagnostics, qos, topics
 from dp_msgs_py.runtime import spin_until
 from dp_nmpc.recovery import RecoveringController
+
+pytestmark = pytest.mark.ros
 
 
 def test_node_hosts_recovery_and_publishes_mode(ros):

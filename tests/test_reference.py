@@ -65,6 +65,7 @@ def shipped(request, params) -> Reference:
 
 # ----------------------------------------------------------- shipped references
 
+@pytest.mark.unit
 def test_shipped_is_dynamically_consistent(shipped: Reference, params) -> None:
     """Re-simulate every node interval of the swing-up from X0 = 0 with the independent RK4."""
     p = params.values()
@@ -85,6 +86,7 @@ def test_shipped_is_dynamically_consistent(shipped: Reference, params) -> None:
     assert drift < 1e-6, f"open-loop re-simulation from X0 drifts by {drift:.3g}"
 
 
+@pytest.mark.unit
 def test_shipped_hold_bounds_and_provenance(shipped: Reference, params) -> None:
     m = shipped.meta
     N = shipped.swing_up_nodes
@@ -117,6 +119,7 @@ def test_shipped_hold_bounds_and_provenance(shipped: Reference, params) -> None:
 
 # ----------------------------------------------------------- loader
 
+@pytest.mark.unit
 def test_loader_refuses_other_parameters(params, tmp_path) -> None:
     path = shipped_reference_path("acrobot", "compliant")
     with pytest.raises(ReferenceFileError, match=r"params_sha256.*does not match"):
@@ -129,6 +132,7 @@ def test_loader_refuses_other_parameters(params, tmp_path) -> None:
     assert isinstance(e.value, ValueError)
 
 
+@pytest.mark.unit
 def test_loader_refuses_robot_mode_shape_and_nonfinite(params, tmp_path) -> None:
     path = shipped_reference_path("pendubot", "compliant")
     with pytest.raises(ReferenceFileError, match="field 'robot'"):
@@ -156,6 +160,7 @@ def test_loader_refuses_robot_mode_shape_and_nonfinite(params, tmp_path) -> None
         load_reference(tmp_path / "missing.npz")
 
 
+@pytest.mark.unit
 def test_save_load_round_trip(tmp_path) -> None:
     src = shipped_reference_path("acrobot", "assisted")
     shutil.copy(src, tmp_path / "a.npz")
@@ -167,6 +172,7 @@ def test_save_load_round_trip(tmp_path) -> None:
 
 # ----------------------------------------------------------- CLI and one short solve
 
+@pytest.mark.closed_loop
 def test_cli_show_and_plot(tmp_path, capsys) -> None:
     from dp_reference.cli import main
 
@@ -179,6 +185,7 @@ def test_cli_show_and_plot(tmp_path, capsys) -> None:
     assert main(["show", str(tmp_path / "nope.npz")]) == 2
 
 
+@pytest.mark.closed_loop
 def test_short_ocp_solve_converges_with_passive_torque_fixed(params) -> None:
     """One short IPOPT solve of the OCP machinery: 0.4 s from hanging, terminal constraints
     relaxed to the terminal cost; converges, dynamics consistent, passive torque exactly 0."""

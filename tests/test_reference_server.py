@@ -15,6 +15,8 @@ from dp_msgs_py.runtime import make_executor, spin_until
 from dp_reference import ReferenceFileError, load_reference, shipped_reference_path
 from dp_reference.node import ReferenceServer, ReferenceServerConfig, load_for_config
 
+pytestmark = pytest.mark.ros
+
 
 def test_late_subscriber_receives_whole_reference(ros) -> None:
     server = ReferenceServer(context=ros, parameter_overrides=[

@@ -6,6 +6,7 @@ import json
 from contextlib import contextmanager
 
 import numpy as np
+import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -17,6 +18,8 @@ from dp_hardware_bridge.sim_node import SimPlantNode
 from dp_msgs_py import qos, topics
 from dp_msgs_py.conversions import command_to_joint_state, joint_state_to_arrays, time_to_ns
 from dp_msgs_py.runtime import make_executor, spin_until
+
+pytestmark = pytest.mark.ros
 
 IDEAL = dict(quantisation_rad=0.0, velocity_noise_rad_s=0.0, velocity_lag_s=0.0, measurement_latency_steps=0,
              command_latency_steps=0, jitter_s=0.0, wrap_positions=False)
@@ -158,6 +161,7 @@ def test_exception_ends_the_run(ros):
     assert "velocity" in plant.plant.exception
 
 
+@pytest.mark.realtime
 def test_real_time_mode(ros):
     plant = plant_node(ros, lockstep=False, **IDEAL, initial_state=[1.0, 0.0, 0.0, 0.0])
     resp = Responder(ros)

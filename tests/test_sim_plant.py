@@ -18,6 +18,8 @@ from dp_hardware_bridge.sim_plant import (
     yaml_defaults,
 )
 
+pytestmark = pytest.mark.unit
+
 P = dp_model.load_shipped()
 QZ = 2 * math.pi / 65536
 REST = [0.0, 0.0, 0.0, 0.0]

@@ -9,6 +9,8 @@ import pytest
 
 from dp_hardware_bridge.supervisor import SafetySupervisor, SupervisorConfig
 
+pytestmark = pytest.mark.unit
+
 P = 0.0025
 
 

@@ -23,6 +23,8 @@ from dp_msgs_py import arrays_to_joint_state, command_to_joint_state, qos, secon
 from dp_msgs_py.conversions import time_to_seconds
 from dp_msgs_py.runtime import make_executor, spin_until
 
+pytestmark = pytest.mark.ros
+
 P = 0.0025
 T0 = 10.0
 WAIT_S = 5.0

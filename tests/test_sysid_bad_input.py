@@ -22,6 +22,7 @@ def _traj(n: int = 200, dt: float = 0.005) -> Trajectory:
     return Trajectory(t, q, dq, tau, {"key": "k", "label": "lab", "group": "free", "aborted": False})
 
 
+@pytest.mark.unit
 def test_roundtrip_and_torque_matching(tmp_path):
     tr = _traj()
     tr.tau[:, 1] = np.linspace(0, 0.01, tr.n_samples)
@@ -33,6 +34,7 @@ def test_roundtrip_and_torque_matching(tmp_path):
     np.testing.assert_allclose(back.dt, tr.dt, atol=1e-9)
 
 
+@pytest.mark.unit
 def test_corrupt_bag(tmp_path):
     bag = write_trajectory(tmp_path / "b", _traj())
     mcap = next(bag.glob("*.mcap"))
@@ -45,6 +47,7 @@ def test_corrupt_bag(tmp_path):
         read_trajectory(bag)
 
 
+@pytest.mark.unit
 def test_missing_topic(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
@@ -57,6 +60,7 @@ def test_missing_topic(tmp_path):
         read_trajectory(tmp_path / "b")
 
 
+@pytest.mark.unit
 def test_nan_samples(tmp_path):
     tr = _traj()
     tr.dq[17, 1] = np.nan
@@ -65,6 +69,7 @@ def test_nan_samples(tmp_path):
         read_trajectory(bag)
 
 
+@pytest.mark.closed_loop
 def test_too_short_for_window(tmp_path):
     bag = write_trajectory(tmp_path / "b", _traj(n=30))
     tr = read_trajectory(bag)
@@ -76,6 +81,7 @@ def test_too_short_for_window(tmp_path):
         fit([tr], load_shipped(), FitConfig(min_tail_steps=80, print_level=0))
 
 
+@pytest.mark.unit
 def test_bad_parameter_file(tmp_path, capsys):
     p = tmp_path / "p.yaml"
     p.write_text("parameters: {P1: 6.5e-4, P2: 1.75e-4, P3: 1.84e-4, P4: 0.09, P5: 0.03, P6: 2e-4,"
@@ -87,12 +93,14 @@ def test_bad_parameter_file(tmp_path, capsys):
     assert "b1" in capsys.readouterr().err
 
 
+@pytest.mark.unit
 def test_bad_archive(tmp_path):
     f = tmp_path / "x.npz"
     np.savez(f, a=np.zeros(3))
     assert main(["import-npz", str(f), "-o", str(tmp_path / "out")]) == 2
 
 
+@pytest.mark.unit
 def test_bad_init_json(tmp_path, capsys):
     bag = write_trajectory(tmp_path / "b", _traj())
     j = tmp_path / "init.json"

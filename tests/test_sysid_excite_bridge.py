@@ -27,6 +27,8 @@ from dp_sysid.excite import (
     run_excitation_bridge,
 )
 
+pytestmark = pytest.mark.closed_loop
+
 PARAMS = load_shipped("cell203")
 FAKE_PLANT = {"period_s": 0.001, "substeps": 2}
 SECRET = "tok-SECRET-0123456789abcdef"

@@ -32,6 +32,7 @@ def _sim(n: int = 300, q1: float = 1.2, seed: int = 0, name: str = "a") -> Traje
                       {"name": name, "aborted": False})
 
 
+@pytest.mark.unit
 def test_substeps_and_windows():
     assert substeps_for(np.array([0.002, 0.0025, 0.006, 0.03]), 0.0025).tolist() == [1, 1, 3, 12]
     assert substeps_for(np.array([0.006, 0.03]), 0.0).tolist() == [1, 1]
@@ -47,6 +48,7 @@ def test_substeps_and_windows():
         build_windows([tr.truncated(5)], 80, 10)
 
 
+@pytest.mark.unit
 def test_cost_matches_rollout_and_gradient():
     tr = _sim()
     p = load_shipped().to_vector()
@@ -69,6 +71,7 @@ def test_cost_matches_rollout_and_gradient():
         assert fd == pytest.approx(g[j], rel=1e-4)
 
 
+@pytest.mark.unit
 def test_trajectory_weighting_and_lag():
     a, b = _sim(300, 1.2, 0, "a"), _sim(120, 0.8, 1, "b")
     ws = build_windows([a, b], 100000, 10, 0.0, 0.0025, weighting="trajectory")
@@ -101,6 +104,7 @@ def _noisy_start_velocities(seed: int = 0) -> tuple[Trajectory, Trajectory]:
     return exact, noisy
 
 
+@pytest.mark.closed_loop
 def test_free_anchors_gradient_is_that_of_the_projected_cost():
     exact, noisy = _noisy_start_velocities()
     ws = build_windows([noisy], 160, 160, 0.0, 0.0009)
@@ -133,6 +137,7 @@ def test_free_anchors_gradient_is_that_of_the_projected_cost():
     assert np.abs(x0[:2] - x0_true[:2]).max() < 1e-3
 
 
+@pytest.mark.closed_loop
 def test_free_anchors_remove_the_bias_of_noisy_start_velocities():
     from dp_sysid.config import FitConfig
     from dp_sysid.fit import fit
@@ -152,6 +157,7 @@ def test_free_anchors_remove_the_bias_of_noisy_start_velocities():
     assert errs[False] > 3 * errs[True], errs
 
 
+@pytest.mark.unit
 def test_link_length_prior_terms_against_the_formula_and_finite_differences():
     tr = _sim()
     p = load_shipped().to_vector()                     # cell 203: g P2 / P5 = 54.3 mm

@@ -16,6 +16,8 @@ from dp_sysid.config import load_fit_config
 from dp_sysid.fit import fit
 from dp_sysid.validate import rollout_rmse
 
+pytestmark = [pytest.mark.data, pytest.mark.closed_loop]
+
 ARCHIVE = "system_id_data_202_20260720-022553"
 VALID = ("free_03_free_q1=1.9", "exc_09_oid_hi_long_09")
 ABORTED = "free_04_free_q1=2.4"

@@ -13,6 +13,8 @@ from dp_sysid.fit import fit
 from dp_sysid.objective import link1_length_m
 from dp_sysid.trajectory import SysidError
 
+pytestmark = pytest.mark.closed_loop
+
 pytest.importorskip("dp_hardware_bridge.sim_plant")
 
 WELL_IDENTIFIED = ("P1", "P2", "P3", "P4", "P5", "P6", "b1", "cf2")

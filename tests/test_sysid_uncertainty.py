@@ -24,6 +24,7 @@ pytest.importorskip("dp_hardware_bridge.sim_plant")
 CONFIG = {"refine_window_steps": 0, "max_iter": 12, "print_level": 0}
 
 
+@pytest.mark.unit
 def test_jackknife_se_of_the_mean_is_its_classical_standard_error():
     x = np.random.default_rng(4).normal(size=(9, 3)) * [1.0, 10.0, 0.1]
     loo = np.array([np.delete(x, i, axis=0).mean(axis=0) for i in range(len(x))])
@@ -45,6 +46,7 @@ def free_swing_bags(tmp_path_factory):
     return bags, cfg_file
 
 
+@pytest.mark.closed_loop
 def test_fit_jackknife_refits_equal_direct_fits_without_each_bag(free_swing_bags, tmp_path):
     bags, cfg_file = free_swing_bags
     out = tmp_path / "p.yaml"
@@ -75,6 +77,7 @@ def test_fit_jackknife_refits_equal_direct_fits_without_each_bag(free_swing_bags
     assert spread["p10"][0] <= spread["p50"][0] <= spread["p90"][0]
 
 
+@pytest.mark.unit
 def test_fit_bad_jackknife_and_split_arguments_write_nothing(free_swing_bags, tmp_path, capsys):
     bags, cfg_file = free_swing_bags
     out = tmp_path / "p.yaml"
@@ -90,6 +93,7 @@ def test_fit_bad_jackknife_and_split_arguments_write_nothing(free_swing_bags, tm
     assert "--jobs must be >= 1" in capsys.readouterr().err and not out.exists()
 
 
+@pytest.mark.unit
 def test_perturbed_rollout_rmse_recomputed_draw_by_draw(free_swing_bags):
     bags, _ = free_swing_bags
     traj = read_trajectory(bags[1])
@@ -109,6 +113,7 @@ def test_perturbed_rollout_rmse_recomputed_draw_by_draw(free_swing_bags):
         perturbed_params(p, 0.01, 0)
 
 
+@pytest.mark.unit
 def test_validate_perturb_json_and_bad_spread(free_swing_bags, tmp_path, capsys):
     bags, _ = free_swing_bags
     pfile = tmp_path / "p.yaml"
