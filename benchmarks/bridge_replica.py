@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import types
 
 import numpy as np
 
@@ -58,7 +57,6 @@ def run(seed: int, grid_offset_s: float, a: argparse.Namespace) -> tuple[bool, f
     period, wait, robot = a.period_ms * 1e-3, 0.8, a.robot
     clock = VirtualClock()
     rng = np.random.default_rng(seed + 1000)
-    fake_client.time = types.SimpleNamespace(monotonic=clock.monotonic, sleep=lambda d: None)
     sample_t = [0.0]
 
     class Client(fake_client.FakeClient):
@@ -74,7 +72,7 @@ def run(seed: int, grid_offset_s: float, a: argparse.Namespace) -> tuple[bool, f
             return out
 
     plant = SimPlantConfig(period_s=a.cycle_ms * 1e-3, substeps=max(1, round(a.cycle_ms * 2)), seed=seed)
-    client = Client(plant, robot=robot)
+    client = Client(plant, robot=robot, monotonic=clock.monotonic, sleep=lambda d: None)
     cfg = BridgeConfig(experiment_type=robot.capitalize(), experiment_time_s=7.0, control_period_s=period,
                        answer_wait_periods=wait)
     session = CloudPendulumSession(client, Secret(fake_client.VALID_TOKEN), cfg,

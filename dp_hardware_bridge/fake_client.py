@@ -18,7 +18,8 @@ puts the user token into error messages (a careless server), to test masking.
 
 The plant's ``command_latency_steps`` is replaced by the ``command_latency_steps`` argument
 (default 0): the torque set at wall time t acts from the first plant period starting after t,
-so the latency is the real one of the requests and the graph.
+so the latency is the real one of the requests and the graph.  ``monotonic`` and ``sleep``
+replace the wall clock (s) for tests on a virtual clock.
 
 ``Client()`` with no arguments works (``client_module: dp_hardware_bridge.fake_client``); its
 plant options then come from ``$DP_FAKE_CLIENT`` (JSON of ``SimPlantConfig`` fields plus the
@@ -31,6 +32,7 @@ import json
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import fields, replace
 from typing import Any
 
@@ -53,7 +55,9 @@ class FakeClient:
                  echo_token_in_errors: bool = False, command_latency_steps: int = 0,
                  cells: tuple[tuple[int, str], ...] = (
                      (201, "DoublePendulum"), (202, "DoublePendulum"), (203, "DoublePendulum"),
-                     (204, "DoublePendulum"))) -> None:
+                     (204, "DoublePendulum")),
+                 monotonic: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
         if plant_config is None:
             plant_config, extra = _env_options()
             fail_at = fail_at if fail_at is not None else extra.pop("fail_at", None)
@@ -71,6 +75,7 @@ class FakeClient:
         self.stall_at = {k: tuple(v) for k, v in (stall_at or {}).items()}
         self.echo = echo_token_in_errors
         self.cells = [{"cell_id": c, "cell_type": t} for c, t in cells]
+        self._mono, self._sleep = monotonic, sleep     # injectable, for tests on a virtual clock
         self._lock = threading.RLock()
         self.plant: SimPlant | None = None
         self.session: str | None = None
@@ -119,7 +124,7 @@ class FakeClient:
         if initial_state is not None:
             x0[:2] = [float(v) for v in initial_state]
         if self.booking_delay_s:
-            time.sleep(self.booking_delay_s)
+            self._sleep(self.booking_delay_s)
         with self._lock:
             self.plant = SimPlant(replace(self.plant_config, robot=robot, initial_state=x0))
             self.user_token = user_token
@@ -130,16 +135,16 @@ class FakeClient:
                             "initial_state": initial_state, "cell_id": cell_id}
             self.ended = None
             self.tau = np.zeros(2)
-            self._t0 = self._last_request = time.monotonic()
+            self._t0 = self._last_request = self._mono()
         return self.session, f"https://fake.cloudpendulum/live/{self.session}"
 
     def _session_time(self) -> float:
-        return time.monotonic() - self._t0
+        return self._mono() - self._t0
 
     def _request(self, name: str, session: str) -> None:
         """Common part of every session request: liveness, fault injection, plant catch-up."""
         self._count(name)
-        now = time.monotonic()
+        now = self._mono()
         with self._lock:
             if self.session is None or session != self.session:
                 raise RuntimeError(f"{name}: unknown session")
@@ -158,9 +163,9 @@ class FakeClient:
             stall = self.stall_at.get(name)
         if stall is not None and t >= stall[0]:
             del self.stall_at[name]
-            time.sleep(stall[1])
+            self._sleep(stall[1])
             with self._lock:
-                self._last_request = time.monotonic()  # the server answered late
+                self._last_request = self._mono()  # the server answered late
                 self._catch_up()
 
     def _catch_up(self) -> None:

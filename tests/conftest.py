@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import heapq
+import itertools
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -70,3 +72,37 @@ def unless_host_stole(steal, limit: float = MAX_HOST_STEAL) -> Iterator[None]:
             pytest.skip(f"not a real-time run: {steal.describe()} (limit {100 * limit:.0f} %); "
                         f"the failed check: {str(e).splitlines()[0][:400]}")
         raise
+
+
+class VirtualClock:
+    """Monotonic (s) and wall (ns) clocks that move only in ``sleep``: the bridge loop and the
+    fake client on it run deterministically, independent of the machine's load.  ``call_at``
+    and ``call_every`` run callbacks at their virtual time from inside ``sleep`` (a timer, or a
+    watchdog thread polling)."""
+
+    def __init__(self, t0_s: float = 1000.0) -> None:
+        self.t = t0_s
+        self._timers: list[tuple[float, int, Callable[[], None], float]] = []
+        self._seq = itertools.count()
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def time_ns(self) -> int:
+        return int(round(self.t * 1e9))
+
+    def call_at(self, t_s: float, fn: Callable[[], None], every_s: float = 0.0) -> None:
+        heapq.heappush(self._timers, (t_s, next(self._seq), fn, every_s))
+
+    def call_every(self, period_s: float, fn: Callable[[], None]) -> None:
+        self.call_at(self.t + period_s, fn, period_s)
+
+    def sleep(self, d_s: float) -> None:
+        end = self.t + max(float(d_s), 0.0)
+        while self._timers and self._timers[0][0] <= end:
+            t, _, fn, every = heapq.heappop(self._timers)
+            self.t = max(self.t, t)
+            if every > 0:
+                self.call_at(t + every, fn, every)
+            fn()
+        self.t = max(self.t, end)

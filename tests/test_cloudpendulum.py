@@ -1,15 +1,19 @@
-"""CloudPendulum session and loop (no ROS) against the fake client on SimPlant, in real time."""
+"""CloudPendulum session and loop (no ROS) against the fake client on SimPlant.
+
+The loop's logic (booking, clipping, stale commands, errors, stalls, aborts, stop requests) runs
+on a virtual clock (``conftest.VirtualClock``): same result on any machine and load.  The
+bridge's real-time behaviour is tested in test_cloudpendulum_startup.py and _swingup.py.
+"""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
-import threading
-import time
 
 import numpy as np
 import pytest
+from conftest import VirtualClock
 
 from dp_hardware_bridge.cloudpendulum import (
     BridgeConfig,
@@ -28,23 +32,27 @@ from dp_hardware_bridge.sim_plant import SimPlantConfig
 TOKEN = Secret(VALID_TOKEN)
 
 
-def run_loop(client: FakeClient, command=None, watchdog: bool = False, **cfg) -> tuple[BridgeLoop, list]:
-    """One booking through BridgeLoop; ``command(reading) -> tau``; returns the loop and log lines."""
+def fake_client(clock: VirtualClock, **kw) -> FakeClient:
+    return FakeClient(SimPlantConfig(), monotonic=clock.monotonic, sleep=clock.sleep, **kw)
+
+
+def run_loop(client: FakeClient, clock: VirtualClock, command=None, watchdog: bool = False,
+             **cfg) -> tuple[BridgeLoop, list]:
+    """One booking through BridgeLoop on ``clock``; ``command(reading) -> tau``; returns the loop
+    and log lines.  ``watchdog``: ``check_stall`` every 50 ms, as the node's watchdog thread."""
     logs: list[tuple[str, str]] = []
     config = BridgeConfig(**{"experiment_time_s": 0.5, "record": False, **cfg})
-    session = CloudPendulumSession(client, TOKEN, config, log=lambda lv, t: logs.append((lv, t)))
+    session = CloudPendulumSession(client, TOKEN, config, log=lambda lv, t: logs.append((lv, t)),
+                                   monotonic=clock.monotonic, wall_ns=clock.time_ns)
 
     def source(r, deadline):
         return None if command is None else (command(r), r.stamp_ns)
 
-    loop = BridgeLoop(session, source)
-    th = threading.Thread(target=loop.run, daemon=True)
-    th.start()
-    while not loop.finished.wait(0.05):
-        if watchdog:
-            loop.check_stall()
-    th.join(5.0)
-    assert not th.is_alive()
+    loop = BridgeLoop(session, source, sleep=clock.sleep)
+    if watchdog:
+        clock.call_every(0.05, loop.check_stall)
+    loop.run()
+    assert loop.finished.is_set()
     return loop, logs
 
 
@@ -93,10 +101,11 @@ def test_config_limits():
 
 @pytest.mark.unit
 def test_booking_pure_torque_clip_and_end_of_booking():
-    client = FakeClient(SimPlantConfig(), robot="pendubot")
+    clock = VirtualClock()
+    client = fake_client(clock, robot="pendubot")
     k = iter(range(10**6))
-    loop, logs = run_loop(client, command=lambda r: [0.3 * (-1) ** next(k), 0.0], experiment_type="Pendubot",
-                          cell_id=202, initial_state=[0.1, 0.0])
+    loop, logs = run_loop(client, clock, command=lambda r: [0.3 * (-1) ** next(k), 0.0],
+                          experiment_type="Pendubot", cell_id=202, initial_state=[0.1, 0.0])
     assert loop.reason == "end_of_booking" and not loop.fault
     assert client.booking["cell_id"] == 202 and client.booking["experiment_type"] == "Pendubot"
     assert client.booking["initial_state"] == [0.1, 0.0]
@@ -105,54 +114,61 @@ def test_booking_pure_torque_clip_and_end_of_booking():
     assert np.max(np.abs(taus)) == pytest.approx(0.15)          # clipped locally to the platform limit
     assert tuple(taus[-1]) == (0.0, 0.0) and client.stopped_by_client
     assert loop.session.video_url.endswith(".mp4")
-    assert loop.iterations > 0.4 * 0.5 / 0.0025                  # near 400 Hz (loaded CI: margin)
+    # 400 Hz on the absolute schedule up to the end margin: (0.5 - 0.05) s / 2.5 ms
+    assert abs(loop.iterations - 180) <= 1 and loop.overruns == 0 and loop.stale == 0
+    assert np.allclose(np.diff([t[0] for t in client.torque_log[1:-1]]), 0.0025)
     assert any("video https://fake" in t for _, t in logs)
 
 
 @pytest.mark.unit
 def test_stale_or_missing_command_sends_zero():
-    client = FakeClient(SimPlantConfig(), robot="acrobot")
-    logs: list = []
-    config = BridgeConfig(experiment_type="Acrobot", experiment_time_s=0.3, record=False)
-    session = CloudPendulumSession(client, TOKEN, config, log=lambda lv, t: logs.append(t))
+    clock = VirtualClock()
+    client = fake_client(clock, robot="acrobot")
+    config = BridgeConfig(experiment_type="Acrobot", experiment_time_s=0.3, record=False,
+                          live_after_answers=0)
+    session = CloudPendulumSession(client, TOKEN, config, monotonic=clock.monotonic, wall_ns=clock.time_ns)
     old = {}
 
     def source(r, deadline):       # always answers the first sample only: stale from then on
         old.setdefault("stamp", r.stamp_ns)
         return [0.0, 0.1], old["stamp"]
 
-    loop = BridgeLoop(session, source)
+    loop = BridgeLoop(session, source, sleep=clock.sleep)
     assert loop.run() == "end_of_booking"
     taus = np.array([t[1:] for t in client.torque_log])
-    assert loop.stale >= loop.iterations - 4
-    assert np.count_nonzero(taus[:, 1]) <= 4
+    # start_experiment's zero, the one warm-up iteration's zero, then live: the first sample's
+    # command is sent while at most command_timeout_periods (4) old, zero from then on
+    assert loop.iterations == 100 and loop.live_iteration == 1
+    assert np.flatnonzero(taus[:, 1]).tolist() == [2, 3, 4, 5]
+    assert loop.stale == loop.stale_live == loop.iterations - 5
 
 
 @pytest.mark.unit
 def test_server_runtime_error_mid_run_zero_torque_and_clean_stop():
-    client = FakeClient(SimPlantConfig(), robot="acrobot", fail_at={"get_velocity": 0.2})
-    loop, logs = run_loop(client, command=lambda r: [0.0, 0.05], experiment_type="Acrobot",
+    clock = VirtualClock()
+    client = fake_client(clock, robot="acrobot", fail_at={"get_velocity": 0.2})
+    loop, logs = run_loop(client, clock, command=lambda r: [0.0, 0.05], experiment_type="Acrobot",
                           experiment_time_s=2.0)
     assert loop.reason == "server_error" and loop.fault
     assert "get_velocity failed: get_velocity: internal server error" in loop.detail
     assert client.torque_log[-1][1:] == (0.0, 0.0) and client.stopped_by_client
     assert loop.session.video_url and not loop.session.stop_errors
-    assert client.torque_log[-1][0] < 0.5                        # stopped at once, not at the end
+    assert 0.2 <= client.torque_log[-1][0] < 0.2 + 0.0025        # stopped at once, not at the end
     assert any(lv == "error" and "server_error" in t for lv, t in logs)
 
 
 @pytest.mark.unit
 def test_two_second_stall_is_detected_while_the_call_hangs():
-    client = FakeClient(SimPlantConfig(), robot="acrobot", stall_at={"get_torque": (0.2, 2.5)})
-    t0 = time.monotonic()
-    loop, logs = run_loop(client, command=lambda r: [0.0, 0.05], watchdog=True, experiment_type="Acrobot",
-                          experiment_time_s=5.0)
+    clock = VirtualClock()
+    client = fake_client(clock, robot="acrobot", stall_at={"get_torque": (0.2, 2.5)})
+    t0 = clock.monotonic()
+    loop, logs = run_loop(client, clock, command=lambda r: [0.0, 0.05], watchdog=True,
+                          experiment_type="Acrobot", experiment_time_s=5.0)
     assert loop.reason == "stall" and loop.fault
-    # Either detector may fire first under load: the watchdog on the hanging call, or the
-    # loop's own gap check; both name the 2-s stall.
-    assert ("get_torque has not returned" in loop.detail
+    # the watchdog (polling every 50 ms) names the 2-s gap: the hanging call or the loop's
+    assert ("get_torque has not returned for 2.0" in loop.detail
             or "no loop iteration for 2.0" in loop.detail), loop.detail
-    assert time.monotonic() - t0 < 4.0                           # not at the end of the booking
+    assert clock.monotonic() - t0 < 0.2 + 2.5 + 0.1              # not at the end of the booking
     assert client.ended is not None and np.all(client.tau == 0.0)   # session dead, torque zero
     assert client.calls.get("stop_experiment", 0) == 1           # a stop was attempted
     assert loop.session.stop_errors                              # ... and the dead session said so
@@ -160,15 +176,18 @@ def test_two_second_stall_is_detected_while_the_call_hangs():
 
 @pytest.mark.unit
 def test_stall_detected_by_the_loop_itself_without_watchdog():
-    client = FakeClient(SimPlantConfig(), robot="acrobot", stall_at={"get_position": (0.1, 2.2)})
-    loop, _ = run_loop(client, command=lambda r: [0.0, 0.0], experiment_type="Acrobot", experiment_time_s=5.0)
+    clock = VirtualClock()
+    client = fake_client(clock, robot="acrobot", stall_at={"get_position": (0.1, 2.2)})
+    loop, _ = run_loop(client, clock, command=lambda r: [0.0, 0.0], experiment_type="Acrobot",
+                       experiment_time_s=5.0)
     assert loop.reason == "stall" and "get_position took" in loop.detail
 
 
 @pytest.mark.unit
 def test_velocity_abort():
-    client = FakeClient(SimPlantConfig(), robot="pendubot")
-    loop, _ = run_loop(client, command=lambda r: [0.05, 0.0], experiment_type="Pendubot",
+    clock = VirtualClock()
+    client = fake_client(clock, robot="pendubot")
+    loop, _ = run_loop(client, clock, command=lambda r: [0.05, 0.0], experiment_type="Pendubot",
                        initial_state=[1.5, 0.0], velocity_abort_rad_s=2.0, experiment_time_s=3.0)
     assert loop.reason == "velocity_abort" and loop.max_abs_velocity > 2.0
     assert client.torque_log[-1][1:] == (0.0, 0.0) and client.stopped_by_client
@@ -176,13 +195,15 @@ def test_velocity_abort():
 
 @pytest.mark.unit
 def test_stop_request_during_loop_and_rejected_token_masked():
-    client = FakeClient(SimPlantConfig(), robot="acrobot")
+    clock = VirtualClock()
+    client = fake_client(clock, robot="acrobot")
     config = BridgeConfig(experiment_type="Acrobot", experiment_time_s=5.0, record=False)
-    session = CloudPendulumSession(client, TOKEN, config)
-    loop = BridgeLoop(session, lambda r, d: None)
-    threading.Timer(0.2, loop.request_stop, args=("shutdown",)).start()
+    session = CloudPendulumSession(client, TOKEN, config, monotonic=clock.monotonic, wall_ns=clock.time_ns)
+    loop = BridgeLoop(session, lambda r, d: None, sleep=clock.sleep)
+    clock.call_at(clock.t + 0.2, lambda: loop.request_stop("shutdown"))
     assert loop.run() == "shutdown" and not loop.fault
     assert client.torque_log[-1][1:] == (0.0, 0.0) and client.stopped_by_client
+    assert 0.2 <= client.torque_log[-1][0] < 0.2 + 0.0025         # at the next iteration
 
     secret = Secret("tok-SECRET-abcdef")
     client = FakeClient(SimPlantConfig(), echo_token_in_errors=True)

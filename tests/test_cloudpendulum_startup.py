@@ -1,4 +1,6 @@
-"""Hardware start-up: zero torque until the graph answers, /hardware/torque_live, the NMPC clock."""
+"""Hardware start-up: zero torque until the graph answers, /hardware/torque_live, the NMPC clock.
+
+The warm-up logic runs on a virtual clock; the fixed-latency schedule is a real-time test."""
 
 from __future__ import annotations
 
@@ -7,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import unless_host_stole
+from conftest import VirtualClock, unless_host_stole
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -37,21 +39,26 @@ from dp_nmpc.node import NmpcNode
 from dp_reference.reference_file import load_shipped_reference
 
 
-def _loop(source, client=None, **cfg):
+def _loop(source, client=None, clock: VirtualClock | None = None, **cfg):
+    """One booking; on ``clock`` (virtual) if given, else on the wall clock."""
     logs: list[tuple[str, str]] = []
     config = BridgeConfig(**{"experiment_type": "Acrobot", "experiment_time_s": 0.5, "record": False, **cfg})
-    client = client or FakeClient(SimPlantConfig(period_s=0.001, substeps=2), robot="acrobot")
+    mono, sleep, wall_ns = ((time.monotonic, time.sleep, time.time_ns) if clock is None
+                            else (clock.monotonic, clock.sleep, clock.time_ns))
+    client = client or FakeClient(SimPlantConfig(period_s=0.001, substeps=2), robot="acrobot",
+                                  monotonic=mono, sleep=sleep)
     session = CloudPendulumSession(client, Secret(VALID_TOKEN), config,
-                                   log=lambda lv, t: logs.append((lv, t)))
+                                   log=lambda lv, t: logs.append((lv, t)), monotonic=mono, wall_ns=wall_ns)
     lived: list = []
-    loop = BridgeLoop(session, source, on_live=lived.append)
+    loop = BridgeLoop(session, source, on_live=lived.append, sleep=sleep)
     loop.run()
     return loop, client, lived, logs
 
 
 @pytest.mark.unit
 def test_zero_torque_until_the_graph_answers_then_live_once():
-    loop, client, lived, logs = _loop(lambda r, d: ([0.0, 0.002], r.stamp_ns), live_after_answers=10)
+    loop, client, lived, logs = _loop(lambda r, d: ([0.0, 0.002], r.stamp_ns), clock=VirtualClock(),
+                                      live_after_answers=10)
     assert loop.reason == "end_of_booking" and loop.live and loop.live_iteration == 10
     assert len(lived) == 1
     sent = np.array([t[1:] for t in client.torque_log])
@@ -62,8 +69,10 @@ def test_zero_torque_until_the_graph_answers_then_live_once():
 
 @pytest.mark.unit
 def test_a_silent_graph_goes_live_after_the_timeout_with_a_warning():
-    loop, client, lived, logs = _loop(lambda r, d: None, live_after_answers=10, live_timeout_s=0.1)
+    loop, client, lived, logs = _loop(lambda r, d: None, clock=VirtualClock(), live_after_answers=10,
+                                      live_timeout_s=0.1)
     assert loop.live and len(lived) == 1 and loop.stale == loop.iterations
+    assert loop.live_iteration == 41                    # the iteration 0.1 s (40 periods) after the first
     assert any(lv == "warning" and "without 10 samples answered" in t for lv, t in logs)
     assert np.all(np.array([t[1:] for t in client.torque_log]) == 0.0)
 
