@@ -27,15 +27,17 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """Refuse a test without a layer marker, or marked ``unit`` and a slower layer too."""
+    """Refuse a test without a layer marker, or marked ``unit`` and a slower layer or ``data`` too."""
     bad = []
     for item in items:
-        layers = {m.name for m in item.iter_markers()} & set(LAYERS)
-        if not layers or ("unit" in layers and len(layers) > 1):
-            bad.append(f"{item.nodeid} ({', '.join(sorted(layers)) or 'no layer'})")
+        names = {m.name for m in item.iter_markers()}
+        layers = names & set(LAYERS)
+        if not layers or ("unit" in layers and (len(layers) > 1 or "data" in names)):
+            bad.append(f"{item.nodeid} ({', '.join(sorted(names & {*LAYERS, 'data'})) or 'no layer'})")
     if bad:
-        raise pytest.UsageError(f"tests need exactly one of unit or some of {', '.join(LAYERS[1:])} "
-                                f"(pytestmark or @pytest.mark.<layer>): " + "; ".join(bad))
+        raise pytest.UsageError(f"each test needs 'unit' alone or one or more of {', '.join(LAYERS[1:])} "
+                                f"(module pytestmark or @pytest.mark.<layer>; pyproject.toml): "
+                                + "; ".join(bad))
 
 
 @pytest.fixture
