@@ -75,11 +75,13 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
+@pytest.mark.unit
 def test_cycle_detector_finds_a_cycle():
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None
 
 
+@pytest.mark.unit
 def test_no_import_cycle_between_modules():
     g = _graph()
     # A package's __init__ re-exports its modules; count only module-to-module edges.
@@ -88,6 +90,7 @@ def test_no_import_cycle_between_modules():
     assert _cycle(g) is None, _cycle(g)
 
 
+@pytest.mark.unit
 def test_no_import_cycle_between_packages():
     pg: dict[str, set[str]] = {p: set() for p in PACKAGES}
     for m, deps in _graph().items():
@@ -96,6 +99,7 @@ def test_no_import_cycle_between_packages():
     assert pg["dp_model"] == set()                 # imported by everyone, imports nothing of ours
 
 
+@pytest.mark.unit
 def test_controllers_are_built_by_the_factory_only():
     """Outside dp_nmpc (whose adaptive wrapper builds its candidates' RTIs) nobody assembles a
     recovering or adaptive controller by hand."""
@@ -111,11 +115,13 @@ def test_controllers_are_built_by_the_factory_only():
     assert not offenders
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("mod", ["adaptive", "candidates", "commissioning", "factory", "interface"])
 def test_adaptation_modules_stay_small(mod: str):
     assert len((ROOT / "dp_nmpc" / f"{mod}.py").read_text().splitlines()) <= 400
 
 
+@pytest.mark.closed_loop
 def test_every_controller_implements_the_contract():
     import dp_model
     from dp_nmpc import Controller, Diagnostics, Status

@@ -155,6 +155,7 @@ def _burn(stop) -> None:  # noqa: ANN001 - a multiprocessing Event
         x = (x * 1103515245 + 12345) % 2147483648
 
 
+@pytest.mark.closed_loop
 def test_adaptive_trial_is_the_same_on_a_loaded_machine(tmp_path):
     """Same seed, same trial: the adoption waits for the work's modelled compute time, not a
     clock reading, so two CPU-bound processes beside the second run change nothing."""
@@ -187,6 +188,7 @@ def test_adaptive_trial_is_the_same_on_a_loaded_machine(tmp_path):
     np.testing.assert_array_equal(a["u"], b["u"])
 
 
+@pytest.mark.unit
 def test_provenance_names_commit_config_and_seed():
     from dp_bringup.provenance import config_sha256, controller_configs, git_commit, provenance
 

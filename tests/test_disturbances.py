@@ -16,6 +16,8 @@ from dp_bringup.graph import parse_disturbances as parse_presets
 from dp_hardware_bridge import disturbances as dist
 from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig, disturbances_json, parse_disturbances
 
+pytestmark = pytest.mark.unit
+
 REST = [0.0, 0.0, 0.0, 0.0]
 
 

@@ -11,6 +11,8 @@ import pytest
 
 from dp_model import wrap_angle
 
+pytestmark = pytest.mark.unit
+
 PI = math.pi
 GRID = np.concatenate([np.linspace(-7 * PI, 7 * PI, 2001), [-PI, PI, -3 * PI, 3 * PI, 0.0, 1e-12, -1e-12],
                        np.nextafter(PI, [0.0, 10.0]), np.nextafter(-PI, [0.0, -10.0]), [50.0, -123.4]])
