@@ -17,6 +17,8 @@ from dp_msgs_py import arrays_to_joint_state, qos, topics
 from dp_msgs_py.runtime import declare_dataclass, make_executor, spin_until
 from dp_nmpc.node import NmpcNode
 
+pytestmark = pytest.mark.ros
+
 WAIT_S = 5.0
 
 

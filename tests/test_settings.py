@@ -31,6 +31,8 @@ from dp_nmpc.config import NmpcConfig, config_path, load_config
 from dp_nmpc.node import NmpcNodeConfig
 from dp_reference.node import ReferenceServerConfig
 
+pytestmark = pytest.mark.unit
+
 ALL_CONFIGS = (EstimatorConfig, EstimatorNodeConfig, SupervisorConfig, SimPlantConfig, SimNodeConfig,
                BridgeConfig, BridgeNodeConfig, ReferenceServerConfig, NmpcConfig, NmpcNodeConfig)
 
