@@ -17,7 +17,8 @@ import pytest
 
 from dp_model import compile_cache
 
-pytestmark = pytest.mark.skipif(compile_cache.find_compiler() is None, reason="no C compiler")
+pytestmark = [pytest.mark.closed_loop,          # compiles C code, runs a benchmark
+              pytest.mark.skipif(compile_cache.find_compiler() is None, reason="no C compiler")]
 
 LITTER = ("jit_tmp", "tmp_casadi_compiler_shell")
 
