@@ -12,7 +12,9 @@ One control period of the plant, from sample k (time t_k, true state x_k) to sam
 3. ``substeps`` RK4 steps over the actual period (``period_s`` plus optional Gaussian jitter),
    one call of ``dp_model.multi_step_function(substeps)``.
 4. Instantaneous disturbances (jump, push, reset) with time <= t_k+1 are applied, so sample
-   k+1 already shows them.  Then sample k+1 is taken: hardware velocity = true + white noise,
+   k+1 already shows them.  Then sample k+1 is taken: hardware velocity = true velocity
+   ``velocity_lag_s`` earlier (linear interpolation of the true velocities at the sample times,
+   any lag >= 0; the first sample's before t_0) + white noise,
    effort = torque applied over the period just finished, positions quantised and wrapped.
 5. Safety exceptions as the platform raises them: |hardware velocity| > ``velocity_limit_rad_s``
    or |measured effort| > ``torque_limit_nm`` ends the experiment: ``exception`` is set (reason,
@@ -84,7 +86,7 @@ class SimPlantConfig:
     velocity_noise_rad_s: float = setting(0.05, "SD of white noise on the hardware velocity",
                                           unit="rad/s", min=0.0)
     velocity_lag_s: float = setting(0.003, "lag of the hardware velocity behind the true one "
-                                    "(<= one period)", unit="s", min=0.0)
+                                    "(any lag, interpolated)", unit="s", min=0.0)
     measurement_latency_steps: int = setting(0, "samples carry values this many periods old",
                                              unit="periods", min=0)
     command_latency_steps: int = setting(1, "the command answering sample k acts from period "
@@ -188,7 +190,7 @@ class SimPlant:
         self.t = 0.0
         self.k = 0
         self._jitter_offset_s = 0.0
-        self._prev_true = None
+        self._true_dq: deque[tuple[float, np.ndarray]] = deque()   # (t, true dq) back to t - lag
         self.exception: str | None = None
         self.exception_info: dict[str, Any] | None = None
         self.events: list[dict[str, Any]] = []
@@ -292,17 +294,34 @@ class SimPlant:
             d.apply(self)
             self._disturbance_event(d)
 
+    def _lagged_velocity(self) -> np.ndarray:
+        """True velocity at ``t - velocity_lag_s`` (2,) rad/s, interpolated between sample times.
+
+        A difference-based hardware velocity lags the true one (cell-202 recordings: about 3 ms).
+        """
+        lag = self.config.velocity_lag_s
+        hist = self._true_dq
+        hist.append((self.t, self.x[2:4].copy()))
+        if lag <= 0:
+            while len(hist) > 1:
+                hist.popleft()
+            return hist[0][1].copy()
+        t_want = self.t - lag
+        while len(hist) > 2 and hist[1][0] <= t_want + _TIME_TOL_S:
+            hist.popleft()     # keep one sample at or before t - lag
+        if len(hist) == 1 or t_want < hist[0][0]:
+            return hist[0][1].copy()
+        # segment [t_a, t_b] containing t - lag (the newest one for lag <= one period)
+        (t_a, dq_a), (t_b, dq_b) = hist[0], hist[1]
+        if t_b - t_a <= _TIME_TOL_S:
+            return dq_b.copy()
+        w = min((t_b - self.t + lag) / (t_b - t_a), 1.0)
+        return (1.0 - w) * dq_b + w * dq_a
+
     def _take_sample(self, effort: np.ndarray) -> None:
         """Sample of the true state at ``t``; check the platform's safety limits."""
         c = self.config
-        dq = self.x[2:4].copy()
-        prev = getattr(self, "_prev_true", None)
-        if c.velocity_lag_s > 0 and prev is not None and self.t - prev[0] > _TIME_TOL_S:
-            # A difference-based hardware velocity lags the true one (measured on cell-202
-            # recordings: about 3 ms); interpolate back between the last two true samples.
-            w = min(c.velocity_lag_s / (self.t - prev[0]), 1.0)
-            dq = (1.0 - w) * dq + w * prev[1]
-        self._prev_true = (self.t, self.x[2:4].copy())
+        dq = self._lagged_velocity()
         if c.velocity_noise_rad_s > 0:
             dq += c.velocity_noise_rad_s * self._noise_rng.standard_normal(2)
         q = self.x[0:2].copy()
