@@ -6,11 +6,17 @@ One control period of the plant, from sample k (time t_k, true state x_k) to sam
    given ``command_latency_steps`` calls earlier (zero before that).  With the default 1, the
    command answering sample k acts from period k+1 on.
 2. Robot mask: acrobot keeps the elbow component, pendubot the shoulder; the passive component
-   is clipped to +-``passive_assist_nm`` (default 0: zeroed).  Torque pulses are added (they act
-   through the motor and appear in the measured effort).  After a safety exception, or while an
-   organiser reset holds the pendulum, the applied torque is zero.
-3. ``substeps`` RK4 steps over the actual period (``period_s`` plus optional Gaussian jitter),
-   one call of ``dp_model.multi_step_function(substeps)``.
+   is clipped to +-``passive_assist_nm`` (default 0: zeroed).  With ``torque_time_constant_s``
+   T > 0 the motor follows the command as a first-order lag, exact over the period: the lag
+   state y jumps to u + (y - u) exp(-h/T) and the torque applied over the period is the exact
+   response's mean, u + (y - u) (T/h) (1 - exp(-h/T)) (the impulse is exact).  Gaussian torque
+   noise (``torque_noise_nm``, one draw per period) is added on the active joint, then torque
+   pulses (all act through the motor and appear in the measured effort).  After a safety
+   exception, or while an organiser reset holds the pendulum, the applied torque is zero.
+3. ``substeps`` RK4 steps over the actual period h, one call of
+   ``dp_model.multi_step_function(substeps)``: h = ``period_s``, plus (``jitter_replay``) the
+   replayed step sequence's deviation from its nominal period times ``jitter_replay_scale``,
+   plus optional Gaussian jitter (``jitter_s``); at least 0.1 ``period_s``.
 4. Instantaneous disturbances (jump, push, reset) with time <= t_k+1 are applied, so sample
    k+1 already shows them.  Then sample k+1 is taken: hardware velocity = true velocity
    ``velocity_lag_s`` earlier (linear interpolation of the true velocities at the sample times,
@@ -21,7 +27,12 @@ One control period of the plant, from sample k (time t_k, true state x_k) to sam
    time, value) and the torque stays zero from then on (the pendulum keeps moving freely).
 
 ``measure()`` returns the sample published at t_k; with ``measurement_latency_steps`` = m its
-stamp is t_k but its values are those taken at t_(k-m) (t_0 values for k < m).
+stamp is t_k but its values are those taken at t_(k-m) (t_0 values for k < m): a delay of
+whole samples (m periods without jitter).
+
+``jitter_replay``: "" (off), "cell202" (the shipped step sequence of a real control run, see
+``dp_hardware_bridge/data/README.md``) or a ``.npy``/``.txt`` file of steps in s; replay starts
+at step ``jitter_replay_start`` and cycles.
 Disturbances resolve to period boundaries: an event at time t acts at the first t_k >= t.
 
 Disturbances (``disturbances``: a JSON list, see ``disturbances_json``): the kinds of
@@ -92,6 +103,15 @@ class SimPlantConfig:
     command_latency_steps: int = setting(1, "the command answering sample k acts from period "
                                          "k + this", unit="periods", min=0)
     jitter_s: float = setting(0.0, "SD of the actual period", unit="s", min=0.0)
+    torque_noise_nm: float = setting(0.0, "SD of white torque noise on the active joint, one draw "
+                                     "a period", unit="N m", min=0.0)
+    torque_time_constant_s: float = setting(0.0, "first-order lag of the motor torque; "
+                                            "0 = instantaneous", unit="s", min=0.0)
+    jitter_replay: str = setting("", "replayed sample steps: \"\" off, \"cell202\" (shipped real "
+                                 "control run) or a .npy/.txt file of steps in s")
+    jitter_replay_scale: float = setting(1.0, "factor on the replayed steps' deviation from 2.5 ms",
+                                         min=0.0)
+    jitter_replay_start: int = setting(0, "first replayed step (the sequence cycles)", min=0)
     seed: int = setting(0, "random seed of noise and jitter")
     wrap_positions: bool = setting(True, "positions reported in [-pi, pi) as the hardware does")
     velocity_limit_rad_s: float = setting(PLATFORM_VELOCITY_LIMIT_RAD_S, "platform safety "
@@ -105,6 +125,8 @@ class SimPlantConfig:
     def __post_init__(self) -> None:
         check_settings(self)
         parse_disturbances(self.disturbances)
+        if self.jitter_replay:
+            load_step_sequence(self.jitter_replay)
 
     @classmethod
     def from_yaml(cls, path: str | Path | None = None, **overrides: Any) -> SimPlantConfig:
@@ -130,6 +152,31 @@ def yaml_defaults(path: str | Path | None = None, node_name: str = NODE_NAME) ->
     if not isinstance(params, dict):
         raise ValueError(f"{path}: '{node_name}.ros__parameters' is not a mapping")
     return dict(params)
+
+
+#: The shipped step sequences (``jitter_replay`` names): file, array key, unit (s per count).
+STEP_SEQUENCES: dict[str, tuple[str, str, float]] = {
+    "cell202": ("cell202_sample_steps.npz", "steps_100ns", 1e-7),
+}
+#: Nominal period of the recorded step sequences (the CloudPendulum's 400 Hz), s.
+STEP_SEQUENCE_NOMINAL_S = 0.0025
+
+
+def load_step_sequence(name_or_path: str) -> np.ndarray:
+    """Sample steps (n,) s of a shipped sequence name or a ``.npy``/``.txt`` file (one step a line)."""
+    if name_or_path in STEP_SEQUENCES:
+        fname, key, unit = STEP_SEQUENCES[name_or_path]
+        with resources.as_file(resources.files("dp_hardware_bridge") / "data" / fname) as f:
+            return np.load(f)[key].astype(float) * unit
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise ValueError(f"jitter_replay {name_or_path!r}: neither a shipped sequence "
+                         f"({sorted(STEP_SEQUENCES)}) nor a file")
+    steps = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, ndmin=1)
+    steps = np.asarray(steps, dtype=float).reshape(-1)
+    if steps.size == 0 or not np.all(np.isfinite(steps)) or np.any(steps <= 0):
+        raise ValueError(f"{path}: jitter_replay needs a non-empty list of positive steps in s")
+    return steps
 
 
 # ---------------------------------------------------------------- disturbances
@@ -178,6 +225,7 @@ class SimPlant:
         self._robot = get_robot(c.robot)
         self._step_fn = dp_model.BufferedFunction(dp_model.multi_step_function(int(c.substeps)))
         self._step_fn.inputs[3][...] = params.to_vector()
+        self._replay = load_step_sequence(c.jitter_replay) if c.jitter_replay else None
         self._disturbances = parse_disturbances(c.disturbances)
         self.reset()
 
@@ -195,9 +243,12 @@ class SimPlant:
         self.exception_info: dict[str, Any] | None = None
         self.events: list[dict[str, Any]] = []
         self.tau_applied = np.zeros(2)
-        noise_seq, jitter_seq = np.random.SeedSequence(int(c.seed)).spawn(2)
+        # New streams are appended: the first children do not depend on how many are spawned.
+        noise_seq, jitter_seq, torque_seq = np.random.SeedSequence(int(c.seed)).spawn(3)
         self._noise_rng = np.random.default_rng(noise_seq)
         self._jitter_rng = np.random.default_rng(jitter_seq)
+        self._torque_rng = np.random.default_rng(torque_seq)
+        self._tau_lag = np.zeros(2)     # first-order torque lag state, N m
         self._commands: deque[np.ndarray] = deque([np.zeros(2)] * c.command_latency_steps)
         self._pending = list(self._disturbances)
         self._torque_disturbances: list[Disturbance] = []      # phase "torque", active
@@ -232,10 +283,8 @@ class SimPlant:
         c = self.config
         self._commands.append(np.array(tau_cmd, dtype=float).reshape(2))
         tau_ctrl = self._actuated(self._commands.popleft())
-        h = c.period_s
-        if c.jitter_s > 0:
-            h = max(h + c.jitter_s * float(self._jitter_rng.standard_normal()), 0.1 * c.period_s)
-        tau = tau_ctrl + self._pulse_torque()
+        h = self._period()
+        tau = self._motor(tau_ctrl, h) + self._pulse_torque()
         if self._hold_until is not None or self.exception is not None:
             tau = np.zeros(2)
         if self._hold_until is None:
@@ -257,6 +306,30 @@ class SimPlant:
         self._apply_instant_disturbances()
         self._take_sample(tau)
         return self.measure()
+
+    def _period(self) -> float:
+        """The actual length of the period starting at sample k, s."""
+        c = self.config
+        h = c.period_s
+        if self._replay is not None:
+            step = self._replay[(c.jitter_replay_start + self.k) % len(self._replay)]
+            h = h + c.jitter_replay_scale * (step - STEP_SEQUENCE_NOMINAL_S)
+        if c.jitter_s > 0:
+            h = h + c.jitter_s * float(self._jitter_rng.standard_normal())
+        return max(h, 0.1 * c.period_s)
+
+    def _motor(self, tau: np.ndarray, h: float) -> np.ndarray:
+        """Torque the motor applies over a period of h s for the actuated command ``tau`` (2,) N m."""
+        c = self.config
+        if c.torque_time_constant_s > 0:
+            a = math.exp(-h / c.torque_time_constant_s)
+            mean = tau + (self._tau_lag - tau) * (c.torque_time_constant_s / h) * (1.0 - a)
+            self._tau_lag = tau + (self._tau_lag - tau) * a
+            tau = mean
+        if c.torque_noise_nm > 0:
+            tau = tau.copy()
+            tau[self._robot.active] += c.torque_noise_nm * float(self._torque_rng.standard_normal())
+        return tau
 
     def _actuated(self, tau_cmd: np.ndarray) -> np.ndarray:
         """Robot mask and passive-assist clip of a command (2,) N m."""
@@ -358,6 +431,7 @@ class SimPlant:
 
 
 __all__ = [
-    "CONFIG_PATH", "DISTURBANCE_KINDS", "Disturbance", "Sample", "SimPlant", "SimPlantConfig",
-    "disturbances_json", "parse_disturbances", "yaml_defaults",
+    "CONFIG_PATH", "DISTURBANCE_KINDS", "STEP_SEQUENCES", "STEP_SEQUENCE_NOMINAL_S", "Disturbance",
+    "Sample", "SimPlant", "SimPlantConfig", "disturbances_json", "load_step_sequence",
+    "parse_disturbances", "yaml_defaults",
 ]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import dp_model
-from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig, load_step_sequence
 
 P = dp_model.load_shipped()
 H = 0.0025
@@ -64,3 +64,143 @@ def test_velocity_lag_within_one_period_is_the_previous_two_point_formula():
     want = (1 - w) * xs[1:, 2:4] + w * xs[:-1, 2:4]
     np.testing.assert_array_equal(dqs[0], xs[0, 2:4])
     np.testing.assert_allclose(dqs[1:], want, rtol=0, atol=1e-13)
+
+
+def step_commands(n: int, robot: str, value: float) -> np.ndarray:
+    taus = np.zeros((n, 2))
+    taus[:, 1 if robot == "acrobot" else 0] = value
+    return taus
+
+
+@pytest.mark.parametrize("robot", ["acrobot", "pendubot"])
+@pytest.mark.parametrize("tc_s", [0.001, 0.01, 0.025])
+def test_torque_lag_is_the_exact_first_order_step_response(robot: str, tc_s: float):
+    """Step u: the torque over period k is the mean of u (1 - exp(-t/T)) over [k h, (k+1) h]."""
+    u, n = 0.02, 40
+    plant = SimPlant(SimPlantConfig.ideal(robot=robot, torque_time_constant_s=tc_s), P)
+    j = 1 if robot == "acrobot" else 0
+    applied, efforts = [], []
+    for tau in step_commands(n, robot, u):
+        efforts.append(plant.step(tau).effort[j])
+        applied.append(plant.tau_applied.copy())
+    applied = np.array(applied)
+    k = np.arange(n)
+    want = u * (1 - tc_s / H * (np.exp(-k * H / tc_s) - np.exp(-(k + 1) * H / tc_s)))
+    np.testing.assert_allclose(applied[:, j], want, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(applied[:, 1 - j], 0.0)
+    np.testing.assert_array_equal(efforts, applied[:, j])      # the measured effort is the applied one
+    assert plant.exception is None
+    # the rollout under that torque sequence is the dp_model one
+    free = SimPlant(SimPlantConfig.ideal(robot=robot), P)
+    for tau in applied:
+        free.step(tau)
+    np.testing.assert_allclose(plant.x, free.x, rtol=0, atol=1e-12)
+
+
+def test_torque_lag_off_applies_the_command():
+    plant = SimPlant(SimPlantConfig.ideal(), P)
+    taus = swing_commands(50)
+    for tau in taus:
+        plant.step(tau)
+        np.testing.assert_array_equal(plant.tau_applied, tau)
+
+
+@pytest.mark.parametrize("robot", ["acrobot", "pendubot"])
+def test_torque_noise_on_the_active_joint_only_seeded(robot: str):
+    sigma, n = 0.01, 4000
+    j = 1 if robot == "acrobot" else 0
+    taus = step_commands(n, robot, 0.0)
+
+    def noise(seed: int) -> np.ndarray:
+        plant = SimPlant(SimPlantConfig.ideal(robot=robot, torque_noise_nm=sigma, seed=seed), P)
+        out = []
+        for tau in taus:
+            plant.step(tau)
+            out.append(plant.tau_applied.copy())
+        return np.array(out)
+
+    a = noise(1)
+    np.testing.assert_array_equal(a[:, 1 - j], 0.0)
+    assert abs(np.std(a[:, j]) - sigma) < 0.05 * sigma      # 4000 draws: relative SE ~1.1 %
+    assert abs(np.mean(a[:, j])) < 4 * sigma / np.sqrt(n)
+    assert abs(np.corrcoef(a[1:, j], a[:-1, j])[0, 1]) < 0.06  # white
+    np.testing.assert_array_equal(a, noise(1))
+    assert not np.array_equal(a, noise(2))
+
+
+def test_new_noise_streams_leave_the_velocity_noise_unchanged():
+    taus = swing_commands(100)
+    base = dict(velocity_noise_rad_s=0.05, seed=4)
+    _, _, dq0 = run(SimPlant(SimPlantConfig.ideal(**base), P), taus)
+    plant = SimPlant(SimPlantConfig.ideal(**base, torque_noise_nm=0.0), P)
+    _, _, dq1 = run(plant, taus)
+    np.testing.assert_array_equal(dq0, dq1)
+
+
+def test_shipped_step_sequence_is_the_real_control_run():
+    steps = load_step_sequence("cell202")
+    assert steps.shape == (6311,)
+    assert abs(steps.mean() - 0.002852) < 1e-6
+    assert abs(steps.max() - 0.0495790) < 1e-6
+    assert abs(np.median(steps) - 0.0025003) < 1e-6
+
+
+@pytest.mark.parametrize("scale", [0.0, 0.5, 1.0, 2.0])
+def test_jitter_replay_reproduces_the_shipped_steps_scaled(scale: float):
+    steps = load_step_sequence("cell202")
+    start, n = 6300, 40          # crosses the end: the sequence cycles
+    plant = SimPlant(SimPlantConfig.ideal(jitter_replay="cell202", jitter_replay_scale=scale,
+                                          jitter_replay_start=start), P)
+    ts, _, _ = run(plant, np.zeros((n, 2)))
+    idx = (start + np.arange(n)) % len(steps)
+    want = H + scale * (steps[idx] - 0.0025)
+    np.testing.assert_allclose(np.diff(ts), want, rtol=0, atol=1e-12)
+    if scale == 1.0:
+        np.testing.assert_allclose(np.diff(ts), steps[idx], rtol=0, atol=1e-12)
+    if scale == 0.0:
+        np.testing.assert_array_equal(ts, H * np.arange(n + 1))
+
+
+def test_jitter_replay_integrates_over_the_actual_step():
+    plant = SimPlant(SimPlantConfig.ideal(jitter_replay="cell202", jitter_replay_start=0), P)
+    x0 = np.array([0.3, -0.2, 0.0, 0.0])
+    plant.reset(x0)
+    ts, xs, _ = run(plant, np.zeros((30, 2)))
+    f = dp_model.multi_step_function(5)
+    x = x0
+    for h, x_plant in zip(np.diff(ts), xs[1:], strict=True):
+        x = np.asarray(f(x, np.zeros(2), h / 5, P.to_vector())).reshape(4)
+        np.testing.assert_allclose(x_plant, x, rtol=0, atol=1e-12)
+
+
+def test_jitter_replay_from_a_text_file(tmp_path):
+    path = tmp_path / "steps.txt"
+    path.write_text("0.0025\n0.0030\n0.0100\n")
+    plant = SimPlant(SimPlantConfig.ideal(jitter_replay=str(path)), P)
+    ts, _, _ = run(plant, np.zeros((6, 2)))
+    np.testing.assert_allclose(np.diff(ts), [0.0025, 0.003, 0.01] * 2, rtol=0, atol=1e-15)
+
+
+def test_bad_perturbation_settings_are_rejected(tmp_path):
+    with pytest.raises(ValueError, match="jitter_replay 'nope'"):
+        SimPlantConfig(jitter_replay="nope")
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0.0025\n-1\n")
+    with pytest.raises(ValueError, match="bad.txt"):
+        SimPlantConfig(jitter_replay=str(bad))
+    for name in ("torque_noise_nm", "torque_time_constant_s", "jitter_replay_scale"):
+        with pytest.raises(ValueError, match=name):
+            SimPlantConfig(**{name: -0.1})
+
+
+def test_ten_ms_measurement_latency_shifts_by_exactly_four_samples():
+    taus = swing_commands(200)
+    cfg = dict(velocity_lag_s=0.003, velocity_noise_rad_s=0.05, quantisation_rad=2 * np.pi / 65536)
+    now = SimPlant(SimPlantConfig.ideal(**cfg), P)
+    late = SimPlant(SimPlantConfig.ideal(**cfg, measurement_latency_steps=4), P)
+    a = [now.measure()] + [now.step(t) for t in taus]
+    b = [late.measure()] + [late.step(t) for t in taus]
+    assert [s.t for s in a] == [s.t for s in b]                 # stamps are not delayed
+    for k in range(4, len(a)):
+        np.testing.assert_array_equal(b[k].q, a[k - 4].q)
+        np.testing.assert_array_equal(b[k].dq, a[k - 4].dq)

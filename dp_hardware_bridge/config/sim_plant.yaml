@@ -15,6 +15,11 @@ sim_plant:
     measurement_latency_steps: 0    # samples carry values this many periods old [periods]; range [0, inf]
     command_latency_steps: 1    # the command answering sample k acts from period k + this [periods]; range [0, inf]
     jitter_s: 0.0    # SD of the actual period [s]; range [0, inf]
+    torque_noise_nm: 0.0    # SD of white torque noise on the active joint, one draw a period [N m]; range [0, inf]
+    torque_time_constant_s: 0.0    # first-order lag of the motor torque; 0 = instantaneous [s]; range [0, inf]
+    jitter_replay: ""    # replayed sample steps: "" off, "cell202" (shipped real control run) or a .npy/.txt file of steps in s
+    jitter_replay_scale: 1.0    # factor on the replayed steps' deviation from 2.5 ms; range [0, inf]
+    jitter_replay_start: 0    # first replayed step (the sequence cycles); range [0, inf]
     seed: 0    # random seed of noise and jitter
     wrap_positions: true    # positions reported in [-pi, pi) as the hardware does
     velocity_limit_rad_s: 50.0    # platform safety exception above this |hardware velocity| [rad/s]; range (0, inf]
