@@ -15,6 +15,8 @@ in-process, 400 Hz, duration = reference length + 1 s. Exit code 0 for a complet
 ``dp-bringup report BAG [--json] [--plot FIG.png] [--params FILE]``: Table IV/V of a bag.
 ``dp-bringup benchmark --robot R --cells 201,... --trials N --duration S [--protocol P] [--jobs N]
 [--seed S] -o DIR``: organizer-style disturbance benchmark, see ``dp_bringup.benchmark``.
+``dp-bringup robustness --robot R [--quick] [--monte-carlo N] [--jobs N | --scheduler ADDR] [-o DIR]``:
+RealAIGym-style robustness grid, see ``dp_bringup.robustness``.
 Disturbance presets: see ``dp_bringup.graph``.
 """
 
@@ -195,6 +197,9 @@ def main(argv: list[str] | None = None) -> int:
     from .benchmark import add_parser as _add_benchmark_parser
 
     _add_benchmark_parser(sub)
+    from .robustness import add_parser as _add_robustness_parser
+
+    _add_robustness_parser(sub)
     a = p.parse_args(argv)
     if a.cmd == "report":
         return _report_main(a)
@@ -202,6 +207,10 @@ def main(argv: list[str] | None = None) -> int:
         from .benchmark import benchmark_main
 
         return benchmark_main(a)
+    if a.cmd == "robustness":
+        from .robustness import robustness_main
+
+        return robustness_main(a, argv)
     opts, run_dir = options_from_args(a)
     print(f"[dp-bringup] {opts.robot} {opts.mode}, {'lock-step' if opts.lockstep else 'real-time'} "
           f"{opts.rate_hz:g} Hz, {'in-process' if opts.in_process else 'one process per node'}, "

@@ -1,0 +1,164 @@
+"""dp-bringup robustness: each family perturbs what it claims, the grid, the runners agree."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import dp_model
+from dp_bringup import robustness as rb
+from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig, load_step_sequence
+
+P = dp_model.load_shipped()
+
+
+def _without_wall(r: dict) -> dict:
+    return {k: v for k, v in r.items() if k != "wall_s"}
+
+
+def test_grid_sizes_and_ranges():
+    sizes = {f: len(rb.family_grid(f)) for f in rb.FAMILIES}
+    assert sizes == {"model": 147, "velocity_noise": 21, "torque_noise": 21, "torque_response": 21,
+                     "delay": 9, "velocity_lag": 21, "jitter": 21}
+    model = rb.family_grid("model")
+    for p in rb.BASE_PARAMS:
+        v = [x for k, x in model if k == p]
+        assert len(v) == 21 and v[0] == 0.8 and v[-1] == 1.2 and 1.0 in v
+    fr = [x for k, x in model if k == "friction"]
+    assert fr[0] == 0.25 and fr[-1] == 4.0 and {0.5, 1.0, 2.0} <= set(fr)
+    assert [x for _, x in rb.family_grid("delay")] == list(range(9))     # 0-20 ms, whole samples
+    for f, top in (("velocity_noise", 0.5), ("torque_noise", 0.02), ("torque_response", 0.025),
+                   ("velocity_lag", 0.006), ("jitter", 2.0)):
+        v = [x for _, x in rb.family_grid(f)]
+        assert v[0] == 0.0 and v[-1] == pytest.approx(top, abs=1e-15)
+    quick = rb.make_specs(["acrobot", "pendubot"], list(rb.FAMILIES), True, 0)
+    assert len(quick) == 64
+    for f in rb.FAMILIES:       # the quick grid is a subset of the full one
+        assert set(rb.family_grid(f, quick=True)) <= set(rb.family_grid(f))
+
+
+@pytest.mark.parametrize("factor", [0.25, 0.5, 2.0, 4.0])
+def test_friction_factor_scales_exactly_b_and_cf_of_both_joints(factor: float):
+    params, over = rb.plant_setup({"friction": factor}, P)
+    assert over == {}
+    base, new = P.values(), params.values()
+    for name in dp_model.PARAM_NAMES:
+        want = base[name] * factor if name in ("b1", "b2", "cf1", "cf2") else base[name]
+        assert new[name] == want, name
+
+
+@pytest.mark.parametrize("name", rb.BASE_PARAMS)
+def test_base_parameter_factor_scales_only_that_parameter(name: str):
+    params, _ = rb.plant_setup({name: 1.2}, P)
+    base, new = P.values(), params.values()
+    assert new[name] == base[name] * 1.2
+    assert all(new[n] == base[n] for n in dp_model.PARAM_NAMES if n != name)
+
+
+def test_knobs_map_to_the_plant_settings():
+    _, over = rb.plant_setup({"velocity_noise_rad_s": 0.3}, P)
+    assert over == {"velocity_noise_rad_s": 0.3}
+    _, over = rb.plant_setup({"torque_noise_nm": 0.01}, P)
+    assert over == {"torque_noise_nm": 0.01}
+    _, over = rb.plant_setup({"torque_time_constant_s": 0.02}, P)
+    assert over == {"torque_time_constant_s": 0.02}
+    _, over = rb.plant_setup({"velocity_lag_s": 0.006}, P)
+    assert over == {"velocity_lag_s": 0.006}
+    _, over = rb.plant_setup({"jitter_scale": 1.5}, P)
+    assert over == {"jitter_replay": "cell202", "jitter_replay_scale": 1.5, "jitter_replay_start": 0}
+    with pytest.raises(ValueError, match="unknown perturbation knob"):
+        rb.plant_setup({"gravity": 1.1}, P)
+    with pytest.raises(ValueError, match="whole number"):
+        rb.plant_setup({"measurement_delay_steps": 1.5}, P)
+
+
+def test_ten_ms_delay_shifts_the_measurement_by_exactly_four_samples():
+    assert 10.0 in [v * 2.5 for _, v in rb.family_grid("delay")]       # a grid value
+    _, over = rb.plant_setup({"measurement_delay_steps": 10.0 / 2.5}, P)
+    assert over == {"measurement_latency_steps": 4}
+    now, late = SimPlant(SimPlantConfig(seed=5), P), SimPlant(SimPlantConfig(seed=5, **over), P)
+    taus = np.zeros((120, 2))
+    taus[:, 1] = 0.03 * np.sin(np.arange(120) / 15)
+    a = [now.measure()] + [now.step(u) for u in taus]
+    b = [late.measure()] + [late.step(u) for u in taus]
+    for k in range(4, len(a)):
+        assert b[k].t == a[k].t
+        np.testing.assert_array_equal(b[k].q, a[k - 4].q)
+        np.testing.assert_array_equal(b[k].dq, a[k - 4].dq)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1.0, 2.0])
+def test_jitter_trial_runs_until_the_plant_clock_reaches_ten_s(scale: float):
+    _, over = rb.plant_setup({"jitter_scale": scale, "jitter_start": 100}, P)
+    cfg = SimPlantConfig.ideal(**over)
+    n = rb.steps_for(cfg, 10.0)
+    plant = SimPlant(cfg, P)
+    ts = [plant.t]
+    for _ in range(n):
+        plant.step(np.zeros(2))
+        ts.append(plant.t)
+    assert ts[-2] < 10.0 - 1e-9 <= ts[-1]
+    steps = load_step_sequence("cell202")
+    want = 0.0025 + scale * (steps[100:100 + 50] - 0.0025)
+    np.testing.assert_allclose(np.diff(ts)[:50], want, rtol=0, atol=1e-12)
+
+
+def test_monte_carlo_draws_every_family_reproducibly():
+    a = rb.make_specs(["acrobot"], [], False, 0, monte_carlo=5, mc_seed=3)
+    b = rb.make_specs(["acrobot"], [], False, 0, monte_carlo=5, mc_seed=3)
+    c = rb.make_specs(["acrobot"], [], False, 0, monte_carlo=5, mc_seed=4)
+    assert a == b and a != c and len(a) == 5
+    for s in a:
+        fams = {rb.KNOBS[k][0] for k in s.perturbation if k in rb.KNOBS}
+        assert fams == set(rb.FAMILIES)
+        rb.plant_setup(s.perturbation, P)            # every draw is a valid plant
+
+
+def test_scores_are_family_means_and_overall_their_mean():
+    res = [{"robot": "acrobot", "family": f, "success": ok, "entered_box": True}
+           for f, oks in (("model", [1, 0, 0, 0]), ("delay", [1, 1])) for ok in oks]
+    s = rb.scores(res, "acrobot")
+    assert s["families"]["model"]["score"] == 0.25 and s["families"]["delay"]["score"] == 1.0
+    assert s["overall"] == pytest.approx(0.625)
+
+
+@pytest.mark.robustness_grid
+def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
+    """The CI-sized grid (32 trials per robot) with --jobs 2; every trial is judged and recorded.
+
+    Not asserted yet: that all succeed (issue 18, item 2: the controller is not robust yet).
+    """
+    from dp_bringup.cli import main
+
+    out = tmp_path / "quick"
+    code = main(["robustness", "--robot", "acrobot,pendubot", "--quick", "--jobs", "2", "--quiet",
+                 "-o", str(out)])
+    assert code == 0
+    doc = json.loads((out / "robustness.json").read_text())
+    assert len(doc["trials"]) == 64 and not any("error" in r for r in doc["trials"])
+    report = (out / "report.txt").read_text()
+    for f in rb.FAMILIES:
+        assert rb.FAMILY_TITLES[f] in report
+    assert "overall (mean of the 7 families)" in report and (out / "figure.png").stat().st_size > 0
+    for robot in ("acrobot", "pendubot"):
+        s = doc["scores"][robot]
+        assert s["overall"] == pytest.approx(np.mean([v["score"] for v in s["families"].values()]))
+    # Same seed, same trial: a few re-run inline give identical records.
+    specs = rb.make_specs(["acrobot", "pendubot"], list(rb.FAMILIES), True, 0)
+    for i in (0, 20, 31, 45, 63):
+        again = json.loads(json.dumps(rb.run_trial(specs[i]), default=float))
+        assert _without_wall(again) == _without_wall(doc["trials"][i])
+
+
+@pytest.mark.robustness_grid
+def test_dask_local_cluster_gives_the_same_table_as_jobs(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    kw = dict(families=["delay", "jitter"], quick=True, quiet=True)
+    local = rb.run_robustness(["pendubot"], tmp_path / "jobs", jobs=2, **kw)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        remote = rb.run_robustness(["pendubot"], tmp_path / "dask", scheduler=cluster.scheduler_address, **kw)
+    assert remote["table"] == local["table"]
+    assert [_without_wall(r) for r in remote["results"]] == [_without_wall(r) for r in local["results"]]
