@@ -162,3 +162,12 @@ def test_dask_local_cluster_gives_the_same_table_as_jobs(tmp_path):
         remote = rb.run_robustness(["pendubot"], tmp_path / "dask", scheduler=cluster.scheduler_address, **kw)
     assert remote["table"] == local["table"]
     assert [_without_wall(r) for r in remote["results"]] == [_without_wall(r) for r in local["results"]]
+
+
+def test_cli_rejects_unknown_families_and_robots(tmp_path):
+    from dp_bringup.cli import main
+
+    with pytest.raises(SystemExit, match="unknown robustness family"):
+        main(["robustness", "--robot", "acrobot", "--families", "model,nope", "-o", str(tmp_path)])
+    with pytest.raises(SystemExit, match="unknown robot 'cartpole'"):
+        main(["robustness", "--robot", "cartpole", "-o", str(tmp_path)])
