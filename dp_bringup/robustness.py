@@ -4,8 +4,9 @@ The protocol of the RealAIGym robustness leaderboard (``dfki-ric-underactuated-l
 ``leaderboard/robustness/``) at CloudPendulum scale: 10-s swing-up trials from hanging at rest,
 one perturbation at a time, each family swept over a grid of values.  Every trial is the
 lock-step closed loop the benchmark runs (``closed_loop.run_closed_loop``: ``SimPlant`` with
-the shipped realism -> ``VelocityEstimator`` -> the controller ``dp-bringup sim`` builds:
-shipped reference, NMPC with recovery, adaptation off unless asked) in a worker process.
+the shipped realism -> ``VelocityEstimator`` -> the controller ``dp-bringup sim`` builds with
+``dp_nmpc.factory.build_controller``: shipped reference, NMPC with recovery, adaptation off
+unless asked) in a worker process.
 
 Families (``FAMILIES``; the plant's other settings are the shipped SimPlant defaults):
 
@@ -200,17 +201,14 @@ def steps_for(config: Any, duration_s: float) -> int:
 
 
 def build_controller(spec: TrialSpec, params: Any) -> Any:
-    """The controller ``dp-bringup sim`` runs for these options (compliant mode)."""
-    from dp_nmpc.recovery import build_recovering_controller
+    """The controller ``dp-bringup sim`` runs for these options (compliant mode; with simulated
+    time the node runs online adaptation inline, as here)."""
+    from dp_nmpc.factory import build_controller as build
 
-    if not spec.recovery:
-        from dp_nmpc import RtiController, load_config
-        from dp_reference.reference_file import load_shipped_reference
-
-        ref = load_shipped_reference(spec.robot, "compliant", params=params)
-        return RtiController(params, ref.X, ref.U, ref.dt, load_config(spec.robot, "compliant"))
-    return build_recovering_controller(spec.robot, "compliant", params, dict(spec.recovery_overrides),
-                                       {"enabled": bool(spec.adapt)})
+    recovery: bool | dict[str, Any] = dict(spec.recovery_overrides) if spec.recovery else False
+    adaptation: bool | dict[str, Any] = ({"executor": "inline", "enabled": True}
+                                         if spec.recovery and spec.adapt else False)
+    return build(spec.robot, "compliant", params, recovery=recovery, adaptation=adaptation)
 
 
 def _box_error(x: np.ndarray) -> np.ndarray:
@@ -256,7 +254,10 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
                             else EstimatorConfig())
     ctrl = build_controller(spec, ctrl_params)
     n = steps_for(pcfg, spec.duration_s)
-    log = run_closed_loop(plant, ctrl, n * pcfg.period_s, est)
+    try:
+        log = run_closed_loop(plant, ctrl, n * pcfg.period_s, est)
+    finally:
+        ctrl.close()
     robot = get_robot(spec.robot)
     err_end = _box_error(plant.x)[0]
     in_box = bool(np.all(err_end < np.array(BOX)))
