@@ -11,6 +11,7 @@ import dp_model
 from dp_bringup import robustness as rb
 from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig, load_step_sequence
 
+
 P = dp_model.load_shipped()
 
 
@@ -18,6 +19,7 @@ def _without_wall(r: dict) -> dict:
     return {k: v for k, v in r.items() if k != "wall_s"}
 
 
+@pytest.mark.unit
 def test_grid_sizes_and_ranges():
     sizes = {f: len(rb.family_grid(f)) for f in rb.FAMILIES}
     assert sizes == {"model": 147, "velocity_noise": 21, "torque_noise": 21, "torque_response": 21,
@@ -39,6 +41,7 @@ def test_grid_sizes_and_ranges():
         assert set(rb.family_grid(f, quick=True)) <= set(rb.family_grid(f))
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("factor", [0.25, 0.5, 2.0, 4.0])
 def test_friction_factor_scales_exactly_b_and_cf_of_both_joints(factor: float):
     params, over = rb.plant_setup({"friction": factor}, P)
@@ -49,6 +52,7 @@ def test_friction_factor_scales_exactly_b_and_cf_of_both_joints(factor: float):
         assert new[name] == want, name
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("name", rb.BASE_PARAMS)
 def test_base_parameter_factor_scales_only_that_parameter(name: str):
     params, _ = rb.plant_setup({name: 1.2}, P)
@@ -57,6 +61,7 @@ def test_base_parameter_factor_scales_only_that_parameter(name: str):
     assert all(new[n] == base[n] for n in dp_model.PARAM_NAMES if n != name)
 
 
+@pytest.mark.unit
 def test_knobs_map_to_the_plant_settings():
     _, over = rb.plant_setup({"velocity_noise_rad_s": 0.3}, P)
     assert over == {"velocity_noise_rad_s": 0.3}
@@ -74,6 +79,7 @@ def test_knobs_map_to_the_plant_settings():
         rb.plant_setup({"measurement_delay_steps": 1.5}, P)
 
 
+@pytest.mark.unit
 def test_ten_ms_delay_shifts_the_measurement_by_exactly_four_samples():
     assert 10.0 in [v * 2.5 for _, v in rb.family_grid("delay")]       # a grid value
     _, over = rb.plant_setup({"measurement_delay_steps": 10.0 / 2.5}, P)
@@ -89,6 +95,7 @@ def test_ten_ms_delay_shifts_the_measurement_by_exactly_four_samples():
         np.testing.assert_array_equal(b[k].dq, a[k - 4].dq)
 
 
+@pytest.mark.unit
 @pytest.mark.parametrize("scale", [0.0, 1.0, 2.0])
 def test_jitter_trial_runs_until_the_plant_clock_reaches_ten_s(scale: float):
     _, over = rb.plant_setup({"jitter_scale": scale, "jitter_start": 100}, P)
@@ -105,6 +112,7 @@ def test_jitter_trial_runs_until_the_plant_clock_reaches_ten_s(scale: float):
     np.testing.assert_allclose(np.diff(ts)[:50], want, rtol=0, atol=1e-12)
 
 
+@pytest.mark.unit
 def test_monte_carlo_draws_every_family_reproducibly():
     a = rb.make_specs(["acrobot"], [], False, 0, monte_carlo=5, mc_seed=3)
     b = rb.make_specs(["acrobot"], [], False, 0, monte_carlo=5, mc_seed=3)
@@ -116,6 +124,7 @@ def test_monte_carlo_draws_every_family_reproducibly():
         rb.plant_setup(s.perturbation, P)            # every draw is a valid plant
 
 
+@pytest.mark.unit
 def test_scores_are_family_means_and_overall_their_mean():
     res = [{"robot": "acrobot", "family": f, "success": ok, "entered_box": True}
            for f, oks in (("model", [1, 0, 0, 0]), ("delay", [1, 1])) for ok in oks]
@@ -125,6 +134,7 @@ def test_scores_are_family_means_and_overall_their_mean():
 
 
 @pytest.mark.robustness_grid
+@pytest.mark.closed_loop
 def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
     """The CI-sized grid (32 trials per robot) with --jobs 2; every trial is judged and recorded.
 
@@ -153,6 +163,7 @@ def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
 
 
 @pytest.mark.robustness_grid
+@pytest.mark.closed_loop
 def test_dask_local_cluster_gives_the_same_table_as_jobs(tmp_path):
     distributed = pytest.importorskip("distributed")
     kw = dict(families=["delay", "jitter"], quick=True, quiet=True)
@@ -164,6 +175,7 @@ def test_dask_local_cluster_gives_the_same_table_as_jobs(tmp_path):
     assert [_without_wall(r) for r in remote["results"]] == [_without_wall(r) for r in local["results"]]
 
 
+@pytest.mark.unit
 def test_cli_rejects_unknown_families_and_robots(tmp_path):
     from dp_bringup.cli import main
 

@@ -9,6 +9,8 @@ import pytest
 import dp_model
 from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig, load_step_sequence
 
+pytestmark = pytest.mark.unit
+
 P = dp_model.load_shipped()
 H = 0.0025
 
