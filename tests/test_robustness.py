@@ -11,7 +11,6 @@ import dp_model
 from dp_bringup import robustness as rb
 from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig, load_step_sequence
 
-
 P = dp_model.load_shipped()
 
 
