@@ -151,6 +151,7 @@ class TrialSpec:
     recovery: bool = True
     adapt: bool = False
     recovery_overrides: dict[str, Any] = field(default_factory=dict)
+    nmpc_overrides: dict[str, Any] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -208,7 +209,8 @@ def build_controller(spec: TrialSpec, params: Any) -> Any:
     recovery: bool | dict[str, Any] = dict(spec.recovery_overrides) if spec.recovery else False
     adaptation: bool | dict[str, Any] = ({"executor": "inline", "enabled": True}
                                          if spec.recovery and spec.adapt else False)
-    return build(spec.robot, "compliant", params, recovery=recovery, adaptation=adaptation)
+    return build(spec.robot, "compliant", params, nmpc=dict(spec.nmpc_overrides), recovery=recovery,
+                 adaptation=adaptation)
 
 
 def _box_error(x: np.ndarray) -> np.ndarray:
@@ -500,6 +502,8 @@ def add_parser(sub: Any) -> None:
                    help="NMPC recovery (as dp-bringup sim)")
     p.add_argument("--adapt", action=argparse.BooleanOptionalAction, default=False,
                    help="with recovery: online identification and re-planning (as dp-bringup sim)")
+    p.add_argument("--recovery-overrides", default="{}", help="JSON object of RecoveryConfig fields")
+    p.add_argument("--nmpc", default="{}", help="JSON object of NmpcConfig fields")
     p.add_argument("-o", "--output", default="", help="output folder (default runs/robustness_<time>)")
     p.add_argument("--quiet", action="store_true")
 
@@ -516,7 +520,8 @@ def robustness_main(a: argparse.Namespace, argv: list[str] | None = None) -> int
     try:
         res = run_robustness(robots, out, fams, a.quick, a.seed, a.jobs, a.scheduler, a.monte_carlo,
                              a.mc_seed, a.quiet, cmd, params_file=a.params, recovery=a.recovery,
-                             adapt=a.adapt)
+                             adapt=a.adapt, recovery_overrides=json.loads(a.recovery_overrides),
+                             nmpc_overrides=json.loads(a.nmpc))
     except ValueError as e:
         raise SystemExit(f"dp-bringup robustness: {e}") from None
     return 1 if any(res["scores"][r]["errors"] for r in robots) else 0
