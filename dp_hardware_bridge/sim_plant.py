@@ -12,7 +12,9 @@ One control period of the plant, from sample k (time t_k, true state x_k) to sam
 3. ``substeps`` RK4 steps over the actual period (``period_s`` plus optional Gaussian jitter),
    one call of ``dp_model.multi_step_function(substeps)``.
 4. Instantaneous disturbances (jump, push, reset) with time <= t_k+1 are applied, so sample
-   k+1 already shows them.  Then sample k+1 is taken: hardware velocity = true + white noise,
+   k+1 already shows them.  Then sample k+1 is taken: hardware velocity = true velocity
+   ``velocity_lag_s`` earlier (linear interpolation of the true velocities at the sample times,
+   any lag >= 0; the first sample's before t_0) + white noise,
    effort = torque applied over the period just finished, positions quantised and wrapped.
 5. Safety exceptions as the platform raises them: |hardware velocity| > ``velocity_limit_rad_s``
    or |measured effort| > ``torque_limit_nm`` ends the experiment: ``exception`` is set (reason,
@@ -78,7 +80,7 @@ class SimPlantConfig:
     substeps: int = 5
     quantisation_rad: float = 2 * math.pi / 65536
     velocity_noise_rad_s: float = 0.05
-    velocity_lag_s: float = 0.003      # hardware velocity lags the true one (<= one period)
+    velocity_lag_s: float = 0.003      # hardware velocity lags the true one (any lag >= 0)
     measurement_latency_steps: int = 0
     command_latency_steps: int = 1
     jitter_s: float = 0.0
@@ -236,7 +238,7 @@ class SimPlant:
         self.t = 0.0
         self.k = 0
         self._jitter_offset_s = 0.0
-        self._prev_true = None
+        self._true_dq: deque[tuple[float, np.ndarray]] = deque()   # (t, true dq) back to t - lag
         self.exception: str | None = None
         self.exception_info: dict[str, Any] | None = None
         self.events: list[dict[str, Any]] = []
@@ -339,17 +341,34 @@ class SimPlant:
                     self.x = target
             self._event({"kind": "disturbance", "type": d.kind, **v, "t": d.t, "t_applied": self.t})
 
+    def _lagged_velocity(self) -> np.ndarray:
+        """True velocity at ``t - velocity_lag_s`` (2,) rad/s, interpolated between sample times.
+
+        A difference-based hardware velocity lags the true one (cell-202 recordings: about 3 ms).
+        """
+        lag = self.config.velocity_lag_s
+        hist = self._true_dq
+        hist.append((self.t, self.x[2:4].copy()))
+        if lag <= 0:
+            while len(hist) > 1:
+                hist.popleft()
+            return hist[0][1].copy()
+        t_want = self.t - lag
+        while len(hist) > 2 and hist[1][0] <= t_want + _TIME_TOL_S:
+            hist.popleft()     # keep one sample at or before t - lag
+        if len(hist) == 1 or t_want <= hist[0][0]:
+            return hist[0][1].copy()
+        # segment [t_a, t_b] containing t - lag (the newest one for lag <= one period)
+        (t_a, dq_a), (t_b, dq_b) = hist[0], hist[1]
+        if t_b - t_a <= _TIME_TOL_S:
+            return dq_b.copy()
+        w = min((t_b - self.t + lag) / (t_b - t_a), 1.0)
+        return (1.0 - w) * dq_b + w * dq_a
+
     def _take_sample(self, effort: np.ndarray) -> None:
         """Sample of the true state at ``t``; check the platform's safety limits."""
         c = self.config
-        dq = self.x[2:4].copy()
-        prev = getattr(self, "_prev_true", None)
-        if c.velocity_lag_s > 0 and prev is not None and self.t - prev[0] > _TIME_TOL_S:
-            # A difference-based hardware velocity lags the true one (measured on cell-202
-            # recordings: about 3 ms); interpolate back between the last two true samples.
-            w = min(c.velocity_lag_s / (self.t - prev[0]), 1.0)
-            dq = (1.0 - w) * dq + w * prev[1]
-        self._prev_true = (self.t, self.x[2:4].copy())
+        dq = self._lagged_velocity()
         if c.velocity_noise_rad_s > 0:
             dq += c.velocity_noise_rad_s * self._noise_rng.standard_normal(2)
         q = self.x[0:2].copy()
