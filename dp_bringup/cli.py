@@ -190,7 +190,14 @@ def main(argv: list[str] | None = None) -> int:
     from .benchmark import add_parser as _add_benchmark_parser
 
     _add_benchmark_parser(sub)
+    from .replay import add_parser as _add_replay_parser
+
+    _add_replay_parser(sub)
     a = p.parse_args(argv)
+    if a.cmd == "replay":
+        from .replay import replay_main
+
+        return replay_main(a)
     if a.cmd == "report":
         return _report_main(a)
     if a.cmd == "benchmark":

@@ -40,11 +40,15 @@ def expand_bags(paths: list[str]) -> list[Path]:
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
-    from .npz import load_archive
+    from .npz import is_ctrlrun, load_archive, write_ctrlrun_bag
 
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     for f in args.files:
+        if is_ctrlrun(f):            # a closed-loop run: one bag with its effort convention
+            bag, tr = write_ctrlrun_bag(out / Path(f).stem, f, args.storage)
+            print(f"{bag}: {tr.n_samples} samples, {tr.duration_s:.2f} s (closed loop)")
+            continue
         for tr in load_archive(f):
             bag = write_trajectory(out / tr.name, tr, storage=args.storage)
             flag = " (aborted)" if tr.aborted else ""
@@ -304,7 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="dp-sysid", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
-    p = sub.add_parser("import-npz", help="CloudPendulum .npz archive(s) -> one bag per trajectory")
+    p = sub.add_parser("import-npz", help="CloudPendulum .npz archive(s) -> one bag per trajectory "
+                       "(a closed-loop ctrlrun_*.npz -> one bag)")
     p.add_argument("files", nargs="+")
     p.add_argument("-o", "--output", required=True, help="folder for the bags")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
