@@ -1,16 +1,31 @@
-"""Velocity error p95 of raw hardware velocity, ``seed`` and the default estimator on cell 202.
+"""Velocity error p95 of raw hardware velocity, the spec's filter and the default estimator on
+the cell-202 recordings, with leave-one-recording-out tuning.
 
-Usage: ``python benchmarks/estimator_real.py [DATA_DIR] [--params cell203|PATH]``
+Usage: ``python benchmarks/estimator_real.py [DATA_DIR] [--params cell203|PATH] [--no-loo]``
+       ``python benchmarks/estimator_real.py --sim-grid [--robot acrobot]``
 
-Replays every free swing and chirp of the cell-202 recordings (never copied into the repo)
-through both methods and prints, per recording, the p95 of |dq - dq_ref| pooled over samples
-and joints (dq_ref = zero-phase smoothed derivative of the recorded positions, see
-``dp_estimator.evaluation``), plus the mean time per ``update`` call of each method.
+Rows: every free swing and chirp (open loop) and every closed-loop run ``ctrlrun_*.npz`` of
+``DATA_DIR`` (never copied into the repo). Columns: p95 of |dq - dq_ref| pooled over samples
+and joints, and the same over fast motion (|dq_ref| > 10 rad/s; '-' where there is none), of
+the raw hardware velocity, the spec's filter (``method="seed"``; on a closed-loop run also the
+recorded one, ``dq_f_hist``), the shipped default ``EstimatorConfig()`` and the leave-one-out
+estimator (``dp_estimator.tuning``: settings chosen on the *other* open-loop recordings; the
+closed-loop runs are never used for tuning). dq_ref is the zero-phase derivative of the
+recorded positions (``dp_estimator.evaluation.reference_velocity``: 30-Hz Butterworth,
+``filtfilt``). The leave-one-out search replays every open-loop recording with each of the
+``TUNING_GRID`` candidates at once (about a minute).
+
+``--sim-grid``: simulated instead of recorded: the robot's first swing-up against SimPlant
+(default realism, seed 0) for every true hardware-velocity lag of ``SIM_LAGS_S`` and every
+torque timing of ``TORQUE_SHIFTS`` (the estimator gets the torque of the step before (-1) or
+after (+1) the one applied), with the default estimator; prints the velocity error p95 against
+the true velocity and the final error from upright.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -21,40 +36,155 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dp_estimator import EstimatorConfig, VelocityEstimator  # noqa: E402
-from dp_estimator.evaluation import iter_recordings, replay, velocity_p95  # noqa: E402
+from dp_estimator.evaluation import (  # noqa: E402
+    FAST_RAD_S,
+    iter_recordings,
+    replay,
+    velocity_p95,
+)
+from dp_estimator.tuning import (  # noqa: E402
+    TUNING_GRID,
+    Scores,
+    candidate_config,
+    choose,
+    grid_velocities,
+    leave_one_out,
+)
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "cloudpendulum" / "cell202"
+
+
+def _p95s(dq: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
+    return velocity_p95(dq, ref), velocity_p95(dq, ref, fast_rad_s=FAST_RAD_S)
+
+
+def _f(x: float) -> str:
+    return f"{x:6.3f}" if math.isfinite(x) else f"{'-':>6s}"
+
+
+SIM_LAGS_S = (0.0, 0.002, 0.003, 0.004, 0.006)
+TORQUE_SHIFTS = (-1, 0, 1)
+
+
+class _LastCommand:
+    """Controller wrapper that remembers its last command (the torque of the next step)."""
+
+    def __init__(self, ctrl) -> None:
+        self.ctrl, self.u = ctrl, np.zeros(2)
+
+    def step(self, t, x):
+        self.u, info = self.ctrl.step(t, x)
+        return self.u, info
+
+
+class TorqueShifted:
+    """Estimator wrapper passing the torque ``shift`` steps off: -1 the one applied a step
+    earlier, +1 the one applied during the coming step (``commands.u``, one period of command
+    latency), 0 unchanged."""
+
+    def __init__(self, est: VelocityEstimator, shift: int, commands: _LastCommand) -> None:
+        self.est, self.shift, self.commands = est, shift, commands
+        self._prev = np.zeros(2)
+
+    def update(self, t, q, dq, tau=None):
+        given = np.zeros(2) if tau is None else np.asarray(tau, dtype=float)
+        use = {0: given, -1: self._prev, 1: self.commands.u}[self.shift]
+        self._prev = given.copy()
+        return self.est.update(t, q, dq, use)
+
+
+def sim_swing_up(robot: str, lag_s: float, shift: int = 0, config: EstimatorConfig | None = None,
+                 seed: int = 0) -> dict:
+    """One first swing-up (reference length + its hold) at true lag ``lag_s`` and torque timing
+    ``shift``: velocity error p95 vs the truth (rad/s, both joints) and the final error (rad)."""
+    import dp_model
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc import RtiController, load_config
+    from dp_reference.reference_file import load_shipped_reference
+
+    params = dp_model.load_shipped()
+    ref = load_shipped_reference(robot, "compliant", params)
+    ctrl = _LastCommand(RtiController(params, ref.X, ref.U, ref.dt, load_config(robot, "compliant")))
+    plant = SimPlant(SimPlantConfig.from_yaml(robot=robot, seed=seed, velocity_lag_s=lag_s), params)
+    est = TorqueShifted(VelocityEstimator(config or EstimatorConfig()), shift, ctrl)
+    log = run_closed_loop(plant, ctrl, ref.X.shape[1] * ref.dt, est)
+    e1, e2 = log.final_error()
+    err = np.abs(log.x_est[5:, 2:] - log.x_true[5:, 2:])
+    return {"lag_s": lag_s, "shift": shift, "p95": float(np.percentile(err, 95)),
+            "exception": log.exception, "final_error": (e1, e2),
+            "upright": log.exception is None and e1 < 0.05 and e2 < 0.05}
+
+
+def sim_grid_main(robot: str) -> int:
+    print(f"{robot}: first swing-up, default estimator, true lag x torque timing")
+    print(f"{'lag ms':>7s} {'shift':>5s} {'p95 rad/s':>9s} {'final |e1|,|e2| rad':>20s}  upright")
+    ok = 0
+    rows = [(lag, sh) for lag in SIM_LAGS_S for sh in TORQUE_SHIFTS]
+    for lag, sh in rows:
+        r = sim_swing_up(robot, lag, sh)
+        ok += r["upright"]
+        e1, e2 = r["final_error"]
+        print(f"{lag * 1e3:7.1f} {sh:+5d} {r['p95']:9.3f} {e1:9.4f},{e2:9.4f}"
+              f"  {'yes' if r['upright'] else 'NO ' + str(r['exception'] or '')}", flush=True)
+    print(f"upright after the first swing-up in {ok} of {len(rows)}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", nargs="?", default=str(DEFAULT_DATA))
     ap.add_argument("--params", default=None, help="model of the Kalman filter (default: config)")
+    ap.add_argument("--no-loo", action="store_true", help="skip the leave-one-out search")
+    ap.add_argument("--sim-grid", action="store_true", help="simulated lag x torque-timing grid")
+    ap.add_argument("--robot", default="acrobot", help="robot of --sim-grid")
     a = ap.parse_args(argv)
+    if a.sim_grid:
+        return sim_grid_main(a.robot)
     if not Path(a.data).is_dir():
         print(f"data folder not found: {a.data}")
         return 2
-    default = EstimatorConfig()
-    if a.params:
-        default = replace(default, params=a.params)
+    base = EstimatorConfig() if not a.params else replace(EstimatorConfig(), params=a.params)
     seed = EstimatorConfig(method="seed")
-    print(f"default method: {default.method} (model {default.params})")
-    print(f"{'recording':58s} {'n':>5s} {'raw hw':>7s} {'seed':>7s} {default.method:>7s}   max|dq|")
-    rows, times = [], {"seed": [], "default": []}
-    for rec, ref in iter_recordings(a.data):
-        _, dq_seed, t_seed = replay(VelocityEstimator(seed), rec)
-        _, dq_def, t_def = replay(VelocityEstimator(default), rec)
-        times["seed"].append(t_seed)
-        times["default"].append(t_def)
-        row = (velocity_p95(rec.dq, ref), velocity_p95(dq_seed, ref), velocity_p95(dq_def, ref))
-        rows.append(row)
-        print(f"{rec.name:58s} {rec.t.size:5d} {row[0]:7.3f} {row[1]:7.3f} {row[2]:7.3f}   "
-              f"{np.abs(dq_def).max():6.1f}")
-    m = np.mean(rows, axis=0)
-    print(f"{'mean':58s} {'':5s} {m[0]:7.3f} {m[1]:7.3f} {m[2]:7.3f}")
-    print("p95 in rad/s, pooled over samples and both joints")
-    print(f"mean time per update: seed {np.mean(times['seed']) * 1e6:.1f} us, "
-          f"{default.method} {np.mean(times['default']) * 1e6:.1f} us")
+    recs = list(iter_recordings(a.data, closed_loop=True))
+    open_loop = [(r, ref) for r, ref in recs if not r.closed_loop]
+    picks: dict[str, int] = {}
+    if not a.no_loo:
+        scores = []
+        for r, ref in open_loop:
+            v = grid_velocities(r.t, r.q, r.dq, TUNING_GRID, base)
+            scores.append(Scores(r.name, np.array([velocity_p95(vc, ref) for vc in v]),
+                                 np.array([velocity_p95(vc, ref, fast_rad_s=FAST_RAD_S) for vc in v]),
+                                 *_p95s(r.dq, ref)))
+            print(f"  searched {r.name}", file=sys.stderr, flush=True)
+        for (r, _), k in zip(open_loop, leave_one_out(scores), strict=True):
+            picks[r.name] = k
+        k_all = choose(scores)
+        for r, _ in recs:
+            picks.setdefault(r.name, k_all)
+        print(f"choice on all open-loop recordings (scores the closed-loop runs): "
+              f"{TUNING_GRID[k_all]} (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s, kin_hw_lag_s)")
+    print(f"default: {base.method} (model {base.params}); p95 in rad/s, pooled / fast "
+          f"(|dq_ref| > {FAST_RAD_S:g} rad/s)")
+    cols = ["raw hw", "spec", "default"] + ([] if a.no_loo else ["LOO"])
+    print(f"{'recording':58s} {'n':>5s} " + " ".join(f"{c:>13s}" for c in cols) + "  wins")
+    wins = 0
+    for r, ref in recs:
+        row = [_p95s(r.dq, ref), _p95s(replay(VelocityEstimator(seed), r)[1], ref),
+               _p95s(replay(VelocityEstimator(base), r)[1], ref)]
+        if not a.no_loo:
+            row.append(_p95s(replay(VelocityEstimator(candidate_config(TUNING_GRID[picks[r.name]], base)),
+                                    r)[1], ref))
+        judged = row[-1]
+        ok = all(judged[i] < min(row[0][i], row[1][i]) for i in range(2) if math.isfinite(row[0][i]))
+        wins += ok
+        print(f"{r.name[-58:]:58s} {r.t.size:5d} "
+              + " ".join(f"{_f(p)}/{_f(f)}" for p, f in row) + f"  {'yes' if ok else 'NO'}")
+        if r.dq_recorded is not None:
+            print(f"{'  (recorded spec filter, dq_f_hist)':58s} {'':5s} {'':13s} "
+                  + "/".join(_f(x) for x in _p95s(r.dq_recorded, ref)))
+    print(f"{'LOO' if not a.no_loo else 'default'} below raw and spec filter (pooled and fast) on "
+          f"{wins} of {len(recs)} recordings")
     return 0
 
 

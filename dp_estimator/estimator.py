@@ -50,7 +50,9 @@ from dp_model import (
     xdot_function,
 )
 
-METHODS = ("kalman", "seed")
+from .kinematic import KinematicBank
+
+METHODS = ("fused", "kinematic", "kalman", "seed")
 _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
 
 
@@ -58,7 +60,16 @@ _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
 class EstimatorConfig:
     """Estimator settings (SI units). Defaults are the measured best on cell-202 recordings."""
 
-    method: str = "kalman"            # "kalman" (default) or "seed" (the spec's filter)
+    method: str = "kalman"            # "kalman" (default), "fused", "kinematic", "seed" (spec's)
+    # -- fused: Kalman velocity below fuse_speed_rad_s[0], kinematic above [1], linear between
+    fuse_speed_rad_s: tuple[float, float] = (2.0, 5.0)
+    # -- kinematic (dp_estimator.kinematic; chosen by dp_estimator.tuning, sigma_dq_hw fixed:
+    #    the estimate depends on the ratios of the noises only)
+    kin_sigma_jerk: float = 3000.0    # white jerk, rad/s^3 per sqrt(Hz)
+    kin_sigma_q_rad: float = 0.01     # position noise (quantisation, stale samples)
+    kin_sigma_t_s: float = 0.0005     # sample-time error: adds kin_sigma_t_s * |dq| to the above
+    kin_sigma_dq_hw_rad_s: float = 1.0  # hardware velocity noise
+    kin_hw_lag_s: float = 0.0015      # hardware velocity lag behind the true one
     # -- seed
     w_pos: float = 0.70               # complementary weight of the position difference
     median_window: int = 3            # samples
@@ -67,8 +78,14 @@ class EstimatorConfig:
     params: str = "cell203"           # shipped parameter set name or a YAML path
     sigma_acc_rad_s2: tuple[float, float] = (10.0, 30.0)   # model error as white acceleration
     sigma_q_rad: float = 0.002        # position measurement noise
+    sigma_t_s: float = 0.0            # sample-time error: adds sigma_t_s * |dq| to the position SD
     sigma_dq_hw_rad_s: float = 1.2    # hardware velocity measurement noise
     hw_lag_s: float = 0.003           # lag of the hardware velocity behind the true one
+                                      # (the initial value when estimate_lag)
+    estimate_lag: bool = False        # hw_lag_s as a filter state (random walk), not a constant
+    sigma_lag_rate: float = 0.002     # its random walk, s per sqrt(s)
+    sigma_lag0_s: float = 0.002       # its initial SD, s
+    max_lag_s: float = 0.01           # the estimate is kept in [0, max_lag_s]
     max_substep_s: float = 0.005      # RK4 substep bound of the prediction (lowered to what the
                                       # model's friction stiffness allows, see _use_model)
     reset_innovation_rad: float = 0.5  # a larger position innovation re-initialises the filter
@@ -82,6 +99,13 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"EstimatorConfig.method '{self.method}': expected one of {METHODS}")
+        if not 0.0 <= self.fuse_speed_rad_s[0] < self.fuse_speed_rad_s[1]:
+            raise ValueError("EstimatorConfig.fuse_speed_rad_s must be (low, high), 0 <= low < high")
+        if self.sigma_lag_rate < 0.0 or self.sigma_lag0_s < 0.0 or self.max_lag_s <= 0.0:
+            raise ValueError("EstimatorConfig.sigma_lag_rate, sigma_lag0_s must be >= 0 and "
+                             "max_lag_s > 0")
+        if self.sigma_t_s < 0.0:
+            raise ValueError("EstimatorConfig.sigma_t_s must be >= 0")
         if self.median_window < 1:
             raise ValueError("EstimatorConfig.median_window must be >= 1")
         if not 0.0 < self.ema_alpha <= 1.0:
@@ -170,6 +194,61 @@ def _ekf_function(substeps: int) -> ca.Function:
     return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p], out)
 
 
+@cache
+def _ekf_lag_function(substeps: int) -> ca.Function:
+    """The EKF step with the hardware-velocity lag as a fifth state (random walk):
+    (xa (5,), Pa (5, 5), tau, h, z, qn, rn, sl, p) -> (xa+, Pa+, innovation, normalised innovation).
+
+    Same prediction as ``_ekf_function`` on the first four states (the lag is constant plus
+    white noise of SD ``sl`` s per sqrt(s)); measurement z = [q, dq - lag * ddq], linearised in
+    all five states, so the lag is corrected wherever the acceleration makes it visible.
+    """
+    na = NX + 1
+    xa = ca.MX.sym("xa", na)
+    Pa = ca.MX.sym("Pa", na, na)
+    tau = ca.MX.sym("tau", 2)
+    h = ca.MX.sym("h")
+    z = ca.MX.sym("z", NX)
+    qn = ca.MX.sym("qn", 2)
+    rn = ca.MX.sym("rn", NX)
+    sl = ca.MX.sym("sl")
+    p = ca.MX.sym("p", 12)
+    step = _rk4_step_jacobian()
+    xk, F = xa[0:NX], ca.MX.eye(NX)
+    for _ in range(int(substeps)):
+        xk, J = step(xk, tau, h, p)
+        F = J @ F
+    dt = substeps * h
+    Fa = ca.diagcat(F, ca.MX(1))
+    Q = ca.MX.zeros(na, na)
+    for j in range(2):
+        s2 = qn[j] ** 2
+        Q[j, j] = s2 * dt**3 / 3
+        Q[j, j + 2] = s2 * dt**2 / 2
+        Q[j + 2, j] = s2 * dt**2 / 2
+        Q[j + 2, j + 2] = s2 * dt
+    Q[NX, NX] = sl**2 * dt
+    x_pred = ca.vertcat(xk, xa[NX])
+    P_pred = Fa @ Pa @ Fa.T + Q
+    xs = ca.SX.sym("xs", na)
+    ts = ca.SX.sym("ts", 2)
+    ps = ca.SX.sym("ps", 12)
+    zs = ca.vertcat(xs[0:2], xs[2:4] - xs[NX] * xdot_function()(xs[0:NX], ts, ps)[2:4])
+    meas = ca.Function("meas_lag", [xs, ts, ps], [zs, ca.jacobian(zs, xs)])
+    z_pred, H = meas(x_pred, tau, p)
+    R = ca.diag(rn**2)
+    S = H @ P_pred @ H.T + R
+    K = ca.solve(S, H @ P_pred).T
+    innov = z - z_pred
+    x_post = x_pred + K @ innov
+    IKH = ca.MX.eye(na) - K @ H
+    P_post = IKH @ P_pred @ IKH.T + K @ R @ K.T
+    P_post = 0.5 * (P_post + P_post.T)
+    nis = innov / ca.sqrt(ca.diag(S))
+    return ca.Function(f"ekf_lag_{substeps}", [xa, Pa, tau, h, z, qn, rn, sl, p],
+                       [x_post, P_post, innov, nis])
+
+
 def _load_model(spec: str | BaseParams) -> BaseParams:
     if isinstance(spec, BaseParams):
         return spec
@@ -215,10 +294,14 @@ class VelocityEstimator:
         self.status = "init"
         self._p = None
         self._max_substep_s = self.config.max_substep_s
-        if self.config.method == "kalman":
+        if self.config.method in ("kalman", "fused"):
             self._use_model(_load_model(params if params is not None else self.config.params))
         self._fns: dict[int, BufferedFunction] = {}
         self._build_steps()
+        c = self.config
+        self._bank = KinematicBank(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
+                                   c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
+                                   reset_rad=c.reset_innovation_rad)
         c = self.config
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
         self._gated = 0
@@ -234,13 +317,15 @@ class VelocityEstimator:
         self._q = np.zeros(2)           # continuous measured angle
         self._x = np.zeros(NX)          # estimate [q, dq]
         self._P = np.eye(NX)
+        self._lag = self.config.hw_lag_s            # hardware-velocity lag estimate, s
+        self._lag_var = self.config.sigma_lag0_s**2  # its variance (kept across re-initialisations)
         self._hist: deque[np.ndarray] = deque(maxlen=self.config.median_window)
         self._ema = np.zeros(2)
 
     def set_params(self, params: BaseParams) -> None:
         """Predict with ``params`` from the next update on (a model identified online); the
         estimate itself is kept."""
-        if self.config.method == "kalman":
+        if self.config.method in ("kalman", "fused"):
             self._use_model(params)
             for f in self._fns.values():      # the compiled prediction steps read it from input 8
                 f.inputs[8][...] = self._p
@@ -262,8 +347,16 @@ class VelocityEstimator:
         return self._t is not None
 
     @property
+    def lag_s(self) -> float:
+        """Current hardware-velocity lag: the estimate (``estimate_lag``) or ``hw_lag_s``."""
+        return self._lag
+
+    @property
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """Last good (q (2,) rad, dq (2,) rad/s) (copies)."""
+        if self.config.method == "fused" and self._t is not None:
+            return self._x[0:2].copy(), fuse(self._x[2:4], self._bank.x[0, :, 1],
+                                             self.config.fuse_speed_rad_s)
         return self._x[0:2].copy(), self._x[2:4].copy()
 
     # ------------------------------------------------------------------ update
@@ -301,8 +394,20 @@ class VelocityEstimator:
         if cfg.method == "seed":
             self._seed_step(dt, q, dqh)
             self.status = "ok"
+        elif cfg.method == "kinematic":
+            self._bank.step(dt, q, dqh)
+            self._x[0:2] = self._bank.x[0, :, 0]
+            self._x[2:4] = self._bank.x[0, :, 1]
+            self.counters.gated += int(self._bank.gated.sum())
+            reset = bool(self._bank.resets.any())
+            self.counters.resets += int(reset)
+            self.status = "reset" if reset else "ok"
         else:
-            self.status = "reset" if self._kalman_step(dt, q, dqh) else "ok"
+            reset = self._kalman_step(dt, q, dqh)
+            if cfg.method == "fused":
+                self._bank.step(dt, q, dqh)
+                reset = reset or bool(self._bank.resets.any())
+            self.status = "reset" if reset else "ok"
         self._t, self._q_raw, self._q = t, qr, q
         self.rejected = False
         return self.estimate
@@ -318,10 +423,13 @@ class VelocityEstimator:
         self._x = np.concatenate([q, dqh])
         cfg = self.config
         self._P = np.diag([cfg.sigma_q_rad**2] * 2 + [cfg.sigma_dq_hw_rad_s**2] * 2)
+        self._P_cross = None            # covariance of lag and state (estimate_lag)
         self._hist.clear()
         self._hist.append(dqh.copy())
         self._ema = dqh.copy()
         self._gated = 0
+        if cfg.method in ("kinematic", "fused"):
+            self._bank.init(q, dqh)
         self.rejected = False
 
     def _seed_step(self, dt: float, q: np.ndarray, dqh: np.ndarray) -> None:
@@ -344,13 +452,25 @@ class VelocityEstimator:
         n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
         fn = self._ekf_step(n)
         ins, out = fn.inputs, fn.outputs
-        ins[0][...] = self._x
-        ins[1][...] = self._P.reshape(-1, order="F")
+        if cfg.estimate_lag:         # the augmented state [q, dq, lag] and its covariance
+            ins[0][0:NX] = self._x
+            ins[0][NX] = self._lag
+            Pa = np.zeros((NX + 1, NX + 1))
+            Pa[:NX, :NX] = self._P
+            Pa[NX, NX] = self._lag_var
+            if self._P_cross is not None:
+                Pa[NX, :NX] = Pa[:NX, NX] = self._P_cross
+            ins[1][...] = Pa.reshape(-1, order="F")
+        else:
+            ins[0][...] = self._x
+            ins[1][...] = self._P.reshape(-1, order="F")
         ins[2][...] = self._tau
         ins[3][...] = dt / n
         ins[4][0:2] = q
         ins[4][2:4] = dqh
         ins[6][...] = self._rn
+        if cfg.sigma_t_s > 0.0:      # a stamp error of sigma_t_s moves the position by dq * sigma_t_s
+            ins[6][0:2] = np.sqrt(self._rn[0:2] ** 2 + (cfg.sigma_t_s * self._x[2:4]) ** 2)
         fn()
         if np.any(np.abs(out[2][0:2]) > cfg.reset_innovation_rad) or not np.all(np.isfinite(out[0])):
             return self._reinit(q, dqh)
@@ -363,13 +483,24 @@ class VelocityEstimator:
             fn()
         else:
             self._gated = 0
+        if cfg.estimate_lag:
+            Pa = out[1].reshape(NX + 1, NX + 1, order="F")
+            self._x[...] = out[0][0:NX]
+            self._P[...] = Pa[:NX, :NX]
+            self._lag = float(out[0][NX])
+            self._lag_var = float(Pa[NX, NX])
+            self._P_cross = Pa[NX, :NX].copy()
+            if not 0.0 <= self._lag <= cfg.max_lag_s:   # kept in range, decoupled there
+                self._lag = min(max(self._lag, 0.0), cfg.max_lag_s)
+                self._P_cross = None
+            return False
         self._x[...] = out[0]
         self._P[...] = out[1].reshape(NX, NX, order="F")
         return False
 
     def _build_steps(self) -> None:
         """Build every substep count a step up to ``gap_s`` can need now, not in the loop."""
-        if self.config.method == "kalman":
+        if self.config.method in ("kalman", "fused"):
             for n in range(1, math.ceil(self.config.gap_s / self._max_substep_s - 1e-9) + 1):
                 self._ekf_step(n)
 
@@ -378,9 +509,10 @@ class VelocityEstimator:
         fn = self._fns.get(n)
         if fn is None:
             cfg = self.config
-            fn = self._fns[n] = BufferedFunction(_ekf_function(n))
+            f = _ekf_lag_function(n) if cfg.estimate_lag else _ekf_function(n)
+            fn = self._fns[n] = BufferedFunction(f)
             fn.inputs[5][...] = cfg.sigma_acc_rad_s2
-            fn.inputs[7][...] = cfg.hw_lag_s
+            fn.inputs[7][...] = cfg.sigma_lag_rate if cfg.estimate_lag else cfg.hw_lag_s
             fn.inputs[8][...] = self._p
         return fn
 
@@ -390,9 +522,16 @@ class VelocityEstimator:
         return True
 
 
+def fuse(dq_kalman: np.ndarray, dq_kinematic: np.ndarray, speeds: tuple[float, float]) -> np.ndarray:
+    """Per joint: the Kalman velocity where the kinematic one's |dq| <= speeds[0] rad/s, the
+    kinematic one above speeds[1], linear in between (arrays broadcast)."""
+    w = np.clip((np.abs(dq_kinematic) - speeds[0]) / (speeds[1] - speeds[0]), 0.0, 1.0)
+    return (1.0 - w) * dq_kalman + w * dq_kinematic
+
+
 def _wrap(a: np.ndarray) -> np.ndarray:
     """Wrap to [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-__all__ = ["EstimatorConfig", "VelocityEstimator", "METHODS"]
+__all__ = ["EstimatorConfig", "VelocityEstimator", "METHODS", "fuse"]

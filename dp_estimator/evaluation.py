@@ -1,9 +1,15 @@
 """Offline evaluation of velocity estimators on recorded CloudPendulum runs (no ROS).
 
 The reference velocity is a zero-phase smoothed derivative of the recorded positions: the
-unwrapped angles are interpolated by a cubic spline through the *measured* time stamps onto a
-uniform grid, differentiated by a centred Savitzky-Golay filter, and sampled back at the
-recording's time stamps. It uses past and future samples, so no causal filter can match it.
+unwrapped angles are interpolated linearly between the *measured* time stamps onto a uniform
+1-ms grid (a cubic spline rings across the network gaps and stale samples of the open-loop
+sets: it doubled the raw hardware velocity's fast-motion p95 on one chirp), filtered forward
+and backward (``filtfilt``) by a 2nd-order 30-Hz Butterworth low-pass, differentiated
+(central differences) and sampled back at the recording's time stamps. It uses past and
+future samples, so no causal filter can match it.
+
+Recordings: the open-loop sets (free swings, chirps: ``load_recordings``) and the closed-loop
+runs ``ctrlrun_*.npz`` (``load_closed_loop``; layout in the data README).
 """
 
 from __future__ import annotations
@@ -15,13 +21,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline
-from scipy.signal import savgol_filter
+from scipy.signal import butter, filtfilt
+
+FAST_RAD_S = 10.0   # "fast motion": |dq_ref| above this (per joint and sample)
 
 
 @dataclass(frozen=True)
 class Recording:
-    """One recorded run: t (N,) s, q (N, 2) rad, dq (N, 2) rad/s (hardware), tau (N, 2) N m."""
+    """One recorded run: t (N,) s, q (N, 2) rad, dq (N, 2) rad/s (hardware), tau (N, 2) N m
+    (tau[k] applied after sample k); ``dq_recorded`` (N, 2): the recorded controller's own
+    velocity estimate, if any (the spec's filter in the closed-loop runs)."""
 
     name: str
     group: str
@@ -29,6 +38,11 @@ class Recording:
     q: np.ndarray
     dq: np.ndarray
     tau: np.ndarray
+    dq_recorded: np.ndarray | None = None
+
+    @property
+    def closed_loop(self) -> bool:
+        return self.group == "closed_loop"
 
 
 def load_recordings(folder: str | Path, groups: tuple[str, ...] = ("free", "exc"),
@@ -37,6 +51,8 @@ def load_recordings(folder: str | Path, groups: tuple[str, ...] = ("free", "exc"
     out: list[Recording] = []
     for path in sorted(Path(folder).glob("*.npz")):
         with np.load(path) as d:
+            if "manifest_json" not in d.files:     # a closed-loop run: load_closed_loop
+                continue
             for entry in json.loads(str(d["manifest_json"])):
                 key = entry["key"]
                 if entry.get("group") not in groups:
@@ -52,14 +68,33 @@ def load_recordings(folder: str | Path, groups: tuple[str, ...] = ("free", "exc"
     return out
 
 
-def reference_velocity(t: np.ndarray, q: np.ndarray, grid_s: float = 0.001,
-                       window_s: float = 0.025, polyorder: int = 3) -> np.ndarray:
+def load_closed_loop(path: str | Path) -> Recording:
+    """A closed-loop run ``ctrlrun_*.npz``: sample i = (sample_time_hist[i], q_hist[i+1],
+    dq_hw_hist[i], tau_hist[i]) for i < n_act; ``dq_recorded`` = dq_f_hist (the spec's filter)."""
+    path = Path(path)
+    with np.load(path) as d:
+        n = int(d["n_act"])
+        return Recording(path.stem, "closed_loop", np.asarray(d["sample_time_hist"][:n], dtype=float),
+                         np.asarray(d["q_hist"][1:n + 1], dtype=float),
+                         np.asarray(d["dq_hw_hist"][:n], dtype=float),
+                         np.asarray(d["tau_hist"][:n], dtype=float),
+                         np.asarray(d["dq_f_hist"][:n], dtype=float))
+
+
+def load_closed_loop_runs(folder: str | Path) -> list[Recording]:
+    """Every ``ctrlrun_*.npz`` in ``folder``."""
+    return [load_closed_loop(p) for p in sorted(Path(folder).glob("ctrlrun_*.npz"))]
+
+
+def reference_velocity(t: np.ndarray, q: np.ndarray, cutoff_hz: float = 30.0, grid_s: float = 0.001,
+                       order: int = 2) -> np.ndarray:
     """Zero-phase smoothed derivative of positions, (N, 2) rad/s at the stamps ``t`` (N,) s."""
     qc = np.unwrap(np.asarray(q, dtype=float), axis=0)
-    spline = CubicSpline(t, qc, axis=0)
     grid = np.arange(t[0], t[-1] + 0.5 * grid_s, grid_s)
-    win = int(round(window_s / grid_s)) | 1
-    v = savgol_filter(spline(grid), win, polyorder, deriv=1, delta=grid_s, axis=0, mode="interp")
+    b, a = butter(order, cutoff_hz * 2.0 * grid_s)
+    qg = np.column_stack([np.interp(grid, t, qc[:, j]) for j in range(qc.shape[1])])
+    qf = filtfilt(b, a, qg, axis=0)
+    v = np.gradient(qf, grid_s, axis=0)
     return np.column_stack([np.interp(t, grid, v[:, j]) for j in range(qc.shape[1])])
 
 
@@ -79,13 +114,22 @@ def replay(estimator, rec: Recording) -> tuple[np.ndarray, np.ndarray, float]:
     return q_out, dq_out, (time.perf_counter() - t0) / n
 
 
-def velocity_p95(dq: np.ndarray, dq_ref: np.ndarray, skip: int = 10) -> float:
-    """p95 of |dq - dq_ref| pooled over samples and joints, rad/s (first/last ``skip`` dropped)."""
-    e = np.abs(np.asarray(dq)[skip:-skip] - np.asarray(dq_ref)[skip:-skip])
+def velocity_p95(dq: np.ndarray, dq_ref: np.ndarray, skip: int = 10,
+                 fast_rad_s: float | None = None) -> float:
+    """p95 of |dq - dq_ref| pooled over samples and joints, rad/s (first/last ``skip`` dropped);
+    with ``fast_rad_s`` only where |dq_ref| exceeds it (NaN if nowhere)."""
+    ref = np.asarray(dq_ref)[skip:-skip]
+    e = np.abs(np.asarray(dq)[skip:-skip] - ref)
+    if fast_rad_s is not None:
+        e = e[np.abs(ref) > fast_rad_s]
+        if e.size == 0:
+            return float("nan")
     return float(np.percentile(e, 95))
 
 
-def iter_recordings(folder: str | Path) -> Iterator[tuple[Recording, np.ndarray]]:
-    """(recording, reference velocity) pairs of every free swing and chirp in ``folder``."""
-    for rec in load_recordings(folder):
+def iter_recordings(folder: str | Path, closed_loop: bool = False
+                    ) -> Iterator[tuple[Recording, np.ndarray]]:
+    """(recording, reference velocity) pairs of every free swing and chirp in ``folder``, then
+    (``closed_loop``) of every closed-loop run."""
+    for rec in load_recordings(folder) + (load_closed_loop_runs(folder) if closed_loop else []):
         yield rec, reference_velocity(rec.t, rec.q)

@@ -10,7 +10,7 @@ import pytest
 from dp_estimator import EstimatorConfig, VelocityEstimator
 from dp_model import load_shipped, rollout, wrap_angle
 
-METHODS = ("kalman", "seed")
+METHODS = ("fused", "kinematic", "kalman", "seed")
 
 
 def _est(method: str) -> VelocityEstimator:
@@ -47,7 +47,7 @@ def test_unwraps_many_turns(method, spinning):
         assert not est.rejected
     assert np.abs(q_out - x[:, 0:2]).max() < 0.01
     assert np.all(np.abs(np.diff(q_out, axis=0)) < 0.2)        # no 2 pi jumps
-    tol = 1.0 if method == "kalman" else 3.0    # kalman assumes a 3 ms hardware lag; seed lags
+    tol = 3.0 if method == "seed" else 1.0      # the filters assume a hardware lag; seed lags
     assert np.abs(dq_out[5:] - x[5:, 2:4]).max() < tol
 
 
@@ -134,9 +134,9 @@ def test_set_params_predicts_like_an_estimator_built_with_them():
     q = np.c_[0.8 * np.sin(3 * t), 1.2 * np.sin(5 * t + 0.3)]
     dq = np.c_[2.4 * np.cos(3 * t), 6.0 * np.cos(5 * t + 0.3)] + rng.normal(0, 0.05, (400, 2))
     tau = np.c_[np.zeros(400), 0.03 * np.sin(7 * t)]
-    a = VelocityEstimator(EstimatorConfig())
-    b = VelocityEstimator(EstimatorConfig(), params=new)
-    c = VelocityEstimator(EstimatorConfig())
+    a = VelocityEstimator(EstimatorConfig(method="kalman"))
+    b = VelocityEstimator(EstimatorConfig(method="kalman"), params=new)
+    c = VelocityEstimator(EstimatorConfig(method="kalman"))
     for k in range(200):
         a.update(t[k], q[k], dq[k], tau[k])
         c.update(t[k], q[k], dq[k], tau[k])
@@ -166,7 +166,7 @@ def test_prediction_substeps_follow_the_model_friction_stiffness():
     assert 0.0025 * lam > dp_model.RK4_STABILITY_LIMIT
 
     def rest_std(single_step: bool) -> np.ndarray:
-        e = VelocityEstimator(EstimatorConfig(), params=p204)
+        e = VelocityEstimator(EstimatorConfig(method="kalman"), params=p204)
         assert e._max_substep_s * lam < dp_model.RK4_STABILITY_LIMIT
         if single_step:
             e._max_substep_s = 0.005                       # the configured bound alone
@@ -178,7 +178,7 @@ def test_prediction_substeps_follow_the_model_friction_stiffness():
     split, single = rest_std(False), rest_std(True)
     assert split[1] < 0.8 * single[1], (split, single)
     # the shipped cell-203 model keeps one step per 400-Hz update (no extra cost)
-    assert VelocityEstimator(EstimatorConfig())._max_substep_s > 0.0025
+    assert VelocityEstimator(EstimatorConfig(method="kalman"))._max_substep_s > 0.0025
 
 
 @pytest.mark.parametrize("substeps", [1, 3, 12])
@@ -227,7 +227,7 @@ def test_chained_prediction_jacobian_equals_the_differentiated_composed_map(subs
 def test_every_step_up_to_the_gap_is_built_before_the_first_sample():
     """A long sample interval (a stalled graph) must not build a CasADi function inside the
     control loop: that cost ~13 ms per substep and made the next interval long too."""
-    e = VelocityEstimator(EstimatorConfig())
+    e = VelocityEstimator(EstimatorConfig(method="kalman"))
     built = set(e._fns)
     n_gap = math.ceil(e.config.gap_s / e._max_substep_s - 1e-9)
     assert built == set(range(1, n_gap + 1))
@@ -238,3 +238,49 @@ def test_every_step_up_to_the_gap_is_built_before_the_first_sample():
         e.update(t, np.array([0.1, 0.0]), np.zeros(2), np.zeros(2))
         assert e.status == "ok"
     assert set(e._fns) == built
+
+
+def test_kinematic_ignores_the_torque():
+    """The default filter does not use the torque: a torque timing error cannot move it."""
+    outs = []
+    for tau in ([0.0, 0.0], [0.0, 0.1]):
+        est = _est("kinematic")
+        for k in range(6):
+            _, dq = est.update(0.0025 * k, [0.001 * k, 0.0], [0.4, 0.0], tau)
+        outs.append(dq)
+    np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_kinematic_compensates_the_hardware_lag():
+    """A ramp of velocity (constant acceleration 40 rad/s^2), hardware velocity 1.5 ms late (the
+    configured lag), exact positions: the estimate converges to the true velocity, much closer
+    than the hardware value (off by 0.06 rad/s)."""
+    est = _est("kinematic")
+    lag, a = est.config.kin_hw_lag_s, 40.0
+    for k in range(400):
+        t = 0.0025 * k
+        _, dq = est.update(t, [0.5 * a * t * t, 0.0], [a * (t - lag), 0.0])
+    assert abs(dq[0] - a * t) < 0.1 * a * lag, dq
+
+
+def test_kinematic_bank_row_equals_the_estimator():
+    """The tuning's batched filter (one row per candidate) gives the estimator's output exactly."""
+    from dp_estimator.kinematic import KinematicBank, replay_bank
+    from dp_estimator.tuning import TUNING_GRID, candidate_config
+
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.002, 0.012, 300))
+    t[50] = t[49]                                       # a repeated sample
+    t[120:] += 0.08                                     # a gap
+    q = np.c_[np.sin(4 * t), 0.5 * np.cos(7 * t)] + rng.normal(0, 1e-3, (300, 2))
+    dq = np.c_[4 * np.cos(4 * t), -3.5 * np.sin(7 * t)] + rng.normal(0, 0.1, (300, 2))
+    cands = [TUNING_GRID[0], TUNING_GRID[137], TUNING_GRID[-1]]
+    g = np.asarray(cands)
+    cfg = EstimatorConfig()
+    v = replay_bank(KinematicBank(g[:, 0], g[:, 1], g[:, 2], cfg.kin_sigma_dq_hw_rad_s, g[:, 3],
+                                  gate=cfg.gate_sigma, reset_rad=cfg.reset_innovation_rad),
+                    t, q, dq, cfg.gap_s)
+    for i, c in enumerate(cands):
+        est = VelocityEstimator(candidate_config(c))
+        out = np.array([est.update(t[k], q[k], dq[k])[1] for k in range(t.size)])
+        np.testing.assert_allclose(out, v[i], rtol=0, atol=1e-9)   # unwrapping order only

@@ -1,0 +1,86 @@
+"""Choosing the estimator's noise and lag settings from recordings, by cross-validation (no ROS).
+
+Procedure (``benchmarks/estimator_real.py`` runs it and prints the figures):
+
+1. Every candidate of ``TUNING_GRID`` (settings of the kinematic filter, ``method="kinematic"``)
+   replays every open-loop recording; each
+   gets the velocity error p95 against the zero-phase reference, pooled over samples and joints,
+   and the same over fast motion (|dq_ref| > 10 rad/s), see ``dp_estimator.evaluation``.
+2. A candidate's loss on a recording is log(p95 / raw p95) + log(fast p95 / raw fast p95) (the
+   fast term only where the recording has fast motion): the improvement over the raw hardware
+   velocity, in the same units on quiet and violent recordings.
+3. Leave-one-recording-out: the settings scored on an open-loop recording are the minimiser of
+   the mean loss over the *other* open-loop recordings; the closed-loop runs are never used
+   for tuning and are scored with the minimiser over all open-loop recordings, which is also
+   the shipped default of ``EstimatorConfig``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .estimator import EstimatorConfig
+from .kinematic import KinematicBank, replay_bank
+
+#: Candidates of the kinematic filter: (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s,
+#: kin_hw_lag_s); kin_sigma_dq_hw_rad_s stays 1 (only the noises' ratios matter).
+TUNING_GRID: tuple[tuple[float, float, float, float], ...] = tuple(itertools.product(
+    (1500.0, 3000.0, 6000.0, 12000.0), (0.002, 0.003, 0.005, 0.01), (0.0, 0.00025, 0.0005, 0.001),
+    (0.0005, 0.001, 0.0015, 0.002, 0.0025)))
+
+
+def candidate_config(candidate: Sequence[float], base: EstimatorConfig | None = None) -> EstimatorConfig:
+    """``base`` (default ``EstimatorConfig()``) with one candidate's kinematic settings."""
+    sj, sq, st, lag = candidate
+    return replace(base or EstimatorConfig(), method="kinematic", kin_sigma_jerk=float(sj),
+                   kin_sigma_q_rad=float(sq), kin_sigma_t_s=float(st), kin_hw_lag_s=float(lag))
+
+
+def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
+                    grid: Sequence[Sequence[float]] = TUNING_GRID,
+                    base: EstimatorConfig | None = None) -> np.ndarray:
+    """Velocity estimates (C, N, 2) of every candidate on one recording, all at once (the
+    estimator's own filter code, ``KinematicBank``, with C rows)."""
+    b = base or EstimatorConfig()
+    g = np.asarray(grid, dtype=float)
+    bank = KinematicBank(g[:, 0], g[:, 1], g[:, 2], b.kin_sigma_dq_hw_rad_s, g[:, 3],
+                         gate=b.gate_sigma, reset_rad=b.reset_innovation_rad)
+    return replay_bank(bank, t, q, dq_hw, b.gap_s)
+
+
+@dataclass(frozen=True)
+class Scores:
+    """p95 of one recording: per candidate (C,) pooled and fast, and the raw hardware velocity's."""
+
+    name: str
+    pooled: np.ndarray
+    fast: np.ndarray
+    raw_pooled: float
+    raw_fast: float
+
+    def loss(self) -> np.ndarray:
+        """(C,) the loss of step 2 of the procedure."""
+        out = np.log(self.pooled / self.raw_pooled)
+        if math.isfinite(self.raw_fast):
+            out = out + np.log(self.fast / self.raw_fast)
+        return out
+
+
+def choose(training: Sequence[Scores]) -> int:
+    """Index of the candidate with the smallest mean loss over ``training``."""
+    if not training:
+        raise ValueError("choose: no training recordings")
+    return int(np.argmin(np.mean([s.loss() for s in training], axis=0)))
+
+
+def leave_one_out(scores: Sequence[Scores]) -> list[int]:
+    """For each recording, the candidate chosen on all the others (step 3)."""
+    return [choose([s for j, s in enumerate(scores) if j != i]) for i in range(len(scores))]
+
+
+__all__ = ["TUNING_GRID", "Scores", "candidate_config", "choose", "grid_velocities", "leave_one_out"]
