@@ -152,7 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     if not a.no_loo:
         scores = []
         for r, ref in open_loop:
-            v = grid_velocities(r.t, r.q, r.dq, TUNING_GRID, base)
+            dq_kal = (replay(VelocityEstimator(replace(base, method="kalman")), r)[1]
+                      if base.method == "fused" else None)
+            v = grid_velocities(r.t, r.q, r.dq, TUNING_GRID, base, dq_kal)
             scores.append(Scores(r.name, np.array([velocity_p95(vc, ref) for vc in v]),
                                  np.array([velocity_p95(vc, ref, fast_rad_s=FAST_RAD_S) for vc in v]),
                                  *_p95s(r.dq, ref)))

@@ -1,23 +1,33 @@
 """Continuous angles and filtered joint velocity from raw CloudPendulum samples (no ROS).
 
-Two methods, chosen by ``EstimatorConfig.method``:
+Methods, chosen by ``EstimatorConfig.method``:
 
-``"kalman"`` (default)
+``"fused"`` (default)
+    Both filters below side by side: per joint the Kalman velocity where the kinematic
+    filter's |dq| is below ``fuse_speed_rad_s[0]``, the kinematic one above
+    ``fuse_speed_rad_s[1]``, linear in between. At rest and in slow motion the model's
+    prediction is the better information (the hold needs it); in fast motion the stamp errors
+    of the positions and the model's errors dominate and the measurement-driven filter wins.
+    Both estimate the hardware-velocity lag online (``estimate_lag``, ``kin_sigma_lag0_s``).
+``"kinematic"``
+    ``dp_estimator.kinematic``: per joint [q, dq, ddq] with white jerk; position and lagged
+    hardware velocity as measurements; no model, no torque. Its settings are chosen by
+    leave-one-recording-out cross-validation on the open-loop recordings
+    (``dp_estimator.tuning``, ``python benchmarks/estimator_real.py``).
+``"kalman"``
     An extended Kalman filter on the ``dp_model`` dynamics. Prediction: RK4 of the base-parameter
     model over the *measured* step with the applied torque (``dp_model.multi_step_function``),
     plus white-acceleration process noise; correction: the unwrapped position and the hardware
     velocity, the latter modelled as lagging the true velocity by ``hw_lag_s``
-    (dq_hw = dq - hw_lag_s * ddq). Prediction, Jacobian and correction are one CasADi call.
+    (dq_hw = dq - hw_lag_s * ddq), a constant or (``estimate_lag``) a fifth filter state.
 ``"seed"``
     The spec's filter: wrapped position difference over the measured step fused with the
     hardware velocity (complementary weight ``w_pos``), a ``median_window``-sample median, then
     an EMA with ``ema_alpha``.
 
-Chosen by measurement (``python benchmarks/estimator_real.py``: 16 cell-202 free swings and
-chirps, ~170 Hz with network-jittered steps, reference = zero-phase derivative of the recorded
-positions, model = shipped cell-203 parameters): mean per-recording velocity error p95 of the
-Kalman filter 0.94 rad/s, raw hardware velocity 1.25 rad/s, ``seed`` 2.29 rad/s (its median and
-EMA add lag); the Kalman filter is the best of the three on every recording.
+Measured figures (velocity error p95 against the zero-phase reference, per recording, with
+the leave-one-out settings): README, "Velocity estimation"; the rationale:
+docs/velocity_estimator.md.
 
 Robustness (both methods): a step ``dt <= 0`` (repeated or out-of-order sample) returns the last
 estimate unchanged; a gap longer than ``gap_s`` re-initialises the velocity from the hardware
@@ -58,9 +68,9 @@ _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Estimator settings (SI units). Defaults are the measured best on cell-202 recordings."""
+    """Estimator settings (SI units); the measured choice: docs/velocity_estimator.md."""
 
-    method: str = "kalman"            # "kalman" (default), "fused", "kinematic", "seed" (spec's)
+    method: str = "fused"             # "fused" (default), "kinematic", "kalman", "seed" (spec's)
     # -- fused: Kalman velocity below fuse_speed_rad_s[0], kinematic above [1], linear between
     fuse_speed_rad_s: tuple[float, float] = (2.0, 5.0)
     # -- kinematic (dp_estimator.kinematic; chosen by dp_estimator.tuning, sigma_dq_hw fixed:
@@ -69,7 +79,10 @@ class EstimatorConfig:
     kin_sigma_q_rad: float = 0.01     # position noise (quantisation, stale samples)
     kin_sigma_t_s: float = 0.0005     # sample-time error: adds kin_sigma_t_s * |dq| to the above
     kin_sigma_dq_hw_rad_s: float = 1.0  # hardware velocity noise
-    kin_hw_lag_s: float = 0.0015      # hardware velocity lag behind the true one
+    kin_hw_lag_s: float = 0.0015      # hardware velocity lag behind the true one (initial value
+                                      # when estimated)
+    kin_sigma_lag0_s: float = 0.002   # > 0: the lag is a filter state, initial SD (s)
+    kin_lag_rate: float = 0.0003      # its random walk, s per sqrt(s)
     # -- seed
     w_pos: float = 0.70               # complementary weight of the position difference
     median_window: int = 3            # samples
@@ -82,8 +95,8 @@ class EstimatorConfig:
     sigma_dq_hw_rad_s: float = 1.2    # hardware velocity measurement noise
     hw_lag_s: float = 0.003           # lag of the hardware velocity behind the true one
                                       # (the initial value when estimate_lag)
-    estimate_lag: bool = False        # hw_lag_s as a filter state (random walk), not a constant
-    sigma_lag_rate: float = 0.002     # its random walk, s per sqrt(s)
+    estimate_lag: bool = True         # hw_lag_s as a filter state (random walk), not a constant
+    sigma_lag_rate: float = 0.0003    # its random walk, s per sqrt(s)
     sigma_lag0_s: float = 0.002       # its initial SD, s
     max_lag_s: float = 0.01           # the estimate is kept in [0, max_lag_s]
     max_substep_s: float = 0.005      # RK4 substep bound of the prediction (lowered to what the
@@ -282,7 +295,7 @@ class VelocityEstimator:
     Parameters
     ----------
     config : EstimatorConfig, optional
-        Method and tuning; default ``EstimatorConfig()`` (Kalman filter).
+        Method and tuning; default ``EstimatorConfig()`` (``fused``).
     params : BaseParams, optional
         Model of the Kalman prediction; default from ``config.params``.
     """
@@ -301,7 +314,8 @@ class VelocityEstimator:
         c = self.config
         self._bank = KinematicBank(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
                                    c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
-                                   reset_rad=c.reset_innovation_rad)
+                                   reset_rad=c.reset_innovation_rad, lag_rate=c.kin_lag_rate,
+                                   sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s)
         c = self.config
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
         self._gated = 0

@@ -29,52 +29,65 @@ class KinematicBank:
     """C kinematic filters on two joints. Settings are (C,) arrays (or scalars)."""
 
     def __init__(self, sigma_jerk, sigma_q, sigma_t, sigma_dq_hw, lag, gate: float = 8.0,
-                 reset_rad: float = 0.5) -> None:
+                 reset_rad: float = 0.5, lag_rate=0.0, sigma_lag0: float = 0.0,
+                 max_lag_s: float = 0.01) -> None:
         arrs = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, dtype=float))
-                                     for v in (sigma_jerk, sigma_q, sigma_t, sigma_dq_hw, lag)))
-        self.sj2, sq, self.st, sv, self.lag = (a.copy() for a in arrs)
+                                     for v in (sigma_jerk, sigma_q, sigma_t, sigma_dq_hw, lag, lag_rate)))
+        self.sj2, sq, self.st, sv, lag0, lr = (a.copy() for a in arrs)
         self.sj2 = self.sj2**2
-        self.sq2, self.sv2 = sq**2, sv**2
-        self.C = self.lag.size
+        self.sq2, self.sv2, self.sl2 = sq**2, sv**2, lr**2
+        self.C = lag0.size
         self.gate, self.reset_rad = float(gate), float(reset_rad)
-        self.x = np.zeros((self.C, 2, 3))
-        self.P = np.zeros((self.C, 2, 3, 3))
-        self.H = np.zeros((self.C, 1, 2, 3))
-        self.H[:, 0, 0, 0] = 1.0
-        self.H[:, 0, 1, 1] = 1.0
-        self.H[:, 0, 1, 2] = -self.lag
+        self.max_lag_s = float(max_lag_s)
+        # state per joint [q, dq, ddq, lag]: the lag is a constant (P = 0, lag_rate = 0) or a
+        # random walk estimated from the data (sigma_lag0, lag_rate > 0)
+        self.x = np.zeros((self.C, 2, 4))
+        self.P = np.zeros((self.C, 2, 4, 4))
+        self.x[:, :, 3] = lag0[:, None]
+        self.P[:, :, 3, 3] = sigma_lag0**2
         self.gated = np.zeros((self.C, 2), dtype=bool)   # last step: position not used
         self.resets = np.zeros((self.C, 2), dtype=bool)  # last step: re-initialised
 
     def init(self, q: np.ndarray, dq_hw: np.ndarray, mask: np.ndarray | None = None) -> None:
         """(Re-)initialise from a sample: q (2,) rad, dq_hw (2,) rad/s; ``mask`` (C, 2) or all."""
         m = np.ones((self.C, 2), dtype=bool) if mask is None else mask
-        x0 = np.zeros((self.C, 2, 3))
+        x0 = self.x.copy()                    # the lag estimate and its variance are kept
         x0[:, :, 0] = q
         x0[:, :, 1] = dq_hw
-        P0 = np.zeros((self.C, 2, 3, 3))
+        x0[:, :, 2] = 0.0
+        P0 = np.zeros((self.C, 2, 4, 4))
         P0[:, :, 0, 0] = self.sq2[:, None]
         P0[:, :, 1, 1] = self.sv2[:, None]
         P0[:, :, 2, 2] = INIT_SIGMA_ACC_RAD_S2**2
+        P0[:, :, 3, 3] = self.P[:, :, 3, 3]
         self.x[m] = x0[m]
         self.P[m] = P0[m]
 
     def step(self, dt: float, q: np.ndarray, dq_hw: np.ndarray) -> np.ndarray:
         """Predict over ``dt`` > 0 s and correct with q (2,) rad (continuous), dq_hw (2,) rad/s;
         returns the velocity estimates (C, 2) rad/s."""
-        F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-        Qb = np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6],
-                       [dt**4 / 8, dt**3 / 3, dt**2 / 2],
-                       [dt**3 / 6, dt**2 / 2, dt]])
+        F = np.array([[1.0, dt, 0.5 * dt * dt, 0.0], [0.0, 1.0, dt, 0.0], [0.0, 0.0, 1.0, 0.0],
+                      [0.0, 0.0, 0.0, 1.0]])
+        Qb = np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6, 0.0],
+                       [dt**4 / 8, dt**3 / 3, dt**2 / 2, 0.0],
+                       [dt**3 / 6, dt**2 / 2, dt, 0.0],
+                       [0.0, 0.0, 0.0, 0.0]])
         x = self.x @ F.T
         P = F @ self.P @ F.T + self.sj2[:, None, None, None] * Qb
+        P[..., 3, 3] += self.sl2[:, None] * dt
         R = np.zeros((self.C, 2, 2, 2))
         R[..., 0, 0] = self.sq2[:, None] + (self.st[:, None] * x[:, :, 1]) ** 2
         R[..., 1, 1] = self.sv2[:, None]
-        H = np.broadcast_to(self.H, (self.C, 2, 2, 3))
+        # h(x) = [q, dq - lag * ddq], linearised at the prediction
+        H = np.zeros((self.C, 2, 2, 4))
+        H[..., 0, 0] = 1.0
+        H[..., 1, 1] = 1.0
+        H[..., 1, 2] = -x[..., 3]
+        H[..., 1, 3] = -x[..., 2]
         Ht = np.swapaxes(H, -1, -2)
         z = np.stack([q, dq_hw], axis=-1)                       # (2 joints, 2)
-        innov = z - np.einsum("cjmn,cjn->cjm", H, x)
+        zp = np.stack([x[..., 0], x[..., 1] - x[..., 3] * x[..., 2]], axis=-1)
+        innov = z - zp
         HPHt = H @ P @ Ht
         S = HPHt + R
         self.gated = np.abs(innov[..., 0]) > self.gate * np.sqrt(S[..., 0, 0])
@@ -83,6 +96,11 @@ class KinematicBank:
         K = P @ Ht @ np.linalg.inv(S)
         self.x = x + np.einsum("cjnm,cjm->cjn", K, innov)
         self.P = P - K @ H @ P
+        out = (self.x[..., 3] < 0.0) | (self.x[..., 3] > self.max_lag_s)
+        if out.any():                     # kept in range, decoupled from the state there
+            self.x[..., 3] = np.clip(self.x[..., 3], 0.0, self.max_lag_s)
+            self.P[out, 3, :3] = 0.0
+            self.P[out, :3, 3] = 0.0
         self.resets = np.abs(innov[..., 0]) > self.reset_rad
         if self.resets.any():
             self.init(q, dq_hw, self.resets)

@@ -24,33 +24,38 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .estimator import EstimatorConfig
+from .estimator import EstimatorConfig, fuse
 from .kinematic import KinematicBank, replay_bank
 
 #: Candidates of the kinematic filter: (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s,
 #: kin_hw_lag_s); kin_sigma_dq_hw_rad_s stays 1 (only the noises' ratios matter).
 TUNING_GRID: tuple[tuple[float, float, float, float], ...] = tuple(itertools.product(
-    (1500.0, 3000.0, 6000.0, 12000.0), (0.002, 0.003, 0.005, 0.01), (0.0, 0.00025, 0.0005, 0.001),
-    (0.0005, 0.001, 0.0015, 0.002, 0.0025)))
+    (1500.0, 3000.0, 6000.0), (0.003, 0.005, 0.01), (0.0, 0.0005, 0.001, 0.002),
+    (0.0015, 0.002, 0.0025, 0.003)))
 
 
 def candidate_config(candidate: Sequence[float], base: EstimatorConfig | None = None) -> EstimatorConfig:
     """``base`` (default ``EstimatorConfig()``) with one candidate's kinematic settings."""
     sj, sq, st, lag = candidate
-    return replace(base or EstimatorConfig(), method="kinematic", kin_sigma_jerk=float(sj),
+    return replace(base or EstimatorConfig(), kin_sigma_jerk=float(sj),
                    kin_sigma_q_rad=float(sq), kin_sigma_t_s=float(st), kin_hw_lag_s=float(lag))
 
 
 def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
                     grid: Sequence[Sequence[float]] = TUNING_GRID,
-                    base: EstimatorConfig | None = None) -> np.ndarray:
+                    base: EstimatorConfig | None = None,
+                    dq_kalman: np.ndarray | None = None) -> np.ndarray:
     """Velocity estimates (C, N, 2) of every candidate on one recording, all at once (the
-    estimator's own filter code, ``KinematicBank``, with C rows)."""
+    estimator's own filter code, ``KinematicBank``, with C rows); with ``dq_kalman`` (N, 2),
+    the Kalman filter's output on the same recording, the ``fused`` method's estimates."""
     b = base or EstimatorConfig()
     g = np.asarray(grid, dtype=float)
     bank = KinematicBank(g[:, 0], g[:, 1], g[:, 2], b.kin_sigma_dq_hw_rad_s, g[:, 3],
-                         gate=b.gate_sigma, reset_rad=b.reset_innovation_rad)
-    return replay_bank(bank, t, q, dq_hw, b.gap_s)
+                         gate=b.gate_sigma, reset_rad=b.reset_innovation_rad,
+                         lag_rate=b.kin_lag_rate, sigma_lag0=b.kin_sigma_lag0_s,
+                         max_lag_s=b.max_lag_s)
+    v = replay_bank(bank, t, q, dq_hw, b.gap_s)
+    return v if dq_kalman is None else fuse(dq_kalman[None], v, b.fuse_speed_rad_s)
 
 
 @dataclass(frozen=True)

@@ -27,9 +27,9 @@ def spinning():
     return np.arange(n) * dt, x, tau
 
 
-def test_default_is_kalman():
-    assert EstimatorConfig().method == "kalman"
-    assert VelocityEstimator().config.method == "kalman"
+def test_default_is_fused():
+    assert EstimatorConfig().method == "fused"
+    assert VelocityEstimator().config.method == "fused"
     with pytest.raises(ValueError):
         EstimatorConfig(method="magic")
 
@@ -265,8 +265,7 @@ def test_kinematic_compensates_the_hardware_lag():
 
 def test_kinematic_bank_row_equals_the_estimator():
     """The tuning's batched filter (one row per candidate) gives the estimator's output exactly."""
-    from dp_estimator.kinematic import KinematicBank, replay_bank
-    from dp_estimator.tuning import TUNING_GRID, candidate_config
+    from dp_estimator.tuning import TUNING_GRID, candidate_config, grid_velocities
 
     rng = np.random.default_rng(3)
     t = np.cumsum(rng.uniform(0.002, 0.012, 300))
@@ -274,13 +273,11 @@ def test_kinematic_bank_row_equals_the_estimator():
     t[120:] += 0.08                                     # a gap
     q = np.c_[np.sin(4 * t), 0.5 * np.cos(7 * t)] + rng.normal(0, 1e-3, (300, 2))
     dq = np.c_[4 * np.cos(4 * t), -3.5 * np.sin(7 * t)] + rng.normal(0, 0.1, (300, 2))
-    cands = [TUNING_GRID[0], TUNING_GRID[137], TUNING_GRID[-1]]
-    g = np.asarray(cands)
-    cfg = EstimatorConfig()
-    v = replay_bank(KinematicBank(g[:, 0], g[:, 1], g[:, 2], cfg.kin_sigma_dq_hw_rad_s, g[:, 3],
-                                  gate=cfg.gate_sigma, reset_rad=cfg.reset_innovation_rad),
-                    t, q, dq, cfg.gap_s)
-    for i, c in enumerate(cands):
-        est = VelocityEstimator(candidate_config(c))
-        out = np.array([est.update(t[k], q[k], dq[k])[1] for k in range(t.size)])
-        np.testing.assert_allclose(out, v[i], rtol=0, atol=1e-9)   # unwrapping order only
+    cands = [TUNING_GRID[0], TUNING_GRID[77], TUNING_GRID[-1]]
+    for base in (EstimatorConfig(method="kinematic"),                      # lag estimated
+                 EstimatorConfig(method="kinematic", kin_sigma_lag0_s=0.0, kin_lag_rate=0.0)):
+        v = grid_velocities(t, q, dq, cands, base)
+        for i, c in enumerate(cands):
+            est = VelocityEstimator(candidate_config(c, base))
+            out = np.array([est.update(t[k], q[k], dq[k])[1] for k in range(t.size)])
+            np.testing.assert_allclose(out, v[i], rtol=0, atol=1e-9)   # unwrapping order only
