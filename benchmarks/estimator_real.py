@@ -128,6 +128,15 @@ def sim_grid_main(robot: str) -> int:
         print(f"{lag * 1e3:7.1f} {sh:+5d} {r['p95']:9.3f} {e1:9.4f},{e2:9.4f}"
               f"  {'yes' if r['upright'] else 'NO ' + str(r['exception'] or '')}", flush=True)
     print(f"upright after the first swing-up in {ok} of {len(rows)}")
+    print("velocity error p95 (rad/s), assumed (fixed) lag against true lag; last row: default")
+    print(f"{'assumed':>9s} " + " ".join(f"{lag * 1e3:5.1f}ms" for lag in SIM_LAGS_S))
+    fixed = dict(estimate_lag=False, kin_sigma_lag0_s=0.0, kin_lag_rate=0.0)
+    for assumed in SIM_LAGS_S:
+        cfg = replace(EstimatorConfig(), hw_lag_s=assumed, kin_hw_lag_s=assumed, **fixed)
+        cells = [sim_swing_up(robot, lag, 0, cfg)["p95"] for lag in SIM_LAGS_S]
+        print(f"{assumed * 1e3:7.1f}ms " + " ".join(f"{c:7.3f}" for c in cells), flush=True)
+    cells = [sim_swing_up(robot, lag, 0)["p95"] for lag in SIM_LAGS_S]
+    print(f"{'default':>9s} " + " ".join(f"{c:7.3f}" for c in cells))
     return 0
 
 
