@@ -118,23 +118,34 @@ class ReplayResult:
     solve_time_s: np.ndarray   # (n,)
     dq_ref: np.ndarray         # (n, 2) zero-phase reference velocity
     robot: str
+    mode: list[str] = field(default_factory=list)   # (n,) the controller's mode per sample
 
 
 def replay(inp: ReplayInput, robot: str | None = None, params: Any = None,
-           estimator_config: Any = None, progress: bool = False) -> ReplayResult:
-    """Run the estimator and the controller (recovery wrapper, no online adaptation) open loop."""
+           estimator_config: Any = None, progress: bool = False,
+           recovery: bool = False) -> ReplayResult:
+    """Run the estimator and the NMPC (``RtiController`` on the shipped compliant reference,
+    time-indexed from the first sample; ``recovery``: inside the recovery wrapper, which
+    brakes when the state is far from that reference) open loop."""
     import dp_model
     from dp_estimator import EstimatorConfig, VelocityEstimator
     from dp_estimator.evaluation import reference_velocity
+    from dp_nmpc import RtiController, load_config
     from dp_nmpc.recovery import build_recovering_controller
+    from dp_reference.reference_file import load_shipped_reference
 
     robot = robot or str(inp.info.get("plant") or "pendubot")
     params = params or dp_model.load_shipped()
     est = VelocityEstimator(estimator_config or EstimatorConfig())
-    ctrl = build_recovering_controller(robot, params=params, adaptation={"enabled": False})
+    if recovery:
+        ctrl = build_recovering_controller(robot, params=params, adaptation={"enabled": False})
+    else:
+        ref = load_shipped_reference(robot, "compliant", params)
+        ctrl = RtiController(params, ref.X, ref.U, ref.dt, load_config(robot, "compliant"))
     n = inp.t.size
     x_est, u = np.zeros((n, 4)), np.zeros((n, 2))
     status, solve = np.zeros(n, dtype=int), np.zeros(n)
+    modes: list[str] = []
     t0 = float(inp.t[0])
     wall = time.perf_counter()
     for k in range(n):
@@ -143,9 +154,10 @@ def replay(inp: ReplayInput, robot: str | None = None, params: Any = None,
         u[k], info = ctrl.step(float(inp.t[k]) - t0, x_est[k])
         status[k] = int(info.get("status", 0))
         solve[k] = float(info.get("solve_time_s", np.nan))
+        modes.append(str(info.get("mode", "NMPC")))
         if progress and k % 1000 == 0:
             print(f"[replay] {k}/{n} samples, {time.perf_counter() - wall:.0f} s", file=sys.stderr)
-    return ReplayResult(inp, x_est, u, status, solve, reference_velocity(inp.t, inp.q), robot)
+    return ReplayResult(inp, x_est, u, status, solve, reference_velocity(inp.t, inp.q), robot, modes)
 
 
 def _p95(a: np.ndarray) -> float:
@@ -178,6 +190,7 @@ def replay_report(r: ReplayResult, skip: int = 10) -> dict[str, Any]:
         "command_max_abs_recorded_N_m": [float(np.abs(r.inp.command[:, j]).max()) for j in range(2)],
         "actuated_joint": int(get_robot(r.robot).active),
         "failed_solves": int((r.status != 0).sum()),
+        "mode_share": {m: r.mode.count(m) / max(len(r.mode), 1) for m in sorted(set(r.mode))},
         "solve_time_p50_ms": float(np.nanmedian(r.solve_time_s) * 1e3),
         "note": "open loop: the recorded controller drove the pendulum; a look, not a score",
     }
@@ -197,7 +210,9 @@ def format_replay_report(rep: dict[str, Any]) -> str:
                  + ", ".join(f"{a:.4f}/{b:.4f}" for a, b in zip(rep["command_max_abs_ours_N_m"],
                                                                  rep["command_max_abs_recorded_N_m"],
                                                                  strict=True)))
-    lines.append(f"failed solves {rep['failed_solves']}, solve time p50 {rep['solve_time_p50_ms']:.2f} ms")
+    lines.append(f"failed solves {rep['failed_solves']}, controller time p50 "
+                 f"{rep['solve_time_p50_ms']:.2f} ms, modes "
+                 + ", ".join(f"{m} {100 * f:.0f} %" for m, f in rep["mode_share"].items()))
     return "\n".join(lines)
 
 
@@ -240,6 +255,7 @@ def add_parser(sub: Any) -> None:
                    "(default: <bag>_replay)")
     p.add_argument("--robot", default="", help="acrobot|pendubot (default: the bag's 'plant')")
     p.add_argument("--params", default="", help="controller model YAML or shipped name")
+    p.add_argument("--recovery", action="store_true", help="the NMPC inside its recovery wrapper")
     p.add_argument("--no-plot", action="store_true")
 
 
@@ -255,7 +271,7 @@ def replay_main(a: argparse.Namespace) -> int:
     if a.params:
         is_file = Path(a.params).is_file()
         params = dp_model.load_params(a.params) if is_file else dp_model.load_shipped(a.params)
-    res = replay(inp, a.robot or None, params, progress=True)
+    res = replay(inp, a.robot or None, params, progress=True, recovery=a.recovery)
     out = Path(a.output or f"{Path(a.bag).resolve()}_replay")
     out.mkdir(parents=True, exist_ok=True)
     rep = replay_report(res)
