@@ -55,7 +55,10 @@ def _closed_loop_log(robot: str, cell: int, duration_s: float, seed: int = 3):
     params, plant_cfg = _cell(cell)
     plant = SimPlant(SimPlantConfig(robot=robot, seed=seed, **plant_cfg), params)
     ctrl = build_recovering_controller(robot, params=P203)
-    return run_closed_loop(plant, ctrl, duration_s, VelocityEstimator(EstimatorConfig())), ctrl
+    # The model-based Kalman estimate (filtered with the controller's model): a log whose fit
+    # explains it better than the plant's own model, the premise of the commissioning tests.
+    est = VelocityEstimator(EstimatorConfig(method="kalman"))
+    return run_closed_loop(plant, ctrl, duration_s, est), ctrl
 
 
 def test_similarity_transform_is_exact_without_friction():
