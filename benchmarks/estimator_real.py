@@ -174,7 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         for r, _ in recs:
             picks.setdefault(r.name, k_all)
         print(f"choice on all open-loop recordings (scores the closed-loop runs): "
-              f"{TUNING_GRID[k_all]} (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s, kin_hw_lag_s)")
+              f"{TUNING_GRID[k_all]} (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s, "
+              "kin_hw_lag_s, kin_sigma_lag0_s, kin_lag_rate)")
     print(f"default: {base.method} (model {base.params}); p95 in rad/s, pooled / fast "
           f"(|dq_ref| > {FAST_RAD_S:g} rad/s)")
     cols = ["raw hw", "spec", "default"] + ([] if a.no_loo else ["LOO"])

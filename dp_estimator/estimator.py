@@ -81,8 +81,8 @@ class EstimatorConfig:
     kin_sigma_dq_hw_rad_s: float = 1.0  # hardware velocity noise
     kin_hw_lag_s: float = 0.0015      # hardware velocity lag behind the true one (initial value
                                       # when estimated)
-    kin_sigma_lag0_s: float = 0.002   # > 0: the lag is a filter state, initial SD (s)
-    kin_lag_rate: float = 0.0003      # its random walk, s per sqrt(s)
+    kin_sigma_lag0_s: float = 0.0005  # > 0: the lag is a filter state, initial SD (s)
+    kin_lag_rate: float = 0.00005     # its random walk, s per sqrt(s)
     # -- seed
     w_pos: float = 0.70               # complementary weight of the position difference
     median_window: int = 3            # samples

@@ -29,11 +29,12 @@ class KinematicBank:
     """C kinematic filters on two joints. Settings are (C,) arrays (or scalars)."""
 
     def __init__(self, sigma_jerk, sigma_q, sigma_t, sigma_dq_hw, lag, gate: float = 8.0,
-                 reset_rad: float = 0.5, lag_rate=0.0, sigma_lag0: float = 0.0,
+                 reset_rad: float = 0.5, lag_rate=0.0, sigma_lag0=0.0,
                  max_lag_s: float = 0.01) -> None:
-        arrs = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, dtype=float))
-                                     for v in (sigma_jerk, sigma_q, sigma_t, sigma_dq_hw, lag, lag_rate)))
-        self.sj2, sq, self.st, sv, lag0, lr = (a.copy() for a in arrs)
+        arrs = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, dtype=float)) for v in
+                                     (sigma_jerk, sigma_q, sigma_t, sigma_dq_hw, lag, lag_rate,
+                                      sigma_lag0)))
+        self.sj2, sq, self.st, sv, lag0, lr, sl0 = (a.copy() for a in arrs)
         self.sj2 = self.sj2**2
         self.sq2, self.sv2, self.sl2 = sq**2, sv**2, lr**2
         self.C = lag0.size
@@ -44,7 +45,7 @@ class KinematicBank:
         self.x = np.zeros((self.C, 2, 4))
         self.P = np.zeros((self.C, 2, 4, 4))
         self.x[:, :, 3] = lag0[:, None]
-        self.P[:, :, 3, 3] = sigma_lag0**2
+        self.P[:, :, 3, 3] = (sl0**2)[:, None]
         self.gated = np.zeros((self.C, 2), dtype=bool)   # last step: position not used
         self.resets = np.zeros((self.C, 2), dtype=bool)  # last step: re-initialised
 

@@ -28,17 +28,23 @@ from .estimator import EstimatorConfig, fuse
 from .kinematic import KinematicBank, replay_bank
 
 #: Candidates of the kinematic filter: (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s,
-#: kin_hw_lag_s); kin_sigma_dq_hw_rad_s stays 1 (only the noises' ratios matter).
-TUNING_GRID: tuple[tuple[float, float, float, float], ...] = tuple(itertools.product(
-    (1500.0, 3000.0, 6000.0), (0.003, 0.005, 0.01), (0.0, 0.0005, 0.001, 0.002),
-    (0.0015, 0.002, 0.0025, 0.003)))
+#: kin_hw_lag_s, kin_sigma_lag0_s, kin_lag_rate); kin_sigma_dq_hw_rad_s stays 1 (only the
+#: noises' ratios matter). The lag is always estimated (a prior of 0.5-2 ms SD): fixed, the
+#: simulated swing-ups fail at true lags away from the assumed one.
+LAG_PRIORS: tuple[tuple[float, float], ...] = ((0.002, 0.0003), (0.001, 0.0001), (0.0005, 0.00005))
+TUNING_GRID: tuple[tuple[float, float, float, float, float, float], ...] = tuple(
+    (*k, *lp) for k in itertools.product(
+        (1500.0, 3000.0, 6000.0), (0.003, 0.005, 0.01), (0.0, 0.0005, 0.001, 0.002),
+        (0.0015, 0.002, 0.0025, 0.003))
+    for lp in LAG_PRIORS)
 
 
 def candidate_config(candidate: Sequence[float], base: EstimatorConfig | None = None) -> EstimatorConfig:
     """``base`` (default ``EstimatorConfig()``) with one candidate's kinematic settings."""
-    sj, sq, st, lag = candidate
+    sj, sq, st, lag, sl0, lr = candidate
     return replace(base or EstimatorConfig(), kin_sigma_jerk=float(sj),
-                   kin_sigma_q_rad=float(sq), kin_sigma_t_s=float(st), kin_hw_lag_s=float(lag))
+                   kin_sigma_q_rad=float(sq), kin_sigma_t_s=float(st), kin_hw_lag_s=float(lag),
+                   kin_sigma_lag0_s=float(sl0), kin_lag_rate=float(lr))
 
 
 def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
@@ -52,7 +58,7 @@ def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
     g = np.asarray(grid, dtype=float)
     bank = KinematicBank(g[:, 0], g[:, 1], g[:, 2], b.kin_sigma_dq_hw_rad_s, g[:, 3],
                          gate=b.gate_sigma, reset_rad=b.reset_innovation_rad,
-                         lag_rate=b.kin_lag_rate, sigma_lag0=b.kin_sigma_lag0_s,
+                         lag_rate=g[:, 5], sigma_lag0=g[:, 4],
                          max_lag_s=b.max_lag_s)
     v = replay_bank(bank, t, q, dq_hw, b.gap_s)
     return v if dq_kalman is None else fuse(dq_kalman[None], v, b.fuse_speed_rad_s)

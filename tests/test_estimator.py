@@ -273,11 +273,11 @@ def test_kinematic_bank_row_equals_the_estimator():
     t[120:] += 0.08                                     # a gap
     q = np.c_[np.sin(4 * t), 0.5 * np.cos(7 * t)] + rng.normal(0, 1e-3, (300, 2))
     dq = np.c_[4 * np.cos(4 * t), -3.5 * np.sin(7 * t)] + rng.normal(0, 0.1, (300, 2))
-    cands = [TUNING_GRID[0], TUNING_GRID[77], TUNING_GRID[-1]]
-    for base in (EstimatorConfig(method="kinematic"),                      # lag estimated
-                 EstimatorConfig(method="kinematic", kin_sigma_lag0_s=0.0, kin_lag_rate=0.0)):
-        v = grid_velocities(t, q, dq, cands, base)
-        for i, c in enumerate(cands):
-            est = VelocityEstimator(candidate_config(c, base))
-            out = np.array([est.update(t[k], q[k], dq[k])[1] for k in range(t.size)])
-            np.testing.assert_allclose(out, v[i], rtol=0, atol=1e-9)   # unwrapping order only
+    cands = [TUNING_GRID[0], TUNING_GRID[77], TUNING_GRID[-1],
+             (*TUNING_GRID[77][:4], 0.0, 0.0)]                     # the last: lag fixed
+    base = EstimatorConfig(method="kinematic")
+    v = grid_velocities(t, q, dq, cands, base)
+    for i, c in enumerate(cands):
+        est = VelocityEstimator(candidate_config(c, base))
+        out = np.array([est.update(t[k], q[k], dq[k])[1] for k in range(t.size)])
+        np.testing.assert_allclose(out, v[i], rtol=0, atol=1e-9)   # unwrapping order only

@@ -28,7 +28,7 @@ def _p95s(dq, ref):
     return velocity_p95(dq, ref), velocity_p95(dq, ref, fast_rad_s=FAST_RAD_S)
 
 
-def test_default_beats_raw_and_spec_filter_pooled_on_the_closed_loop_run():
+def test_default_beats_raw_and_spec_filter_on_the_closed_loop_run():
     runs = {r.name: r for r in load_closed_loop_runs(need_cell202())}
     if RUN not in runs:
         pytest.skip(f"{RUN}.npz not found in {need_cell202()}")
@@ -40,13 +40,11 @@ def test_default_beats_raw_and_spec_filter_pooled_on_the_closed_loop_run():
     raw, seed, default = _p95s(rec.dq, ref), _p95s(dq_seed, ref), _p95s(dq_def, ref)
     # the spec's filter replayed here is the one the recorded controller ran
     np.testing.assert_allclose(_p95s(rec.dq_recorded, ref), seed, rtol=0.05)
-    assert default[0] < 0.95 * raw[0] and default[0] < 0.5 * seed[0], (raw, seed, default)
-    # Fast motion (|dq| > 10 rad/s): far below the spec's filter; against the raw hardware
-    # velocity the target (below) is not reached: measured 1.81 against 1.75 rad/s.
-    assert default[1] < 0.5 * seed[1] and default[1] < 1.1 * raw[1], (raw, seed, default)
+    for i, what in enumerate(("pooled", "fast (|dq| > 10 rad/s)")):
+        assert default[i] < raw[i] and default[i] < seed[i], (what, raw, seed, default)
 
 
-def test_default_beats_the_spec_filter_and_on_average_raw_on_the_open_loop_sets():
+def test_default_beats_raw_and_spec_filter_pooled_on_the_open_loop_sets():
     folder = need_cell202()
     rows, groups = [], set()
     for rec, ref in iter_recordings(folder):
@@ -58,7 +56,6 @@ def test_default_beats_the_spec_filter_and_on_average_raw_on_the_open_loop_sets(
                      velocity_p95(dq_def, ref)))
     assert {"free", "exc"} <= groups and len(rows) >= 10
     for name, raw, seed, default in rows:
-        assert default < seed, (name, raw, seed, default)
+        assert default < raw and default < seed, (name, raw, seed, default)
     mean = np.mean([r[1:] for r in rows], axis=0)
-    assert mean[2] < 0.9 * mean[0], mean
-    assert sum(d < r for _, r, _, d in rows) >= len(rows) - 3, rows
+    assert mean[2] < 0.85 * mean[0], mean

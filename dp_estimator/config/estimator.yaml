@@ -8,8 +8,8 @@ estimator:
     kin_sigma_t_s: 0.0005
     kin_sigma_dq_hw_rad_s: 1.0
     kin_hw_lag_s: 0.0015        # initial hardware-velocity lag; estimated online
-    kin_sigma_lag0_s: 0.002
-    kin_lag_rate: 0.0003
+    kin_sigma_lag0_s: 0.0005
+    kin_lag_rate: 0.00005
     w_pos: 0.70
     median_window: 3
     ema_alpha: 0.55
