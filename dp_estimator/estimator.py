@@ -1,23 +1,33 @@
 """Continuous angles and filtered joint velocity from raw CloudPendulum samples (no ROS).
 
-Two methods, chosen by ``EstimatorConfig.method``:
+Methods, chosen by ``EstimatorConfig.method``:
 
-``"kalman"`` (default)
+``"fused"`` (default)
+    Both filters below side by side: per joint the Kalman velocity where the kinematic
+    filter's |dq| is below ``fuse_speed_rad_s[0]``, the kinematic one above
+    ``fuse_speed_rad_s[1]``, linear in between. At rest and in slow motion the model's
+    prediction is the better information (the hold needs it); in fast motion the stamp errors
+    of the positions and the model's errors dominate and the measurement-driven filter wins.
+    Both estimate the hardware-velocity lag online (``estimate_lag``, ``kin_sigma_lag0_s``).
+``"kinematic"``
+    ``dp_estimator.kinematic``: per joint [q, dq, ddq] with white jerk; position and lagged
+    hardware velocity as measurements; no model, no torque. Its settings are chosen by
+    leave-one-recording-out cross-validation on the open-loop recordings
+    (``dp_estimator.tuning``, ``python benchmarks/estimator_real.py``).
+``"kalman"``
     An extended Kalman filter on the ``dp_model`` dynamics. Prediction: RK4 of the base-parameter
     model over the *measured* step with the applied torque (``dp_model.multi_step_function``),
     plus white-acceleration process noise; correction: the unwrapped position and the hardware
     velocity, the latter modelled as lagging the true velocity by ``hw_lag_s``
-    (dq_hw = dq - hw_lag_s * ddq). Prediction, Jacobian and correction are one CasADi call.
+    (dq_hw = dq - hw_lag_s * ddq), a constant or (``estimate_lag``) a fifth filter state.
 ``"seed"``
     The spec's filter: wrapped position difference over the measured step fused with the
     hardware velocity (complementary weight ``w_pos``), a ``median_window``-sample median, then
     an EMA with ``ema_alpha``.
 
-Chosen by measurement (``python benchmarks/estimator_real.py``: 16 cell-202 free swings and
-chirps, ~170 Hz with network-jittered steps, reference = zero-phase derivative of the recorded
-positions, model = shipped cell-203 parameters): mean per-recording velocity error p95 of the
-Kalman filter 0.94 rad/s, raw hardware velocity 1.25 rad/s, ``seed`` 2.29 rad/s (its median and
-EMA add lag); the Kalman filter is the best of the three on every recording.
+Measured figures (velocity error p95 against the zero-phase reference, per recording, with
+the leave-one-out settings): README, "Velocity estimation"; the rationale:
+docs/velocity_estimator.md.
 
 Robustness (both methods): a step ``dt <= 0`` (repeated or out-of-order sample) returns the last
 estimate unchanged; a gap longer than ``gap_s`` re-initialises the velocity from the hardware
@@ -52,20 +62,42 @@ from dp_model import (
 )
 from dp_model.settings import check_settings, setting, setting_of
 
-METHODS = ("kalman", "seed")
+from .kinematic import KinematicBank
+
+METHODS = ("fused", "kinematic", "kalman", "seed")
 _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
 
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Estimator settings (SI units). Defaults are the measured best on cell-202 recordings.
+    """Estimator settings (SI units); the chosen defaults and how: docs/velocity_estimator.md.
 
     Fields marked changeable at run time (``read_only=False``) take effect through ``set_config``
     on the next update; the others fix the filter's structure.
     """
 
-    method: str = setting("kalman", "velocity estimator: kalman (EKF on dp_model) or seed "
-                          "(the spec's filter)", choices=METHODS)
+    method: str = setting("fused", "velocity estimator: fused (Kalman at low speed, kinematic at "
+                          "high speed), kinematic, kalman (EKF on dp_model) or seed (the spec's "
+                          "filter)", choices=METHODS)
+    # -- fused
+    fuse_speed_rad_s: tuple[float, float] = setting(
+        (2.0, 5.0), "fused: Kalman velocity below the first |dq|, kinematic above the second, "
+        "linear between", unit="rad/s", min=0.0, length=2)
+    # -- kinematic (dp_estimator.kinematic; chosen by dp_estimator.tuning)
+    kin_sigma_jerk: float = setting(3000.0, "kinematic: white jerk", unit="rad/s^3 per sqrt(Hz)",
+                                    min=0.0, min_exclusive=True)
+    kin_sigma_q_rad: float = setting(0.01, "kinematic: position noise (quantisation, stale samples)",
+                                     unit="rad", min=0.0, min_exclusive=True)
+    kin_sigma_t_s: float = setting(0.0005, "kinematic: sample-time error, adds kin_sigma_t_s * |dq| "
+                                   "to the position noise", unit="s", min=0.0)
+    kin_sigma_dq_hw_rad_s: float = setting(1.0, "kinematic: hardware velocity noise", unit="rad/s",
+                                           min=0.0, min_exclusive=True)
+    kin_hw_lag_s: float = setting(0.0015, "kinematic: hardware velocity lag (initial value when "
+                                  "estimated)", unit="s", min=0.0)
+    kin_sigma_lag0_s: float = setting(0.0005, "kinematic: > 0: the lag is a filter state, its "
+                                      "initial SD", unit="s", min=0.0)
+    kin_lag_rate: float = setting(0.00005, "kinematic: random walk of the lag", unit="s/sqrt(s)",
+                                  min=0.0)
     # -- seed
     w_pos: float = setting(0.70, "seed: complementary weight of the position difference",
                            min=0.0, max=1.0, read_only=False)
@@ -79,10 +111,20 @@ class EstimatorConfig:
         unit="rad/s^2", min=0.0, min_exclusive=True, length=2, read_only=False)
     sigma_q_rad: float = setting(0.002, "kalman: position measurement noise SD", unit="rad",
                                  min=0.0, min_exclusive=True, read_only=False)
+    sigma_t_s: float = setting(0.0, "kalman: sample-time error, adds sigma_t_s * |dq| to the "
+                               "position SD", unit="s", min=0.0)
     sigma_dq_hw_rad_s: float = setting(1.2, "kalman: hardware velocity measurement noise SD",
                                        unit="rad/s", min=0.0, min_exclusive=True, read_only=False)
-    hw_lag_s: float = setting(0.003, "kalman: lag of the hardware velocity behind the true one",
-                              unit="s", min=0.0, read_only=False)
+    hw_lag_s: float = setting(0.003, "kalman: lag of the hardware velocity behind the true one "
+                              "(the initial value when estimate_lag)", unit="s", min=0.0,
+                              read_only=False)
+    estimate_lag: bool = setting(True, "kalman: hw_lag_s as a filter state (random walk), not a "
+                                 "constant")
+    sigma_lag_rate: float = setting(0.0003, "kalman: random walk of the lag", unit="s/sqrt(s)",
+                                    min=0.0)
+    sigma_lag0_s: float = setting(0.002, "kalman: initial SD of the lag", unit="s", min=0.0)
+    max_lag_s: float = setting(0.01, "kalman: the lag estimate is kept in [0, max_lag_s]", unit="s",
+                               min=0.0, min_exclusive=True)
     max_substep_s: float = setting(0.005, "kalman: RK4 substep bound of the prediction (lowered "
                                    "to what the model's friction stiffness allows)", unit="s",
                                    min=0.0, min_exclusive=True)
@@ -105,6 +147,8 @@ class EstimatorConfig:
 
     def __post_init__(self) -> None:
         check_settings(self)
+        if not self.fuse_speed_rad_s[0] < self.fuse_speed_rad_s[1]:
+            raise ValueError("EstimatorConfig.fuse_speed_rad_s must be (low, high) with low < high")
 
 
 @cache
@@ -187,6 +231,61 @@ def _ekf_function(substeps: int) -> ca.Function:
     return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p], out)
 
 
+@cache
+def _ekf_lag_function(substeps: int) -> ca.Function:
+    """The EKF step with the hardware-velocity lag as a fifth state (random walk):
+    (xa (5,), Pa (5, 5), tau, h, z, qn, rn, sl, p) -> (xa+, Pa+, innovation, normalised innovation).
+
+    Same prediction as ``_ekf_function`` on the first four states (the lag is constant plus
+    white noise of SD ``sl`` s per sqrt(s)); measurement z = [q, dq - lag * ddq], linearised in
+    all five states, so the lag is corrected wherever the acceleration makes it visible.
+    """
+    na = NX + 1
+    xa = ca.MX.sym("xa", na)
+    Pa = ca.MX.sym("Pa", na, na)
+    tau = ca.MX.sym("tau", 2)
+    h = ca.MX.sym("h")
+    z = ca.MX.sym("z", NX)
+    qn = ca.MX.sym("qn", 2)
+    rn = ca.MX.sym("rn", NX)
+    sl = ca.MX.sym("sl")
+    p = ca.MX.sym("p", 12)
+    step = _rk4_step_jacobian()
+    xk, F = xa[0:NX], ca.MX.eye(NX)
+    for _ in range(int(substeps)):
+        xk, J = step(xk, tau, h, p)
+        F = J @ F
+    dt = substeps * h
+    Fa = ca.diagcat(F, ca.MX(1))
+    Q = ca.MX.zeros(na, na)
+    for j in range(2):
+        s2 = qn[j] ** 2
+        Q[j, j] = s2 * dt**3 / 3
+        Q[j, j + 2] = s2 * dt**2 / 2
+        Q[j + 2, j] = s2 * dt**2 / 2
+        Q[j + 2, j + 2] = s2 * dt
+    Q[NX, NX] = sl**2 * dt
+    x_pred = ca.vertcat(xk, xa[NX])
+    P_pred = Fa @ Pa @ Fa.T + Q
+    xs = ca.SX.sym("xs", na)
+    ts = ca.SX.sym("ts", 2)
+    ps = ca.SX.sym("ps", 12)
+    zs = ca.vertcat(xs[0:2], xs[2:4] - xs[NX] * xdot_function()(xs[0:NX], ts, ps)[2:4])
+    meas = ca.Function("meas_lag", [xs, ts, ps], [zs, ca.jacobian(zs, xs)])
+    z_pred, H = meas(x_pred, tau, p)
+    R = ca.diag(rn**2)
+    S = H @ P_pred @ H.T + R
+    K = ca.solve(S, H @ P_pred).T
+    innov = z - z_pred
+    x_post = x_pred + K @ innov
+    IKH = ca.MX.eye(na) - K @ H
+    P_post = IKH @ P_pred @ IKH.T + K @ R @ K.T
+    P_post = 0.5 * (P_post + P_post.T)
+    nis = innov / ca.sqrt(ca.diag(S))
+    return ca.Function(f"ekf_lag_{substeps}", [xa, Pa, tau, h, z, qn, rn, sl, p],
+                       [x_post, P_post, innov, nis])
+
+
 def _load_model(spec: str | BaseParams) -> BaseParams:
     if isinstance(spec, BaseParams):
         return spec
@@ -220,7 +319,7 @@ class VelocityEstimator:
     Parameters
     ----------
     config : EstimatorConfig, optional
-        Method and tuning; default ``EstimatorConfig()`` (Kalman filter).
+        Method and tuning; default ``EstimatorConfig()`` (``fused``).
     params : BaseParams, optional
         Model of the Kalman prediction; default from ``config.params``.
     """
@@ -232,10 +331,15 @@ class VelocityEstimator:
         self.status = "init"
         self._p = None
         self._max_substep_s = self.config.max_substep_s
-        if self.config.method == "kalman":
+        if self.config.method in ("kalman", "fused"):
             self._use_model(_load_model(params if params is not None else self.config.params))
         self._fns: dict[int, BufferedFunction] = {}
         self._build_steps()
+        c = self.config
+        self._bank = KinematicBank(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
+                                   c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
+                                   reset_rad=c.reset_innovation_rad, lag_rate=c.kin_lag_rate,
+                                   sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s)
         c = self.config
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
         self._gated = 0
@@ -251,6 +355,8 @@ class VelocityEstimator:
         self._q = np.zeros(2)           # continuous measured angle
         self._x = np.zeros(NX)          # estimate [q, dq]
         self._P = np.eye(NX)
+        self._lag = self.config.hw_lag_s            # hardware-velocity lag estimate, s
+        self._lag_var = self.config.sigma_lag0_s**2  # its variance (kept across re-initialisations)
         self._hist: deque[np.ndarray] = deque(maxlen=self.config.median_window)
         self._ema = np.zeros(2)
 
@@ -270,7 +376,7 @@ class VelocityEstimator:
     def set_params(self, params: BaseParams) -> None:
         """Predict with ``params`` from the next update on (a model identified online); the
         estimate itself is kept."""
-        if self.config.method == "kalman":
+        if self.config.method in ("kalman", "fused"):
             self._use_model(params)
             for f in self._fns.values():      # the compiled prediction steps read it from input 8
                 f.inputs[8][...] = self._p
@@ -292,8 +398,16 @@ class VelocityEstimator:
         return self._t is not None
 
     @property
+    def lag_s(self) -> float:
+        """Current hardware-velocity lag: the estimate (``estimate_lag``) or ``hw_lag_s``."""
+        return self._lag
+
+    @property
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """Last good (q (2,) rad, dq (2,) rad/s) (copies)."""
+        if self.config.method == "fused" and self._t is not None:
+            return self._x[0:2].copy(), fuse(self._x[2:4], self._bank.x[0, :, 1],
+                                             self.config.fuse_speed_rad_s)
         return self._x[0:2].copy(), self._x[2:4].copy()
 
     # ------------------------------------------------------------------ update
@@ -331,8 +445,20 @@ class VelocityEstimator:
         if cfg.method == "seed":
             self._seed_step(dt, q, dqh)
             self.status = "ok"
+        elif cfg.method == "kinematic":
+            self._bank.step(dt, q, dqh)
+            self._x[0:2] = self._bank.x[0, :, 0]
+            self._x[2:4] = self._bank.x[0, :, 1]
+            self.counters.gated += int(self._bank.gated.sum())
+            reset = bool(self._bank.resets.any())
+            self.counters.resets += int(reset)
+            self.status = "reset" if reset else "ok"
         else:
-            self.status = "reset" if self._kalman_step(dt, q, dqh) else "ok"
+            reset = self._kalman_step(dt, q, dqh)
+            if cfg.method == "fused":
+                self._bank.step(dt, q, dqh)
+                reset = reset or bool(self._bank.resets.any())
+            self.status = "reset" if reset else "ok"
         self._t, self._q_raw, self._q = t, qr, q
         self.rejected = False
         return self.estimate
@@ -348,10 +474,13 @@ class VelocityEstimator:
         self._x = np.concatenate([q, dqh])
         cfg = self.config
         self._P = np.diag([cfg.sigma_q_rad**2] * 2 + [cfg.sigma_dq_hw_rad_s**2] * 2)
+        self._P_cross = None            # covariance of lag and state (estimate_lag)
         self._hist.clear()
         self._hist.append(dqh.copy())
         self._ema = dqh.copy()
         self._gated = 0
+        if cfg.method in ("kinematic", "fused"):
+            self._bank.init(q, dqh)
         self.rejected = False
 
     def _seed_step(self, dt: float, q: np.ndarray, dqh: np.ndarray) -> None:
@@ -374,13 +503,25 @@ class VelocityEstimator:
         n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
         fn = self._ekf_step(n)
         ins, out = fn.inputs, fn.outputs
-        ins[0][...] = self._x
-        ins[1][...] = self._P.reshape(-1, order="F")
+        if cfg.estimate_lag:         # the augmented state [q, dq, lag] and its covariance
+            ins[0][0:NX] = self._x
+            ins[0][NX] = self._lag
+            Pa = np.zeros((NX + 1, NX + 1))
+            Pa[:NX, :NX] = self._P
+            Pa[NX, NX] = self._lag_var
+            if self._P_cross is not None:
+                Pa[NX, :NX] = Pa[:NX, NX] = self._P_cross
+            ins[1][...] = Pa.reshape(-1, order="F")
+        else:
+            ins[0][...] = self._x
+            ins[1][...] = self._P.reshape(-1, order="F")
         ins[2][...] = self._tau
         ins[3][...] = dt / n
         ins[4][0:2] = q
         ins[4][2:4] = dqh
         ins[6][...] = self._rn
+        if cfg.sigma_t_s > 0.0:      # a stamp error of sigma_t_s moves the position by dq * sigma_t_s
+            ins[6][0:2] = np.sqrt(self._rn[0:2] ** 2 + (cfg.sigma_t_s * self._x[2:4]) ** 2)
         fn()
         if np.any(np.abs(out[2][0:2]) > cfg.reset_innovation_rad) or not np.all(np.isfinite(out[0])):
             return self._reinit(q, dqh)
@@ -393,13 +534,24 @@ class VelocityEstimator:
             fn()
         else:
             self._gated = 0
+        if cfg.estimate_lag:
+            Pa = out[1].reshape(NX + 1, NX + 1, order="F")
+            self._x[...] = out[0][0:NX]
+            self._P[...] = Pa[:NX, :NX]
+            self._lag = float(out[0][NX])
+            self._lag_var = float(Pa[NX, NX])
+            self._P_cross = Pa[NX, :NX].copy()
+            if not 0.0 <= self._lag <= cfg.max_lag_s:   # kept in range, decoupled there
+                self._lag = min(max(self._lag, 0.0), cfg.max_lag_s)
+                self._P_cross = None
+            return False
         self._x[...] = out[0]
         self._P[...] = out[1].reshape(NX, NX, order="F")
         return False
 
     def _build_steps(self) -> None:
         """Build every substep count a step up to ``gap_s`` can need now, not in the loop."""
-        if self.config.method == "kalman":
+        if self.config.method in ("kalman", "fused"):
             for n in range(1, math.ceil(self.config.gap_s / self._max_substep_s - 1e-9) + 1):
                 self._ekf_step(n)
 
@@ -408,9 +560,10 @@ class VelocityEstimator:
         fn = self._fns.get(n)
         if fn is None:
             cfg = self.config
-            fn = self._fns[n] = BufferedFunction(_ekf_function(n))
+            f = _ekf_lag_function(n) if cfg.estimate_lag else _ekf_function(n)
+            fn = self._fns[n] = BufferedFunction(f)
             fn.inputs[5][...] = cfg.sigma_acc_rad_s2
-            fn.inputs[7][...] = cfg.hw_lag_s
+            fn.inputs[7][...] = cfg.sigma_lag_rate if cfg.estimate_lag else cfg.hw_lag_s
             fn.inputs[8][...] = self._p
         return fn
 
@@ -420,4 +573,11 @@ class VelocityEstimator:
         return True
 
 
-__all__ = ["EstimatorConfig", "VelocityEstimator", "METHODS"]
+def fuse(dq_kalman: np.ndarray, dq_kinematic: np.ndarray, speeds: tuple[float, float]) -> np.ndarray:
+    """Per joint: the Kalman velocity where the kinematic one's |dq| <= speeds[0] rad/s, the
+    kinematic one above speeds[1], linear in between (arrays broadcast)."""
+    w = np.clip((np.abs(dq_kinematic) - speeds[0]) / (speeds[1] - speeds[0]), 0.0, 1.0)
+    return (1.0 - w) * dq_kalman + w * dq_kinematic
+
+
+__all__ = ["EstimatorConfig", "VelocityEstimator", "METHODS", "fuse"]

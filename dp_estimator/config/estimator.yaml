@@ -3,15 +3,28 @@
 estimator:
   ros__parameters:
     # ---- dp_estimator.estimator.EstimatorConfig
-    method: "kalman"    # velocity estimator: kalman (EKF on dp_model) or seed (the spec's filter); one of kalman, seed
+    method: "fused"    # velocity estimator: fused (Kalman at low speed, kinematic at high speed), kinematic, kalman (EKF on dp_model) or seed (the spec's filter); one of fused, kinematic, kalman, seed
+    fuse_speed_rad_s: [2.0, 5.0]    # fused: Kalman velocity below the first |dq|, kinematic above the second, linear between [rad/s]; range [0, inf]; length 2
+    kin_sigma_jerk: 3000.0    # kinematic: white jerk [rad/s^3 per sqrt(Hz)]; range (0, inf]
+    kin_sigma_q_rad: 0.01    # kinematic: position noise (quantisation, stale samples) [rad]; range (0, inf]
+    kin_sigma_t_s: 0.0005    # kinematic: sample-time error, adds kin_sigma_t_s * |dq| to the position noise [s]; range [0, inf]
+    kin_sigma_dq_hw_rad_s: 1.0    # kinematic: hardware velocity noise [rad/s]; range (0, inf]
+    kin_hw_lag_s: 0.0015    # kinematic: hardware velocity lag (initial value when estimated) [s]; range [0, inf]
+    kin_sigma_lag0_s: 0.0005    # kinematic: > 0: the lag is a filter state, its initial SD [s]; range [0, inf]
+    kin_lag_rate: 5.0e-05    # kinematic: random walk of the lag [s/sqrt(s)]; range [0, inf]
     w_pos: 0.7    # seed: complementary weight of the position difference; range [0, 1]; changeable at run time
     median_window: 3    # seed: median window [samples]; range [1, inf]
     ema_alpha: 0.55    # seed: EMA weight of the newest value; range (0, 1]; changeable at run time
     params: "cell203"    # kalman: model, a shipped parameter set name or a YAML path
     sigma_acc_rad_s2: [10.0, 30.0]    # kalman: model error as white acceleration (shoulder, elbow) [rad/s^2]; range (0, inf]; length 2; changeable at run time
     sigma_q_rad: 0.002    # kalman: position measurement noise SD [rad]; range (0, inf]; changeable at run time
+    sigma_t_s: 0.0    # kalman: sample-time error, adds sigma_t_s * |dq| to the position SD [s]; range [0, inf]
     sigma_dq_hw_rad_s: 1.2    # kalman: hardware velocity measurement noise SD [rad/s]; range (0, inf]; changeable at run time
-    hw_lag_s: 0.003    # kalman: lag of the hardware velocity behind the true one [s]; range [0, inf]; changeable at run time
+    hw_lag_s: 0.003    # kalman: lag of the hardware velocity behind the true one (the initial value when estimate_lag) [s]; range [0, inf]; changeable at run time
+    estimate_lag: true    # kalman: hw_lag_s as a filter state (random walk), not a constant
+    sigma_lag_rate: 0.0003    # kalman: random walk of the lag [s/sqrt(s)]; range [0, inf]
+    sigma_lag0_s: 0.002    # kalman: initial SD of the lag [s]; range [0, inf]
+    max_lag_s: 0.01    # kalman: the lag estimate is kept in [0, max_lag_s] [s]; range (0, inf]
     max_substep_s: 0.005    # kalman: RK4 substep bound of the prediction (lowered to what the model's friction stiffness allows) [s]; range (0, inf]
     reset_innovation_rad: 0.5    # kalman: a larger position innovation re-initialises the filter [rad]; range (0, inf]; changeable at run time
     gate_sigma: 8.0    # kalman: position innovations beyond this many SDs are not trusted [SD]; range (0, inf]; changeable at run time
