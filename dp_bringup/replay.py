@@ -130,18 +130,12 @@ def replay(inp: ReplayInput, robot: str | None = None, params: Any = None,
     import dp_model
     from dp_estimator import EstimatorConfig, VelocityEstimator
     from dp_estimator.evaluation import reference_velocity
-    from dp_nmpc import RtiController, load_config
-    from dp_nmpc.recovery import build_recovering_controller
-    from dp_reference.reference_file import load_shipped_reference
+    from dp_nmpc.factory import build_controller
 
     robot = robot or str(inp.info.get("plant") or "pendubot")
     params = params or dp_model.load_shipped()
     est = VelocityEstimator(estimator_config or EstimatorConfig())
-    if recovery:
-        ctrl = build_recovering_controller(robot, params=params, adaptation={"enabled": False})
-    else:
-        ref = load_shipped_reference(robot, "compliant", params)
-        ctrl = RtiController(params, ref.X, ref.U, ref.dt, load_config(robot, "compliant"))
+    ctrl = build_controller(robot, "compliant", params, recovery=recovery)
     n = inp.t.size
     x_est, u = np.zeros((n, 4)), np.zeros((n, 2))
     status, solve = np.zeros(n, dtype=int), np.zeros(n)
@@ -151,10 +145,10 @@ def replay(inp: ReplayInput, robot: str | None = None, params: Any = None,
     for k in range(n):
         q, dq = est.update(float(inp.t[k]), inp.q[k], inp.dq_hw[k], inp.effort[k])
         x_est[k, :2], x_est[k, 2:] = q, dq
-        u[k], info = ctrl.step(float(inp.t[k]) - t0, x_est[k])
-        status[k] = int(info.get("status", 0))
-        solve[k] = float(info.get("solve_time_s", np.nan))
-        modes.append(str(info.get("mode", "NMPC")))
+        u[k], d = ctrl.step(float(inp.t[k]) - t0, x_est[k])
+        status[k] = int(d.status)
+        solve[k] = d.solve_time_s
+        modes.append(str(d.mode))
         if progress and k % 1000 == 0:
             print(f"[replay] {k}/{n} samples, {time.perf_counter() - wall:.0f} s", file=sys.stderr)
     return ReplayResult(inp, x_est, u, status, solve, reference_velocity(inp.t, inp.q), robot, modes)

@@ -78,7 +78,7 @@ def test_estimator_descriptors_come_from_the_schema(ros, graph):
     d = g.describe("sigma_acc_rad_s2")
     assert d.type == ParameterType.PARAMETER_DOUBLE_ARRAY and "rad/s^2" in d.description
     d = g.describe("method")
-    assert d.read_only and "kalman, seed" in d.additional_constraints
+    assert d.read_only and "fused, kinematic, kalman, seed" in d.additional_constraints
     assert g.get("gate_sigma") == 8.0 and g.get("max_gated") == 3
 
 
@@ -95,7 +95,7 @@ def test_estimator_refused_changes_leave_value_and_behaviour(ros, graph):
         r = g.set(name, value)
         assert not r.successful and why in r.reason, (name, r.reason)
         assert g.get(name) == before
-    assert est.config.method == "kalman" and est.config.gate_sigma == 8.0
+    assert est.config.method == "fused" and est.config.gate_sigma == 8.0
     assert list(est.config.sigma_acc_rad_s2) == [10.0, 30.0] and g.node._torque_source == "effort"
 
 
