@@ -65,6 +65,8 @@ from dp_model.settings import check_settings, setting, setting_of
 from .kinematic import KinematicBank
 
 METHODS = ("fused", "kinematic", "kalman", "seed")
+#: Inputs of the compiled EKF steps (``ekf_lag_*`` has ``lag_rate`` in place of ``lag``).
+_EKF_IN = ["x", "P", "tau", "h", "z", "qn", "rn", "lag", "p"]
 _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
 
 
@@ -116,8 +118,7 @@ class EstimatorConfig:
     sigma_dq_hw_rad_s: float = setting(1.2, "kalman: hardware velocity measurement noise SD",
                                        unit="rad/s", min=0.0, min_exclusive=True, read_only=False)
     hw_lag_s: float = setting(0.003, "kalman: lag of the hardware velocity behind the true one "
-                              "(the initial value when estimate_lag)", unit="s", min=0.0,
-                              read_only=False)
+                              "(the initial value when estimate_lag)", unit="s", min=0.0)
     estimate_lag: bool = setting(True, "kalman: hw_lag_s as a filter state (random walk), not a "
                                  "constant")
     sigma_lag_rate: float = setting(0.0003, "kalman: random walk of the lag", unit="s/sqrt(s)",
@@ -228,7 +229,8 @@ def _ekf_function(substeps: int) -> ca.Function:
         xk, J = step(xk, tau, h, p)
         F = J @ F
     out = _ekf_correction()(xk, F, P, tau, substeps * h, z, qn, rn, lag, p)
-    return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p], out)
+    return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p], out, _EKF_IN,
+                       ["x_post", "P_post", "innov", "nis"])
 
 
 @cache
@@ -283,7 +285,8 @@ def _ekf_lag_function(substeps: int) -> ca.Function:
     P_post = 0.5 * (P_post + P_post.T)
     nis = innov / ca.sqrt(ca.diag(S))
     return ca.Function(f"ekf_lag_{substeps}", [xa, Pa, tau, h, z, qn, rn, sl, p],
-                       [x_post, P_post, innov, nis])
+                       [x_post, P_post, innov, nis], [*_EKF_IN[:7], "lag_rate", "p"],
+                       ["x_post", "P_post", "innov", "nis"])
 
 
 def _load_model(spec: str | BaseParams) -> BaseParams:
@@ -370,16 +373,15 @@ class VelocityEstimator:
         self.config = c = config
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
         for f in self._fns.values():
-            f.inputs[5][...] = c.sigma_acc_rad_s2
-            f.inputs[7][...] = c.hw_lag_s
+            self._set_constants(f)
 
     def set_params(self, params: BaseParams) -> None:
         """Predict with ``params`` from the next update on (a model identified online); the
         estimate itself is kept."""
         if self.config.method in ("kalman", "fused"):
             self._use_model(params)
-            for f in self._fns.values():      # the compiled prediction steps read it from input 8
-                f.inputs[8][...] = self._p
+            for f in self._fns.values():
+                f.input("p")[...] = self._p
             # Its friction may need shorter substeps: those counts are built at first use
             # (1-5 ms each, chained), not all here at once inside the callback.
 
@@ -502,51 +504,52 @@ class VelocityEstimator:
         cfg = self.config
         n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
         fn = self._ekf_step(n)
-        ins, out = fn.inputs, fn.outputs
+        x_in, P_in, rn = fn.input("x"), fn.input("P"), fn.input("rn")
+        x_out, P_out, innov, nis = (fn.output(n) for n in ("x_post", "P_post", "innov", "nis"))
         if cfg.estimate_lag:         # the augmented state [q, dq, lag] and its covariance
-            ins[0][0:NX] = self._x
-            ins[0][NX] = self._lag
+            x_in[0:NX] = self._x
+            x_in[NX] = self._lag
             Pa = np.zeros((NX + 1, NX + 1))
             Pa[:NX, :NX] = self._P
             Pa[NX, NX] = self._lag_var
             if self._P_cross is not None:
                 Pa[NX, :NX] = Pa[:NX, NX] = self._P_cross
-            ins[1][...] = Pa.reshape(-1, order="F")
+            P_in[...] = Pa.reshape(-1, order="F")
         else:
-            ins[0][...] = self._x
-            ins[1][...] = self._P.reshape(-1, order="F")
-        ins[2][...] = self._tau
-        ins[3][...] = dt / n
-        ins[4][0:2] = q
-        ins[4][2:4] = dqh
-        ins[6][...] = self._rn
+            x_in[...] = self._x
+            P_in[...] = self._P.reshape(-1, order="F")
+        fn.input("tau")[...] = self._tau
+        fn.input("h")[...] = dt / n
+        fn.input("z")[0:2] = q
+        fn.input("z")[2:4] = dqh
+        rn[...] = self._rn
         if cfg.sigma_t_s > 0.0:      # a stamp error of sigma_t_s moves the position by dq * sigma_t_s
-            ins[6][0:2] = np.sqrt(self._rn[0:2] ** 2 + (cfg.sigma_t_s * self._x[2:4]) ** 2)
+            rn[0:2] = np.sqrt(self._rn[0:2] ** 2 + (cfg.sigma_t_s * self._x[2:4]) ** 2)
         fn()
-        if np.any(np.abs(out[2][0:2]) > cfg.reset_innovation_rad) or not np.all(np.isfinite(out[0])):
+        if np.any(np.abs(innov[0:2]) > cfg.reset_innovation_rad) or not np.all(np.isfinite(x_out)):
             return self._reinit(q, dqh)
-        if np.any(np.abs(out[3][0:2]) > cfg.gate_sigma):
+        if np.any(np.abs(nis[0:2]) > cfg.gate_sigma):
             self._gated += 1
             self.counters.gated += 1
             if self._gated > cfg.max_gated:
                 return self._reinit(q, dqh)
-            ins[6][0:2] = _IGNORE_SD
+            rn[0:2] = _IGNORE_SD
             fn()
         else:
             self._gated = 0
         if cfg.estimate_lag:
-            Pa = out[1].reshape(NX + 1, NX + 1, order="F")
-            self._x[...] = out[0][0:NX]
+            Pa = P_out.reshape(NX + 1, NX + 1, order="F")
+            self._x[...] = x_out[0:NX]
             self._P[...] = Pa[:NX, :NX]
-            self._lag = float(out[0][NX])
+            self._lag = float(x_out[NX])
             self._lag_var = float(Pa[NX, NX])
             self._P_cross = Pa[NX, :NX].copy()
             if not 0.0 <= self._lag <= cfg.max_lag_s:   # kept in range, decoupled there
                 self._lag = min(max(self._lag, 0.0), cfg.max_lag_s)
                 self._P_cross = None
             return False
-        self._x[...] = out[0]
-        self._P[...] = out[1].reshape(NX, NX, order="F")
+        self._x[...] = x_out
+        self._P[...] = P_out.reshape(NX, NX, order="F")
         return False
 
     def _build_steps(self) -> None:
@@ -562,10 +565,19 @@ class VelocityEstimator:
             cfg = self.config
             f = _ekf_lag_function(n) if cfg.estimate_lag else _ekf_function(n)
             fn = self._fns[n] = BufferedFunction(f)
-            fn.inputs[5][...] = cfg.sigma_acc_rad_s2
-            fn.inputs[7][...] = cfg.sigma_lag_rate if cfg.estimate_lag else cfg.hw_lag_s
-            fn.inputs[8][...] = self._p
+            self._set_constants(fn)
+            fn.input("p")[...] = self._p
         return fn
+
+    def _set_constants(self, fn: BufferedFunction) -> None:
+        """The configured inputs of an EKF step: process noise, and the lag (or its random walk
+        when the lag is a state)."""
+        c = self.config
+        fn.input("qn")[...] = c.sigma_acc_rad_s2
+        if c.estimate_lag:
+            fn.input("lag_rate")[...] = c.sigma_lag_rate
+        else:
+            fn.input("lag")[...] = c.hw_lag_s
 
     def _reinit(self, q: np.ndarray, dqh: np.ndarray) -> bool:
         self.counters.resets += 1

@@ -224,7 +224,7 @@ class SimPlant:
         self.params = params
         self._robot = get_robot(c.robot)
         self._step_fn = dp_model.BufferedFunction(dp_model.multi_step_function(int(c.substeps)))
-        self._step_fn.inputs[3][...] = params.to_vector()
+        self._step_fn.input("p")[...] = params.to_vector()
         self._replay = load_step_sequence(c.jitter_replay) if c.jitter_replay else None
         self._disturbances = parse_disturbances(c.disturbances)
         self.reset()
@@ -289,11 +289,11 @@ class SimPlant:
             tau = np.zeros(2)
         if self._hold_until is None:
             f = self._step_fn
-            f.inputs[0][...] = self.x
-            f.inputs[1][...] = tau
-            f.inputs[2][...] = h / c.substeps
+            f.input("x")[...] = self.x
+            f.input("tau")[...] = tau
+            f.input("h")[...] = h / c.substeps
             f()
-            self.x = f.outputs[0].copy()
+            self.x = f.output("x_next").copy()
         self.k += 1
         self._jitter_offset_s += h - c.period_s
         self.t = self.k * c.period_s + self._jitter_offset_s     # exactly k * period_s without jitter

@@ -20,7 +20,7 @@ estimator:
     sigma_q_rad: 0.002    # kalman: position measurement noise SD [rad]; range (0, inf]; changeable at run time
     sigma_t_s: 0.0    # kalman: sample-time error, adds sigma_t_s * |dq| to the position SD [s]; range [0, inf]
     sigma_dq_hw_rad_s: 1.2    # kalman: hardware velocity measurement noise SD [rad/s]; range (0, inf]; changeable at run time
-    hw_lag_s: 0.003    # kalman: lag of the hardware velocity behind the true one (the initial value when estimate_lag) [s]; range [0, inf]; changeable at run time
+    hw_lag_s: 0.003    # kalman: lag of the hardware velocity behind the true one (the initial value when estimate_lag) [s]; range [0, inf]
     estimate_lag: true    # kalman: hw_lag_s as a filter state (random walk), not a constant
     sigma_lag_rate: 0.0003    # kalman: random walk of the lag [s/sqrt(s)]; range [0, inf]
     sigma_lag0_s: 0.002    # kalman: initial SD of the lag [s]; range [0, inf]
