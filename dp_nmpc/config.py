@@ -57,8 +57,7 @@ class NmpcConfig:
                              min=0.0, length=2)
     terminal_cost_hold: str = setting("lqr", "lqr: DARE cost-to-go at upright once the horizon "
                                       "ends in the reference's hold; lqr_always; diagonal: Qf "
-                                      "always; tvlqr: time-varying LQR cost-to-go along the "
-                                      "reference", choices=("lqr", "lqr_always", "diagonal", "tvlqr"))
+                                      "always", choices=("lqr", "lqr_always", "diagonal"))
     slack_Z: float = setting(1e5, "quadratic slack weight (spec)", min=0.0)
     slack_z: float = setting(1e3, "linear slack weight (spec)", min=0.0)
     soft_rows: int = setting(6, "node velocities kept as soft rows (2N = all)", min=0)

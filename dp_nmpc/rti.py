@@ -28,7 +28,7 @@ from .codegen import compiled
 from .condensing import QpLayout, build_feedback_setup, build_preparation, qp_structure
 from .config import NmpcConfig, load_config
 from .interface import ControllerBase, Diagnostics, Mode, Status
-from .terminal import hold_start_index, tvlqr_costs, upright_lqr_cost
+from .terminal import hold_start_index, upright_lqr_cost
 
 #: The terminal weight (4 x 4, column-major) inside the preparation's weight vector ``w``:
 #: [Q (4), W_terminal (16), R (nu), Z, z, vmax, dt] (``condensing.build_preparation``).
@@ -117,17 +117,10 @@ class RtiController(ControllerBase):
         Qf_diag = np.diag(np.asarray(config.Qf, dtype=float))
         self._w_track = np.concatenate([config.Q, Qf_diag.ravel(order="F"), R_a, tail])
         self.hold_start = hold_start_index(X_ref)
-        self._P_nodes: np.ndarray | None = None
-        if config.terminal_cost_hold in ("lqr", "lqr_always", "tvlqr"):
+        if config.terminal_cost_hold in ("lqr", "lqr_always"):
             P = upright_lqr_cost(params, self.active, np.asarray(config.Q, dtype=float), R_a, dt,
                                  self.node_substeps)
             self._w_hold = np.concatenate([config.Q, P.ravel(order="F"), R_a, tail])
-            if config.terminal_cost_hold == "tvlqr":
-                Pk = tvlqr_costs(params, self.active, X_ref, U_ref, np.asarray(config.Q, dtype=float),
-                                 R_a, dt, self.node_substeps, eps, P)
-                # Column-major (16,) per node, padded past the end like the reference.
-                flat = Pk.transpose(0, 2, 1).reshape(n, 16).T
-                self._P_nodes = np.concatenate([flat, np.repeat(flat[:, -1:], N + 2, axis=1)], axis=1)
         else:
             self._w_hold = self._w_track.copy()
         if config.terminal_cost_hold == "lqr_always":
@@ -241,22 +234,12 @@ class RtiController(ControllerBase):
         f = max(tau, 0.0) / self.dt
         i = self._node_of(tau)
         if self.config.reference_timing == "floor":
-            if self._P_nodes is not None:
-                self._weights[_W_TERMINAL] = self._P_nodes[:, i + N]
-            else:
-                self._set_terminal_weight(i + N >= self.hold_start)
+            self._set_terminal_weight(i + N >= self.hold_start)
             out_x[...] = self._Xpad[:, i:i + N + 1]
             out_u[...] = self._Upad[:, i:i + N]
             return
+        self._set_terminal_weight(f + N >= self.hold_start)
         fr = min(max(f - i, 0.0), 1.0)
-        if self._P_nodes is not None:
-            # The cost-to-go at the horizon's end, interpolated between nodes.
-            j = i + N
-            w = self._weights[_W_TERMINAL]
-            np.multiply(self._P_nodes[:, j + 1] - self._P_nodes[:, j], fr, out=w)
-            w += self._P_nodes[:, j]
-        else:
-            self._set_terminal_weight(f + N >= self.hold_start)
         np.multiply(self._Xdiff[:, i:i + N + 1], fr, out=out_x)
         out_x += self._Xpad[:, i:i + N + 1]
         np.multiply(self._Udiff[:, i:i + N], fr, out=out_u)
@@ -266,11 +249,10 @@ class RtiController(ControllerBase):
         """The OCP data for a horizon starting ``tau`` s after t0, as the next preparation
         would use it: (x_ref (4, N+1), u_ref (nu, N), terminal weight (4, 4)). Copies."""
         xr, ur = np.empty_like(self._xref), np.empty_like(self._uref)
-        saved, w_saved = self._hold_weights, self._weights.copy()
+        saved = self._hold_weights
         self._window_at(tau, xr, ur)
         W = self._weights[_W_TERMINAL].reshape((4, 4), order="F").copy()
-        self._weights[...] = w_saved
-        self._hold_weights = saved
+        self._set_terminal_weight(saved)
         return xr, ur, W
 
     def _set_terminal_weight(self, hold: bool) -> None:

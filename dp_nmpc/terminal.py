@@ -1,6 +1,4 @@
-"""Terminal weights of the NMPC: the LQR cost-to-go at upright (the hold), and the time-varying
-LQR cost-to-go along the whole reference (``tvlqr``: the horizon's end is weighted by what a
-deviation there costs over the rest of the swing-up and the hold)."""
+"""LQR cost-to-go at the upright equilibrium, used as terminal weight during the hold."""
 
 from __future__ import annotations
 
@@ -35,36 +33,6 @@ def upright_lqr_cost(params: BaseParams, active: list[int], Q: np.ndarray, R: np
     B = B[:, active]
     P = scipy.linalg.solve_discrete_are(A, B, np.diag(Q), np.diag(R))
     return 0.5 * (P + P.T)
-
-
-def tvlqr_costs(params: BaseParams, active: list[int], X: np.ndarray, U: np.ndarray, Q: np.ndarray,
-                R: np.ndarray, dt: float, substeps: int, eps: float, P_end: np.ndarray) -> np.ndarray:
-    """Cost-to-go matrices P_k (n, 4, 4) of the reference nodes (X (4, n), U (2, n-1)) for the
-    stage weights Q (4,), R (nu,): the backward Riccati recursion of the node maps linearised
-    along the reference (the NMPC's own model: ``substeps`` RK4 steps per node, Coulomb
-    smoothing ``eps``), from P_end at the last node (the hold's upright LQR cost)."""
-    pv = params.to_vector()
-    x = ca.SX.sym("x", 4)
-    u = ca.SX.sym("u", 2)
-    xk = x
-    for _ in range(substeps):
-        xk = rk4_expr(xk, u, dt / substeps, pv, eps)
-    jac = ca.Function("node_linearisation", [x, u], [ca.jacobian(xk, x), ca.jacobian(xk, u)])
-    n = X.shape[1]
-    A_all, B_all = jac.map(n - 1)(X[:, :n - 1], U[:, :n - 1])
-    A_all, B_all = np.array(A_all), np.array(B_all)
-    Qd, Rd = np.diag(Q), np.diag(R)
-    P = np.empty((n, 4, 4))
-    P[-1] = P_end
-    for k in range(n - 2, -1, -1):
-        A = A_all[:, 4 * k:4 * k + 4]
-        B = B_all[:, 2 * k:2 * k + 2][:, active]
-        Pn = P[k + 1]
-        BtP = B.T @ Pn
-        K = np.linalg.solve(Rd + BtP @ B, BtP @ A)
-        Pk = Qd + A.T @ Pn @ (A - B @ K)
-        P[k] = 0.5 * (Pk + Pk.T)
-    return P
 
 
 def hold_start_index(X_ref: np.ndarray, tol: float = 1e-9) -> int:
