@@ -24,14 +24,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from dp_hardware_bridge.disturbances import shorthand_forms
+from dp_hardware_bridge.fake_client import CALL_TIME_SETS
 
 from .graph import SimOptions, default_domain_id, node_specs, params_yaml
+
+#: ``dp-bringup hardware`` default: the composed answer path (docs/decisions/0021-composed-answer-path.md).
+HARDWARE_COMPOSED = True
 
 
 def _output_args(p: argparse.ArgumentParser) -> None:
@@ -76,8 +81,8 @@ def _sim_parser(sub) -> None:
 
 
 def _hardware_parser(sub) -> None:
-    p = sub.add_parser("hardware", help="the same graph on a real CloudPendulum cell (bridge in "
-                                        "place of the sim plant; real time, one process per node)")
+    p = sub.add_parser("hardware", help="the same control path on a real CloudPendulum cell (bridge "
+                                        "in place of the sim plant; real time; composed by default)")
     p.add_argument("--robot", choices=("acrobot", "pendubot"), required=True)
     p.add_argument("--mode", choices=("compliant", "assisted"), default="compliant")
     p.add_argument("--cell", type=int, default=203, help="CloudPendulum cell id")
@@ -89,7 +94,19 @@ def _hardware_parser(sub) -> None:
     p.add_argument("--token-file", default="", help="file holding the user token "
                                                     "(default: $CLOUDPENDULUM_TOKEN)")
     p.add_argument("--fake-client", action="store_true",
-                   help="dry run against dp_hardware_bridge.fake_client (SimPlant, wall clock)")
+                   help="dry run against dp_hardware_bridge.fake_client (SimPlant, wall clock; "
+                        "no token needed)")
+    p.add_argument("--fake-call-times", choices=("instant", *CALL_TIME_SETS), default="instant",
+                   help="--fake-client: answer at once (default), or replay the request durations "
+                        "measured on the real platform (cell202: its latency and stalls)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--composed", dest="composed", action="store_true", default=HARDWARE_COMPOSED,
+                   help="one process: the bridge's loop thread estimates, controls and supervises "
+                        "each sample itself, topics published off that path"
+                        + (" (default)" if HARDWARE_COMPOSED else ""))
+    g.add_argument("--separate-processes", dest="composed", action="store_false",
+                   help="one process per node (bridge, estimator, reference server, NMPC, supervisor)"
+                        + ("" if HARDWARE_COMPOSED else " (default)"))
     p.add_argument("--realtime-priority", type=int, default=50, metavar="N",
                    help="SCHED_FIFO priority 1..99 of every control-path process (bridge, "
                         "estimator, reference server, NMPC, supervisor; the recorder N-10); falls "
@@ -118,8 +135,14 @@ def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:
         opts.cell_id = a.cell
         if a.token_file:
             opts.bridge_overrides["token_file"] = a.token_file
+        opts.composed = bool(a.composed)
         if a.fake_client:
             opts.bridge_overrides["client_module"] = "dp_hardware_bridge.fake_client"
+            if a.fake_call_times != "instant":
+                raw = json.loads(os.environ.get("DP_FAKE_CLIENT", "{}") or "{}")
+                opts.extra_env["DP_FAKE_CLIENT"] = json.dumps({**raw, "call_times": a.fake_call_times})
+        elif a.fake_call_times != "instant":
+            raise SystemExit("dp-bringup hardware: --fake-call-times needs --fake-client")
     return opts, run_dir
 
 
@@ -184,6 +207,12 @@ def _report_main(a: argparse.Namespace) -> int:
     return 0
 
 
+def _layout(opts: SimOptions) -> str:
+    if opts.hardware and opts.composed:
+        return "composed (one process answers each sample)"
+    return "in-process" if opts.in_process else "one process per node"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="dp-bringup", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -221,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         return robustness_main(a, argv)
     opts, run_dir = options_from_args(a)
     print(f"[dp-bringup] {opts.robot} {opts.mode}, {'lock-step' if opts.lockstep else 'real-time'} "
-          f"{opts.rate_hz:g} Hz, {'in-process' if opts.in_process else 'one process per node'}, "
+          f"{opts.rate_hz:g} Hz, {_layout(opts)}, "
           f"ROS_DOMAIN_ID={opts.domain_id}, {opts.resolved_duration_s():.2f} s -> {run_dir}", flush=True)
     out = run_sim(opts, run_dir, report=a.report and a.record, plot=a.plot,
                   wall_timeout_s=a.timeout)

@@ -69,6 +69,8 @@ class SimOptions:
     recovery: bool = True              # NMPC recovery state machine (dp_nmpc.recovery)
     adapt: bool = False                # with recovery: online identification + re-planning (dp_nmpc.adaptive)
     realtime_priority: int = 0         # real-time runs: SCHED_FIFO priority of the control path; 0 = normal
+    composed: bool = False             # hardware: one process answers each sample in its loop thread
+    extra_env: dict[str, str] = field(default_factory=dict)   # for the node processes (fake client options)
 
     @property
     def effective_realtime_priority(self) -> int:
@@ -103,7 +105,8 @@ class SimOptions:
                 "reference_file": self.reference_file, "disturbances": self.disturbance_list(),
                 "disturbance_presets": list(self.disturbances), "lockstep": self.lockstep,
                 "rate_hz": self.rate_hz, "in_process": self.in_process, "seed": self.seed,
-                "realtime_priority": self.effective_realtime_priority}
+                "realtime_priority": self.effective_realtime_priority,
+                **({"composed": self.composed} if self.hardware else {})}
 
 
 @dataclass
@@ -113,6 +116,7 @@ class NodeSpec:
     name: str
     executable: str
     params: dict[str, Any]
+    module: str = ""                   # started as ``python -m module`` instead of ``executable``
 
     def factory(self):
         """The node class (imported lazily: rclpy only when a runner needs it)."""
@@ -126,6 +130,8 @@ class NodeSpec:
             from dp_reference.node import ReferenceServer as cls
         elif self.name == "nmpc":
             from dp_nmpc.node import NmpcNode as cls
+        elif self.name == "cloudpendulum_bridge" and self.module:
+            from .composed_node import ComposedBridgeNode as cls
         elif self.name == "cloudpendulum_bridge":
             from dp_hardware_bridge.cloudpendulum_node import CloudPendulumBridgeNode as cls
         else:
@@ -188,6 +194,21 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
                   "realtime_priority": opts.effective_realtime_priority,
                   "require_publishers": ["/command", "/nmpc/command"],
                   "require_subscribers": ["/joint_states", "/state"], **opts.bridge_overrides}
+        if opts.composed:
+            # One process: the bridge's loop thread answers each sample itself (composed_node).
+            bridge.update({"require_publishers": [],
+                           # the recorder's own topics (the bring-up monitor listens to /joint_states)
+                           "require_subscribers": ([topics.JOINT_STATES, topics.STATE, topics.COMMAND,
+                                                    topics.NMPC_DIAGNOSTICS] if opts.record else []),
+                           "chain.robot": opts.robot, "chain.mode": opts.mode,
+                           "chain.params_file": opts.params_file,
+                           "chain.reference_file": opts.reference_file,
+                           "chain.recovery": bool(opts.recovery),
+                           "chain.adaptation": bool(opts.recovery and opts.adapt),
+                           **opts.bridge_overrides})
+            if opts.nmpc_overrides:
+                bridge["chain.nmpc_overrides"] = json.dumps(opts.nmpc_overrides)
+            return [NodeSpec("cloudpendulum_bridge", "", bridge, module="dp_bringup.composed_node")]
         specs[0] = NodeSpec("cloudpendulum_bridge", "dp-cloudpendulum-bridge", bridge)
         # The reference clock starts only once the bridge forwards torque (after its warm-up).
         specs[-1].params["torque_live_topic"] = topics.TORQUE_LIVE

@@ -144,7 +144,7 @@ def run_processes(opts: SimOptions, specs: list[NodeSpec], run_dir: Path,
     from dp_msgs_py.runtime import make_executor, spin_until
 
     domain = opts.domain_id if opts.domain_id is not None else default_domain_id()
-    env = child_env(domain)
+    env = {**child_env(domain), **opts.extra_env}
     os.environ["ROS_DOMAIN_ID"] = env["ROS_DOMAIN_ID"]
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
     log_dir = run_dir / "logs"
@@ -201,7 +201,8 @@ def run_processes(opts: SimOptions, specs: list[NodeSpec], run_dir: Path,
                     spin_until(ex, lambda need=need: flag["stop"] or any(
                         not c.alive() for c in children.values()) or all(
                         n in nodes_of(t, pubs=True) for t, n in need.items()), 60.0)
-                spawn(s.name, [executable(s.executable), *s.ros_args()])
+                cmd = [sys.executable, "-m", s.module] if s.module else [executable(s.executable)]
+                spawn(s.name, [*cmd, *s.ros_args()])
             if on_started is not None:
                 on_started(children)
             last_progress = 0.0

@@ -39,12 +39,20 @@ the booking's end time, a ``request_stop``, a velocity above ``velocity_abort_ra
 ``stall_timeout_s``: the server has then ended the session); on every path ``stop()`` runs.
 ``check_stall()`` lets another thread detect a call that hangs (it stops the session itself).
 
+Timing of the answer path: ``answer_latency_s`` (in ``on_tick`` and per iteration in
+``latencies_s``) is the sample's stamp to the moment ``command_source`` handed over the command
+answering it (wall clock; NaN when it did not answer this sample); the answer is *fresh* when
+that is within ``answer_wait_periods`` periods.  ``timing_summary()`` (also in ``status()``
+once stopped) gives its p50 / p99 / p99.9 / max, the share of iterations without a fresh
+answer and the SD of the sample period.
+
 The user token is a ``Secret``: its ``str``/``repr`` are masked, and every text this module
 produces from a client error passes through ``mask``.
 """
 
 from __future__ import annotations
 
+import array
 import importlib
 import math
 import os
@@ -92,6 +100,7 @@ STOP_REASONS: dict[str, bool] = {
 TIMING_FIELDS: tuple[str, ...] = (
     "stamp_s", "loop_dt_s", "get_position_s", "get_velocity_s", "get_torque_s", "set_torque_s",
     "command_age_s", "stale", "tau1_sent_nm", "tau2_sent_nm", "iteration", "live", "late_s",
+    "answer_latency_s",
 )
 
 
@@ -484,6 +493,9 @@ class BridgeLoop:
         # one dict, updated in place every iteration (no per-iteration allocation for on_tick)
         self._tick: dict[str, float] = dict.fromkeys(TIMING_FIELDS, math.nan)
         self._zero = np.zeros(2)
+        # per iteration, in arrays of doubles (no GC-tracked objects in the loop)
+        self.latencies_s = array.array("d")
+        self.sample_steps_s = array.array("d")
 
     def request_stop(self, reason: str = "requested") -> None:
         if self._stop_request is None:
@@ -591,6 +603,7 @@ class BridgeLoop:
             self.on_sample(r)
             cmd = self.command_source(r, next_t + wait_s)
             answered = cmd is not None and int(cmd[1]) >= r.stamp_ns
+            latency = (s._wall_ns() - r.stamp_ns) * 1e-9 if answered else math.nan
             age = math.nan if cmd is None else (r.stamp_ns - int(cmd[1])) * 1e-9
             live = self.live
             if live:
@@ -623,6 +636,10 @@ class BridgeLoop:
             tick["iteration"] = float(self.iterations)
             tick["live"] = float(live)
             tick["late_s"] = late
+            tick["answer_latency_s"] = latency
+            self.latencies_s.append(latency)
+            if prev_stamp is not None:
+                self.sample_steps_s.append((r.stamp_ns - prev_stamp) * 1e-9)
             prev_stamp = r.stamp_ns
             self.on_tick(tick)
             self.last_iteration = end
@@ -644,6 +661,27 @@ class BridgeLoop:
                 self.overruns += 1
                 self.missed_periods += skipped
 
+    def timing_summary(self) -> dict[str, Any]:
+        """Answer latency (ms) percentiles (a sample not answered counts as infinitely late;
+        ``max`` is over the answered ones), iterations without a fresh answer, period SD (ms)."""
+        lat = np.array(self.latencies_s, dtype=float)   # a copy: the loop may still append
+        n = int(lat.size)
+        wait = self.config.answer_wait_periods * self.config.control_period_s
+        fresh = int(np.count_nonzero(lat <= wait + 1e-9))
+        ms = np.where(np.isfinite(lat), lat, np.inf) * 1e3
+        out: dict[str, Any] = {"iterations": n, "not_fresh": n - fresh,
+                               "not_fresh_share": (n - fresh) / n if n else math.nan,
+                               "fresh_limit_ms": wait * 1e3}
+        for name, q in (("p50", 50.0), ("p99", 99.0), ("p99_9", 99.9)):
+            v = float(np.percentile(ms, q, method="higher")) if n else math.nan
+            out[f"latency_{name}_ms"] = v if math.isfinite(v) else None   # None: not answered
+        answered = ms[np.isfinite(ms)]
+        out["latency_max_ms"] = float(answered.max()) if answered.size else None
+        steps = np.array(self.sample_steps_s, dtype=float)
+        out["period_mean_ms"] = float(steps.mean() * 1e3) if steps.size else None
+        out["period_sd_ms"] = float(steps.std() * 1e3) if steps.size > 1 else None
+        return out
+
     def status(self) -> dict[str, Any]:
         """JSON-ready summary for /safety/status (no token, no session token)."""
         s = self.session
@@ -660,7 +698,8 @@ class BridgeLoop:
                              "stale_commands_live": self.stale_live,
                              "overruns": self.overruns, "missed_periods": self.missed_periods,
                              "clipped": s.clipped, "requests": s.requests},
-                "max_call_s": dict(self.max_call_s), "max_late_s": self.max_late_s}
+                "max_call_s": dict(self.max_call_s), "max_late_s": self.max_late_s,
+                **({"timing": self.timing_summary()} if self.phase == "stopped" else {})}
 
 
 __all__ = [

@@ -27,7 +27,8 @@ exits; ``exit_code`` 1 on a fault) on the booking's end time, a local safety tri
 error, a stall, or Ctrl-C / SIGTERM (``on_shutdown``); every path sends zero
 torque and calls ``stop_experiment``.
 
-The user token comes from ``$CLOUDPENDULUM_TOKEN`` or the file named by ``token_file``; it is not
+The user token comes from ``$CLOUDPENDULUM_TOKEN`` or the file named by ``token_file`` (a dry-run
+client, ``dp_hardware_bridge.fake_client``, brings its own: ``client_token``); it is not
 a ROS parameter (parameters are visible to the whole graph and recorded in bags), and every log
 line passes through ``cloudpendulum.mask``.
 
@@ -127,7 +128,7 @@ class CloudPendulumBridgeNode(Node):
             if client is None:
                 client = import_client_class(self.config.client_module)()
             if self._token is None:
-                self._token = read_token(self.config.token_file)
+                self._token = client_token(client, self.config.token_file)
         except (ClientMissingError, TokenError, ValueError) as e:
             self._fail_setup(e)
             return
@@ -154,7 +155,8 @@ class CloudPendulumBridgeNode(Node):
         n = len(TIMING_FIELDS)
         self._timing_msg.layout.dim = [MultiArrayDimension(label=",".join(TIMING_FIELDS), size=n, stride=n)]
         c = self.config
-        source = c.token_file or "$CLOUDPENDULUM_TOKEN"
+        source = ("the fake client (dry run)" if getattr(client, "dry_run_token", None)
+                  else c.token_file or "$CLOUDPENDULUM_TOKEN")
         self._log("info", f"{c.experiment_type} on cell {c.cell_id} for {c.experiment_time_s:g} s at "
                           f"{1 / c.control_period_s:.0f} Hz; local limits |tau| <= {c.torque_limit_nm} N m, "
                           f"|dq| <= {c.velocity_abort_rad_s} rad/s; token (***) from {source}")
@@ -320,11 +322,21 @@ class CloudPendulumBridgeNode(Node):
         super().destroy_node()
 
 
+def client_token(client: Any, token_file: str = "") -> Secret:
+    """The user token for ``client``: a dry-run client's own (``dry_run_token``, so a dry run
+    needs none and a real token never reaches a fake), else ``read_token(token_file)``."""
+    dry = getattr(client, "dry_run_token", None)
+    if isinstance(dry, str) and dry:
+        return Secret(dry)
+    return read_token(token_file)
+
+
 def main(args: list[str] | None = None) -> int:
     return run_nodes([CloudPendulumBridgeNode], args)
 
 
-__all__ = ["BRIDGE_TIMING", "BridgeNodeConfig", "CloudPendulumBridgeNode", "STOP_REASONS", "main"]
+__all__ = ["BRIDGE_TIMING", "BridgeNodeConfig", "CloudPendulumBridgeNode", "STOP_REASONS", "client_token",
+           "main"]
 
 
 if __name__ == "__main__":

@@ -21,6 +21,16 @@ The plant's ``command_latency_steps`` is replaced by the ``command_latency_steps
 so the latency is the real one of the requests and the graph.  ``monotonic`` and ``sleep``
 replace the wall clock (s) for tests on a virtual clock.
 
+Platform call times (``call_times``): "" (default) answers every request at once; "cell202"
+replays the durations of the requests measured in a real control run of cell 202
+(``data/cell202_call_times.npz``, see ``data/README.md``: get_q, get_dq, set_u; get_torque
+replays get_dq's), in order and cyclically, one sequence per request kind: half of the duration
+passes before the request reads (or sets) the plant, half after, so a stall delays both the
+reading and the answer, as a slow server does.
+
+No user token is needed: the bridge uses ``dry_run_token`` (the fake account's token) for a
+client that has one, and never reads ``$CLOUDPENDULUM_TOKEN`` for it.
+
 ``Client()`` with no arguments works (``client_module: dp_hardware_bridge.fake_client``); its
 plant options then come from ``$DP_FAKE_CLIENT`` (JSON of ``SimPlantConfig`` fields plus the
 keys of ``FakeClient.__init__``), e.g. ``{"velocity_noise_rad_s": 0.0, "fail_at": {...}}``.
@@ -34,6 +44,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import fields, replace
+from importlib import resources
 from typing import Any
 
 import numpy as np
@@ -42,6 +53,22 @@ from .sim_plant import SimPlant, SimPlantConfig
 
 VALID_TOKEN = "fake-user-token"
 _ROBOTS = {"Acrobot": "acrobot", "Pendubot": "pendubot"}
+#: ``call_times`` choices: name -> (file in dp_hardware_bridge/data, unit s).
+CALL_TIME_SETS = {"cell202": ("cell202_call_times.npz", 1e-5)}
+#: Which recorded sequence each request replays (the recording has no get_torque time).
+_CALL_KEYS = {"get_position": "get_q", "get_velocity": "get_dq", "get_torque": "get_dq",
+              "set_torque": "set_u"}
+
+
+def load_call_times(name: str) -> dict[str, np.ndarray]:
+    """The shipped call-time sequences ``name`` (``CALL_TIME_SETS``): request -> durations (s)."""
+    if name not in CALL_TIME_SETS:
+        raise ValueError(f"call_times '{name}': expected '' or one of {sorted(CALL_TIME_SETS)}")
+    file, unit = CALL_TIME_SETS[name]
+    path = resources.files("dp_hardware_bridge") / "data" / file
+    with resources.as_file(path) as p, np.load(p) as data:
+        seqs = {k.rsplit("_", 1)[0]: data[k].astype(float) * unit for k in data.files}
+    return {req: seqs[key] for req, key in _CALL_KEYS.items()}
 
 
 class FakeClient:
@@ -53,6 +80,7 @@ class FakeClient:
                  fail_at: dict[str, float] | None = None,
                  stall_at: dict[str, tuple[float, float]] | None = None,
                  echo_token_in_errors: bool = False, command_latency_steps: int = 0,
+                 call_times: str = "",
                  cells: tuple[tuple[int, str], ...] = (
                      (201, "DoublePendulum"), (202, "DoublePendulum"), (203, "DoublePendulum"),
                      (204, "DoublePendulum")),
@@ -64,6 +92,7 @@ class FakeClient:
             stall_at = stall_at if stall_at is not None else extra.pop("stall_at", None)
             echo_token_in_errors = bool(extra.pop("echo_token_in_errors", echo_token_in_errors))
             robot = str(extra.pop("robot", robot))
+            call_times = str(extra.pop("call_times", call_times))
         # The wall-clock delay of the requests is the real command latency; the plant's own
         # latency model would count it twice, so it is replaced (default 0 extra periods).
         self.plant_config = replace(plant_config, command_latency_steps=int(command_latency_steps))
@@ -75,6 +104,9 @@ class FakeClient:
         self.stall_at = {k: tuple(v) for k, v in (stall_at or {}).items()}
         self.echo = echo_token_in_errors
         self.cells = [{"cell_id": c, "cell_type": t} for c, t in cells]
+        self.call_times = call_times
+        self._durations = load_call_times(call_times) if call_times else {}
+        self._call_index = dict.fromkeys(self._durations, 0)
         self._mono, self._sleep = monotonic, sleep     # injectable, for tests on a virtual clock
         self._lock = threading.RLock()
         self.plant: SimPlant | None = None
@@ -92,6 +124,21 @@ class FakeClient:
         self._t0 = 0.0
         self._last_request = 0.0
         self._n = 0
+
+    @property
+    def dry_run_token(self) -> str:
+        """The fake account's token: a dry run needs no real one."""
+        return self.valid_tokens[0]
+
+    def _half_call(self, name: str) -> None:
+        """Sleep half of this request's replayed duration (called before and after it acts)."""
+        seq = self._durations.get(name)
+        if seq is not None:
+            self._sleep(0.5 * float(seq[self._call_index[name] % len(seq)]))
+
+    def _next_call(self, name: str) -> None:
+        if name in self._call_index:
+            self._call_index[name] += 1
 
     # -------------------------------------------------------- account
 
@@ -203,18 +250,38 @@ class FakeClient:
         self.kp, self.kd = list(np.atleast_1d(kp).astype(float)), list(np.atleast_1d(kd).astype(float))
 
     def get_position(self, session: str) -> list[float]:
+        self._half_call("get_position")
         self._request("get_position", session)
-        return self.plant.measure().q.tolist()
+        out = self.plant.measure().q.tolist()
+        self._half_call("get_position")
+        self._next_call("get_position")
+        return out
 
     def get_velocity(self, session: str) -> list[float]:
+        self._half_call("get_velocity")
         self._request("get_velocity", session)
-        return self.plant.measure().dq.tolist()
+        out = self.plant.measure().dq.tolist()
+        self._half_call("get_velocity")
+        self._next_call("get_velocity")
+        return out
 
     def get_torque(self, session: str) -> list[float]:
+        self._half_call("get_torque")
         self._request("get_torque", session)
-        return self.plant.measure().effort.tolist()
+        out = self.plant.measure().effort.tolist()
+        self._half_call("get_torque")
+        self._next_call("get_torque")
+        return out
 
     def set_torque(self, tau: Any, session: str) -> None:
+        self._half_call("set_torque")
+        try:
+            self._set_torque(tau, session)
+        finally:
+            self._half_call("set_torque")
+            self._next_call("set_torque")
+
+    def _set_torque(self, tau: Any, session: str) -> None:
         self._request("set_torque", session)
         t = np.asarray(tau, dtype=float).reshape(2)
         if self.kp is None or any(self.kp) or any(self.kd or [0.0]):
@@ -247,4 +314,4 @@ def _env_options() -> tuple[SimPlantConfig, dict[str, Any]]:
 #: The name the bridge looks up in ``client_module``.
 Client = FakeClient
 
-__all__ = ["Client", "FakeClient", "VALID_TOKEN"]
+__all__ = ["CALL_TIME_SETS", "Client", "FakeClient", "VALID_TOKEN", "load_call_times"]

@@ -1,0 +1,291 @@
+"""The composed hardware process: bridge, estimator, NMPC and supervisor answering in one thread.
+
+``python -m dp_bringup.composed_node --ros-args ...`` (what ``dp-bringup hardware --composed``
+starts, beside the recorder).  The node is the CloudPendulum bridge (``cloudpendulum_bridge``:
+every ``BridgeConfig`` / ``BridgeNodeConfig`` parameter, the same booking, warm-up, local limits
+and exits) whose loop thread answers each sample itself with ``control_chain.ControlChain``:
+read -> estimate -> feedback -> supervise -> send, then prepare, ros2_control-style.  No
+message, executor or other process is on that path, so the answer does not depend on a
+scheduling privilege.
+
+The topics of the separate nodes are still published, for monitoring and recording, by a
+publisher thread that drains the chain's records once the loop has finished an iteration
+(``/joint_states``, ``/state``, ``/nmpc/command``, ``/nmpc/diagnostics``, ``/command``,
+``/safety/status`` of the supervisor on each change, ``/controller/mode``, ``/controller/model``,
+``/bridge/timing``, ``/reference`` and ``/reference/info`` latched); the bridge's own
+``/safety/status`` and ``/hardware/torque_live`` as before.  The loop never waits for it.
+
+Parameters besides the bridge's: ``chain.*`` (``ComposedConfig``: robot, mode, model and
+reference files, recovery, adaptation, NMPC overrides), ``estimator.*`` (``EstimatorConfig``),
+``supervisor.*`` (``SupervisorConfig``; robot, period and passive assist follow ``chain.*`` and
+the bridge).  Start-up: the reference is loaded (its sha256 must match the model, as
+``dp-nmpc`` checks) and the controller built in the constructor, before the executor spins, so
+the cell is booked only once the controller exists (docs/decisions/0013); a failure books
+nothing (exit code 2).  Every exit path ends as the bridge's do: zero torque, stop_experiment;
+a zero ``/command`` is published last.  GC is frozen after the build and generation 0 collected
+after each ``prepare``; the GIL switch interval is ``chain.switch_interval_s`` (the loop thread
+waits at most that long for the publisher thread).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+from collections import deque
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+from trajectory_msgs.msg import JointTrajectory
+
+import dp_model
+from dp_estimator.estimator import EstimatorConfig, VelocityEstimator
+from dp_hardware_bridge.cloudpendulum import TIMING_FIELDS, Reading
+from dp_hardware_bridge.cloudpendulum_node import CloudPendulumBridgeNode
+from dp_hardware_bridge.supervisor import SafetySupervisor, SupervisorConfig
+from dp_model.robots import ROBOTS
+from dp_model.settings import check_settings, setting
+from dp_msgs_py import (
+    arrays_to_joint_state,
+    command_to_joint_state,
+    diagnostics_to_msg,
+    json_msg,
+    ns_to_time,
+    qos,
+    reference_to_trajectory,
+    topics,
+)
+from dp_msgs_py.runtime import GcControl, declare_dataclass, run_nodes
+from dp_nmpc.config import load_config
+from dp_nmpc.factory import build_controller
+from dp_reference.reference_file import load_reference, shipped_reference_path
+
+from .control_chain import ControlChain, Sample, diagnostics_values
+
+
+@dataclass(frozen=True)
+class ComposedConfig:
+    """What the composed process controls with (parameters ``chain.*``, read-only)."""
+
+    robot: str = setting("pendubot", "robot", choices=tuple(ROBOTS))
+    mode: str = setting("compliant", "compliant or assisted", choices=("compliant", "assisted"))
+    params_file: str = setting("", "model of the controller and the estimator (\"\" = shipped "
+                               "cell203)")
+    reference_file: str = setting("", "reference .npz (\"\" = the shipped one of robot/mode); "
+                                  "its params_sha256 must match the model")
+    recovery: bool = setting(True, "recovery: brake and swing up again when the upright is lost")
+    adaptation: bool = setting(False, "with recovery: online identification + re-planning")
+    nmpc_overrides: str = setting("{}", "JSON object of NmpcConfig fields")
+    switch_interval_s: float = setting(0.0002, "GIL switch interval (sys.setswitchinterval): "
+                                       "the longest the loop waits for the publisher thread",
+                                       unit="s", min=0.0, min_exclusive=True, max=0.005)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+        try:
+            ok = isinstance(json.loads(self.nmpc_overrides or "{}"), dict)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"ComposedConfig.nmpc_overrides: not JSON ({e})") from None
+        if not ok:
+            raise ValueError("ComposedConfig.nmpc_overrides: expected a JSON object of NmpcConfig fields")
+
+
+def build_chain(node_config: ComposedConfig, control_period_s: float,
+                estimator_config: EstimatorConfig | None = None,
+                supervisor_config: SupervisorConfig | None = None,
+                wall_s: Any = None) -> tuple[ControlChain, Any]:
+    """The chain of ``node_config`` and the reference it tracks (``dp_reference`` file)."""
+    c = node_config
+    params = dp_model.load_params(c.params_file or dp_model.shipped_params_path())
+    path = c.reference_file or shipped_reference_path(c.robot, c.mode)
+    ref = load_reference(path, params=params, robot=c.robot, mode=c.mode)   # sha256 checked
+    nmpc = load_config(c.robot, c.mode, **{**json.loads(c.nmpc_overrides or "{}"),
+                                           "control_period_s": control_period_s})
+    adaptation: bool | dict[str, Any] = ({"executor": "process", "enabled": True}
+                                         if c.recovery and c.adaptation else False)
+    controller = build_controller(c.robot, c.mode, params, reference=(ref.X, ref.U, ref.dt),
+                                  nmpc=nmpc, recovery=bool(c.recovery), adaptation=adaptation)
+    ec = estimator_config or EstimatorConfig()
+    if c.params_file and "params" in {f.name for f in fields(ec)}:
+        ec = replace(ec, params=c.params_file)
+    sc = supervisor_config or SupervisorConfig(robot=c.robot, control_period_s=control_period_s,
+                                               allow_passive_assist=c.mode == "assisted")
+    kw = {} if wall_s is None else {"wall_s": wall_s}
+    return ControlChain(VelocityEstimator(ec), controller, SafetySupervisor(sc), **kw), ref
+
+
+class ComposedBridgeNode(CloudPendulumBridgeNode):
+    """``cloudpendulum_bridge`` answering in its loop thread (module docstring)."""
+
+    def __init__(self, client: Any = None, token: Any = None, **kw: Any) -> None:
+        super().__init__(client, token, **kw)
+        self.chain: ControlChain | None = None
+        self._gc = GcControl()
+        self._switch_interval = sys.getswitchinterval()
+        self._wake = threading.Event()
+        self._monitor_stop = threading.Event()
+        self._monitor_thread: threading.Thread | None = None
+        self._timing_rows: deque[list[float]] = deque(maxlen=512)
+        self._live_pending = False
+        self._last_stamp_ns: int | None = None
+        if self.loop is None:
+            return                                   # setup failed: nothing is booked
+        # the loop answers itself: the graph's /command is not listened to
+        for sub in list(self.subscriptions):
+            if sub.topic_name == topics.COMMAND:
+                self.destroy_subscription(sub)
+        try:
+            self.chain_config = cc = declare_dataclass(self, ComposedConfig, prefix="chain.")
+            period = self.config.control_period_s
+            ec = declare_dataclass(self, EstimatorConfig, prefix="estimator.")
+            sc = declare_dataclass(self, SupervisorConfig, prefix="supervisor.", robot=cc.robot,
+                                   control_period_s=period,
+                                   allow_passive_assist=cc.mode == "assisted")
+            self.chain, ref = build_chain(cc, period, ec, sc)
+        except Exception as e:  # noqa: BLE001 - a bad model, reference or config books nothing
+            self.loop = None
+            self._fail_setup(e)
+            return
+        self._pub_state = self.create_publisher(JointState, topics.STATE, qos.CONTROL)
+        self._pub_nmpc = self.create_publisher(JointState, topics.NMPC_COMMAND, qos.CONTROL)
+        self._pub_cmd = self.create_publisher(JointState, topics.COMMAND, qos.CONTROL)
+        self._pub_diag = self.create_publisher(Float64MultiArray, topics.NMPC_DIAGNOSTICS, qos.RELIABLE)
+        self._pub_mode = self.create_publisher(String, topics.CONTROLLER_MODE, qos.RELIABLE)
+        self._pub_model = self.create_publisher(String, topics.CONTROLLER_MODEL, qos.LATCHED)
+        self._pub_ref = self.create_publisher(JointTrajectory, topics.REFERENCE, qos.LATCHED)
+        self._pub_ref_info = self.create_publisher(String, topics.REFERENCE_INFO, qos.LATCHED)
+        self._pub_ref.publish(reference_to_trajectory(ref.X, ref.U, ref.dt, self.get_clock().now().to_msg()))
+        self._pub_ref_info.publish(json_msg(ref.summary()))
+        self._log("info", f"composed answer path: {cc.robot}/{cc.mode}, reference {ref.summary()['file']}, "
+                          f"recovery {cc.recovery}, adaptation {cc.adaptation}; controller built")
+        sys.setswitchinterval(cc.switch_interval_s)
+        self._gc.start()
+        self._monitor_thread = threading.Thread(target=self._monitor, name="composed_publisher",
+                                                daemon=True)
+        self._monitor_thread.start()
+
+    # -------------------------------------------------------- loop thread (the critical path)
+
+    def _on_sample(self, r: Reading) -> None:
+        """Nothing here: the sample is published with its answer, by the publisher thread."""
+
+    def _command(self, reading: Reading, deadline: float) -> tuple[np.ndarray, int] | None:
+        return self.chain.answer(reading.stamp_ns, reading.q, reading.dq, reading.tau)
+
+    def _on_tick(self, values: dict[str, float]) -> None:
+        self.chain.after_send()
+        self._gc.idle()
+        if self._pub_timing is not None:
+            self._timing_rows.append([values[k] for k in TIMING_FIELDS])
+        self._wake.set()
+
+    def _on_live(self, r: Reading) -> None:
+        self.chain.go_live()
+        self._live_pending = True                  # published by the publisher thread
+
+    # -------------------------------------------------------- publisher thread
+
+    def _monitor(self) -> None:
+        while not self._monitor_stop.is_set():
+            self._wake.wait(0.05)
+            self._wake.clear()
+            try:
+                self._drain()
+            except Exception as e:  # noqa: BLE001 - monitoring must never touch the loop
+                self._log("warning", f"publishing failed: {type(e).__name__}: {e}")
+
+    def _drain(self) -> None:
+        if self._live_pending:
+            self._live_pending = False
+            super()._on_live(None)                  # /hardware/torque_live true
+        recs = self.chain.records
+        while recs:
+            try:
+                s = recs.popleft()
+            except IndexError:
+                break
+            self._publish_sample(s)
+        rows = self._timing_rows
+        while rows:
+            try:
+                row = rows.popleft()
+            except IndexError:
+                break
+            self._timing_msg.data = row
+            self._pub_timing.publish(self._timing_msg)
+
+    def _publish_sample(self, s: Sample) -> None:
+        stamp = ns_to_time(s.stamp_ns)
+        self._last_stamp_ns = s.stamp_ns
+        js = JointState()
+        js.header.stamp = stamp
+        js.name = list(topics.JOINT_NAMES)
+        js.position = [float(s.q_raw[0]), float(s.q_raw[1])]
+        js.velocity = [float(s.dq_hw[0]), float(s.dq_hw[1])]
+        js.effort = [float(s.tau_measured[0]), float(s.tau_measured[1])]
+        self._pub_js.publish(js)
+        if s.q is None:
+            return                                   # rejected by the estimator: no /state
+        self._pub_state.publish(arrays_to_joint_state(stamp, s.q, s.dq, s.tau_measured))
+        self._pub_nmpc.publish(command_to_joint_state(stamp, s.u))
+        self._pub_cmd.publish(command_to_joint_state(stamp, s.tau))
+        values = diagnostics_values(s)
+        if values is not None:
+            self._pub_diag.publish(diagnostics_to_msg(values))
+            d = s.diagnostics
+            for tr in d.transitions:
+                self._pub_mode.publish(String(data=json.dumps(tr)))
+            if d.adaptation is not None:
+                self._pub_mode.publish(String(data=json.dumps({"adaptation": d.adaptation}, default=float)))
+            if d.adopted_params is not None:
+                self._pub_model.publish(String(data=json.dumps(
+                    {"t": s.stamp_ns * 1e-9, "params": d.adopted_params, "source": "online identification"})))
+        if s.supervisor_status is not None:
+            self._pub_status.publish(json_msg(s.supervisor_status))
+
+    def _stop_monitor(self) -> None:
+        t = self._monitor_thread
+        if t is None:
+            return
+        self._monitor_thread = None
+        self._monitor_stop.set()
+        self._wake.set()
+        t.join(timeout=2.0)
+        self._drain()                                # what is left, from this thread
+
+    # -------------------------------------------------------- every exit path
+
+    def _finish(self) -> None:
+        if self.done:
+            return
+        if self.chain is not None:
+            self.chain.stop()
+            self._stop_monitor()
+            last = self._last_stamp_ns
+            stamp = ns_to_time(last) if last else self.get_clock().now().to_msg()
+            self._pub_cmd.publish(command_to_joint_state(stamp, (0.0, 0.0)))   # the last /command: zero
+            self._log("info", f"composed chain: {self.chain.counters()}")
+        super()._finish()
+
+    def on_shutdown(self) -> None:
+        try:
+            super().on_shutdown()
+        finally:
+            if self.chain is not None:
+                self.chain.controller.close()
+                self._gc.stop()
+                sys.setswitchinterval(self._switch_interval)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_nodes([ComposedBridgeNode], args)
+
+
+__all__ = ["ComposedBridgeNode", "ComposedConfig", "build_chain", "main"]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
