@@ -155,7 +155,8 @@ class CloudPendulumBridgeNode(Node):
         n = len(TIMING_FIELDS)
         self._timing_msg.layout.dim = [MultiArrayDimension(label=",".join(TIMING_FIELDS), size=n, stride=n)]
         c = self.config
-        source = ("the fake client (dry run)" if getattr(client, "dry_run_token", None)
+        dry = getattr(client, "dry_run_token", None)
+        source = ("the fake client (dry run)" if dry and self._token.reveal() == dry
                   else c.token_file or "$CLOUDPENDULUM_TOKEN")
         self._log("info", f"{c.experiment_type} on cell {c.cell_id} for {c.experiment_time_s:g} s at "
                           f"{1 / c.control_period_s:.0f} Hz; local limits |tau| <= {c.torque_limit_nm} N m, "
@@ -323,12 +324,16 @@ class CloudPendulumBridgeNode(Node):
 
 
 def client_token(client: Any, token_file: str = "") -> Secret:
-    """The user token for ``client``: a dry-run client's own (``dry_run_token``, so a dry run
-    needs none and a real token never reaches a fake), else ``read_token(token_file)``."""
-    dry = getattr(client, "dry_run_token", None)
-    if isinstance(dry, str) and dry:
-        return Secret(dry)
-    return read_token(token_file)
+    """The user token for ``client``: ``read_token(token_file)``; if none is configured and the
+    client is a dry-run double (it has ``dry_run_token``, as the fake client does), that one,
+    so a dry run needs no token."""
+    try:
+        return read_token(token_file)
+    except TokenError:
+        dry = getattr(client, "dry_run_token", None)
+        if isinstance(dry, str) and dry:
+            return Secret(dry)
+        raise
 
 
 def main(args: list[str] | None = None) -> int:

@@ -28,8 +28,10 @@ replays get_dq's), in order and cyclically, one sequence per request kind: half 
 passes before the request reads (or sets) the plant, half after, so a stall delays both the
 reading and the answer, as a slow server does.
 
-No user token is needed: the bridge uses ``dry_run_token`` (the fake account's token) for a
-client that has one, and never reads ``$CLOUDPENDULUM_TOKEN`` for it.
+No user token is needed: without one the bridge uses ``dry_run_token`` (the fake account's);
+``Client()`` with no arguments (a dry run through ``client_module``) accepts any token, so a
+user whose ``$CLOUDPENDULUM_TOKEN`` holds a real one is not refused either (``valid_tokens``
+None; tests pass the tokens they want accepted).
 
 ``Client()`` with no arguments works (``client_module: dp_hardware_bridge.fake_client``); its
 plant options then come from ``$DP_FAKE_CLIENT`` (JSON of ``SimPlantConfig`` fields plus the
@@ -75,7 +77,7 @@ class FakeClient:
     """``Client`` of the organisers, simulated. Inspect ``plant``, ``torque_log``, ``calls``, ``ended``."""
 
     def __init__(self, plant_config: SimPlantConfig | None = None, *,
-                 valid_tokens: tuple[str, ...] = (VALID_TOKEN,),
+                 valid_tokens: tuple[str, ...] | None = (VALID_TOKEN,),
                  robot: str = "acrobot", session_timeout_s: float = 2.0, booking_delay_s: float = 0.0,
                  fail_at: dict[str, float] | None = None,
                  stall_at: dict[str, tuple[float, float]] | None = None,
@@ -93,10 +95,12 @@ class FakeClient:
             echo_token_in_errors = bool(extra.pop("echo_token_in_errors", echo_token_in_errors))
             robot = str(extra.pop("robot", robot))
             call_times = str(extra.pop("call_times", call_times))
+            if valid_tokens == (VALID_TOKEN,):                   # a dry run: any token
+                valid_tokens = extra.pop("valid_tokens", None)
         # The wall-clock delay of the requests is the real command latency; the plant's own
         # latency model would count it twice, so it is replaced (default 0 extra periods).
         self.plant_config = replace(plant_config, command_latency_steps=int(command_latency_steps))
-        self.valid_tokens = tuple(valid_tokens)
+        self.valid_tokens = None if valid_tokens is None else tuple(valid_tokens)
         self.robot = robot
         self.session_timeout_s = session_timeout_s
         self.booking_delay_s = booking_delay_s
@@ -128,7 +132,7 @@ class FakeClient:
     @property
     def dry_run_token(self) -> str:
         """The fake account's token: a dry run needs no real one."""
-        return self.valid_tokens[0]
+        return self.valid_tokens[0] if self.valid_tokens else VALID_TOKEN
 
     def _half_call(self, name: str) -> None:
         """Sleep half of this request's replayed duration (called before and after it acts)."""
@@ -143,7 +147,8 @@ class FakeClient:
     # -------------------------------------------------------- account
 
     def _check_user(self, user_token: str) -> None:
-        if user_token not in self.valid_tokens:
+        ok = bool(user_token) if self.valid_tokens is None else user_token in self.valid_tokens
+        if not ok:
             raise RuntimeError(f"invalid user token{' ' + user_token if self.echo else ''}")
 
     def get_user_info(self, user_token: str) -> dict[str, Any]:

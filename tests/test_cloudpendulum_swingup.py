@@ -1,8 +1,10 @@
 """Acceptance: the hardware run, dry, swings the pendubot up and holds it, in real time.
 
-``dp-bringup hardware --robot pendubot --fake-client``: what a user runs on a CloudPendulum cell,
-one process per node (bridge, estimator, reference server, NMPC with recovery, safety
-supervisor, recorder) at the default 400 Hz, with the organisers' client replaced by
+``dp-bringup hardware --robot pendubot --fake-client --realtime-priority 0``: what a user runs
+on a CloudPendulum cell, in the default layout (composed: the bridge's loop thread answers each
+sample with estimator, NMPC with recovery and safety supervisor; the recorder in its own
+process), without any scheduling privilege and without a token, at the default 400 Hz, with
+the organisers' client replaced by
 ``dp_hardware_bridge.fake_client`` (SimPlant advancing by wall time, default realism:
 quantisation, noise, velocity lag; the latency is the real one of the requests and the graph).
 Asserts physics from the recorded bag, the organisers' score on the measured positions: an
@@ -24,6 +26,9 @@ now covers all of them); and the estimator built a CasADi function for each new 
 inside the loop (13 ms per substep), so one late sample stalled it for 50-270 ms (the
 prediction is now chained, every count built at start).  After the fix (2026-12-13, 5 runs of
 this test): longest upright 9.8-18.2 s, latency p99 2.4-4.8 ms, max 14-22 ms (before: 150-430).
+
+Since issue 20 this runs the composed answer path without raising any priority (before: one
+process per node, all under SCHED_FIFO 50, which the CloudPendulum JupyterHub does not grant).
 """
 
 from __future__ import annotations
@@ -40,7 +45,6 @@ from conftest import unless_host_stole
 
 from dp_bringup.bagdata import read_run
 from dp_bringup.benchmark import upright_mask
-from dp_hardware_bridge.fake_client import VALID_TOKEN
 from dp_model.robots import get_robot
 from dp_msgs_py.runtime import CpuSteal
 
@@ -78,14 +82,15 @@ def test_longest_upright_s_counts_consecutive_samples():
 def test_hardware_dry_run_swings_up_and_holds_with_zero_passive_torque(tmp_path):
     run = tmp_path / "run"
     domain = 1 + (os.getpid() + 13) % 100
-    env = dict(os.environ, CLOUDPENDULUM_TOKEN=VALID_TOKEN, ROS_DOMAIN_ID=str(domain),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     env.pop("DP_FAKE_CLIENT", None)     # the fake cell's defaults
+    env.pop("CLOUDPENDULUM_TOKEN", None)    # a dry run needs no token
     steal = CpuSteal()
     with steal:
         proc = subprocess.run([str(BIN / "dp-bringup"), "hardware", "--robot", ROBOT, "--fake-client",
                                "--duration", str(BOOKING_S), "--rate", str(RATE_HZ), "--run-dir", str(run),
-                               "--domain-id", str(domain), "--no-plot"],
+                               "--domain-id", str(domain), "--no-plot",
+                               "--realtime-priority", "0"],     # no privilege: nothing raised
                               env=env, capture_output=True, text=True, timeout=BOOKING_S + 120)
     out = proc.stdout + proc.stderr
     # A crash writes no report; a velocity abort (a physics outcome) does, and is judged below.
