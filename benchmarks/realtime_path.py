@@ -34,6 +34,7 @@ import itertools
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -169,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hold", type=float, default=2.0, help="upright this long = a swing-up, s")
     p.add_argument("--json", default="", help="write every run's figures here")
     a = p.parse_args(argv)
+    # SIGTERM (or SIGINT, which a background job ignores) ends the burners and the run in progress
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     rows: list[tuple[dict[str, Any], dict[str, Any]]] = []
     every: list[dict[str, Any]] = []
     print("robot     Hz  burn prio layout    calls    | lat p50 / p99 (med, worst) / p99.9 (med, worst) / "

@@ -24,9 +24,10 @@ replace the wall clock (s) for tests on a virtual clock.
 Platform call times (``call_times``): "" (default) answers every request at once; "cell202"
 replays the durations of the requests measured in a real control run of cell 202
 (``data/cell202_call_times.npz``, see ``data/README.md``: get_q, get_dq, set_u; get_torque
-replays get_dq's), in order and cyclically, one sequence per request kind: half of the duration
-passes before the request reads (or sets) the plant, half after, so a stall delays both the
-reading and the answer, as a slow server does.
+replays get_dq's), in order and cyclically, one sequence per request kind.  A request of
+duration d acts on the plant at its middle (the plant is simulated d/2 ahead of the request's
+start, with the torque then in force: only the caller's thread talks to the client) and
+returns after one sleep of d, as a request blocked on the network for d does.
 
 No user token is needed: without one the bridge uses ``dry_run_token`` (the fake account's);
 ``Client()`` with no arguments (a dry run through ``client_module``) accepts any token, so a
@@ -134,15 +135,14 @@ class FakeClient:
         """The fake account's token: a dry run needs no real one."""
         return self.valid_tokens[0] if self.valid_tokens else VALID_TOKEN
 
-    def _half_call(self, name: str) -> None:
-        """Sleep half of this request's replayed duration (called before and after it acts)."""
+    def _duration(self, name: str) -> float:
+        """The replayed duration (s) of this request (0 without ``call_times``); advances."""
         seq = self._durations.get(name)
-        if seq is not None:
-            self._sleep(0.5 * float(seq[self._call_index[name] % len(seq)]))
-
-    def _next_call(self, name: str) -> None:
-        if name in self._call_index:
-            self._call_index[name] += 1
+        if seq is None:
+            return 0.0
+        i = self._call_index[name]
+        self._call_index[name] = i + 1
+        return float(seq[i % len(seq)])
 
     # -------------------------------------------------------- account
 
@@ -193,8 +193,9 @@ class FakeClient:
     def _session_time(self) -> float:
         return self._mono() - self._t0
 
-    def _request(self, name: str, session: str) -> None:
-        """Common part of every session request: liveness, fault injection, plant catch-up."""
+    def _request(self, name: str, session: str, ahead_s: float = 0.0) -> None:
+        """Common part of every session request: liveness, fault injection, plant catch-up
+        (to ``ahead_s`` after now: where a replayed request acts)."""
         self._count(name)
         now = self._mono()
         with self._lock:
@@ -203,7 +204,7 @@ class FakeClient:
             if self.ended is None and now - self._last_request > self.session_timeout_s:
                 self._end(f"no request for {now - self._last_request:.2f} s")
             self._last_request = now
-            self._catch_up()
+            self._catch_up(ahead_s)
             if self.ended is not None:
                 raise RuntimeError(f"{name}: session ended ({self.ended})"
                                    + (f" for user {self.user_token}" if self.echo else ""))
@@ -220,11 +221,11 @@ class FakeClient:
                 self._last_request = self._mono()  # the server answered late
                 self._catch_up()
 
-    def _catch_up(self) -> None:
+    def _catch_up(self, ahead_s: float = 0.0) -> None:
         p = self.plant
         if p is None:
             return
-        t = self._session_time()
+        t = self._session_time() + ahead_s
         limit = self.booking["experiment_time"]
         target = min(t, limit) + 1e-9
         h = p.config.period_s
@@ -255,39 +256,39 @@ class FakeClient:
         self.kp, self.kd = list(np.atleast_1d(kp).astype(float)), list(np.atleast_1d(kd).astype(float))
 
     def get_position(self, session: str) -> list[float]:
-        self._half_call("get_position")
-        self._request("get_position", session)
+        d = self._duration("get_position")
+        self._request("get_position", session, ahead_s=0.5 * d)
         out = self.plant.measure().q.tolist()
-        self._half_call("get_position")
-        self._next_call("get_position")
+        if d:
+            self._sleep(d)
         return out
 
     def get_velocity(self, session: str) -> list[float]:
-        self._half_call("get_velocity")
-        self._request("get_velocity", session)
+        d = self._duration("get_velocity")
+        self._request("get_velocity", session, ahead_s=0.5 * d)
         out = self.plant.measure().dq.tolist()
-        self._half_call("get_velocity")
-        self._next_call("get_velocity")
+        if d:
+            self._sleep(d)
         return out
 
     def get_torque(self, session: str) -> list[float]:
-        self._half_call("get_torque")
-        self._request("get_torque", session)
+        d = self._duration("get_torque")
+        self._request("get_torque", session, ahead_s=0.5 * d)
         out = self.plant.measure().effort.tolist()
-        self._half_call("get_torque")
-        self._next_call("get_torque")
+        if d:
+            self._sleep(d)
         return out
 
     def set_torque(self, tau: Any, session: str) -> None:
-        self._half_call("set_torque")
+        d = self._duration("set_torque")
         try:
-            self._set_torque(tau, session)
+            self._set_torque(tau, session, 0.5 * d)
         finally:
-            self._half_call("set_torque")
-            self._next_call("set_torque")
+            if d:
+                self._sleep(d)
 
-    def _set_torque(self, tau: Any, session: str) -> None:
-        self._request("set_torque", session)
+    def _set_torque(self, tau: Any, session: str, ahead_s: float) -> None:
+        self._request("set_torque", session, ahead_s=ahead_s)
         t = np.asarray(tau, dtype=float).reshape(2)
         if self.kp is None or any(self.kp) or any(self.kd or [0.0]):
             raise RuntimeError("set_torque before pure torque mode (kp = kd = 0)")
