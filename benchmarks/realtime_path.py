@@ -13,7 +13,9 @@ Per configuration, from the bridge's own account (``BridgeLoop.timing_summary``,
 ``/safety/status`` in the bag): sample -> command latency (the sample's stamp to the moment the
 answering command reached the bridge's loop) p50 / p99 / p99.9 (medians over the runs, and the
 worst run) and max; the share of iterations without a fresh command (fresh = within
-``answer_wait_periods`` = 0.6 periods; pooled over the runs); the SD of the sample period
+``answer_wait_periods`` = 0.6 periods; pooled over the runs; and of those the ones whose own
+platform requests after the stamp, half of get_position + get_velocity + get_torque, took less
+than that: the misses the platform's stalls left time for); the SD of the sample period
 (median); and the first swing-up's success over the runs: the measured positions inside the
 organisers' upright box (wrapped |q1 - pi|, |q2| < 0.2 rad) for ``--hold`` s without a break,
 entered before the controller's first brake (recovery), no abort.
@@ -150,6 +152,8 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     n = sum(int(t["iterations"]) for t in tim)
     stale = sum(int(t["not_fresh"]) for t in tim)
     s["iterations"], s["not_fresh"] = n, stale
+    s["not_fresh_with_time"] = sum(int(t.get("not_fresh_with_time", 0)) for t in tim)
+    s["platform_left_no_time"] = sum(int(t.get("platform_left_no_time", 0)) for t in tim)
     s["not_fresh_pct"] = 100.0 * stale / n if n else math.nan
     sd = [v for v in col("period_sd_ms") if v is not None]
     s["period_sd_ms_median"] = float(np.median(sd)) if sd else None
@@ -175,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[tuple[dict[str, Any], dict[str, Any]]] = []
     every: list[dict[str, Any]] = []
     print("robot     Hz  burn prio layout    calls    | lat p50 / p99 (med, worst) / p99.9 (med, worst) / "
-          "max ms | not fresh        | period SD | first swing-up", flush=True)
+          "max ms | not fresh (of them: the platform left time) | period SD | first swing-up", flush=True)
     for robot, rate, nb, prio, layout, calls in itertools.product(
             a.robots, a.rates, a.burners, a.realtime_priority, a.layouts, a.call_times):
         cfg = {"robot": robot, "rate": rate, "burners": nb, "priority": prio, "layout": layout,
@@ -193,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{_fmt(s.get('latency_p99_ms_worst'))} / {_fmt(s.get('latency_p99_9_ms_median'))}, "
               f"{_fmt(s.get('latency_p99_9_ms_worst'))} / {_fmt(s.get('latency_max_ms'), '{:.1f}')} | "
               f"{s.get('not_fresh', '-')} of {s.get('iterations', '-')} "
-              f"({_fmt(s.get('not_fresh_pct'), '{:.3f}')} %) | "
+              f"({_fmt(s.get('not_fresh_pct'), '{:.3f}')} %; "
+              f"with time {s.get('not_fresh_with_time', '-')}) | "
               f"{_fmt(s.get('period_sd_ms_median'), '{:.3f}')} | "
               f"{s['swing_ups_ok']} of {s['runs']}" + (f"  [{len(errs)} runs failed: {errs[0][-300:]}]"
                                                      if errs else ""), flush=True)
@@ -202,7 +207,8 @@ def main(argv: list[str] | None = None) -> int:
             {**c, **s} for c, s in rows]}, indent=1, default=str))
     print("latency: the sample's stamp to the answering command at the bridge ('stale': that "
           "percentile was not answered within the fresh limit); medians over runs, the worst run; "
-          "not fresh: no answer within answer_wait_periods (0.6 periods), pooled over runs")
+          "not fresh: no answer within answer_wait_periods (0.6 periods), pooled over runs; with time: "
+          "of those, the samples whose own platform requests after the stamp took less than that")
     return 0
 
 

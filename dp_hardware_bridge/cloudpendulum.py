@@ -44,7 +44,8 @@ Timing of the answer path: ``answer_latency_s`` (in ``on_tick`` and per iteratio
 answering it (wall clock; NaN when it did not answer this sample); the answer is *fresh* when
 that is within ``answer_wait_periods`` periods.  ``timing_summary()`` (also in ``status()``
 once stopped) gives its p50 / p99 / p99.9 / max, the share of iterations without a fresh
-answer and the SD of the sample period.
+answer (and of those, the ones whose own platform requests after the stamp left time for
+one: ``not_fresh_with_time``) and the SD of the sample period.
 
 The user token is a ``Secret``: its ``str``/``repr`` are masked, and every text this module
 produces from a client error passes through ``mask``.
@@ -495,6 +496,7 @@ class BridgeLoop:
         self._zero = np.zeros(2)
         # per iteration, in arrays of doubles (no GC-tracked objects in the loop)
         self.latencies_s = array.array("d")
+        self.read_tails_s = array.array("d")     # platform time after the stamp: d_pos / 2 + d_vel + d_tau
         self.sample_steps_s = array.array("d")
 
     def request_stop(self, reason: str = "requested") -> None:
@@ -638,6 +640,7 @@ class BridgeLoop:
             tick["late_s"] = late
             tick["answer_latency_s"] = latency
             self.latencies_s.append(latency)
+            self.read_tails_s.append(0.5 * d0 + d1 + d2)
             if prev_stamp is not None:
                 self.sample_steps_s.append((r.stamp_ns - prev_stamp) * 1e-9)
             prev_stamp = r.stamp_ns
@@ -669,9 +672,15 @@ class BridgeLoop:
         wait = self.config.answer_wait_periods * self.config.control_period_s
         fresh = int(np.count_nonzero(lat <= wait + 1e-9))
         ms = np.where(np.isfinite(lat), lat, np.inf) * 1e3
+        # Samples whose own platform requests (after the stamp) left no time for a fresh answer.
+        tails = np.array(self.read_tails_s, dtype=float)[:n]
+        no_time = int(np.count_nonzero(tails >= wait)) if tails.size == n else 0
         out: dict[str, Any] = {"iterations": n, "not_fresh": n - fresh,
                                "not_fresh_share": (n - fresh) / n if n else math.nan,
-                               "fresh_limit_ms": wait * 1e3}
+                               "fresh_limit_ms": wait * 1e3, "platform_left_no_time": no_time,
+                               "not_fresh_with_time": int(np.count_nonzero(~(lat <= wait + 1e-9)
+                                                                           & (tails < wait)))
+                               if tails.size == n else n - fresh}
         for name, q in (("p50", 50.0), ("p99", 99.0), ("p99_9", 99.9)):
             v = float(np.percentile(ms, q, method="higher")) if n else math.nan
             out[f"latency_{name}_ms"] = v if math.isfinite(v) else None   # None: not answered

@@ -235,7 +235,8 @@ class CloudPendulumBridgeNode(Node):
         level = "error" if loop.fault else "info"
         self._log(level, f"run ended: {loop.reason}{' (' + loop.detail + ')' if loop.detail else ''}; "
                          f"video {self.session.video_url or '-'}; {loop.iterations} iterations, "
-                         f"{loop.stale} stale commands, {loop.overruns} overruns")
+                         f"{loop.stale} stale commands, {loop.overruns} overruns; answer timing "
+                         f"{json.dumps(loop.timing_summary(), default=json_default)}")
         self.done = True
 
     # -------------------------------------------------------- loop side (loop thread)

@@ -281,6 +281,11 @@ def test_replayed_call_times_are_the_platforms():
     np.testing.assert_allclose(got[:, 0], seqs["get_position"][:n], atol=1e-9)
     np.testing.assert_allclose(got[:, 1], seqs["get_velocity"][:n], atol=1e-9)
     np.testing.assert_allclose(got[:, 2], seqs["get_torque"][:n], atol=1e-9)
+    # the bridge counts the samples whose own requests left no time for a fresh answer
+    tails = seqs["get_position"][:n] / 2 + seqs["get_velocity"][:n] + seqs["get_torque"][:n]
+    summary = loop.timing_summary()
+    assert summary["platform_left_no_time"] == int(np.count_nonzero(tails >= 0.6 * PERIOD_S))
+    assert summary["iterations"] == n and summary["not_fresh_with_time"] <= summary["not_fresh"]
 
 
 def _composed_node(ctx, client, **params):
