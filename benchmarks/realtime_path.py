@@ -99,7 +99,8 @@ def bridge_timing(run_dir: Path) -> dict[str, Any] | None:
 
 def one_run(cfg: dict[str, Any], args: argparse.Namespace, k: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="rtpath_") as tmp:
-        run_dir = Path(tmp) / "run"
+        run_dir = (Path(args.keep) / f"{cfg['robot']}_{cfg['rate']:.0f}_{cfg['burners']}_{cfg['priority']}_"
+                   f"{cfg['layout']}_{cfg['call_times']}_{k}") if args.keep else Path(tmp) / "run"
         domain = 101 + (os.getpid() + k) % 120
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         env.pop("DP_FAKE_CLIENT", None)
@@ -173,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=10.0, help="booking per run, s")
     p.add_argument("--hold", type=float, default=2.0, help="upright this long = a swing-up, s")
     p.add_argument("--json", default="", help="write every run's figures here")
+    p.add_argument("--keep", default="", help="keep each run's folder (bag, report) under this folder")
     a = p.parse_args(argv)
     # SIGTERM (or SIGINT, which a background job ignores) ends the burners and the run in progress
     signal.signal(signal.SIGTERM, signal.default_int_handler)
