@@ -241,8 +241,10 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
             if d.adaptation is not None:
                 self._pub_mode.publish(String(data=json.dumps({"adaptation": d.adaptation}, default=float)))
             if d.adopted_params is not None:
+                source = ("candidate switch" if (d.adaptation or {}).get("event") == "switch"
+                          else "online identification")          # as dp-nmpc labels it
                 self._pub_model.publish(String(data=json.dumps(
-                    {"t": s.stamp_ns * 1e-9, "params": d.adopted_params, "source": "online identification"})))
+                    {"t": s.stamp_ns * 1e-9, "params": d.adopted_params, "source": source})))
         if s.supervisor_status is not None:
             self._pub_status.publish(json_msg(s.supervisor_status))
 
