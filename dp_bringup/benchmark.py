@@ -370,12 +370,14 @@ def _adaptation_summary(ok: list[dict[str, Any]]) -> dict[str, Any]:
     first = [min(a["t_ready"] for a in r["adaptations"] if a.get("adopted"))
              for r in ok if any(a.get("adopted") for a in r.get("adaptations", []))]
     work = np.array([a["cpu_s"] for a in recs if "cpu_s" in a])
+    modelled = np.array([a["compute_s"] for a in recs if "compute_s" in a])
     return {"identifications": len(recs), "adopted": sum(bool(a.get("adopted")) for a in recs),
             "candidate_switches": sum(len(r.get("candidate_switches", [])) for r in ok),
             "trials_adopted": len(first),
             "first_adoption_s_median": float(np.median(first)) if first else None,
             "work_s_median": float(np.median(work)) if work.size else None,
-            "work_s_max": float(work.max()) if work.size else None}
+            "work_s_max": float(work.max()) if work.size else None,
+            "modelled_s_median": float(np.median(modelled)) if modelled.size else None}
 
 
 def format_table(summaries: dict[str, dict[str, Any]], cells: list[int], protocol: str, duration_s: float
@@ -427,7 +429,8 @@ def format_table(summaries: dict[str, dict[str, Any]], cells: list[int], protoco
             lines.append(f"  {r:<9} {a['identifications']} identifications, {a['adopted']} adopted, in "
                          f"{a['trials_adopted']} of {n[r]} trials; first adoption at median "
                          f"{f2(a['first_adoption_s_median'])} s; work median {f2(a['work_s_median'])} s, "
-                         f"max {f2(a['work_s_max'])} s (CPU, counted as simulated time); "
+                         f"max {f2(a['work_s_max'])} s (measured CPU); modelled median "
+                         f"{f2(a.get('modelled_s_median'))} s (counted as simulated time); "
                          f"{a.get('candidate_switches', 0)} candidate switches after lost swing-ups")
     return "\n".join(lines)
 
