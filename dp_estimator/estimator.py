@@ -223,14 +223,20 @@ def _ekf_function(substeps: int) -> ca.Function:
     rn = ca.MX.sym("rn", NX)
     lag = ca.MX.sym("lag")
     p = ca.MX.sym("p", 12)
+    xk, F = _chained_prediction(x, tau, h, p, substeps)
+    out = _ekf_correction()(xk, F, P, tau, substeps * h, z, qn, rn, lag, p)
+    return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p], out, _EKF_IN,
+                       ["x_post", "P_post", "innov", "nis"])
+
+
+def _chained_prediction(x: ca.MX, tau: ca.MX, h: ca.MX, p: ca.MX, substeps: int) -> tuple[ca.MX, ca.MX]:
+    """``substeps`` RK4 steps of ``h`` from ``x`` and the product of their Jacobians."""
     step = _rk4_step_jacobian()
     xk, F = x, ca.MX.eye(NX)
     for _ in range(int(substeps)):
         xk, J = step(xk, tau, h, p)
         F = J @ F
-    out = _ekf_correction()(xk, F, P, tau, substeps * h, z, qn, rn, lag, p)
-    return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p], out, _EKF_IN,
-                       ["x_post", "P_post", "innov", "nis"])
+    return xk, F
 
 
 @cache
@@ -252,11 +258,7 @@ def _ekf_lag_function(substeps: int) -> ca.Function:
     rn = ca.MX.sym("rn", NX)
     sl = ca.MX.sym("sl")
     p = ca.MX.sym("p", 12)
-    step = _rk4_step_jacobian()
-    xk, F = xa[0:NX], ca.MX.eye(NX)
-    for _ in range(int(substeps)):
-        xk, J = step(xk, tau, h, p)
-        F = J @ F
+    xk, F = _chained_prediction(xa[0:NX], tau, h, p, substeps)
     dt = substeps * h
     Fa = ca.diagcat(F, ca.MX(1))
     Q = ca.MX.zeros(na, na)
