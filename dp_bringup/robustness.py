@@ -55,6 +55,8 @@ from typing import Any
 
 import numpy as np
 
+from dp_model import wrap_angle
+
 FAMILIES = ("model", "velocity_noise", "torque_noise", "torque_response", "delay", "velocity_lag", "jitter")
 FAMILY_TITLES = {
     "model": "model (P1..P6 x0.8-1.2, friction x0.25-4)",
@@ -216,8 +218,8 @@ def build_controller(spec: TrialSpec, params: Any) -> Any:
 def _box_error(x: np.ndarray) -> np.ndarray:
     """(4,) |wrap(q1 - pi)|, |wrap(q2)|, |dq1|, |dq2| of a state or (n, 4) of states."""
     x = np.atleast_2d(x)
-    e1 = np.abs((x[:, 0] - math.pi + math.pi) % (2 * math.pi) - math.pi)
-    e2 = np.abs((x[:, 1] + math.pi) % (2 * math.pi) - math.pi)
+    e1 = np.abs(wrap_angle(x[:, 0] - math.pi))
+    e2 = np.abs(wrap_angle(x[:, 1]))
     return np.stack([e1, e2, np.abs(x[:, 2]), np.abs(x[:, 3])], axis=1)
 
 

@@ -256,25 +256,19 @@ class FakeClient:
         self.kp, self.kd = list(np.atleast_1d(kp).astype(float)), list(np.atleast_1d(kd).astype(float))
 
     def get_position(self, session: str) -> list[float]:
-        d = self._duration("get_position")
-        self._request("get_position", session, ahead_s=0.5 * d)
-        out = self.plant.measure().q.tolist()
-        if d:
-            self._sleep(d)
-        return out
+        return self._read("get_position", session, "q")
 
     def get_velocity(self, session: str) -> list[float]:
-        d = self._duration("get_velocity")
-        self._request("get_velocity", session, ahead_s=0.5 * d)
-        out = self.plant.measure().dq.tolist()
-        if d:
-            self._sleep(d)
-        return out
+        return self._read("get_velocity", session, "dq")
 
     def get_torque(self, session: str) -> list[float]:
-        d = self._duration("get_torque")
-        self._request("get_torque", session, ahead_s=0.5 * d)
-        out = self.plant.measure().effort.tolist()
+        return self._read("get_torque", session, "effort")
+
+    def _read(self, name: str, session: str, field: str) -> list[float]:
+        """One replayed-duration request reading ``field`` of the plant's sample (at its middle)."""
+        d = self._duration(name)
+        self._request(name, session, ahead_s=0.5 * d)
+        out = getattr(self.plant.measure(), field).tolist()
         if d:
             self._sleep(d)
         return out
