@@ -65,8 +65,9 @@ def main() -> None:
     for name, d in all_cases:
         plant = SimPlant(SimPlantConfig(robot=a.robot, seed=a.seed, disturbances=json.dumps([d])),
                          dp_model.load_shipped())
+        # The pushes are timed from the swing-up's start: no identification before it.
         ctrl = build_controller(a.robot, "compliant", dp_model.load_shipped(), recovery=recovery,
-                                nmpc=nmpc)
+                                nmpc=nmpc, startup=False)
         log = run_closed_loop(plant, ctrl, T_DISTURBANCE_S + AFTER_S, VelocityEstimator(EstimatorConfig()))
         braked = any(tr["to"] == "BRAKE" for tr in ctrl.transitions)
         e1, e2 = log.final_error()

@@ -135,7 +135,8 @@ def replay(inp: ReplayInput, robot: str | None = None, params: Any = None,
     robot = robot or str(inp.info.get("plant") or "pendubot")
     params = params or dp_model.load_shipped()
     est = VelocityEstimator(estimator_config or EstimatorConfig())
-    ctrl = build_controller(robot, "compliant", params, recovery=recovery)
+    # A replay feeds recorded states: no excitation of its own before them.
+    ctrl = build_controller(robot, "compliant", params, recovery=recovery, startup=False)
     n = inp.t.size
     x_est, u = np.zeros((n, 4)), np.zeros((n, 2))
     status, solve = np.zeros(n, dtype=int), np.zeros(n)

@@ -152,6 +152,8 @@ class TrialSpec:
     params_file: str = ""           # controller model ("" = shipped cell 203)
     recovery: bool = True
     adapt: bool = False
+    startup: bool | dict[str, Any] | None = None   # identification before the first swing-up
+                                                   # (None: robot file; a dict: its overrides)
     recovery_overrides: dict[str, Any] = field(default_factory=dict)
     nmpc_overrides: dict[str, Any] = field(default_factory=dict)
 
@@ -212,7 +214,7 @@ def build_controller(spec: TrialSpec, params: Any) -> Any:
     adaptation: bool | dict[str, Any] = ({"executor": "inline", "enabled": True}
                                          if spec.recovery and spec.adapt else False)
     return build(spec.robot, "compliant", params, nmpc=dict(spec.nmpc_overrides), recovery=recovery,
-                 adaptation=adaptation)
+                 adaptation=adaptation, startup=spec.startup if spec.recovery else False)
 
 
 def _box_error(x: np.ndarray) -> np.ndarray:
@@ -504,6 +506,9 @@ def add_parser(sub: Any) -> None:
                    help="NMPC recovery (as dp-bringup sim)")
     p.add_argument("--adapt", action=argparse.BooleanOptionalAction, default=False,
                    help="with recovery: online identification and re-planning (as dp-bringup sim)")
+    p.add_argument("--startup", action=argparse.BooleanOptionalAction, default=None,
+                   help="identify the cell before the first swing-up (default: the robot file, on)")
+    p.add_argument("--startup-overrides", default="{}", help="JSON object of StartupConfig fields")
     p.add_argument("--recovery-overrides", default="{}", help="JSON object of RecoveryConfig fields")
     p.add_argument("--nmpc", default="{}", help="JSON object of NmpcConfig fields")
     p.add_argument("-o", "--output", default="", help="output folder (default runs/robustness_<time>)")
@@ -522,7 +527,10 @@ def robustness_main(a: argparse.Namespace, argv: list[str] | None = None) -> int
     try:
         res = run_robustness(robots, out, fams, a.quick, a.seed, a.jobs, a.scheduler, a.monte_carlo,
                              a.mc_seed, a.quiet, cmd, params_file=a.params, recovery=a.recovery,
-                             adapt=a.adapt, recovery_overrides=json.loads(a.recovery_overrides),
+                             adapt=a.adapt,
+                             startup=(json.loads(a.startup_overrides) or None) if a.startup is not False
+                             else False,
+                             recovery_overrides=json.loads(a.recovery_overrides),
                              nmpc_overrides=json.loads(a.nmpc))
     except ValueError as e:
         raise SystemExit(f"dp-bringup robustness: {e}") from None

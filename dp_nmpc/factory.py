@@ -1,6 +1,7 @@
-"""The one place controllers are assembled (no rclpy): RTI, optionally wrapped in recovery, and
-that optionally in online adaptation.  The node, the lock-step loop, the benchmarks and the
-bring-up all call ``build_controller``."""
+"""The one place controllers are assembled (no rclpy): RTI, optionally wrapped in recovery, that
+optionally in online adaptation, and the whole optionally in an identification before the first
+swing-up (``startup``).  The node, the lock-step loop, the benchmarks and the bring-up all call
+``build_controller``."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from .config import NmpcConfig, load_config
 from .interface import Controller
 from .recovery import RecoveringController, RecoveryConfig, load_recovery_config
 from .rti import RtiController
+from .startup import StartupConfig, StartupController, load_startup_config
 
 
 def build_controller(robot: str, mode: str = "compliant", params: BaseParams | None = None, *,
@@ -22,6 +24,7 @@ def build_controller(robot: str, mode: str = "compliant", params: BaseParams | N
                      nmpc: NmpcConfig | dict[str, Any] | None = None,
                      recovery: bool | RecoveryConfig | dict[str, Any] = True,
                      adaptation: bool | AdaptationConfig | dict[str, Any] = False,
+                     startup: bool | StartupConfig | dict[str, Any] | None = None,
                      swing_up_nodes: int | None = None) -> Controller:
     """A controller for ``robot`` / ``mode`` with model ``params`` (default: the shipped one).
 
@@ -30,10 +33,21 @@ def build_controller(robot: str, mode: str = "compliant", params: BaseParams | N
     recovery : False (bare RTI), True (the robot file's ``recovery:``), a config or overrides
     adaptation : False, True (the robot file's ``adaptation:`` section), a config or overrides
         (a dict enables it unless it says ``enabled: false``); needs recovery
+    startup : None (the robot file's ``startup:`` section decides; off for a bare RTI), False,
+        True, a config or overrides (a dict enables it unless it says ``enabled: false``); needs
+        recovery.  The
+        controller identifies the cell first, then this factory builds the rest for the
+        identified model with ``reference`` re-scaled to it (``dp_nmpc.startup``)
     """
     import dp_model
 
     params = params or dp_model.load_shipped()
+    st = _startup_config(robot, startup)
+    if st.enabled and recovery is False:
+        if startup is not None and startup is not False:
+            raise ValueError("startup identification needs recovery (it hands over to a braking controller)")
+    elif st.enabled:
+        return _startup(robot, mode, params, reference, nmpc, recovery, adaptation, st, swing_up_nodes)
     if reference is None:
         from dp_reference.reference_file import load_shipped_reference
 
@@ -56,6 +70,51 @@ def build_controller(robot: str, mode: str = "compliant", params: BaseParams | N
     from .adaptive import AdaptiveController
 
     return AdaptiveController(ctrl, ad, swing_up_nodes=swing_up_nodes)
+
+
+def _startup(robot: str, mode: str, params: BaseParams,
+             reference: tuple[np.ndarray, np.ndarray, float] | None,
+             nmpc: NmpcConfig | dict[str, Any] | None, recovery: bool | RecoveryConfig | dict[str, Any],
+             adaptation: bool | AdaptationConfig | dict[str, Any], st: StartupConfig,
+             swing_up_nodes: int | None) -> Controller:
+    from dp_reference.generate import append_hold
+    from dp_reference.rescale import scaled_reference, similarity_scales
+
+    if reference is None:
+        from dp_reference.reference_file import load_shipped_reference
+
+        ref = load_shipped_reference(robot, mode, params=params)
+        reference = (ref.X, ref.U, ref.dt)
+        swing_up_nodes = ref.swing_up_nodes if swing_up_nodes is None else swing_up_nodes
+    X, U, dt = reference
+    nodes = int(swing_up_nodes if swing_up_nodes is not None else U.shape[1])
+    base_cfg = nmpc if isinstance(nmpc, NmpcConfig) else load_config(robot, mode, **(nmpc or {}))
+
+    def make(identified: BaseParams, overrides: dict[str, float]) -> Controller:
+        import dataclasses
+
+        sigma, g = similarity_scales(identified, params)
+        Xs, Us = scaled_reference(X, U, nodes, dt, sigma, g)
+        bound = float(np.max(base_cfg.torque_upper()))
+        Xh, Uh = append_hold(Xs, np.clip(Us, -bound, bound), (X.shape[1] - 1 - nodes) * dt, dt)
+        return build_controller(robot, mode, identified, reference=(Xh, Uh, dt),
+                                nmpc=dataclasses.replace(base_cfg, **overrides), recovery=recovery,
+                                adaptation=adaptation, startup=False, swing_up_nodes=Us.shape[1])
+
+    rec = (recovery if isinstance(recovery, RecoveryConfig)
+           else load_recovery_config(robot, **({} if recovery is True else recovery)))
+    brake = RecoveringController(RtiController(params, X, U, dt, base_cfg), robot, rec).brake_command
+    return StartupController(make, params, robot, st, brake, base_cfg.control_period_s)
+
+
+def _startup_config(robot: str, startup: bool | StartupConfig | dict[str, Any] | None) -> StartupConfig:
+    if isinstance(startup, StartupConfig):
+        return startup
+    if startup is None:
+        return load_startup_config(robot)
+    if isinstance(startup, bool):
+        return load_startup_config(robot, enabled=startup)
+    return load_startup_config(robot, **{"enabled": True, **startup})
 
 
 def _adaptation_config(robot: str, adaptation: bool | AdaptationConfig | dict[str, Any]) -> AdaptationConfig:

@@ -33,13 +33,14 @@ class Mode(StrEnum):
     SWING_UP = "SWING_UP"
     HOLD = "HOLD"
     BRAKE = "BRAKE"
+    IDENTIFY = "IDENTIFY"      # exciting and identifying the cell before the first swing-up
 
     @property
     def code(self) -> int:
         return _MODE_CODES[self]
 
 
-_MODE_CODES = {Mode.SWING_UP: 0, Mode.HOLD: 1, Mode.BRAKE: 2}
+_MODE_CODES = {Mode.SWING_UP: 0, Mode.HOLD: 1, Mode.BRAKE: 2, Mode.IDENTIFY: 3}
 
 
 @dataclass(slots=True)

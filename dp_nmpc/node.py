@@ -109,6 +109,9 @@ class NmpcNodeConfig:
     recovery_overrides: str = setting("{}", "JSON object of RecoveryConfig fields")
     adaptation: bool = setting(False, "with recovery: online identification + re-planning")
     adaptation_overrides: str = setting("{}", "JSON object of AdaptationConfig fields")
+    startup: bool = setting(True, "with recovery: identify the cell before the first swing-up as "
+                            "the robot file's startup: section says (false = never)")
+    startup_overrides: str = setting("{}", "JSON object of StartupConfig fields (enables it)")
     torque_live_topic: str = setting("", "std_msgs/Bool topic: start the clock when torque is "
                                      "live; \"\" = off")
     realtime_priority: int = setting(0, "SCHED_FIFO priority of the executor thread (run_nodes); "
@@ -116,7 +119,7 @@ class NmpcNodeConfig:
 
     def __post_init__(self) -> None:
         check_settings(self)
-        for name in ("config_overrides", "recovery_overrides", "adaptation_overrides"):
+        for name in ("config_overrides", "recovery_overrides", "adaptation_overrides", "startup_overrides"):
             _json_object(getattr(self, name), name)
 
 
@@ -222,10 +225,12 @@ class NmpcNode(Node):
                 executor = "inline" if self.get_parameter("use_sim_time").value else "process"
                 adaptation = {"executor": executor, **json.loads(cfg.adaptation_overrides or "{}"),
                               "enabled": True}
+            st_over = json.loads(cfg.startup_overrides or "{}")
+            startup: bool | dict[str, Any] | None = (st_over or None) if cfg.startup else False
             ctrl = build_controller(cfg.robot, cfg.mode, self.params, reference=(X, U, dt),
                                     nmpc=self.nmpc_config,
                                     recovery=json.loads(cfg.recovery_overrides or "{}") if cfg.recovery
-                                    else False, adaptation=adaptation)
+                                    else False, adaptation=adaptation, startup=startup)
         except Exception as e:  # noqa: BLE001 - a bad reference must not kill the node
             self._refuse(f"controller construction failed: {type(e).__name__}: {e}")
             return

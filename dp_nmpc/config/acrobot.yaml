@@ -17,8 +17,10 @@ recovery:
   track_vel_tol_rad_s: 25.0
   # A falling hold on cell 204 whips the elbow towards the platform's 50 rad/s (decision 0007).
   velocity_guard_rad_s: 35.0
-  # The brake counter-pumps the elbow against the shoulder's swing (decision 0005).
+  # The brake counter-pumps the elbow against the shoulder's swing; a soft elbow PD keeps it
+  # from a limit cycle under loop delay and on low friction (decision 0005).
   counter_pump_amplitude_rad: 1.0
+  counter_pump_kp_nm_rad: 0.015
   # Full torque against an elbow whip beyond this (decision 0008).
   full_brake_above_rad_s: 25.0
   # Restart from near hanging at rest; the RTI absorbs the offset (decision 0009).
@@ -33,3 +35,10 @@ recovery:
 # Online identification and re-planning (dp_nmpc/adaptive.py): every setting at the default of
 # dp_nmpc.commissioning.AdaptationConfig (decision 0012); an `adaptation:` section would hold only
 # overrides. Whether it runs is chosen where the controller is built (--adapt).
+# Identification before the first swing-up (dp_nmpc/startup.py, StartupConfig): excite, fit by
+# inverse-dynamics least squares, re-scale the reference to the fit (decision 0022).
+startup:
+  enabled: true
+  # Swing of the driven joint the excitation's amplitude adapts to: a fit within about 1 %
+  # without reaching the excitation's 25 rad/s guard (decision 0022).
+  target_rad: 0.9

@@ -22,3 +22,10 @@ recovery:
 # Online identification and re-planning (dp_nmpc/adaptive.py): every setting at the default of
 # dp_nmpc.commissioning.AdaptationConfig (decision 0012); an `adaptation:` section would hold only
 # overrides. Whether it runs is chosen where the controller is built (--adapt).
+# Identification before the first swing-up (dp_nmpc/startup.py, StartupConfig): excite, fit by
+# inverse-dynamics least squares, re-scale the reference to the fit (decision 0022).
+startup:
+  enabled: true
+  # Swing of the driven joint the excitation's amplitude adapts to: a fit within about 1 %
+  # without reaching the excitation's 25 rad/s guard (decision 0022).
+  target_rad: 0.45

@@ -1,0 +1,283 @@
+"""Identify the cell before the first swing-up: excite, fit, re-scale, then swing up (no rclpy).
+
+``StartupController`` wraps the product controller by composition, as a user commissioning an
+unknown cell would:
+
+1. ``IDENTIFY`` (excitation): an open-loop two-sine torque at the prior model's two hanging
+   modes on the driven joint, ramped in and out; its amplitude follows the driven joint's swing
+   slowly (towards ``target_rad``), so a stiff cell gets more torque and a loose one less.  No
+   per-sample feedback: a command that reacts to the motion correlates with the torque noise
+   that caused it and biases the fit (measured: a PD excitation gave 15-20 % low parameters
+   under 5 mN m of torque noise).  The passive torque is exactly 0.
+2. The record (measured positions, commands) is fitted by inverse-dynamics least squares
+   (``dp_sysid.quick_fit``) with a prior around the current model; the fit is adopted if it
+   explains the record clearly better than the prior (``min_improvement``: torque noise alone
+   makes the prior look wrong too, and biases the fit) and stays physical.  In lock-step simulation the
+   result is taken into use after the *modelled* compute time ``fit_compute_s`` (measured CPU
+   recorded beside it; docs/decisions/0022-startup-identification.md); meanwhile the driven
+   joint brakes.
+3. The inner controller is rebuilt by the factory (``make``) with the identified model and the
+   shipped reference re-timed and re-scaled by the similarity transform to it
+   (``dp_reference.rescale.scaled_reference``); it brakes to rest and swings up as always.
+   ``adopted_params`` of that update hands the model to the estimator.
+
+Why: with the model's own parameters the shipped swing-up succeeds on single base-parameter
+errors of 10 % it otherwise fails on (measured in the decision record).  ``reset`` keeps the
+identification (it is the cell's); ``forget`` starts over.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from dp_model import BaseParams
+from dp_model.robots import MAIN_TORQUE_LIMIT_NM, get_robot
+from dp_model.settings import check_settings, from_mapping, setting
+
+from .config import check_fields
+from .interface import Controller, ControllerBase, Diagnostics, Mode, RunRecord, Status
+
+
+@dataclass(frozen=True)
+class StartupConfig:
+    """Excitation and fit before the first swing-up (SI units: s, rad, N m)."""
+
+    enabled: bool = setting(False, "identify the cell before the first swing-up (set where the "
+                            "controller is built or in the robot file)")
+    excitation_s: float = setting(2.0, "length of the excitation", unit="s", min=0.0, min_exclusive=True)
+    ramp_s: float = setting(0.3, "target amplitude ramped in and out over this", unit="s", min=0.0)
+    amplitude_nm: float = setting(0.015, "initial torque amplitude of each of the two sines",
+                                  unit="N m", min=0.0, min_exclusive=True)
+    target_rad: float = setting(0.6, "driven-joint swing the amplitude adapts towards", unit="rad",
+                                min=0.0, min_exclusive=True)
+    adapt_rate_1_s: float = setting(1.5, "amplitude adaptation: d ln(A)/dt = rate (1 - swing / target)",
+                                    unit="1/s", min=0.0)
+    swing_decay_s: float = setting(0.5, "time constant of the swing's peak follower", unit="s", min=0.0,
+                                   min_exclusive=True)
+    torque_limit_nm: float = setting(0.06, "excitation torque bound (sum of the two sines)", unit="N m",
+                                     min=0.0, max=MAIN_TORQUE_LIMIT_NM)
+    velocity_guard_rad_s: float = setting(25.0, "excitation ends early beyond this |dq|", unit="rad/s",
+                                          min=0.0)
+    window: int = setting(21, "Savitzky-Golay window of the fit (odd, samples)", min=7)
+    band_hz: float = setting(12.0, "the fit's equations low-passed to this (0 = off)", unit="Hz", min=0.0)
+    moving_rad_s: float = setting(0.3, "a joint's equation uses only samples faster than this",
+                                  unit="rad/s", min=0.0)
+    prior_rel_sd_inertia: float = setting(0.3, "prior relative SD of P1..P6", min=0.0,
+                                          min_exclusive=True)
+    prior_rel_sd_friction: float = setting(1.0, "prior relative SD of b1, b2, cf1, cf2", min=0.0,
+                                           min_exclusive=True)
+    max_change: float = setting(0.5, "a fit moving any P beyond this fraction is rejected", min=0.0)
+    min_improvement: float = setting(0.1, "adopt only if the fit's RMS torque residual is below this x "
+                                     "the prior's (noise alone improves it less; decision 0022)",
+                                     min=0.0)
+    compensate_latency: bool = setting(False, "the rebuilt NMPC compensates the identified loop delay "
+                                       "(off: delay and torque lag are confounded; decision 0022)")
+    max_compensation_s: float = setting(0.0125, "the most delay compensated (decision 0022)", unit="s",
+                                        min=0.0)
+    fit_compute_s: float = setting(0.1, "modelled compute time of fit and rebuild (lock-step "
+                                   "simulation; docs/decisions/0022-startup-identification.md)",
+                                   unit="s", min=0.0)
+
+    def __post_init__(self) -> None:
+        check_settings(self)
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("int", "float") and not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"StartupConfig.{f.name} must be a finite number, got {v!r}")
+        if self.window % 2 == 0:
+            raise ValueError(f"StartupConfig.window must be odd, got {self.window}")
+        if 2 * self.ramp_s > self.excitation_s:
+            raise ValueError(f"StartupConfig.ramp_s ({self.ramp_s}) must be at most half of "
+                             f"excitation_s ({self.excitation_s})")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> StartupConfig:
+        check_fields(cls, values, "StartupConfig: unknown field(s)")
+        return from_mapping(cls, values)
+
+
+def load_startup_config(robot: str, path: str | None = None, **overrides: Any) -> StartupConfig:
+    """The ``startup:`` section of ``dp_nmpc/config/{robot}.yaml`` (or ``path``), then overrides."""
+    from .config import load_section
+
+    return load_section(robot, "startup", StartupConfig.from_dict, path, **overrides)
+
+
+def hanging_modes_hz(params: BaseParams) -> tuple[float, float]:
+    """The two small-oscillation frequencies about hanging at rest, Hz (friction-free)."""
+    m = params.mass_matrix(0.0)
+    k = np.array([[params.P4 + params.P5, params.P5], [params.P5, params.P5]])
+    w = np.sqrt(np.sort(np.real(np.linalg.eigvals(np.linalg.solve(m, k)))))
+    return float(w[0] / (2 * math.pi)), float(w[1] / (2 * math.pi))
+
+
+#: make(params, nmpc_overrides) -> the product controller for that model.
+MakeController = Callable[[BaseParams, dict[str, float]], Controller]
+
+
+class StartupController(ControllerBase):
+    """Excite, identify, rebuild, then delegate (see the module docstring)."""
+
+    def __init__(self, make: MakeController, params: BaseParams, robot: str, config: StartupConfig,
+                 brake: Callable[[np.ndarray], np.ndarray], period_s: float) -> None:
+        self._make = make
+        self.prior = params
+        self.robot = get_robot(robot)
+        self.config = config
+        self._brake = brake
+        self._period = period_s
+        self._f = hanging_modes_hz(params)
+        self.inner: Controller | None = None
+        self.identification: dict[str, Any] | None = None
+        self.forget()
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def hold_start(self) -> int:
+        return self.inner.hold_start if self.inner is not None else 0
+
+    def forget(self) -> None:
+        """Drop the identification: the next update starts a new excitation."""
+        if self.inner is not None:
+            self.inner.close()
+        self.inner = None
+        self.identification = None
+        self._t0: float | None = None
+        self._ready_at: float | None = None
+        self._pending: tuple[BaseParams, dict[str, float]] | None = None
+        self._log_t: list[float] = []
+        self._log_q: list[np.ndarray] = []
+        self._log_u: list[np.ndarray] = []
+        self._delegating = False
+        self._amp = self.config.amplitude_nm
+        self._swing = 0.0
+        self._tau_last: float | None = None
+
+    def reset(self) -> None:
+        """Back to the state before the first update; an identification is kept (it is the cell's)."""
+        if self.inner is not None:
+            self.inner.reset()
+        else:
+            self.forget()
+
+    # ------------------------------------------------------------------ phases
+
+    def _excite(self, tau: float, x: np.ndarray) -> np.ndarray:
+        """The excitation command at excitation time ``tau`` (updates the amplitude)."""
+        c = self.config
+        a = self.robot.active
+        dt = 0.0 if self._tau_last is None else max(tau - self._tau_last, 0.0)
+        self._tau_last = tau
+        self._swing = max(abs(float(x[a])), self._swing * math.exp(-dt / c.swing_decay_s))
+        if tau > c.ramp_s:             # the ramp-in is not a sign of a stiff cell
+            self._amp *= math.exp(c.adapt_rate_1_s * dt * (1.0 - self._swing / c.target_rad))
+        self._amp = min(self._amp, c.torque_limit_nm / 2.0)
+        ramp = 1.0 if c.ramp_s <= 0 else min(1.0, tau / c.ramp_s, max(0.0, (c.excitation_s - tau) / c.ramp_s))
+        w1, w2 = 2 * math.pi * self._f[0], 2 * math.pi * self._f[1]
+        u = np.zeros(2)
+        u[a] = self._amp * ramp * (math.sin(w1 * tau) + math.sin(w2 * tau + 1.0))
+        return u
+
+    def _fit(self, t: float) -> Diagnostics:
+        from dp_sysid.quick_fit import fit_inverse_dynamics
+
+        c = self.config
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        rec: dict[str, Any] = {"kind": "startup", "t": float(t), "samples": len(self._log_t),
+                               "excitation_hz": list(self._f), "amplitude_nm": self._amp}
+        params, overrides = self.prior, {}
+        try:
+            rel = {**{f"P{i}": c.prior_rel_sd_inertia for i in range(1, 7)},
+                   **{n: c.prior_rel_sd_friction for n in ("b1", "b2", "cf1", "cf2")}}
+            fit = fit_inverse_dynamics(np.array(self._log_t), np.array(self._log_q), np.array(self._log_u),
+                                       self.prior, prior_rel_sd=rel, window=c.window,
+                                       moving_rad_s=c.moving_rad_s, band_hz=c.band_hz)
+            v, v0 = fit.params.values(), self.prior.values()
+            change = max(abs(v[f"P{i}"] / v0[f"P{i}"] - 1.0) for i in range(1, 7))
+            rec.update({"params": v, "latency_samples": fit.latency_samples, "residual_nm": fit.residual_nm,
+                        "residual_prior_nm": fit.residual_prior_nm, "equations": list(fit.samples),
+                        "max_inertia_gravity_change": change})
+            if change > c.max_change:
+                rec["reason"] = f"rejected: a base parameter moved {change:.0%} (limit {c.max_change:.0%})"
+            elif not fit.residual_nm < c.min_improvement * fit.residual_prior_nm:
+                rec["reason"] = (f"kept the prior: residual {fit.residual_nm:.3g} N m vs the prior's "
+                                 f"{fit.residual_prior_nm:.3g} N m (adopt below {c.min_improvement:g} x)")
+            else:
+                params = fit.params
+                rec["adopt"] = True
+            # The loop delay is identified even where the parameters are not (noise); at most
+            # ``max_compensation_s`` of it is predicted away when asked to.
+            steps = min(max(1, round(fit.latency_samples - 0.5)),
+                        max(1, round(c.max_compensation_s / self._period)))
+            rec["delay_samples"] = fit.delay_samples
+            if c.compensate_latency:
+                overrides["latency_compensation_s"] = steps * self._period
+                rec["latency_compensation_s"] = overrides["latency_compensation_s"]
+        except ValueError as e:
+            rec["reason"] = f"fit failed: {e}"
+        rec.setdefault("adopt", False)
+        rec.update({"cpu_s": time.process_time() - cpu0, "wall_s": time.perf_counter() - wall0,
+                    "compute_s": c.fit_compute_s})
+        self.identification = rec
+        self._pending = (params, overrides)
+        self._ready_at = t + c.fit_compute_s
+        return Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
+
+    # ------------------------------------------------------------------ the loop
+
+    def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if self.inner is not None:
+            self._delegating = True
+            return self.inner.feedback(t, x)
+        self._delegating = False
+        if x.shape != (4,) or not np.isfinite(x).all():
+            return np.zeros(2), Diagnostics(Status.NAN_STATE, Mode.IDENTIFY, qp_iterations=0)
+        if self._t0 is None:
+            self._t0 = t
+        tau = t - self._t0
+        if self._ready_at is None:
+            vmax = float(np.max(np.abs(x[2:])))
+            if tau < self.config.excitation_s and vmax <= self.config.velocity_guard_rad_s:
+                u = self._excite(tau, x)
+                self._log_t.append(float(t))
+                self._log_q.append(x[:2].copy())
+                self._log_u.append(u)
+                return u, Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
+            d = self._fit(t)
+            return self._brake(x), d
+        if t < self._ready_at - 1e-12:
+            return self._brake(x), Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
+        assert self._pending is not None
+        params, overrides = self._pending
+        self.inner = self._make(params, overrides)
+        self._log_t, self._log_q, self._log_u = [], [], []
+        self._delegating = True
+        u, d = self.inner.feedback(t, x)
+        d.adopted_params = params.values()
+        d.adaptation = self.identification
+        return u, d
+
+    def prepare(self) -> None:
+        if self._delegating and self.inner is not None:
+            self.inner.prepare()
+
+    def close(self) -> None:
+        if self.inner is not None:
+            self.inner.close()
+
+    def record(self) -> RunRecord:
+        r = self.inner.record() if self.inner is not None else RunRecord()
+        if self.identification is not None:
+            r.adaptations = [self.identification, *r.adaptations]
+        return r
+
+
+__all__ = ["StartupConfig", "StartupController", "hanging_modes_hz", "load_startup_config"]

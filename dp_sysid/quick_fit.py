@@ -1,0 +1,207 @@
+"""Quick identification from a short excitation: inverse-dynamics least squares (no rclpy).
+
+The base-parameter model is linear in its 12 parameters given (q, dq, ddq):
+``Y(q, dq, ddq) theta = tau`` (both joint equations; the passive joint's torque is 0).  The
+excitation's measured positions are differentiated with a zero-phase Savitzky-Golay filter, so
+the fit uses neither the hardware velocity (its noise and lag) nor the estimator; the command is
+smoothed by the same filter and shifted by each candidate loop delay (fractional: a held
+command acts half a sample late on average) and the delay with the lowest residual wins.
+A Gaussian prior around the current model (relative standard deviations per parameter) keeps
+the directions the excitation does not see (P2 near q2 = 0, friction of a joint that never
+moves) where they were; samples of a joint slower than ``moving_rad_s`` are left out of its
+equation, since the smoothed Coulomb term cannot represent sticking.  It takes tens of ms,
+which is what makes an identification before the first swing-up affordable
+(``dp_nmpc.startup``); the spec's simulation-error fit (``dp_sysid.fit``) stays the offline
+identification.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from dp_model import BaseParams
+from dp_model.params import EPS_RAD_S, PARAM_NAMES, V0_RAD_S
+
+#: Prior relative standard deviations: inertia and gravity terms, friction, sqrt-drag.
+DEFAULT_PRIOR_REL_SD = {**{f"P{i}": 0.3 for i in range(1, 7)},
+                        "b1": 1.0, "b2": 1.0, "cf1": 1.0, "cf2": 1.0, "d1": 0.01, "d2": 0.01}
+
+
+@dataclass(frozen=True)
+class QuickFit:
+    """Result of ``fit_inverse_dynamics``."""
+
+    params: BaseParams
+    latency_samples: float        # sample -> torque delay that fitted best, samples (1.5: the
+                                  # answer acts from the next sample, held; half a sample late on average)
+    delay_samples: int            # its measurement-delay part (whole samples)
+    residual_nm: float            # RMS torque residual of the fit, N m
+    residual_prior_nm: float      # the same for the prior model at that delay, N m
+    samples: tuple[int, int]      # equations used per joint (moving samples)
+    cpu_s: float
+
+
+def regressor(q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Y1, Y2), each (n, 12): the joint equations' rows in ``PARAM_NAMES`` order
+    (M(q) ddq + h + G + friction = tau of ``dp_model.xdot_expr``)."""
+    q1, q2 = q[:, 0], q[:, 1]
+    d1, d2 = dq[:, 0], dq[:, 1]
+    a1, a2 = ddq[:, 0], ddq[:, 1]
+    c2, s2, s12 = np.cos(q2), np.sin(q2), np.sin(q1 + q2)
+    z = np.zeros_like(q1)
+
+    def fr(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return d, np.tanh(d / EPS_RAD_S), d * np.sqrt(d**2 + V0_RAD_S**2)
+
+    v1, c1, e1 = fr(d1)
+    v2, cc2, e2 = fr(d2)
+    y1 = np.stack([a1, 2 * c2 * a1 + c2 * a2 - s2 * (2 * d1 * d2 + d2**2), a2, np.sin(q1), s12, z,
+                   v1, z, c1, z, e1, z], axis=1)
+    y2 = np.stack([z, c2 * a1 + s2 * d1**2, a1, z, s12, a2, z, v2, z, cc2, z, e2], axis=1)
+    return y1, y2
+
+
+def _delayed(u: np.ndarray, lat: float) -> np.ndarray:
+    k = int(math.floor(lat))
+    f = lat - k
+
+    def shift(m: int) -> np.ndarray:
+        return u if m == 0 else np.vstack([np.zeros((m, u.shape[1])), u[: len(u) - m]])
+
+    return (1.0 - f) * shift(k) + f * shift(k + 1)
+
+
+@dataclass
+class _Equations:
+    """The record on a uniform grid for one measurement delay: filtered signals and masks."""
+
+    dt: float
+    y1: np.ndarray
+    y2: np.ndarray
+    u: np.ndarray
+    dq: np.ndarray
+    use: np.ndarray               # (n, 2) rows of each joint's equation to use
+
+
+def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: int,
+               moving_rad_s: float) -> _Equations:
+    """Positions of sample k re-stamped to the time of sample k - ``delay`` (a delay counted in
+    samples spans more time across a long step), put on a uniform grid of the median step
+    (real sample steps jitter: 2.5 to 50 ms on the CloudPendulum); the command answering sample
+    k acts from sample k + 1 on, whatever the step between them."""
+    from scipy.interpolate import CubicSpline
+    from scipy.signal import savgol_filter
+
+    ts, qd = t[: len(t) - delay], q[delay:]
+    dt = float(np.median(np.diff(t)))
+    tu = ts[0] + dt * np.arange(int(math.floor((ts[-1] - ts[0]) / dt + 1e-9)) + 1)
+    qu = CubicSpline(ts, qd, axis=0)(tu)      # linear interpolation would put kinks into ddq
+    held = np.vstack([np.zeros((1, 2)), u[:-1]])
+    uu = held[np.clip(np.searchsorted(t, tu, side="right") - 1, 0, len(t) - 1)]
+    # Equations next to a long step are left out: what the record says there is least certain.
+    clean = np.ones(len(tu), dtype=bool)
+    for k in np.flatnonzero(np.diff(t) > 1.5 * dt):
+        clean &= ~((tu > t[k] - (window // 2 + 2) * dt) & (tu < t[k + 1] + (window // 2 + 2) * dt))
+    qs = savgol_filter(qu, window, 4, axis=0)
+    dq = savgol_filter(qu, window, 4, deriv=1, delta=dt, axis=0)
+    ddq = savgol_filter(qu, window, 4, deriv=2, delta=dt, axis=0)
+    y1, y2 = regressor(qs, dq, ddq)
+    use = (np.abs(dq) > moving_rad_s) & clean[:, None]
+    use[:window] = use[len(tu) - window:] = False      # the filter's edge samples are biased
+    return _Equations(dt, y1, y2, savgol_filter(uu, window, 4, axis=0), dq, use)
+
+
+def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, prior: BaseParams, *,
+                         prior_rel_sd: dict[str, float] | None = None,
+                         delays: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 8),
+                         lags: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 3.0),
+                         window: int = 21, moving_rad_s: float = 0.3, sigma_tau_nm: float = 2e-3,
+                         band_hz: float = 12.0, delay_gain: float = 0.8) -> QuickFit:
+    """Fit the 12 base parameters to one excitation record.
+
+    t_s (n,) sample times (any spacing), q_rad (n, 2) measured positions (wrapped or not), u_nm
+    (n, 2) the command answering each sample.  The loop delay searched: a measurement delay of
+    ``delays`` whole samples, and a torque lag of ``lags`` grid steps beyond the held command's
+    half step (``latency_samples`` = 1.5 + delay + lag); the least delay and lag are kept unless
+    another explains the record with an RMS residual below ``delay_gain`` x theirs.  On an even
+    grid both are a shift and only their sum is identified.  ``band_hz`` > 0: every regressor
+    column and the torque are then low-passed to that band by the same zero-phase filter (the
+    equation stays exact, being linear in the parameters; noise outside the excitation's band
+    leaves it).  Raises ``ValueError`` naming the field on bad input.
+    """
+    t = np.asarray(t_s, dtype=float)
+    q = np.unwrap(np.asarray(q_rad, dtype=float), axis=0)
+    u = np.asarray(u_nm, dtype=float)
+    if t.ndim != 1 or q.shape != (len(t), 2) or u.shape != (len(t), 2):
+        raise ValueError(f"quick fit: t_s (n,), q_rad (n, 2) and u_nm (n, 2) expected, got "
+                         f"{t.shape}, {q.shape}, {u.shape}")
+    for name, a in (("t_s", t), ("q_rad", q), ("u_nm", u)):
+        if not np.isfinite(a).all():
+            raise ValueError(f"quick fit: {name} holds NaN or inf")
+    if np.any(np.diff(t) <= 0.0):
+        raise ValueError("quick fit: t_s must increase strictly")
+    if window % 2 == 0 or window < 7:
+        raise ValueError(f"quick fit: window must be odd and >= 7, got {window}")
+    if len(t) < 3 * window + max(delays):
+        raise ValueError(f"quick fit: {len(t)} samples, at least {3 * window + max(delays)} needed")
+    cpu0 = time.process_time()
+    sd_rel = {**DEFAULT_PRIOR_REL_SD, **(prior_rel_sd or {})}
+    th0 = prior.to_vector()
+    sd = np.maximum(np.abs(th0) * np.array([sd_rel[n] for n in PARAM_NAMES]), 1e-12)
+
+    def rows(e: _Equations, y1: np.ndarray, y2: np.ndarray, ud: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m1, m2 = e.use[:, 0], e.use[:, 1]
+        return np.vstack([y1[m1], y2[m2]]), np.concatenate([ud[m1, 0], ud[m2, 1]])
+
+    def solve(y: np.ndarray, tau: np.ndarray, sigma: float) -> np.ndarray:
+        a = np.vstack([y / sigma, np.diag(1.0 / sd)])
+        return np.linalg.lstsq(a, np.concatenate([tau / sigma, th0 / sd]), rcond=None)[0]
+
+    def rms(y: np.ndarray, tau: np.ndarray, th: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((y @ th - tau) ** 2))) if len(tau) else math.inf
+
+    # The delay: on the unfiltered equations, whose timing is sharpest.
+    best: tuple[float, int, float, _Equations] | None = None
+    for m in delays:
+        e = _equations(t, q, u, int(m), window, moving_rad_s)
+        for lag in lags:
+            y, tau = rows(e, e.y1, e.y2, _delayed(e.u, 0.5 + lag))
+            r = rms(y, tau, solve(y, tau, sigma_tau_nm))
+            if best is None or r < best[0]:
+                best = (r, int(m), float(lag), e)
+    assert best is not None
+    r_best, m, lag, e = best
+    m0 = min(delays, key=abs)
+    e0 = e if m == m0 else _equations(t, q, u, int(m0), window, moving_rad_s)
+    y, tau = rows(e0, e0.y1, e0.y2, _delayed(e0.u, 0.5 + min(lags)))
+    if not r_best < delay_gain * rms(y, tau, solve(y, tau, sigma_tau_nm)):
+        # Noise shifts the best delay at random: a delay must explain clearly more than none.
+        m, lag, e = int(m0), float(min(lags)), e0
+    y1, y2, ud = e.y1, e.y2, _delayed(e.u, 0.5 + lag)
+    corr = 1.0
+    if band_hz > 0.0:
+        from scipy.signal import butter, filtfilt
+
+        if not band_hz < 0.5 / e.dt:
+            raise ValueError(f"quick fit: band_hz {band_hz} must be below half the sample rate")
+        bb, aa = butter(4, 2.0 * band_hz * e.dt)
+        y1, y2, ud = (filtfilt(bb, aa, a, axis=0) for a in (y1, y2, ud))
+        corr = 0.5 / (band_hz * e.dt)        # grid samples per independent one after the filter
+    y, tau = rows(e, y1, y2, ud)
+    th = solve(y, tau, sigma_tau_nm)
+    # Weigh the data by what they leave unexplained (torque noise, unmodelled effects), counted
+    # per independent sample, so that noisy data move the prior less.
+    sigma = max(sigma_tau_nm, rms(y, tau, th) * math.sqrt(corr))
+    th = solve(y, tau, sigma)
+    r, r0 = rms(y, tau, th), rms(y, tau, th0)
+    # A fitted parameter must stay physical; the prior's value where the data push it below zero.
+    th = np.where(th > 0.0, th, np.maximum(th0, 0.0))
+    return QuickFit(BaseParams.from_vector(th), 1.5 + m + lag, m, r, r0,
+                    (int(e.use[:, 0].sum()), int(e.use[:, 1].sum())), time.process_time() - cpu0)
+
+
+__all__ = ["DEFAULT_PRIOR_REL_SD", "QuickFit", "fit_inverse_dynamics", "regressor"]

@@ -1,0 +1,152 @@
+"""Identification before the first swing-up: the quick fit and the startup controller."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import dp_model
+from dp_model.params import PARAM_NAMES
+from dp_nmpc.interface import Mode
+from dp_nmpc.startup import StartupConfig, hanging_modes_hz
+from dp_sysid.quick_fit import fit_inverse_dynamics, regressor
+
+
+@pytest.mark.unit
+def test_regressor_times_parameters_is_the_models_torque() -> None:
+    """Y(q, dq, ddq) theta = tau where ddq is dp_model's forward dynamics for that tau."""
+    rng = np.random.default_rng(3)
+    p = dp_model.load_shipped().scaled(P1=1.1, P5=0.9, cf2=2.0)
+    x = np.column_stack([rng.uniform(-3, 3, (50, 2)), rng.uniform(-8, 8, (50, 2))])
+    tau = rng.uniform(-0.1, 0.1, (50, 2))
+    ddq = np.array([np.asarray(dp_model.xdot(xi, ti, p)).reshape(-1)[2:]
+                    for xi, ti in zip(x, tau, strict=True)])
+    y1, y2 = regressor(x[:, :2], x[:, 2:], ddq)
+    th = p.to_vector()
+    np.testing.assert_allclose(y1 @ th, tau[:, 0], atol=1e-12)
+    np.testing.assert_allclose(y2 @ th, tau[:, 1], atol=1e-12)
+
+
+@pytest.mark.unit
+def test_hanging_modes_agree_with_the_linearised_dynamics() -> None:
+    p = dp_model.load_shipped()
+    f = p.scaled(**{n: 0.0 for n in ("b1", "b2", "cf1", "cf2", "d1", "d2")})   # friction-free
+    h = 1e-6
+    a = np.zeros((4, 4))
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = h
+        a[:, j] = (np.asarray(dp_model.xdot(e, np.zeros(2), f)).reshape(-1)
+                   - np.asarray(dp_model.xdot(-e, np.zeros(2), f)).reshape(-1)) / (2 * h)
+    w = np.sort(np.abs(np.linalg.eigvals(a).imag))[::2] / (2 * math.pi)
+    np.testing.assert_allclose(hanging_modes_hz(p), w, rtol=1e-6)
+
+
+def _excited(p: dp_model.BaseParams, active: int, seconds: float = 2.0) -> tuple[np.ndarray, ...]:
+    """An exact RK4 record of a two-sine torque on the ``active`` joint (command acts one sample late)."""
+    dt = 0.0025
+    n = int(seconds / dt)
+    t = dt * np.arange(n)
+    u = np.zeros((n, 2))
+    u[:, active] = 0.02 * (np.sin(2 * math.pi * 1.7 * t) + np.sin(2 * math.pi * 2.9 * t + 1.0))
+    applied = np.vstack([np.zeros((1, 2)), u[:-1]])
+    x = dp_model.rollout(np.zeros(4), applied, dt, p, substeps=5)
+    return t, x[:-1, :2], u
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("robot_active", [0, 1])
+def test_quick_fit_recovers_a_perturbed_cell(robot_active: int) -> None:
+    prior = dp_model.load_shipped()
+    true = prior.scaled(P1=0.9, P4=1.1, P5=0.92, P6=1.08)
+    t, q, u = _excited(true, robot_active)
+    fit = fit_inverse_dynamics(t, q, u, prior)
+    got, want = fit.params.to_vector(), true.to_vector()
+    for i, name in enumerate(PARAM_NAMES[:6]):
+        # P2 (the cos q2 coupling) is seen only through the elbow's swing: weakly near hanging.
+        # The others within 3 %: the regressor is computed from smoothed positions (nonlinear in
+        # them), which biases even a noise-free record by up to about 2.5 %.
+        assert got[i] == pytest.approx(want[i], rel=0.1 if name == "P2" else 0.03), name
+    assert fit.latency_samples == pytest.approx(1.5)     # held one sample, then half a sample on average
+    assert fit.residual_nm < 0.2 * fit.residual_prior_nm
+
+
+@pytest.mark.unit
+def test_quick_fit_finds_a_measurement_delay_in_whole_samples() -> None:
+    """Positions 4 samples old at their stamp: about 4 samples more loop delay, and the fit as
+    without it (on an even grid a measurement delay and a torque lag are both a shift, and a
+    slow excitation resolves their sum to about a sample)."""
+    prior = dp_model.load_shipped()
+    true = prior.scaled(P5=0.9)
+    t, q, u = _excited(true, 0)
+    late = np.vstack([np.repeat(q[:1], 4, axis=0), q[:-4]])
+    fit = fit_inverse_dynamics(t, late, u, prior)
+    assert abs(fit.latency_samples - 5.5) <= 1.0
+    assert fit.params.P5 == pytest.approx(true.P5, rel=0.02)
+
+
+@pytest.mark.unit
+def test_quick_fit_keeps_no_delay_when_none_explains_more() -> None:
+    """Pure torque noise on the record (no delay): the least delay is kept."""
+    prior = dp_model.load_shipped()
+    t, q, u = _excited(prior, 1)
+    noisy = u + np.random.default_rng(0).normal(0.0, 0.01, u.shape) * (np.arange(2) == 1)
+    assert fit_inverse_dynamics(t, q, noisy, prior).latency_samples == pytest.approx(1.5)
+
+
+@pytest.mark.unit
+def test_quick_fit_rejects_bad_input_naming_the_field() -> None:
+    prior = dp_model.load_shipped()
+    t, q, u = _excited(prior, 1, 0.5)
+    q = q.copy()
+    q[10, 0] = np.nan
+    with pytest.raises(ValueError, match="q_rad"):
+        fit_inverse_dynamics(t, q, u, prior)
+    with pytest.raises(ValueError, match="u_nm"):
+        fit_inverse_dynamics(t, q[:, :1] * 0, u, prior)
+    with pytest.raises(ValueError, match="samples"):
+        fit_inverse_dynamics(t[:30], np.zeros((30, 2)), u[:30], prior)
+    with pytest.raises(ValueError, match="t_s must increase"):
+        fit_inverse_dynamics(t[::-1], np.zeros_like(u), u, prior)
+
+
+@pytest.mark.unit
+def test_startup_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="unknown"):
+        StartupConfig.from_dict({"amplitude": 0.3})
+    with pytest.raises(ValueError, match="odd"):
+        StartupConfig(window=20)
+    with pytest.raises(ValueError, match="ramp_s"):
+        StartupConfig(excitation_s=0.5, ramp_s=0.3)
+    with pytest.raises(ValueError):
+        StartupConfig(torque_limit_nm=0.2)
+
+
+@pytest.mark.closed_loop
+def test_startup_identifies_a_cell_the_nominal_controller_fails_on() -> None:
+    """Acrobot on a cell with P1 x 0.9: identify, re-scale, swing up; passive torque exactly 0."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    cell = nominal.scaled(P1=0.9)
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="acrobot", seed=1), cell)
+    ctrl = build_controller("acrobot", "compliant", nominal, startup=True)
+    log = run_closed_loop(plant, ctrl, 10.0, VelocityEstimator(EstimatorConfig()))
+    rec = ctrl.record()
+    ident = rec.adaptations[0]
+    assert ident["kind"] == "startup" and ident["adopt"]
+    assert ident["params"]["P1"] == pytest.approx(cell.P1, rel=0.03)
+    n_id = int(round(ident["t"] / 0.0025))
+    assert ident["samples"] == n_id and (log.mode[:n_id] == Mode.IDENTIFY.code).all()
+    assert np.all(log.u[:, 0] == 0.0) and np.abs(log.u[:, 1]).max() <= 0.13
+    e1, e2 = log.final_error()
+    assert log.exception is None and e1 < 0.1 and e2 < 0.1
+    assert np.abs(log.x_true[-1, 2:]).max() < 0.5
+    # A reset keeps the identification: the next run swings up without exciting again.
+    ctrl.reset()
+    assert ctrl.identification is ident and ctrl.inner is not None
