@@ -45,6 +45,7 @@ PROTOCOL_DIR = Path(__file__).resolve().parent / "protocols"
 REPO_ROOT = Path(__file__).resolve().parents[1]
 UPRIGHT_TOL_RAD = 0.2
 RECOVERED_HOLD_S = 1.0
+FIRST_WINDOW_S = 60.0         # the report's first-minute uptime per cell
 CELLS = (201, 202, 203, 204)
 _INERTIA = ("P1", "P2", "P3", "P6")
 _GRAVITY = ("P4", "P5")
@@ -209,6 +210,7 @@ class TrialSpec:
     cell_spec: dict[str, Any] = field(default_factory=dict)
     recovery: dict[str, Any] = field(default_factory=dict)
     adaptation: dict[str, Any] = field(default_factory=dict)
+    startup: bool = True            # identify the cell first as the robot file says (dp_nmpc/startup.py)
 
     @property
     def name(self) -> str:
@@ -250,7 +252,7 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
                           disturbances=json.dumps(dist), **(spec.cell_spec.get("plant") or {}))
     plant = SimPlant(pcfg, plant_params)
     ctrl = build_controller(spec.robot, "compliant", dp_model.load_shipped(), recovery=spec.recovery,
-                            adaptation=spec.adaptation)
+                            adaptation=spec.adaptation, startup=None if spec.startup else False)
     tap = _Progress(ctrl, progress)
     try:
         log = run_closed_loop(plant, tap, spec.duration_s, VelocityEstimator(EstimatorConfig()))
@@ -263,6 +265,7 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
     end_s = float(log.t[-1] + pcfg.period_s) if len(log.t) else 0.0
     up = upright_mask(log.q_meas)
     score = uptime_s(log.t, log.q_meas, pcfg.period_s)
+    early = log.t < FIRST_WINDOW_S
     rec = recovery_times(log.t, up, plant.events, end_s)
     exc = plant.exception_info
     base = Path(spec.out_dir) / "trials" / spec.name
@@ -274,6 +277,7 @@ def run_trial(spec: TrialSpec, progress: Any = None) -> dict[str, Any]:
         "name": spec.name, "robot": spec.robot, "cell": spec.cell, "trial": spec.trial,
         "protocol": spec.protocol["name"], "duration_s": spec.duration_s, "seed": spec.seed,
         "uptime_s": score, "uptime_fraction": score / spec.duration_s,
+        "uptime_first_60_s": uptime_s(log.t[early], log.q_meas[early], pcfg.period_s),
         "simulated_s": end_s, "exception": exc["type"] if exc else None,
         "exception_message": exc["message"] if exc else None,
         "max_abs_dq_rad_s": float(np.abs(log.x_true[:, 2:]).max()) if len(log.t) else 0.0,
@@ -349,6 +353,10 @@ def summarise(results: list[dict[str, Any]], duration_s: float) -> dict[str, Any
         "uptime_fraction_mean": float(np.mean([r["uptime_fraction"] for r in ok])) if ok else None,
         "cell_uptime_s_mean": {str(c): float(np.mean([r["uptime_s"] for r in ok if r["cell"] == c]))
                                for c in cells},
+        # The first minute on a cell: what an unknown cell gives before anything is learnt on it.
+        "cell_first_60_s_fraction_mean": {
+            str(c): float(np.mean([r["uptime_first_60_s"] / min(FIRST_WINDOW_S, r["duration_s"])
+                                   for r in ok if r["cell"] == c])) for c in cells},
         "zero_score_trials": int(np.sum(s <= 0.0)),
         "exceptions": {"velocity": sum(r["exception"] == "velocity" for r in ok),
                        "torque": sum(r["exception"] == "torque" for r in ok)},
@@ -400,6 +408,10 @@ def format_table(summaries: dict[str, dict[str, Any]], cells: list[int], protoco
              row("All-cell range", lambda s: f"{f2(s['uptime_s_min'])}--{f2(s['uptime_s_max'])}")]
     for c in cells:
         lines.append(row(f"Cell {c} mean", lambda s, c=c: f2(s["cell_uptime_s_mean"].get(str(c)))))
+    for c in cells:
+        lines.append(row(f"Cell {c} first {FIRST_WINDOW_S:g} s, mean",
+                         lambda s, c=c: "-" if s["cell_first_60_s_fraction_mean"].get(str(c)) is None
+                         else f"{100 * s['cell_first_60_s_fraction_mean'][str(c)]:.1f}%"))
     lines += [
         row("Zero-score trials", lambda s: f"{s['zero_score_trials']} / {s['trials']}"),
         row("Status SUCCESS / FAILED", lambda s: f"{s['status']['SUCCESS']} / {s['status']['FAILED']}"),
@@ -497,13 +509,16 @@ def add_parser(sub: Any) -> None:
                         "(dp_nmpc/adaptive.py; the controller starts from the shipped cell-203 model "
                         "either way); --no-adapt: the cell-203 model throughout")
     p.add_argument("--adaptation", default="{}", help="JSON object of AdaptationConfig overrides")
+    p.add_argument("--startup", action=argparse.BooleanOptionalAction, default=True,
+                   help="identify each cell before its first swing-up as the robot file says")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: float, protocol: str,
                   jobs: int, seed: int, out_dir: Path, recovery: dict[str, Any] | None = None,
-                  quiet: bool = False, adaptation: dict[str, Any] | None = None) -> dict[str, Any]:
+                  quiet: bool = False, adaptation: dict[str, Any] | None = None,
+                  startup: bool = True) -> dict[str, Any]:
     from tqdm import tqdm
 
     prot = load_protocol(protocol)
@@ -522,14 +537,16 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
             print(f"[benchmark] {e}", file=sys.stderr)
     adaptation = {"enabled": False, **(adaptation or {})}
     specs = [TrialSpec(rb, c, k, duration_s, prot, seed, str(out_dir), cell_specs[c], dict(recovery or {}),
-                       dict(adaptation))
+                       dict(adaptation), startup)
              for rb in robots for c in run_cells for k in range(trials)]
     adapt_on = bool(adaptation["enabled"])
     print(f"[benchmark] {len(specs)} trials ({','.join(robots)}; cells {run_cells}; "
           f"{trials} x {duration_s:g} s; "
           f"protocol {prot['name']}), {jobs} worker process(es), lock-step closed loop without ROS "
           f"(SimPlant -> VelocityEstimator -> "
-          f"{'AdaptiveController' if adapt_on else 'RecoveringController'}(RtiController))", flush=True)
+          f"{'StartupController(' if startup else ''}"
+          f"{'AdaptiveController' if adapt_on else 'RecoveringController'}(RtiController)"
+          f"{')' if startup else ''})", flush=True)
     t0 = time.perf_counter()
     from dp_msgs_py.runtime import CpuSteal
 
@@ -575,6 +592,7 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
                     ",".join(map(str, cells)), "--trials", str(trials), "--duration", f"{duration_s:g}",
                     "--protocol", protocol, "--jobs", str(jobs), "--seed", str(seed),
                     "--adapt" if adapt_on else "--no-adapt"]
+                   + ([] if startup else ["--no-startup"])
                    + (["--recovery", shlex.quote(json.dumps(recovery))] if recovery else [])
                    + (["--adaptation", shlex.quote(json.dumps(adapt_extra))] if adapt_extra else [])
                    + ["-o", str(out_dir)])
@@ -590,9 +608,10 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
                   "VelocityEstimator, RecoveringController wrapping RtiController), multiprocessing workers",
         "uptime_definition": f"measured positions: |wrap(q1 - pi)| < {UPRIGHT_TOL_RAD} rad and "
                              f"|wrap(q2)| < {UPRIGHT_TOL_RAD} rad; a sample counts until the next one",
-        "controller_params": ("shipped cell203 at the start; online identification and re-planning "
-                              "after a lost swing-up (dp_nmpc.adaptive)" if adapt_on
-                              else "shipped cell203 throughout"),
+        "controller_params": (("identified before the first swing-up (dp_nmpc.startup), prior: shipped "
+                               "cell203" if startup else "shipped cell203 at the start")
+                              + ("; online identification and re-planning after a lost swing-up "
+                                 "(dp_nmpc.adaptive)" if adapt_on else "")),
         "cell_specs": {str(c): cell_specs[c] for c in run_cells},
         "recovery_overrides": recovery or {}, "adaptation": adaptation,
         "wall_s": time.perf_counter() - t0, "host_steal_fraction": steal.fraction,
@@ -643,7 +662,7 @@ def benchmark_main(a: argparse.Namespace) -> int:
     rec = json.loads(a.recovery or "{}")
     adaptation = {**json.loads(a.adaptation or "{}"), "enabled": bool(a.adapt)}
     summary = run_benchmark(robots, cells, a.trials, a.duration, a.protocol, a.jobs, a.seed, Path(a.output),
-                            rec, a.quiet, adaptation)
+                            rec, a.quiet, adaptation, a.startup)
     errors = sum(len(summary["robots"][r]["errors"]) for r in robots)
     return 1 if errors or not summary["cells"] else 0
 

@@ -52,6 +52,9 @@ def _output_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--adapt", action=argparse.BooleanOptionalAction, default=False,
                    help="with recovery: identify the plant online after a lost swing-up and "
                         "re-plan the reference for it (dp_nmpc/adaptive.py)")
+    p.add_argument("--startup", action=argparse.BooleanOptionalAction, default=True,
+                   help="with recovery: excite and identify the cell before the first swing-up as "
+                        "the robot file's startup: section says (dp_nmpc/startup.py)")
 
 
 def _sim_parser(sub) -> None:
@@ -128,7 +131,7 @@ def options_from_args(a: argparse.Namespace) -> tuple[SimOptions, Path]:
                       disturbances=list(a.disturbance), lockstep=a.lockstep, rate_hz=a.rate,
                       in_process=a.in_process, bag_dir=bag if a.record else None, record=a.record,
                       domain_id=a.domain_id if a.domain_id is not None else default_domain_id(),
-                      seed=a.seed, recovery=a.recovery, adapt=a.adapt,
+                      seed=a.seed, recovery=a.recovery, adapt=a.adapt, startup=a.startup,
                       realtime_priority=a.realtime_priority)
     if getattr(a, "cmd", "") == "hardware":
         opts.hardware = True

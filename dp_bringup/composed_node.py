@@ -78,6 +78,8 @@ class ComposedConfig:
                                   "its params_sha256 must match the model")
     recovery: bool = setting(True, "recovery: brake and swing up again when the upright is lost")
     adaptation: bool = setting(False, "with recovery: online identification + re-planning")
+    startup: bool = setting(True, "with recovery: identify the cell before the first swing-up as the "
+                            "robot file's startup: section says (false = never)")
     nmpc_overrides: str = setting("{}", "JSON object of NmpcConfig fields")
     switch_interval_s: float = setting(0.0002, "GIL switch interval (sys.setswitchinterval): "
                                        "the longest the loop waits for the publisher thread",
@@ -107,7 +109,8 @@ def build_chain(node_config: ComposedConfig, control_period_s: float,
     adaptation: bool | dict[str, Any] = ({"executor": "process", "enabled": True}
                                          if c.recovery and c.adaptation else False)
     controller = build_controller(c.robot, c.mode, params, reference=(ref.X, ref.U, ref.dt),
-                                  nmpc=nmpc, recovery=bool(c.recovery), adaptation=adaptation)
+                                  nmpc=nmpc, recovery=bool(c.recovery), adaptation=adaptation,
+                                  startup=None if c.startup else False)
     ec = estimator_config or EstimatorConfig()
     if c.params_file and "params" in {f.name for f in fields(ec)}:
         ec = replace(ec, params=c.params_file)

@@ -68,6 +68,7 @@ class SimOptions:
     bridge_overrides: dict[str, Any] = field(default_factory=dict)
     recovery: bool = True              # NMPC recovery state machine (dp_nmpc.recovery)
     adapt: bool = False                # with recovery: online identification + re-planning (dp_nmpc.adaptive)
+    startup: bool = True               # with recovery: identify the cell first as the robot file says
     realtime_priority: int = 0         # real-time runs: SCHED_FIFO priority of the control path; 0 = normal
     composed: bool = False             # hardware: one process answers each sample in its loop thread
     extra_env: dict[str, str] = field(default_factory=dict)   # for the node processes (fake client options)
@@ -180,7 +181,7 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
                  "params_file": opts.params_file, **sim_time}
     nmpc = {"robot": opts.robot, "mode": opts.mode, "params_file": opts.params_file,
             "control_period_s": opts.period_s, "recovery": bool(opts.recovery),
-            "adaptation": bool(opts.recovery and opts.adapt), **sim_time}
+            "adaptation": bool(opts.recovery and opts.adapt), "startup": bool(opts.startup), **sim_time}
     if opts.nmpc_overrides:
         nmpc["config_overrides"] = json.dumps(opts.nmpc_overrides)
     params = {"sim_plant": plant, "estimator": estimator, "safety_supervisor": supervisor,
@@ -205,6 +206,7 @@ def node_specs(opts: SimOptions) -> list[NodeSpec]:
                            "chain.reference_file": opts.reference_file,
                            "chain.recovery": bool(opts.recovery),
                            "chain.adaptation": bool(opts.recovery and opts.adapt),
+                           "chain.startup": bool(opts.startup),
                            **opts.bridge_overrides})
             if opts.nmpc_overrides:
                 bridge["chain.nmpc_overrides"] = json.dumps(opts.nmpc_overrides)

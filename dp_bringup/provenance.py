@@ -50,13 +50,16 @@ def provenance(config: Any, seed: int | None) -> dict[str, Any]:
 
 def controller_configs(robot: str, mode: str = "compliant", recovery: dict[str, Any] | None = None,
                        adaptation: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The resolved NMPC, recovery and adaptation configs of ``robot`` (the robot file + overrides)."""
+    """The resolved NMPC, recovery, adaptation and startup configs of ``robot`` (the robot file +
+    overrides)."""
     from dp_nmpc.commissioning import load_adaptation_config
     from dp_nmpc.config import load_config
     from dp_nmpc.recovery import load_recovery_config
+    from dp_nmpc.startup import load_startup_config
 
     return {"nmpc": load_config(robot, mode), "recovery": load_recovery_config(robot, **(recovery or {})),
-            "adaptation": load_adaptation_config(robot, **(adaptation or {}))}
+            "adaptation": load_adaptation_config(robot, **(adaptation or {})),
+            "startup": load_startup_config(robot)}
 
 
 __all__ = ["config_sha256", "controller_configs", "git_commit", "provenance"]

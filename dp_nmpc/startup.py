@@ -12,10 +12,10 @@ unknown cell would:
 2. The record (measured positions, commands) is fitted by inverse-dynamics least squares
    (``dp_sysid.quick_fit``) with a prior around the current model; the fit is adopted if it
    explains the record clearly better than the prior (``min_improvement``: torque noise alone
-   makes the prior look wrong too, and biases the fit) and stays physical.  In lock-step simulation the
-   result is taken into use after the *modelled* compute time ``fit_compute_s`` (measured CPU
-   recorded beside it; docs/decisions/0022-startup-identification.md); meanwhile the driven
-   joint brakes.
+   makes the prior look wrong too, and biases the fit) and stays physical.  In lock-step
+   simulation the result is taken into use after the *modelled* compute time ``fit_compute_s``
+   (measured CPU recorded beside it; docs/decisions/0022-startup-identification.md); meanwhile
+   the driven joint brakes.
 3. The inner controller is rebuilt by the factory (``make``) with the identified model and the
    shipped reference re-timed and re-scaled by the similarity transform to it
    (``dp_reference.rescale.scaled_reference``); it brakes to rest and swings up as always.
@@ -257,7 +257,10 @@ class StartupController(ControllerBase):
             return self._brake(x), Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
         assert self._pending is not None
         params, overrides = self._pending
+        cpu0 = time.process_time()
         self.inner = self._make(params, overrides)
+        if self.identification is not None:    # measured, beside the modelled fit_compute_s
+            self.identification["rebuild_cpu_s"] = time.process_time() - cpu0
         self._log_t, self._log_q, self._log_u = [], [], []
         self._delegating = True
         u, d = self.inner.feedback(t, x)

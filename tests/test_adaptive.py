@@ -54,7 +54,7 @@ def _cell(c: int) -> tuple[dp_model.BaseParams, dict]:
 def _closed_loop_log(robot: str, cell: int, duration_s: float, seed: int = 3):
     params, plant_cfg = _cell(cell)
     plant = SimPlant(SimPlantConfig(robot=robot, seed=seed, **plant_cfg), params)
-    ctrl = build_controller(robot, params=P203)
+    ctrl = build_controller(robot, params=P203, startup=False)
     # The model-based Kalman estimate (filtered with the controller's model): a log whose fit
     # explains it better than the plant's own model, the premise of the commissioning tests.
     est = VelocityEstimator(EstimatorConfig(method="kalman"))
@@ -151,7 +151,7 @@ def test_commission_while_failing_adopts_a_better_fit_with_gravity_candidates():
 def test_adaptive_pendubot_swings_up_on_cell_202():
     params, plant_cfg = _cell(202)
     plant = SimPlant(SimPlantConfig(robot="pendubot", seed=0, **plant_cfg), params)
-    ctrl = build_controller("pendubot", params=P203, adaptation=True)
+    ctrl = build_controller("pendubot", params=P203, adaptation=True, startup=False)
     assert isinstance(ctrl, AdaptiveController)
     log = run_closed_loop(plant, ctrl, 30.0, VelocityEstimator(EstimatorConfig()))
     assert log.exception is None
@@ -167,13 +167,14 @@ def test_adaptive_pendubot_swings_up_on_cell_202():
     assert e1 < 0.05 and e2 < 0.05
     # Without adaptation the same plant is never upright.
     plant = SimPlant(SimPlantConfig(robot="pendubot", seed=0, **plant_cfg), params)
-    base = build_controller("pendubot", params=P203)
+    base = build_controller("pendubot", params=P203, startup=False)
     log0 = run_closed_loop(plant, base, 15.0, VelocityEstimator(EstimatorConfig()))
     assert uptime_s(log0.t, log0.q_meas, 0.0025) < 1.0
 
 
 def test_candidate_switch_after_lost_swing_ups():
-    ctrl = build_controller("pendubot", params=P203, adaptation={"switch_after_failures": 3})
+    ctrl = build_controller("pendubot", params=P203, adaptation={"switch_after_failures": 3},
+                            startup=False)
     base = ctrl.rti
     other = P203.scaled(P4=1.05, P5=1.05)
     ctrl.candidates.append(Candidate("other", other, base.X_ref, base.U_ref,
@@ -250,7 +251,7 @@ def test_graph_with_adaptation_on_a_cell_202_plant(tmp_path: Path):
     dp_model.save_params(plant_file, params, {"cell": 202})
     opts = SimOptions(robot="pendubot", mode="compliant", duration_s=22.0,
                       plant_params_file=str(plant_file), bag_dir=tmp_path / "bag", in_process=True,
-                      lockstep=True, adapt=True)
+                      lockstep=True, adapt=True, startup=False)
     assert {s.name: s for s in node_specs(opts)}["nmpc"].params["adaptation"] is True
     out = run_sim(opts, tmp_path, report=True, plot=False, wall_timeout_s=300.0, quiet=True)
     report = json.loads(Path(out["report_json"]).read_text())
@@ -276,7 +277,8 @@ def test_process_executor_adopts_in_real_time_order():
 
     params, plant_cfg = _cell(202)
     plant = SimPlant(SimPlantConfig(robot="pendubot", seed=1, **plant_cfg), params)
-    ctrl = build_controller("pendubot", params=P203, adaptation={"executor": "process"})
+    ctrl = build_controller("pendubot", params=P203, adaptation={"executor": "process"},
+                            startup=False)
     try:
         run_closed_loop(plant, ctrl, 8.0, VelocityEstimator(EstimatorConfig()))
         assert isinstance(ctrl._work.pending, Future)            # launched, not yet adopted
@@ -299,7 +301,7 @@ def test_adaptive_controller_compiles_the_fit_before_the_run():
 
     objective.step_functions.cache_clear()
     objective.anchor_step_function.cache_clear()
-    ctrl = build_controller("acrobot", params=P203, adaptation=True)
+    ctrl = build_controller("acrobot", params=P203, adaptation=True, startup=False)
     assert isinstance(ctrl, AdaptiveController)
     assert objective.step_functions.cache_info().currsize == 1
     assert objective.anchor_step_function.cache_info().currsize == 1

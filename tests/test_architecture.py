@@ -128,7 +128,8 @@ def test_every_controller_implements_the_contract():
     from dp_nmpc.factory import build_controller
 
     p = dp_model.load_shipped()
-    for kw in ({"recovery": False}, {}, {"adaptation": True}):
+    for kw in ({"recovery": False}, {"startup": False}, {"adaptation": True, "startup": False},
+               {"startup": True}):
         c = build_controller("pendubot", params=p, **kw)
         try:
             assert isinstance(c, Controller), kw
@@ -137,8 +138,12 @@ def test_every_controller_implements_the_contract():
             assert d.solve_time_s >= d.feedback_time_s > 0.0
             u, d = c.step(0.0025, [float("nan"), 0.0, 0.0, 0.0])
             assert d.status == Status.NAN_STATE and not u.any()
-            assert c.record().as_dict()["swing_ups"] == (0 if kw == {"recovery": False} else 1)
+            # The startup controller excites first: no swing-up yet.
+            assert c.record().as_dict()["swing_ups"] == (0 if kw in ({"recovery": False},
+                                                                     {"startup": True}) else 1)
         finally:
             c.close()
     with pytest.raises(ValueError, match="adaptation needs recovery"):
         build_controller("pendubot", params=p, recovery=False, adaptation=True)
+    with pytest.raises(ValueError, match="startup identification needs recovery"):
+        build_controller("pendubot", params=p, recovery=False, startup=True)

@@ -127,14 +127,20 @@ def test_benchmark_cli_60s_one_trial(tmp_path):
     with np.load(out / "trials" / "pendubot_203_0.npz") as z:
         assert z["t"][-1] == pytest.approx(60.0 - 0.0025)
         assert trial["uptime_s"] == pytest.approx(_independent_uptime(z), abs=1e-9)
-        # the controller's mode is recorded per sample: 0 swing-up, 1 hold, (2 brake)
-        assert set(np.unique(z["mode"])) <= {0, 1, 2} and z["mode"][0] == 0
+        # the controller's mode is recorded per sample: 0 swing-up, 1 hold, (2 brake), 3 identify
+        # (the cell is identified before the first swing-up)
+        assert set(np.unique(z["mode"])) <= {0, 1, 2, 3} and z["mode"][0] == 3 and 0 in z["mode"]
     assert trial["uptime_fraction"] == pytest.approx(trial["uptime_s"] / 60.0)
+    # a 60-s trial: its first minute is all of it
+    assert trial["uptime_first_60_s"] == pytest.approx(trial["uptime_s"])
+    first = s["robots"]["pendubot"]["cell_first_60_s_fraction_mean"]["203"]
+    assert first == pytest.approx(trial["uptime_s"] / 60.0)
     assert s["uptime_s_mean"] == pytest.approx(trial["uptime_s"])
     assert trial["exception"] is None and trial["max_abs_u_passive_nm"] == 0.0
     assert trial["uptime_s"] > 30.0
     meta = json.loads((out / "trials" / "pendubot_203_0.json").read_text())
-    assert meta["transitions"][0]["to"] == "SWING_UP"
+    assert meta["adaptations"][0]["kind"] == "startup"
+    assert "SWING_UP" in {tr["to"] for tr in meta["transitions"]}
     # Online identification is on by default and its records are kept per trial
     # (tests/test_adapt.py checks what it does on the other cells).
     assert s["adaptation"]["enabled"] is True and "--adapt" in s["command"]
@@ -142,7 +148,7 @@ def test_benchmark_cli_60s_one_trial(tmp_path):
     assert json.loads(args[args.index("--recovery") + 1]) == {"hold_stuck_s": 0.0}
     assert isinstance(meta["adaptations"], list) and "adaptations" in trial
     report = (out / "report.txt").read_text()
-    assert report.startswith("Simulated benchmark")
+    assert report.startswith("Simulated benchmark") and "Cell 203 first 60 s, mean" in report
     # the host's share of the CPU while it ran is reported beside the wall time (Linux)
     assert s["host_steal_fraction"] is None or 0.0 <= s["host_steal_fraction"] <= 1.0
     assert "host steal" in report
