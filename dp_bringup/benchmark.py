@@ -354,9 +354,7 @@ def summarise(results: list[dict[str, Any]], duration_s: float) -> dict[str, Any
         "cell_uptime_s_mean": {str(c): float(np.mean([r["uptime_s"] for r in ok if r["cell"] == c]))
                                for c in cells},
         # The first minute on a cell: what an unknown cell gives before anything is learnt on it.
-        "cell_first_60_s_fraction_mean": {
-            str(c): float(np.mean([r["uptime_first_60_s"] / min(FIRST_WINDOW_S, r["duration_s"])
-                                   for r in ok if r["cell"] == c])) for c in cells},
+        "cell_first_60_s_fraction_mean": {str(c): _first_window_mean(ok, c) for c in cells},
         "zero_score_trials": int(np.sum(s <= 0.0)),
         "exceptions": {"velocity": sum(r["exception"] == "velocity" for r in ok),
                        "torque": sum(r["exception"] == "torque" for r in ok)},
@@ -370,6 +368,13 @@ def summarise(results: list[dict[str, Any]], duration_s: float) -> dict[str, Any
         "adaptation": _adaptation_summary(ok),
         "duration_s": duration_s,
     }
+
+
+def _first_window_mean(ok: list[dict[str, Any]], cell: int) -> float | None:
+    """Mean share of the first ``FIRST_WINDOW_S`` upright over a cell's trials (None: no record)."""
+    v = [r["uptime_first_60_s"] / min(FIRST_WINDOW_S, r["duration_s"])
+         for r in ok if r["cell"] == cell and "uptime_first_60_s" in r]
+    return float(np.mean(v)) if v else None
 
 
 def _adaptation_summary(ok: list[dict[str, Any]]) -> dict[str, Any]:

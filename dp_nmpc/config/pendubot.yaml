@@ -9,9 +9,8 @@ nmpc:
   # then stable.  LQR cost-to-go as terminal weight once the horizon ends in the upright hold.
   model_coulomb_eps_rad_s: 0.5
   rk4_substeps: 2
-  # No dither in the upright hold: with the identification before the swing-up it costs more
-  # final-state successes than it gains (decision 0011, update).
-  hold_dither_nm: 0.0
+  # No dither in the upright hold (the default hold_dither_nm 0): with the identification before
+  # the swing-up it costs more final-state successes than it gains (decision 0011, update).
 # Recovery state machine (dp_nmpc/recovery.py, RecoveryConfig; SI units).
 recovery:
   # Lost on the position error; a velocity error alone is the estimator's lag (decision 0006).
