@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from dp_model import BaseParams
-from dp_model.robots import PLATFORM_TORQUE_LIMIT_NM
+from dp_model.robots import MAIN_TORQUE_LIMIT_NM, PLATFORM_TORQUE_LIMIT_NM
 from dp_model.settings import check_settings, from_mapping, setting
 from dp_reference.rescale import GRAVITY_TERMS, INERTIA_TERMS, Replan, similarity_scales
 
@@ -73,8 +73,9 @@ class AdaptationConfig:
                                       min=1)
     fit_max_substep_s: float = setting(0.00084, "RK4 substep of the fit: stable on the stiff friction "
                                        "at rest", unit="s", min=0.0)
-    max_torque_nm: float = setting(0.145, "cap of the widened NMPC torque bound", unit="N m", min=0.0,
-                                   max=PLATFORM_TORQUE_LIMIT_NM)
+    max_torque_nm: float = setting(MAIN_TORQUE_LIMIT_NM, "cap of the widened NMPC torque bound (the "
+                                   "supervisor's 0.13 N m: the graph clips there too)", unit="N m",
+                                   min=0.0, max=PLATFORM_TORQUE_LIMIT_NM)
     compensate_latency: bool = setting(True, "the adopted NMPC compensates the identified loop delay")
     replan: str = setting("simulation", "simulation (rescale.replan_by_simulation) or ocp (seeded OCP)",
                           choices=("simulation", "ocp"))
