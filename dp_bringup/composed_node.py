@@ -95,6 +95,13 @@ class ComposedConfig:
             raise ValueError("ComposedConfig.nmpc_overrides: expected a JSON object of NmpcConfig fields")
 
 
+def _startup(c: ComposedConfig) -> dict[str, Any] | bool:
+    """The robot file's startup section, its fit in a worker thread (real time), or off."""
+    from dp_nmpc.startup import load_startup_config
+
+    return {"enabled": load_startup_config(c.robot).enabled, "executor": "thread"} if c.startup else False
+
+
 def build_chain(node_config: ComposedConfig, control_period_s: float,
                 estimator_config: EstimatorConfig | None = None,
                 supervisor_config: SupervisorConfig | None = None,
@@ -110,7 +117,7 @@ def build_chain(node_config: ComposedConfig, control_period_s: float,
                                          if c.recovery and c.adaptation else False)
     controller = build_controller(c.robot, c.mode, params, reference=(ref.X, ref.U, ref.dt),
                                   nmpc=nmpc, recovery=bool(c.recovery), adaptation=adaptation,
-                                  startup=None if c.startup else False)
+                                  startup=_startup(c))
     ec = estimator_config or EstimatorConfig()
     if c.params_file and "params" in {f.name for f in fields(ec)}:
         ec = replace(ec, params=c.params_file)

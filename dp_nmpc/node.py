@@ -225,8 +225,15 @@ class NmpcNode(Node):
                 executor = "inline" if self.get_parameter("use_sim_time").value else "process"
                 adaptation = {"executor": executor, **json.loads(cfg.adaptation_overrides or "{}"),
                               "enabled": True}
-            st_over = json.loads(cfg.startup_overrides or "{}")
-            startup: bool | dict[str, Any] | None = (st_over or None) if cfg.startup else False
+            startup: bool | dict[str, Any] = False
+            if cfg.startup:
+                from .startup import load_startup_config
+
+                # Real time: the fit runs in a worker thread; simulated time: inline, adopted after
+                # its modelled compute time (the lock-step plant waits).
+                startup = {"enabled": load_startup_config(cfg.robot).enabled,
+                           "executor": "inline" if self.get_parameter("use_sim_time").value else "thread",
+                           **json.loads(cfg.startup_overrides or "{}")}
             ctrl = build_controller(cfg.robot, cfg.mode, self.params, reference=(X, U, dt),
                                     nmpc=self.nmpc_config,
                                     recovery=json.loads(cfg.recovery_overrides or "{}") if cfg.recovery

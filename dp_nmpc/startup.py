@@ -16,6 +16,8 @@ unknown cell would:
    simulation the result is taken into use after the *modelled* compute time ``fit_compute_s``
    (measured CPU recorded beside it; docs/decisions/0022-startup-identification.md); meanwhile
    the driven joint brakes.
+   ``executor: thread`` (real time) runs fit and rebuild in a worker thread instead, so the loop
+   keeps its period; its result is taken when done.
 3. The inner controller is rebuilt by the factory (``make``) with the identified model and the
    shipped reference re-timed and re-scaled by the similarity transform to it
    (``dp_reference.rescale.scaled_reference``); it brakes to rest and swings up as always.
@@ -80,6 +82,9 @@ class StartupConfig:
                                        "(off: delay and torque lag are confounded; decision 0022)")
     max_compensation_s: float = setting(0.0125, "the most delay compensated (decision 0022)", unit="s",
                                         min=0.0)
+    executor: str = setting("inline", "inline (lock-step simulation: adopted after fit_compute_s) or "
+                            "thread (real time: the loop brakes until the fit is done)",
+                            choices=("inline", "thread"))
     fit_compute_s: float = setting(0.1, "modelled compute time of fit and rebuild (lock-step "
                                    "simulation; docs/decisions/0022-startup-identification.md)",
                                    unit="s", min=0.0)
@@ -133,6 +138,8 @@ class StartupController(ControllerBase):
         self._brake = brake
         self._period = period_s
         self._f = hanging_modes_hz(params)
+        from dp_sysid import quick_fit  # noqa: F401 - imported now, not in the loop (SciPy: ~0.5 s)
+
         self.inner: Controller | None = None
         self.identification: dict[str, Any] | None = None
         self.forget()
@@ -145,13 +152,18 @@ class StartupController(ControllerBase):
 
     def forget(self) -> None:
         """Drop the identification: the next update starts a new excitation."""
+        if getattr(self, "_pool", None) is not None:
+            self._pool.shutdown(wait=True)
         if self.inner is not None:
             self.inner.close()
         self.inner = None
         self.identification = None
         self._t0: float | None = None
+        self._working = False
         self._ready_at: float | None = None
-        self._pending: tuple[BaseParams, dict[str, float]] | None = None
+        self._result: tuple[dict[str, Any], BaseParams, Controller] | None = None
+        self._future: Any = None
+        self._pool: Any = None
         self._log_t: list[float] = []
         self._log_q: list[np.ndarray] = []
         self._log_u: list[np.ndarray] = []
@@ -185,25 +197,27 @@ class StartupController(ControllerBase):
         u[a] = self._amp * ramp * (math.sin(w1 * tau) + math.sin(w2 * tau + 1.0))
         return u
 
-    def _fit(self, t: float) -> Diagnostics:
+    def _work(self, t: float, t_s: np.ndarray, q: np.ndarray, u: np.ndarray
+              ) -> tuple[dict[str, Any], BaseParams, Controller]:
+        """Fit the record and build the controller for the result (thread-safe: touches no state
+        of the loop)."""
         from dp_sysid.quick_fit import fit_inverse_dynamics
 
         c = self.config
-        wall0, cpu0 = time.perf_counter(), time.process_time()
-        rec: dict[str, Any] = {"kind": "startup", "t": float(t), "samples": len(self._log_t),
+        wall0, cpu0 = time.perf_counter(), time.thread_time()
+        rec: dict[str, Any] = {"kind": "startup", "t": float(t), "samples": len(t_s),
                                "excitation_hz": list(self._f), "amplitude_nm": self._amp}
         params, overrides = self.prior, {}
         try:
             rel = {**{f"P{i}": c.prior_rel_sd_inertia for i in range(1, 7)},
                    **{n: c.prior_rel_sd_friction for n in ("b1", "b2", "cf1", "cf2")}}
-            fit = fit_inverse_dynamics(np.array(self._log_t), np.array(self._log_q), np.array(self._log_u),
-                                       self.prior, prior_rel_sd=rel, window=c.window,
+            fit = fit_inverse_dynamics(t_s, q, u, self.prior, prior_rel_sd=rel, window=c.window,
                                        moving_rad_s=c.moving_rad_s, band_hz=c.band_hz)
             v, v0 = fit.params.values(), self.prior.values()
             change = max(abs(v[f"P{i}"] / v0[f"P{i}"] - 1.0) for i in range(1, 7))
             rec.update({"params": v, "latency_samples": fit.latency_samples, "residual_nm": fit.residual_nm,
                         "residual_prior_nm": fit.residual_prior_nm, "equations": list(fit.samples),
-                        "max_inertia_gravity_change": change})
+                        "max_inertia_gravity_change": change, "delay_samples": fit.delay_samples})
             if change > c.max_change:
                 rec["reason"] = f"rejected: a base parameter moved {change:.0%} (limit {c.max_change:.0%})"
             elif not fit.residual_nm < c.min_improvement * fit.residual_prior_nm:
@@ -212,23 +226,53 @@ class StartupController(ControllerBase):
             else:
                 params = fit.params
                 rec["adopt"] = True
-            # The loop delay is identified even where the parameters are not (noise); at most
-            # ``max_compensation_s`` of it is predicted away when asked to.
-            steps = min(max(1, round(fit.latency_samples - 0.5)),
-                        max(1, round(c.max_compensation_s / self._period)))
-            rec["delay_samples"] = fit.delay_samples
             if c.compensate_latency:
+                # The loop delay is identified even where the parameters are not (noise); at most
+                # ``max_compensation_s`` of it is predicted away.
+                steps = min(max(1, round(fit.latency_samples - 0.5)),
+                            max(1, round(c.max_compensation_s / self._period)))
                 overrides["latency_compensation_s"] = steps * self._period
                 rec["latency_compensation_s"] = overrides["latency_compensation_s"]
         except ValueError as e:
             rec["reason"] = f"fit failed: {e}"
         rec.setdefault("adopt", False)
-        rec.update({"cpu_s": time.process_time() - cpu0, "wall_s": time.perf_counter() - wall0,
-                    "compute_s": c.fit_compute_s})
-        self.identification = rec
-        self._pending = (params, overrides)
-        self._ready_at = t + c.fit_compute_s
-        return Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
+        fit_cpu = time.thread_time() - cpu0
+        inner = self._make(params, overrides)
+        rec.update({"fit_cpu_s": fit_cpu, "cpu_s": time.thread_time() - cpu0,
+                    "wall_s": time.perf_counter() - wall0, "compute_s": c.fit_compute_s,
+                    "executor": c.executor})
+        return rec, params, inner
+
+    def _start_work(self, t: float) -> None:
+        args = (t, np.array(self._log_t), np.array(self._log_q), np.array(self._log_u))
+        self._log_t, self._log_q, self._log_u = [], [], []
+        if self.config.executor == "thread":
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="startup-fit")
+            self._future = self._pool.submit(self._work, *args)
+        else:
+            self._result = self._work(*args)
+            self._ready_at = t + self.config.fit_compute_s
+
+    def _take(self, t: float) -> tuple[dict[str, Any], BaseParams, Controller] | None:
+        """The finished work: inline after its modelled compute time, a thread once it is done."""
+        if self._future is not None:
+            if not self._future.done():
+                return None
+            try:
+                return self._future.result()
+            except Exception as e:  # noqa: BLE001 - a failed fit falls back to the prior, the loop lives
+                rec = {"kind": "startup", "t": float(t), "adopt": False, "reason": f"fit failed: {e!r}"}
+                return rec, self.prior, self._make(self.prior, {})
+            finally:
+                self._future = None
+                if self._pool is not None:
+                    self._pool.shutdown(wait=False)
+                    self._pool = None
+        if self._ready_at is not None and t >= self._ready_at - 1e-12:
+            return self._result
+        return None
 
     # ------------------------------------------------------------------ the loop
 
@@ -243,7 +287,7 @@ class StartupController(ControllerBase):
         if self._t0 is None:
             self._t0 = t
         tau = t - self._t0
-        if self._ready_at is None:
+        if not self._working:
             vmax = float(np.max(np.abs(x[2:])))
             if tau < self.config.excitation_s and vmax <= self.config.velocity_guard_rad_s:
                 u = self._excite(tau, x)
@@ -251,21 +295,18 @@ class StartupController(ControllerBase):
                 self._log_q.append(x[:2].copy())
                 self._log_u.append(u)
                 return u, Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
-            d = self._fit(t)
-            return self._brake(x), d
-        if t < self._ready_at - 1e-12:
+            self._working = True
+            self._start_work(t)
+        done = self._take(t)
+        if done is None:
             return self._brake(x), Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
-        assert self._pending is not None
-        params, overrides = self._pending
-        cpu0 = time.process_time()
-        self.inner = self._make(params, overrides)
-        if self.identification is not None:    # measured, beside the modelled fit_compute_s
-            self.identification["rebuild_cpu_s"] = time.process_time() - cpu0
-        self._log_t, self._log_q, self._log_u = [], [], []
+        rec, params, inner = done
+        self.identification = rec
+        self.inner = inner
         self._delegating = True
         u, d = self.inner.feedback(t, x)
         d.adopted_params = params.values()
-        d.adaptation = self.identification
+        d.adaptation = rec
         return u, d
 
     def prepare(self) -> None:
@@ -273,6 +314,9 @@ class StartupController(ControllerBase):
             self.inner.prepare()
 
     def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
         if self.inner is not None:
             self.inner.close()
 

@@ -150,3 +150,27 @@ def test_startup_identifies_a_cell_the_nominal_controller_fails_on() -> None:
     # A reset keeps the identification: the next run swings up without exciting again.
     ctrl.reset()
     assert ctrl.identification is ident and ctrl.inner is not None
+
+
+@pytest.mark.closed_loop
+def test_thread_executor_hands_over_when_the_fit_is_done() -> None:
+    """executor: thread (real time): the loop brakes while fit and rebuild run in a worker
+    thread, then swings up with the result; the passive torque stays exactly 0."""
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=2), nominal.scaled(P5=0.9))
+    ctrl = build_controller("pendubot", "compliant", nominal, startup={"executor": "thread"})
+    try:
+        log = run_closed_loop(plant, ctrl, 8.0, VelocityEstimator(EstimatorConfig()))
+        rec = ctrl.record()
+    finally:
+        ctrl.close()
+    ident = rec.adaptations[0]
+    assert ident["executor"] == "thread" and ident["adopt"] and ident["cpu_s"] > 0.0
+    assert ident["params"]["P5"] == pytest.approx(nominal.P5 * 0.9, rel=0.03)
+    assert rec.swing_ups >= 1 and np.all(log.u[:, 1] == 0.0)
+    assert log.exception is None
