@@ -313,6 +313,7 @@ class NmpcNode(Node):
             self._model_pub.publish(String(data=json.dumps(
                 {"t": t, "params": d.adopted_params,
                  "source": "candidate switch" if (d.adaptation or {}).get("event") == "switch"
+                 else "startup identification" if (d.adaptation or {}).get("kind") == "startup"
                  else "online identification"})))
         t_prep = time.perf_counter()
         try:

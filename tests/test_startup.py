@@ -156,9 +156,9 @@ def test_startup_identifies_a_cell_the_nominal_controller_fails_on() -> None:
 def test_thread_executor_hands_over_when_the_fit_is_done() -> None:
     """executor: thread (real time): the loop brakes while fit and rebuild run in a worker
     thread, then swings up with the result; the passive torque stays exactly 0."""
+    from dp_bringup.closed_loop import run_closed_loop
     from dp_estimator import EstimatorConfig, VelocityEstimator
     from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
-    from dp_bringup.closed_loop import run_closed_loop
     from dp_nmpc.factory import build_controller
 
     nominal = dp_model.load_shipped()
