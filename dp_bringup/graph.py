@@ -86,14 +86,20 @@ class SimOptions:
         return parse_disturbances(self.disturbances, self.robot)
 
     def resolved_duration_s(self) -> float:
-        """``duration_s`` or the reference length + 1 s, and after the last disturbance 3 s
-        (with recovery 10 s: room to brake, swing up again and settle in the hold)."""
+        """``duration_s`` or the reference length + 1 s (+ the excitation and 2 s to brake with the
+        identification before the swing-up), and after the last disturbance 3 s (with recovery
+        10 s: room to brake, swing up again and settle in the hold)."""
         if self.duration_s > 0:
             return self.duration_s
         from dp_reference.reference_file import load_reference, shipped_reference_path
 
         path = self.reference_file or shipped_reference_path(self.robot, self.mode)
         d = load_reference(path).duration_s + 1.0
+        if self.recovery and self.startup:
+            from dp_nmpc.startup import load_startup_config
+
+            st = load_startup_config(self.robot)
+            d += (st.excitation_s + 2.0) if st.enabled else 0.0     # excite, fit, brake to rest
         dist = self.disturbance_list()
         if dist:
             after = 10.0 if self.recovery else 3.0

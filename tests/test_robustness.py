@@ -137,7 +137,9 @@ def test_scores_are_family_means_and_overall_their_mean():
 def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
     """The CI-sized grid (32 trials per robot) with --jobs 2; every trial is judged and recorded.
 
-    Not asserted yet: that all succeed (issue 18, item 2: the controller is not robust yet).
+    Not asserted: that all succeed (issue 18, item 2: the controller is not robust enough yet).
+    Asserted: the model family keeps what the identification before the swing-up gained (quick
+    grid before it: acrobot 2/14, pendubot 8/14).
     """
     from dp_bringup.cli import main
 
@@ -154,6 +156,7 @@ def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
     for robot in ("acrobot", "pendubot"):
         s = doc["scores"][robot]
         assert s["overall"] == pytest.approx(np.mean([v["score"] for v in s["families"].values()]))
+        assert s["families"]["model"]["successes"] >= {"acrobot": 8, "pendubot": 11}[robot]
     # Same seed, same trial: a few re-run inline give identical records.
     specs = rb.make_specs(["acrobot", "pendubot"], list(rb.FAMILIES), True, 0)
     for i in (0, 20, 31, 45, 63):
