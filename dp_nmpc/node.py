@@ -226,7 +226,7 @@ class NmpcNode(Node):
                 adaptation = {"executor": executor, **json.loads(cfg.adaptation_overrides or "{}"),
                               "enabled": True}
             startup: bool | dict[str, Any] = False
-            if cfg.startup:
+            if cfg.startup and cfg.recovery:         # it hands over to a braking controller
                 from .startup import load_startup_config
 
                 # Real time: the fit runs in a worker thread; simulated time: inline, adopted after

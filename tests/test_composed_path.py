@@ -96,7 +96,8 @@ def test_composed_chain_answers_every_sample_like_the_pieces_called_directly():
     same readings, and the pendubot swung up (the fake cell's true state)."""
     clock = VirtualClock()
     wall = lambda: clock.time_ns() * 1e-9            # noqa: E731
-    cc = ComposedConfig(robot="pendubot", recovery=True)
+    # Without the startup identification: its worker thread finishes at a wall time of its own.
+    cc = ComposedConfig(robot="pendubot", recovery=True, startup=False)
     chain, ref = build_chain(cc, PERIOD_S, wall_s=wall)
     readings: list = []
     booking = ref.duration_s + 0.5
