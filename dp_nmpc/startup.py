@@ -85,7 +85,7 @@ class StartupConfig:
     executor: str = setting("inline", "inline (lock-step simulation: adopted after fit_compute_s) or "
                             "thread (real time: the loop brakes until the fit is done)",
                             choices=("inline", "thread"))
-    fit_compute_s: float = setting(0.1, "modelled compute time of fit and rebuild (lock-step "
+    fit_compute_s: float = setting(0.25, "modelled compute time of fit and rebuild (lock-step "
                                    "simulation; docs/decisions/0022-startup-identification.md)",
                                    unit="s", min=0.0)
 
