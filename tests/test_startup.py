@@ -155,7 +155,10 @@ def test_startup_identifies_a_cell_the_nominal_controller_fails_on() -> None:
 @pytest.mark.closed_loop
 def test_thread_executor_hands_over_when_the_fit_is_done() -> None:
     """executor: thread (real time): the loop brakes while fit and rebuild run in a worker
-    thread, then swings up with the result; the passive torque stays exactly 0."""
+    thread, then swings up with the result; the passive torque stays exactly 0.  The loop waits
+    on the thread in wall time (a lock-step loop would run ahead of it), bounded at 60 s."""
+    import time
+
     from dp_bringup.closed_loop import run_closed_loop
     from dp_estimator import EstimatorConfig, VelocityEstimator
     from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
@@ -164,13 +167,26 @@ def test_thread_executor_hands_over_when_the_fit_is_done() -> None:
     nominal = dp_model.load_shipped()
     plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=2), nominal.scaled(P5=0.9))
     ctrl = build_controller("pendubot", "compliant", nominal, startup={"executor": "thread"})
+    est = VelocityEstimator(EstimatorConfig())
     try:
-        log = run_closed_loop(plant, ctrl, 8.0, VelocityEstimator(EstimatorConfig()))
+        run_closed_loop(plant, ctrl, 2.05, est)            # the excitation, and the work started
+        assert ctrl.inner is None
+        deadline, tau, passive = time.monotonic() + 60.0, np.zeros(2), []
+        while ctrl.inner is None:
+            assert time.monotonic() < deadline, "the startup fit never finished"
+            s = plant.measure()
+            q, dq = est.update(s.t, s.q, s.dq, tau)
+            u, d = ctrl.step(s.t, np.concatenate([q, dq]))
+            passive.append(float(u[1]))
+            plant.step(u)
+            tau = plant.tau_applied.copy()
+            time.sleep(0.001)
+        log = run_closed_loop(plant, ctrl, 6.0, est)
         rec = ctrl.record()
     finally:
         ctrl.close()
     ident = rec.adaptations[0]
     assert ident["executor"] == "thread" and ident["adopt"] and ident["cpu_s"] > 0.0
     assert ident["params"]["P5"] == pytest.approx(nominal.P5 * 0.9, rel=0.03)
-    assert rec.swing_ups >= 1 and np.all(log.u[:, 1] == 0.0)
+    assert rec.swing_ups >= 1 and np.all(log.u[:, 1] == 0.0) and not any(passive)
     assert log.exception is None
