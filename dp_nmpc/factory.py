@@ -5,16 +5,18 @@ swing-up (``startup``).  The node, the lock-step loop, the benchmarks and the br
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
 
 from dp_model import BaseParams
+from dp_model.robots import get_robot
 
 from .commissioning import AdaptationConfig, load_adaptation_config
 from .config import NmpcConfig, load_config
 from .interface import Controller
-from .recovery import RecoveringController, RecoveryConfig, load_recovery_config
+from .recovery import RecoveringController, RecoveryConfig, brake_command, load_recovery_config
 from .rti import RtiController
 from .startup import StartupConfig, StartupController, load_startup_config
 
@@ -42,18 +44,14 @@ def build_controller(robot: str, mode: str = "compliant", params: BaseParams | N
     import dp_model
 
     params = params or dp_model.load_shipped()
+    if reference is None:
+        reference, swing_up_nodes = _shipped_reference(robot, mode, params, swing_up_nodes)
     st = _startup_config(robot, startup)
     if st.enabled and recovery is False:
         if startup is not None and startup is not False:
             raise ValueError("startup identification needs recovery (it hands over to a braking controller)")
     elif st.enabled:
         return _startup(robot, mode, params, reference, nmpc, recovery, adaptation, st, swing_up_nodes)
-    if reference is None:
-        from dp_reference.reference_file import load_shipped_reference
-
-        ref = load_shipped_reference(robot, mode, params=params)
-        reference = (ref.X, ref.U, ref.dt)
-        swing_up_nodes = ref.swing_up_nodes if swing_up_nodes is None else swing_up_nodes
     cfg = nmpc if isinstance(nmpc, NmpcConfig) else load_config(robot, mode, **(nmpc or {}))
     X, U, dt = reference
     rti = RtiController(params, X, U, dt, cfg)
@@ -72,20 +70,22 @@ def build_controller(robot: str, mode: str = "compliant", params: BaseParams | N
     return AdaptiveController(ctrl, ad, swing_up_nodes=swing_up_nodes)
 
 
+def _shipped_reference(robot: str, mode: str, params: BaseParams, swing_up_nodes: int | None
+                       ) -> tuple[tuple[np.ndarray, np.ndarray, float], int]:
+    from dp_reference.reference_file import load_shipped_reference
+
+    ref = load_shipped_reference(robot, mode, params=params)
+    return (ref.X, ref.U, ref.dt), ref.swing_up_nodes if swing_up_nodes is None else swing_up_nodes
+
+
 def _startup(robot: str, mode: str, params: BaseParams,
-             reference: tuple[np.ndarray, np.ndarray, float] | None,
+             reference: tuple[np.ndarray, np.ndarray, float],
              nmpc: NmpcConfig | dict[str, Any] | None, recovery: bool | RecoveryConfig | dict[str, Any],
              adaptation: bool | AdaptationConfig | dict[str, Any], st: StartupConfig,
              swing_up_nodes: int | None) -> Controller:
     from dp_reference.generate import append_hold
     from dp_reference.rescale import scaled_reference, similarity_scales
 
-    if reference is None:
-        from dp_reference.reference_file import load_shipped_reference
-
-        ref = load_shipped_reference(robot, mode, params=params)
-        reference = (ref.X, ref.U, ref.dt)
-        swing_up_nodes = ref.swing_up_nodes if swing_up_nodes is None else swing_up_nodes
     X, U, dt = reference
     nodes = int(swing_up_nodes if swing_up_nodes is not None else U.shape[1])
     base_cfg = nmpc if isinstance(nmpc, NmpcConfig) else load_config(robot, mode, **(nmpc or {}))
@@ -103,7 +103,7 @@ def _startup(robot: str, mode: str, params: BaseParams,
 
     rec = (recovery if isinstance(recovery, RecoveryConfig)
            else load_recovery_config(robot, **({} if recovery is True else recovery)))
-    brake = RecoveringController(RtiController(params, X, U, dt, base_cfg), robot, rec).brake_command
+    brake = functools.partial(brake_command, rec, get_robot(robot))     # no RTI built for braking
     return StartupController(make, params, robot, st, brake, base_cfg.control_period_s)
 
 

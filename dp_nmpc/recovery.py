@@ -104,6 +104,26 @@ class RecoveryConfig:
         return from_mapping(cls, values)
 
 
+def brake_command(config: RecoveryConfig, robot: Any, x: np.ndarray) -> np.ndarray:
+    """The ``BRAKE`` command for state ``x``: damping (or acrobot counter-pumping) on ``robot``'s
+    main joint, saturated; passive exactly 0.  No RTI needed (the startup identification brakes
+    with it before any controller tracks)."""
+    c = config
+    a = robot.active
+    u = np.zeros(2)
+    if c.counter_pump_amplitude_rad > 0.0 and a == 1:
+        q2_target = -c.counter_pump_amplitude_rad * (2.0 / math.pi) * math.atan(
+            float(x[2]) / max(c.counter_pump_velocity_rad_s, 1e-6))
+        e = float(wrap_angle(float(x[1]) - q2_target))
+        v = -c.counter_pump_kp_nm_rad * e - c.counter_pump_kd_nm_s * float(x[3])
+    else:
+        v = -c.brake_gain_nm_s * float(x[2 + a])
+    if c.full_brake_above_rad_s > 0.0 and abs(float(x[2 + a])) > c.full_brake_above_rad_s:
+        v = -math.copysign(c.torque_limit_nm, float(x[2 + a]))   # keep far from 50 rad/s
+    u[a] = min(max(v, -c.torque_limit_nm), c.torque_limit_nm)
+    return u
+
+
 class RecoveringController(ControllerBase):
     """``RtiController`` + recovery state machine (see the module docstring).
 
@@ -227,20 +247,7 @@ class RecoveringController(ControllerBase):
 
     def brake_command(self, x: np.ndarray) -> np.ndarray:
         """Damping (or acrobot counter-pumping) on the main joint, saturated; passive exactly 0."""
-        c = self.config
-        a = self.robot.active
-        u = np.zeros(2)
-        if c.counter_pump_amplitude_rad > 0.0 and a == 1:
-            q2_target = -c.counter_pump_amplitude_rad * (2.0 / math.pi) * math.atan(
-                float(x[2]) / max(c.counter_pump_velocity_rad_s, 1e-6))
-            e = float(wrap_angle(float(x[1]) - q2_target))
-            v = -c.counter_pump_kp_nm_rad * e - c.counter_pump_kd_nm_s * float(x[3])
-        else:
-            v = -c.brake_gain_nm_s * float(x[2 + a])
-        if c.full_brake_above_rad_s > 0.0 and abs(float(x[2 + a])) > c.full_brake_above_rad_s:
-            v = -math.copysign(c.torque_limit_nm, float(x[2 + a]))   # keep far from 50 rad/s
-        u[a] = min(max(v, -c.torque_limit_nm), c.torque_limit_nm)
-        return u
+        return brake_command(self.config, self.robot, x)
 
     # ------------------------------------------------------------------ the loop
 
@@ -283,5 +290,5 @@ def load_recovery_config(robot: str, path: str | None = None, **overrides: Any) 
     return load_section(robot, "recovery", RecoveryConfig.from_dict, path, **overrides)
 
 
-__all__ = ["BRAKE", "HOLD", "SWING_UP", "RecoveringController", "RecoveryConfig", "load_recovery_config",
-           "reference_at"]
+__all__ = ["BRAKE", "HOLD", "SWING_UP", "RecoveringController", "RecoveryConfig", "brake_command",
+           "load_recovery_config", "reference_at"]

@@ -167,7 +167,6 @@ class StartupController(ControllerBase):
         self._log_t: list[float] = []
         self._log_q: list[np.ndarray] = []
         self._log_u: list[np.ndarray] = []
-        self._delegating = False
         self._amp = self.config.amplitude_nm
         self._swing = 0.0
         self._tau_last: float | None = None
@@ -279,9 +278,7 @@ class StartupController(ControllerBase):
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
         x = np.asarray(x, dtype=float).reshape(-1)
         if self.inner is not None:
-            self._delegating = True
             return self.inner.feedback(t, x)
-        self._delegating = False
         if x.shape != (4,) or not np.isfinite(x).all():
             return np.zeros(2), Diagnostics(Status.NAN_STATE, Mode.IDENTIFY, qp_iterations=0)
         if self._t0 is None:
@@ -303,14 +300,13 @@ class StartupController(ControllerBase):
         rec, params, inner = done
         self.identification = rec
         self.inner = inner
-        self._delegating = True
         u, d = self.inner.feedback(t, x)
         d.adopted_params = params.values()
         d.adaptation = rec
         return u, d
 
     def prepare(self) -> None:
-        if self._delegating and self.inner is not None:
+        if self.inner is not None:          # only once it answered: it is built at hand-over
             self.inner.prepare()
 
     def close(self) -> None:
