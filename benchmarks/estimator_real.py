@@ -43,11 +43,13 @@ from dp_estimator.evaluation import (  # noqa: E402
     velocity_p95,
 )
 from dp_estimator.tuning import (  # noqa: E402
+    KALMAN_ACC_GRID,
     TUNING_GRID,
     Scores,
     candidate_config,
     choose,
     grid_velocities,
+    kalman_acc_scores,
     leave_one_out,
 )
 from dp_sysid.recordings import cell_dir  # noqa: E402
@@ -159,7 +161,15 @@ def main(argv: list[str] | None = None) -> int:
     recs = list(iter_recordings(a.data, closed_loop=True))
     open_loop = [(r, ref) for r, ref in recs if not r.closed_loop]
     picks: dict[str, int] = {}
+    acc_picks: dict[str, tuple[float, float]] = {}
     if not a.no_loo:
+        acc_scores = kalman_acc_scores(open_loop, base)
+        for (r, _), k in zip(open_loop, leave_one_out(acc_scores), strict=True):
+            acc_picks[r.name] = KALMAN_ACC_GRID[k]
+        acc_all = KALMAN_ACC_GRID[choose(acc_scores)]
+        print(f"Kalman acceleration noise (step 4) on all open-loop recordings: {acc_all} "
+              f"rad/s^2 (default {base.sigma_acc_rad_s2}); leave-one-out picks: "
+              f"{sorted(set(acc_picks.values()))}")
         scores = []
         for r, ref in open_loop:
             dq_kal = (replay(VelocityEstimator(replace(base, method="kalman")), r)[1]
@@ -186,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         row = [_p95s(r.dq, ref), _p95s(replay(VelocityEstimator(seed), r)[1], ref),
                _p95s(replay(VelocityEstimator(base), r)[1], ref)]
         if not a.no_loo:
-            row.append(_p95s(replay(VelocityEstimator(candidate_config(TUNING_GRID[picks[r.name]], base)),
+            loo = replace(base, sigma_acc_rad_s2=acc_picks.get(r.name, acc_all))
+            row.append(_p95s(replay(VelocityEstimator(candidate_config(TUNING_GRID[picks[r.name]], loo)),
                                     r)[1], ref))
         judged = row[-1]
         ok = all(judged[i] < min(row[0][i], row[1][i]) for i in range(2) if math.isfinite(row[0][i]))

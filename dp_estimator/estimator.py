@@ -63,6 +63,7 @@ from dp_model import (
 from dp_model.settings import check_settings, setting, setting_of
 
 from .kinematic import KinematicBank
+from .noise import NoiseMonitor, noise_scale
 
 METHODS = ("fused", "kinematic", "kalman", "seed")
 #: Inputs of the compiled EKF steps (``ekf_lag_*`` has ``lag_rate`` in place of ``lag``).
@@ -109,7 +110,7 @@ class EstimatorConfig:
     # -- kalman
     params: str = setting("cell203", "kalman: model, a shipped parameter set name or a YAML path")
     sigma_acc_rad_s2: tuple[float, float] = setting(
-        (10.0, 30.0), "kalman: model error as white acceleration (shoulder, elbow)",
+        (5.0, 10.0), "kalman: model error as white acceleration (shoulder, elbow)",
         unit="rad/s^2", min=0.0, min_exclusive=True, length=2, read_only=False)
     sigma_q_rad: float = setting(0.002, "kalman: position measurement noise SD", unit="rad",
                                  min=0.0, min_exclusive=True, read_only=False)
@@ -137,6 +138,16 @@ class EstimatorConfig:
                                 read_only=False)
     max_gated: int = setting(3, "kalman: more untrusted steps in a row re-initialise the filter",
                              unit="steps", min=0, read_only=False)
+    # -- hardware-velocity noise, measured online (both filters)
+    adapt_dq_hw_noise: bool = setting(True, "measure the hardware velocity's white noise online "
+                                      "and widen its measurement SD where it exceeds "
+                                      "dq_hw_noise_ref_rad_s")
+    dq_hw_noise_ref_rad_s: tuple[float, float] = setting(
+        (0.05, 0.34), "hardware-velocity noise the SDs above were chosen at (shoulder, elbow): "
+        "a measured noise k times larger widens the SDs k times", unit="rad/s", min=0.0,
+        min_exclusive=True, length=2)
+    noise_window: int = setting(800, "samples of the online noise measurement (a running "
+                                "median)", unit="samples", min=20)
     # -- robustness (both)
     gap_s: float = setting(0.05, "longer steps re-initialise the velocity from the hardware",
                            unit="s", min=0.0, min_exclusive=True)
@@ -347,6 +358,7 @@ class VelocityEstimator:
                                    sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s)
         c = self.config
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
+        self._noise = NoiseMonitor(c.noise_window)
         self._gated = 0
         self._tau = np.zeros(2)
         self.reset()
@@ -373,7 +385,7 @@ class VelocityEstimator:
         if fixed:
             raise ValueError(f"EstimatorConfig: {fixed} cannot change while the estimator runs")
         self.config = c = config
-        self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
+        self._rn = np.array([c.sigma_q_rad] * 2 + list(c.sigma_dq_hw_rad_s * self.noise_scale))
         for f in self._fns.values():
             self._set_constants(f)
 
@@ -405,6 +417,18 @@ class VelocityEstimator:
     def lag_s(self) -> float:
         """Current hardware-velocity lag: the estimate (``estimate_lag``) or ``hw_lag_s``."""
         return self._lag
+
+    @property
+    def dq_hw_noise_rad_s(self) -> np.ndarray:
+        """(2,) measured white-noise SD of the hardware velocity (NaN until measured), rad/s."""
+        return self._noise.sigma.copy()
+
+    @property
+    def noise_scale(self) -> np.ndarray:
+        """(2,) factor on the hardware velocity's measurement SDs now (1: as configured)."""
+        if not self.config.adapt_dq_hw_noise:
+            return np.ones(2)
+        return noise_scale(self._noise.sigma, self.config.dq_hw_noise_ref_rad_s)
 
     @property
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
@@ -446,6 +470,10 @@ class VelocityEstimator:
             self._init(t, qr, q, dqh)
             self.status = "gap"
             return self.estimate
+        if self._noise.add(dt, q, dqh) and cfg.adapt_dq_hw_noise:
+            k = self.noise_scale
+            self._bank.sv_scale2 = k**2
+            self._rn[2:4] = cfg.sigma_dq_hw_rad_s * k
         if cfg.method == "seed":
             self._seed_step(dt, q, dqh)
             self.status = "ok"
@@ -475,6 +503,7 @@ class VelocityEstimator:
 
     def _init(self, t: float, qr: np.ndarray, q: np.ndarray, dqh: np.ndarray) -> None:
         self._t, self._q_raw, self._q = t, qr, q
+        self._noise.restart(q, dqh)
         self._x = np.concatenate([q, dqh])
         cfg = self.config
         self._P = np.diag([cfg.sigma_q_rad**2] * 2 + [cfg.sigma_dq_hw_rad_s**2] * 2)
@@ -594,4 +623,4 @@ def fuse(dq_kalman: np.ndarray, dq_kinematic: np.ndarray, speeds: tuple[float, f
     return (1.0 - w) * dq_kalman + w * dq_kinematic
 
 
-__all__ = ["EstimatorConfig", "VelocityEstimator", "METHODS", "fuse"]
+__all__ = ["EstimatorConfig", "VelocityEstimator", "METHODS", "NoiseMonitor", "fuse"]

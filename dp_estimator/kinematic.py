@@ -19,7 +19,11 @@ at once, so the scored filter and the shipped one are the same code.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
+
+from .noise import NoiseMonitor, noise_scale
 
 _IGNORE_VAR = 1.0e12      # measurement variance that removes the position from a correction
 INIT_SIGMA_ACC_RAD_S2 = 100.0   # SD of the acceleration at (re-)initialisation
@@ -46,6 +50,7 @@ class KinematicBank:
         self.P = np.zeros((self.C, 2, 4, 4))
         self.x[:, :, 3] = lag0[:, None]
         self.P[:, :, 3, 3] = (sl0**2)[:, None]
+        self.sv_scale2 = np.ones(2)   # per joint: factor on sigma_dq_hw**2 (measured noise level)
         self.gated = np.zeros((self.C, 2), dtype=bool)   # last step: position not used
         self.resets = np.zeros((self.C, 2), dtype=bool)  # last step: re-initialised
 
@@ -78,7 +83,7 @@ class KinematicBank:
         P[..., 3, 3] += self.sl2[:, None] * dt
         R = np.zeros((self.C, 2, 2, 2))
         R[..., 0, 0] = self.sq2[:, None] + (self.st[:, None] * x[:, :, 1]) ** 2
-        R[..., 1, 1] = self.sv2[:, None]
+        R[..., 1, 1] = self.sv2[:, None] * self.sv_scale2[None, :]
         # h(x) = [q, dq - lag * ddq], linearised at the prediction
         H = np.zeros((self.C, 2, 2, 4))
         H[..., 0, 0] = 1.0
@@ -109,13 +114,17 @@ class KinematicBank:
 
 
 def replay_bank(bank: KinematicBank, t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
-                gap_s: float) -> np.ndarray:
+                gap_s: float, noise: NoiseMonitor | None = None,
+                noise_ref: Sequence[float] = (1.0, 1.0)) -> np.ndarray:
     """Velocity estimates (C, N, 2) of ``bank`` on a recording (t (N,) s, q (N, 2) rad unwrapped
     or not, dq_hw (N, 2) rad/s), with ``VelocityEstimator``'s handling of repeated samples
-    (estimate unchanged) and gaps longer than ``gap_s`` (re-initialised)."""
+    (estimate unchanged) and gaps longer than ``gap_s`` (re-initialised); with ``noise``, its
+    widening of the hardware velocity's SD by the measured noise over ``noise_ref``."""
     qc = np.unwrap(np.asarray(q, dtype=float), axis=0)
     out = np.empty((bank.C, t.size, 2))
     bank.init(qc[0], dq_hw[0])
+    if noise is not None:
+        noise.restart(qc[0], dq_hw[0])
     out[:, 0] = bank.x[:, :, 1]
     t_last = t[0]
     for k in range(1, t.size):
@@ -125,7 +134,11 @@ def replay_bank(bank: KinematicBank, t: np.ndarray, q: np.ndarray, dq_hw: np.nda
             continue
         if dt > gap_s:
             bank.init(qc[k], dq_hw[k])
+            if noise is not None:
+                noise.restart(qc[k], dq_hw[k])
         else:
+            if noise is not None and noise.add(dt, qc[k], dq_hw[k]):
+                bank.sv_scale2 = noise_scale(noise.sigma, noise_ref) ** 2
             bank.step(dt, qc[k], dq_hw[k])
         out[:, k] = bank.x[:, :, 1]
         t_last = t[k]

@@ -13,6 +13,8 @@ Procedure (``benchmarks/estimator_real.py`` runs it and prints the figures):
    the mean loss over the *other* open-loop recordings; the closed-loop runs are never used
    for tuning and are scored with the minimiser over all open-loop recordings, which is also
    the shipped default of ``EstimatorConfig``.
+4. The Kalman part's white acceleration (``sigma_acc_rad_s2``) by the same steps 1-3 over
+   ``KALMAN_ACC_GRID``, the fused estimator replayed as shipped (``kalman_acc_scores``).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import numpy as np
 
 from .estimator import EstimatorConfig, fuse
 from .kinematic import KinematicBank, replay_bank
+from .noise import NoiseMonitor
 
 #: Candidates of the kinematic filter: (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s,
 #: kin_hw_lag_s, kin_sigma_lag0_s, kin_lag_rate); kin_sigma_dq_hw_rad_s stays 1 (only the
@@ -37,6 +40,11 @@ TUNING_GRID: tuple[tuple[float, float, float, float, float, float], ...] = tuple
         (1500.0, 3000.0, 6000.0), (0.003, 0.005, 0.01), (0.0, 0.0005, 0.001, 0.002),
         (0.0015, 0.002, 0.0025, 0.003))
     for lp in LAG_PRIORS)
+
+
+#: Candidates of the Kalman part's model error as white acceleration (shoulder, elbow), rad/s^2.
+KALMAN_ACC_GRID: tuple[tuple[float, float], ...] = tuple(
+    itertools.product((2.0, 3.0, 5.0, 10.0), (5.0, 10.0, 15.0, 30.0)))
 
 
 def candidate_config(candidate: Sequence[float], base: EstimatorConfig | None = None) -> EstimatorConfig:
@@ -60,8 +68,30 @@ def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
                          gate=b.gate_sigma, reset_rad=b.reset_innovation_rad,
                          lag_rate=g[:, 5], sigma_lag0=g[:, 4],
                          max_lag_s=b.max_lag_s)
-    v = replay_bank(bank, t, q, dq_hw, b.gap_s)
+    noise = NoiseMonitor(b.noise_window) if b.adapt_dq_hw_noise else None
+    v = replay_bank(bank, t, q, dq_hw, b.gap_s, noise, b.dq_hw_noise_ref_rad_s)
     return v if dq_kalman is None else fuse(dq_kalman[None], v, b.fuse_speed_rad_s)
+
+
+def kalman_acc_scores(recordings: Sequence[tuple[object, np.ndarray]],
+                      base: EstimatorConfig | None = None,
+                      grid: Sequence[tuple[float, float]] = KALMAN_ACC_GRID) -> list[Scores]:
+    """Step 4: ``Scores`` of ``base`` (the fused estimator) with each ``grid`` acceleration noise
+    on each (recording, reference velocity) pair (about 2 s per candidate and recording)."""
+    from .estimator import VelocityEstimator
+    from .evaluation import FAST_RAD_S, replay, velocity_p95
+
+    b = base or EstimatorConfig()
+    out = []
+    for rec, ref in recordings:
+        pooled, fast = [], []
+        for acc in grid:
+            dq = replay(VelocityEstimator(replace(b, sigma_acc_rad_s2=tuple(acc))), rec)[1]
+            pooled.append(velocity_p95(dq, ref))
+            fast.append(velocity_p95(dq, ref, fast_rad_s=FAST_RAD_S))
+        out.append(Scores(rec.name, np.array(pooled), np.array(fast), velocity_p95(rec.dq, ref),
+                          velocity_p95(rec.dq, ref, fast_rad_s=FAST_RAD_S)))
+    return out
 
 
 @dataclass(frozen=True)
@@ -94,4 +124,5 @@ def leave_one_out(scores: Sequence[Scores]) -> list[int]:
     return [choose([s for j, s in enumerate(scores) if j != i]) for i in range(len(scores))]
 
 
-__all__ = ["TUNING_GRID", "Scores", "candidate_config", "choose", "grid_velocities", "leave_one_out"]
+__all__ = ["KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "candidate_config", "choose", "grid_velocities",
+           "kalman_acc_scores", "leave_one_out"]

@@ -96,6 +96,9 @@ class SimPlantConfig:
                                       "0 = off", unit="rad", min=0.0)
     velocity_noise_rad_s: float = setting(0.05, "SD of white noise on the hardware velocity",
                                           unit="rad/s", min=0.0)
+    elbow_noise_factor: float = setting(1.0, "the elbow's velocity noise is this times "
+                                        "velocity_noise_rad_s (cell 202's recordings: about 6, "
+                                        "docs/decisions/0023-measured-velocity-noise.md)", min=0.0)
     velocity_lag_s: float = setting(0.003, "lag of the hardware velocity behind the true one "
                                     "(any lag, interpolated)", unit="s", min=0.0)
     measurement_latency_steps: int = setting(0, "samples carry values this many periods old",
@@ -396,7 +399,8 @@ class SimPlant:
         c = self.config
         dq = self._lagged_velocity()
         if c.velocity_noise_rad_s > 0:
-            dq += c.velocity_noise_rad_s * self._noise_rng.standard_normal(2)
+            dq += (c.velocity_noise_rad_s * np.array([1.0, c.elbow_noise_factor])
+                   * self._noise_rng.standard_normal(2))
         q = self.x[0:2].copy()
         if c.wrap_positions:
             q = np.asarray(dp_model.wrap_angle(q), dtype=float)

@@ -3,9 +3,11 @@ hardware velocity's true lag (SimPlant ``velocity_lag_s`` 0-6 ms, the estimator 
 its own assumption and estimates it) and a torque timing error of one sample either way.
 The grid itself: ``python benchmarks/estimator_real.py --sim-grid``.
 
-Two of issue 19's targets are not reached by the shipped default (its lag prior was chosen
-on the real recordings, docs/velocity_estimator.md); they are marked ``xfail(strict=True)``
-with the measured figures, so reaching them shows as XPASS."""
+One of issue 19's targets is not reached by the shipped default (its lag prior was chosen on
+the real recordings, docs/velocity_estimator.md): it is marked ``xfail(strict=True)`` with the
+measured figures, so reaching it shows as XPASS. The first swing-up at every lag and torque
+timing is reached since the Kalman part's acceleration noise was chosen by leave-one-out
+(docs/decisions/0023-measured-velocity-noise.md)."""
 
 from __future__ import annotations
 
@@ -37,24 +39,17 @@ def runs():
             for lag in LAGS_S for shift in (-1, 0, 1)}
 
 
-MISSED = pytest.mark.xfail(strict=True, reason="issue 19 target not reached (measured): "
-                           "velocity p95 0.56 rad/s and the swing-up lost at true lag 0 with "
-                           "the torque one sample late")
-
-
 @pytest.mark.parametrize("lag_s", LAGS_S)
 @pytest.mark.parametrize("shift", [pytest.param(-1, id="late"), pytest.param(0, id="exact"),
                                    pytest.param(1, id="early")])
-def test_acrobot_first_swing_up_at_every_lag_and_torque_timing(runs, lag_s, shift, request):
-    if (lag_s, shift) == (0.0, -1):
-        request.applymarker(MISSED)
+def test_acrobot_first_swing_up_at_every_lag_and_torque_timing(runs, lag_s, shift):
     r = runs[(lag_s, shift)]
     assert r["exception"] is None, r
     assert r["upright"], r
 
 
-@pytest.mark.xfail(strict=True, reason="issue 19 target not reached (measured): p95 0.109 / "
-                   "0.140 / 0.273 rad/s at true lags 0 / 3 / 6 ms against 0.061 / 0.113 / 0.221 "
+@pytest.mark.xfail(strict=True, reason="issue 19 target not reached (measured): p95 0.106 / "
+                   "0.140 / 0.271 rad/s at true lags 0 / 3 / 6 ms against 0.055 / 0.112 / 0.222 "
                    "with the true lag told")
 @pytest.mark.parametrize("lag_s", LAGS_S)
 def test_velocity_p95_close_to_the_estimator_told_the_true_lag(runs, lag_s):

@@ -12,6 +12,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import JointState
 
+from dp_estimator import EstimatorConfig
 from dp_estimator.node import EstimatorNode
 from dp_msgs_py import arrays_to_joint_state, qos, topics
 from dp_msgs_py.runtime import declare_dataclass, make_executor, spin_until
@@ -96,7 +97,8 @@ def test_estimator_refused_changes_leave_value_and_behaviour(ros, graph):
         assert not r.successful and why in r.reason, (name, r.reason)
         assert g.get(name) == before
     assert est.config.method == "fused" and est.config.gate_sigma == 8.0
-    assert list(est.config.sigma_acc_rad_s2) == [10.0, 30.0] and g.node._torque_source == "effort"
+    assert est.config.sigma_acc_rad_s2 == EstimatorConfig().sigma_acc_rad_s2
+    assert g.node._torque_source == "effort"
 
 
 def test_estimator_accepted_change_takes_effect_on_state(ros, graph):

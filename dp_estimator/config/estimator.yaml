@@ -16,7 +16,7 @@ estimator:
     median_window: 3    # seed: median window [samples]; range [1, inf]
     ema_alpha: 0.55    # seed: EMA weight of the newest value; range (0, 1]; changeable at run time
     params: "cell203"    # kalman: model, a shipped parameter set name or a YAML path
-    sigma_acc_rad_s2: [10.0, 30.0]    # kalman: model error as white acceleration (shoulder, elbow) [rad/s^2]; range (0, inf]; length 2; changeable at run time
+    sigma_acc_rad_s2: [5.0, 10.0]    # kalman: model error as white acceleration (shoulder, elbow) [rad/s^2]; range (0, inf]; length 2; changeable at run time
     sigma_q_rad: 0.002    # kalman: position measurement noise SD [rad]; range (0, inf]; changeable at run time
     sigma_t_s: 0.0    # kalman: sample-time error, adds sigma_t_s * |dq| to the position SD [s]; range [0, inf]
     sigma_dq_hw_rad_s: 1.2    # kalman: hardware velocity measurement noise SD [rad/s]; range (0, inf]; changeable at run time
@@ -29,6 +29,9 @@ estimator:
     reset_innovation_rad: 0.5    # kalman: a larger position innovation re-initialises the filter [rad]; range (0, inf]; changeable at run time
     gate_sigma: 8.0    # kalman: position innovations beyond this many SDs are not trusted [SD]; range (0, inf]; changeable at run time
     max_gated: 3    # kalman: more untrusted steps in a row re-initialise the filter [steps]; range [0, inf]; changeable at run time
+    adapt_dq_hw_noise: true    # measure the hardware velocity's white noise online and widen its measurement SD where it exceeds dq_hw_noise_ref_rad_s
+    dq_hw_noise_ref_rad_s: [0.05, 0.34]    # hardware-velocity noise the SDs above were chosen at (shoulder, elbow): a measured noise k times larger widens the SDs k times [rad/s]; range (0, inf]; length 2
+    noise_window: 800    # samples of the online noise measurement (a running median) [samples]; range [20, inf]
     gap_s: 0.05    # longer steps re-initialise the velocity from the hardware [s]; range (0, inf]
     max_abs_position_rad: 10000.0    # |q_raw| above this: sample rejected [rad]; range (0, inf]; changeable at run time
     max_abs_velocity_rad_s: 100.0    # |dq_hw| above this: sample rejected [rad/s]; range (0, inf]; changeable at run time

@@ -11,6 +11,7 @@ sim_plant:
     substeps: 5    # RK4 substeps per period; range [1, inf]
     quantisation_rad: 9.587379924285257e-05    # encoder quantisation (2 pi / 65536); 0 = off [rad]; range [0, inf]
     velocity_noise_rad_s: 0.05    # SD of white noise on the hardware velocity [rad/s]; range [0, inf]
+    elbow_noise_factor: 1.0    # the elbow's velocity noise is this times velocity_noise_rad_s (cell 202's recordings: about 6, docs/decisions/0023-measured-velocity-noise.md); range [0, inf]
     velocity_lag_s: 0.003    # lag of the hardware velocity behind the true one (any lag, interpolated) [s]; range [0, inf]
     measurement_latency_steps: 0    # samples carry values this many periods old [periods]; range [0, inf]
     command_latency_steps: 1    # the command answering sample k acts from period k + this [periods]; range [0, inf]

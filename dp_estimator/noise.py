@@ -1,0 +1,81 @@
+"""The hardware velocity's white noise, measured online (no ROS, no model).
+
+The estimator's measurement SDs were chosen on recordings whose hardware velocity had a given
+noise (cell 202: about 0.05 rad/s on the shoulder, 0.3 on the elbow, ``NoiseMonitor`` on the
+open-loop sets). A sensor k times noisier than that (another cell, a worn encoder, the
+robustness grid's velocity-noise family) widens them k times, so the filters lean on the
+positions instead of passing the noise on: docs/decisions/0023-measured-velocity-noise.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+
+import numpy as np
+
+
+class NoiseMonitor:
+    """White-noise SD of a measured velocity (2 joints), from its second differences in slow motion.
+
+    Per step and joint the second divided difference of the velocity, normalised so that white
+    noise of SD sigma gives SD sigma for any pair of step lengths (a ramp gives 0). Only steps
+    where the positions' own difference quotient stayed below ``slow`` count: a swing's jerks
+    are not noise (on the real cell-202 run the shoulder's figure rose from 0.04 to 0.09 rad/s
+    during the swing-up with a 3-rad/s threshold), and judging the speed by the noisy velocity
+    would pick the quiet samples of a noisy sensor. sigma is 1.4826 x the median of the
+    magnitudes over the joint's last ``window`` such steps, updated every ``every`` steps.
+    """
+
+    def __init__(self, window: int = 800, every: int = 20, min_steps: int = 100,
+                 slow: float = 0.5) -> None:
+        self._d2 = [deque(maxlen=int(window)) for _ in range(2)]
+        self._every, self._min, self._slow = int(every), int(min(min_steps, window)), float(slow)
+        self.sigma = np.full(2, np.nan)
+        self._v: np.ndarray | None = None
+        self._dv: np.ndarray | None = None
+        self._q = np.zeros(2)
+        self._was_slow = np.zeros(2, dtype=bool)
+        self._h = 0.0
+        self._n = 0
+
+    def restart(self, q: np.ndarray, v: np.ndarray) -> None:
+        """Start afresh at position ``q`` (2,) rad (continuous) and velocity ``v`` (2,) (first
+        sample, a gap); keeps the windows."""
+        self._q, self._v, self._dv = np.array(q, dtype=float), np.array(v, dtype=float), None
+        self._was_slow[:] = False
+
+    def add(self, h: float, q: np.ndarray, v: np.ndarray) -> bool:
+        """Add a sample (position ``q`` (2,) rad continuous, velocity ``v`` (2,)) after a step of
+        ``h`` > 0 s; True when ``sigma`` was updated."""
+        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        slow = np.abs(q - self._q) < self._slow * h
+        if self._v is not None:
+            dv = v - self._v
+            if self._dv is not None:
+                r = h / self._h
+                d2 = (dv - r * self._dv) / math.sqrt(1.0 + (1.0 + r) ** 2 + r * r)
+                for j in np.flatnonzero(slow & self._was_slow):
+                    self._d2[j].append(abs(float(d2[j])))
+                self._n += 1
+            self._dv = dv
+        self._q, self._v, self._h, self._was_slow = q.copy(), v.copy(), h, slow
+        if self._n < self._every:
+            return False
+        self._n = 0
+        for j in range(2):
+            if len(self._d2[j]) >= self._min:
+                self.sigma[j] = 1.4826 * float(np.median(self._d2[j]))
+        return True
+
+
+def noise_scale(sigma: np.ndarray, ref: Sequence[float]) -> np.ndarray:
+    """(2,) factor on the hardware velocity's measurement SDs: measured noise over ``ref``,
+    at least 1 (1 while nothing is measured)."""
+    if not np.all(np.isfinite(sigma)):
+        return np.ones(2)
+    return np.maximum(1.0, np.asarray(sigma, dtype=float) / np.asarray(ref, dtype=float))
+
+
+__all__ = ["NoiseMonitor", "noise_scale"]
