@@ -226,6 +226,11 @@ class _Progress:
         self.progress = progress
         self.every = every
 
+    def observe_torque(self, t: float, tau_nm: np.ndarray) -> None:
+        observe = getattr(self.inner, "observe_torque", None)
+        if observe is not None:
+            observe(t, tau_nm)
+
     def step(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Any]:
         out = self.inner.step(t, x)
         self.k += 1

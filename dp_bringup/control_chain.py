@@ -116,6 +116,9 @@ class ControlChain:
             if self.started:
                 t0 = time.perf_counter()
                 try:
+                    observe = getattr(self.controller, "observe_torque", None)
+                    if observe is not None:
+                        observe(t, tau_est)
                     u, d = self.controller.feedback(t, np.concatenate([q, dq]))
                     u = np.array(u, dtype=float).reshape(2)
                 except Exception:  # noqa: BLE001 - zero torque, the loop goes on

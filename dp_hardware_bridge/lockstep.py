@@ -80,9 +80,12 @@ def run_lockstep(plant: SimPlant, controller: Stepper, duration_s: float, estima
     tau_applied = np.zeros(2)
     used = 0
     stopped = False
+    observe = getattr(controller, "observe_torque", None)
     for k in range(n):
         s = plant.measure()
         q, dq = estimator.update(s.t, s.q, s.dq, tau_applied)
+        if observe is not None:
+            observe(s.t, s.effort)
         x = np.concatenate([q, dq])
         t[k], xt[k], qm[k], xe[k] = s.t, plant.x, s.q, x
         used = k + 1

@@ -120,6 +120,12 @@ class ControllerBase:
             d.preparation_time_s = time.perf_counter() - t1
         return u, d
 
+    def observe_torque(self, t: float, tau_nm: np.ndarray) -> None:
+        """The torque (2,) N m applied over the step that ended at the sample of ``t`` s (the
+        sample's measured effort), given before that sample's ``step``; a controller that
+        identifies the plant uses it (nothing by default). Callers: ``getattr`` it, it is not
+        part of ``Controller``."""
+
     def close(self) -> None:
         """Release worker processes and the like (nothing by default)."""
 

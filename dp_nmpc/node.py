@@ -287,8 +287,11 @@ class NmpcNode(Node):
         t = time_to_seconds(stamp)
         t_start = time.perf_counter()
         try:
-            _, q, dq, _ = joint_state_to_arrays(msg)
+            _, q, dq, effort = joint_state_to_arrays(msg)
             x = np.concatenate([q, dq]) if q is not None and dq is not None else np.full(4, np.nan)
+            observe = getattr(ctrl, "observe_torque", None)
+            if observe is not None and effort is not None and np.all(np.isfinite(effort)):
+                observe(t, effort)     # /state's effort: the torque over the step just ended
             u, d = ctrl.feedback(t, x)
         except Exception as e:  # noqa: BLE001 - zero torque, keep the node alive
             self.errors += 1

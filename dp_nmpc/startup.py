@@ -75,8 +75,10 @@ class StartupConfig:
     prior_rel_sd_friction: float = setting(1.0, "prior relative SD of b1, b2, cf1, cf2", min=0.0,
                                            min_exclusive=True)
     max_change: float = setting(0.5, "a fit moving any P beyond this fraction is rejected", min=0.0)
+    torque_source: str = setting("effort", "torque of the fit: the measured effort (observe_torque), "
+                                 "or the commands sent (decision 0024)", choices=("effort", "command"))
     min_improvement: float = setting(0.1, "adopt only if the fit's RMS torque residual is below this x "
-                                     "the prior's (noise alone improves it less; decision 0022)",
+                                     "the prior's (noise alone improves it less; decisions 0022, 0024)",
                                      min=0.0)
     compensate_latency: bool = setting(False, "the rebuilt NMPC compensates the identified loop delay "
                                        "(off: delay and torque lag are confounded; decision 0022)")
@@ -167,6 +169,8 @@ class StartupController(ControllerBase):
         self._log_t: list[float] = []
         self._log_q: list[np.ndarray] = []
         self._log_u: list[np.ndarray] = []
+        self._log_e: list[np.ndarray] = []       # effort applied after each logged sample
+        self._effort: np.ndarray | None = None   # the newest observe_torque value
         self._amp = self.config.amplitude_nm
         self._swing = 0.0
         self._tau_last: float | None = None
@@ -196,7 +200,7 @@ class StartupController(ControllerBase):
         u[a] = self._amp * ramp * (math.sin(w1 * tau) + math.sin(w2 * tau + 1.0))
         return u
 
-    def _work(self, t: float, t_s: np.ndarray, q: np.ndarray, u: np.ndarray
+    def _work(self, t: float, t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str = "command"
               ) -> tuple[dict[str, Any], BaseParams, Controller]:
         """Fit the record and build the controller for the result (thread-safe: touches no state
         of the loop)."""
@@ -205,7 +209,8 @@ class StartupController(ControllerBase):
         c = self.config
         wall0, cpu0 = time.perf_counter(), time.thread_time()
         rec: dict[str, Any] = {"kind": "startup", "t": float(t), "samples": len(t_s),
-                               "excitation_hz": list(self._f), "amplitude_nm": self._amp}
+                               "excitation_hz": list(self._f), "amplitude_nm": self._amp,
+                               "torque_source": source}
         params, overrides = self.prior, {}
         try:
             rel = {**{f"P{i}": c.prior_rel_sd_inertia for i in range(1, 7)},
@@ -242,9 +247,21 @@ class StartupController(ControllerBase):
                     "executor": c.executor})
         return rec, params, inner
 
+    def _record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+        """(t, q, torque, source) of the excitation: the measured effort where every sample but
+        the last two got one (theirs is still to come), else the commands."""
+        t, q, u = np.array(self._log_t), np.array(self._log_q), np.array(self._log_u)
+        n = len(self._log_e)
+        if self.config.torque_source == "effort" and n >= len(t) - 2 and n > 0:
+            e = np.array(self._log_e[: len(t)])
+            if e.shape == (n, 2) and np.isfinite(e).all():
+                return t[:n], q[:n], e, "effort"
+        return t, q, u, "command"
+
     def _start_work(self, t: float) -> None:
-        args = (t, np.array(self._log_t), np.array(self._log_q), np.array(self._log_u))
-        self._log_t, self._log_q, self._log_u = [], [], []
+        t_s, q, u, source = self._record()
+        args = (t, t_s, q, u, source)
+        self._log_t, self._log_q, self._log_u, self._log_e = [], [], [], []
         if self.config.executor == "thread":
             from concurrent.futures import ThreadPoolExecutor
 
@@ -275,6 +292,12 @@ class StartupController(ControllerBase):
 
     # ------------------------------------------------------------------ the loop
 
+    def observe_torque(self, t: float, tau_nm: np.ndarray) -> None:
+        """The torque applied over the step that ended at the sample of ``t`` (its measured
+        effort), given before that sample's ``feedback``: the fit's torque (decision 0024)."""
+        if self.inner is None and not self._working:
+            self._effort = np.array(tau_nm, dtype=float).reshape(2)
+
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
         x = np.asarray(x, dtype=float).reshape(-1)
         if self.inner is not None:
@@ -286,6 +309,11 @@ class StartupController(ControllerBase):
         tau = t - self._t0
         if not self._working:
             vmax = float(np.max(np.abs(x[2:])))
+            if self._effort is not None and len(self._log_e) < len(self._log_t) - 1:
+                # The torque over the step just ended is that of the command answering the
+                # sample two back (it acts from the next period on), the fit's convention.
+                self._log_e.append(self._effort)
+            self._effort = None
             if tau < self.config.excitation_s and vmax <= self.config.velocity_guard_rad_s:
                 u = self._excite(tau, x)
                 self._log_t.append(float(t))

@@ -44,7 +44,8 @@ def test_node_hosts_recovery_and_publishes_mode(ros):
 @pytest.mark.ros
 def test_node_identifies_the_cell_before_the_first_swing_up(ros):
     """The node's default (startup on, the robot file): the first updates excite the cell with
-    the passive torque exactly 0, and report mode IDENTIFY (3) on the diagnostics."""
+    the passive torque exactly 0, and report mode IDENTIFY (3) on the diagnostics; /state's
+    effort reaches the fit's record (the torque of the command two samples back)."""
     from dp_nmpc.startup import StartupController
 
     node, h, ex = _graph(ros, {}, robot="pendubot", mode="compliant", recovery=True)
@@ -52,8 +53,12 @@ def test_node_identifies_the_cell_before_the_first_swing_up(ros):
         assert spin_until(ex, lambda: node.controller is not None or node.refused, timeout_s=120.0)
         assert isinstance(node.controller, StartupController)
         for k in range(1, 21):
-            h.state_pub.publish(arrays_to_joint_state(k * 0.0025, [0.0, 0.0], [0.0, 0.0]))
+            h.state_pub.publish(arrays_to_joint_state(k * 0.0025, [0.0, 0.0], [0.0, 0.0],
+                                                      [0.001 * k, 0.0]))
             assert spin_until(ex, lambda k=k: len(h.diags) >= k, timeout_s=5.0)
+        t_s, _, e, source = node.controller._record()
+        assert source == "effort" and len(t_s) == 18
+        np.testing.assert_allclose(e[:, 0], 0.001 * np.arange(3, 21))
         d = [msg_to_diagnostics(m) for m in h.diags]
         assert all(x["mode"] == 3.0 for x in d)
         u = np.array([joint_state_to_arrays(c)[3] for c in h.commands])

@@ -142,7 +142,9 @@ def test_startup_identifies_a_cell_the_nominal_controller_fails_on() -> None:
     assert ident["kind"] == "startup" and ident["adopt"]
     assert ident["params"]["P1"] == pytest.approx(cell.P1, rel=0.03)
     n_id = int(round(ident["t"] / 0.0025))
-    assert ident["samples"] == n_id and (log.mode[:n_id] == Mode.IDENTIFY.code).all()
+    # the fit's torque is the measured effort, which the last sample does not have yet
+    assert ident["torque_source"] == "effort"
+    assert ident["samples"] == n_id - 1 and (log.mode[:n_id] == Mode.IDENTIFY.code).all()
     assert np.all(log.u[:, 0] == 0.0) and np.abs(log.u[:, 1]).max() <= 0.13
     e1, e2 = log.final_error()
     assert log.exception is None and e1 < 0.1 and e2 < 0.1
@@ -150,6 +152,38 @@ def test_startup_identifies_a_cell_the_nominal_controller_fails_on() -> None:
     # A reset keeps the identification: the next run swings up without exciting again.
     ctrl.reset()
     assert ctrl.identification is ident and ctrl.inner is not None
+
+
+@pytest.mark.closed_loop
+@pytest.mark.parametrize("source", ["effort", "command"])
+def test_fit_on_the_measured_effort_is_unbiased_under_torque_noise(source: str) -> None:
+    """Pendubot, P4 x 1.1, 10 mN m of torque noise and an 8-ms torque lag: fitted on the
+    measured effort, the startup adopts P1..P6 within 3 %; fitted on its commands it cannot
+    (the motion answers the noise the commands do not contain: P4 came out 15 % low and the
+    residual barely improved on the prior's, so it was not adopted; decision 0024)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    cell = nominal.scaled(P4=1.1)
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=0, torque_noise_nm=0.01,
+                                              torque_time_constant_s=0.008), cell)
+    ctrl = build_controller("pendubot", "compliant", nominal, startup={"torque_source": source})
+    try:
+        run_closed_loop(plant, ctrl, 3.0, VelocityEstimator(EstimatorConfig()))
+    finally:
+        ctrl.close()
+    ident = ctrl.identification
+    assert ident is not None and ident["torque_source"] == source
+    fit = np.array([ident["params"][f"P{i}"] for i in range(1, 7)])
+    true = np.array([getattr(cell, f"P{i}") for i in range(1, 7)])
+    if source == "effort":
+        assert ident["adopt"]
+        np.testing.assert_allclose(fit, true, rtol=0.03)
+    else:
+        assert not ident["adopt"] and abs(fit[3] / true[3] - 1.0) > 0.08, ident
 
 
 @pytest.mark.closed_loop
