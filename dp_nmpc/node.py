@@ -312,6 +312,12 @@ class NmpcNode(Node):
             self._mode_pub.publish(String(data=json.dumps(tr)))
         if d.adaptation is not None:
             self._mode_pub.publish(String(data=json.dumps({"adaptation": d.adaptation}, default=float)))
+            if d.adaptation.get("kind") == "startup":
+                a = d.adaptation
+                why = a.get("reason", f"residual {a.get('residual_nm', 0.0):.3g} N m")
+                self.get_logger().info(f"startup identification at t = {t:.2f} s: "
+                                       f"{'adopted the fit' if a.get('adopt') else 'kept the prior'}"
+                                       f" ({why})")
         if d.adopted_params is not None:
             self._model_pub.publish(String(data=json.dumps(
                 {"t": t, "params": d.adopted_params,

@@ -39,13 +39,15 @@ def test_sigint_mid_swing_leaves_closed_bag_ending_in_zero(tmp_path):
                              "--run-dir", str(run), "--no-report", "--domain-id", str(dom)],
                             env=_env(dom), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        # mid-swing: the NMPC has been answering for a while (its log says the controller is ready)
+        # mid-run: the NMPC has excited the cell and identified it (its log says so), which
+        # takes ~2.3 s of the plant's time, however slowly a loaded machine gets there
         log = run / "logs" / "nmpc.log"
         end = time.monotonic() + 120
-        while time.monotonic() < end and not (log.exists() and "controller ready" in log.read_text()):
+        while time.monotonic() < end and not (log.exists()
+                                              and "startup identification" in log.read_text()):
             assert proc.poll() is None, proc.stdout.read().decode()
             time.sleep(0.1)
-        time.sleep(1.5)
+        time.sleep(0.5)
         assert proc.poll() is None
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
