@@ -33,34 +33,37 @@ class NoiseMonitor:
         self._d2 = [deque(maxlen=int(window)) for _ in range(2)]
         self._every, self._min, self._slow = int(every), int(min(min_steps, window)), float(slow)
         self.sigma = np.full(2, np.nan)
-        self._v: np.ndarray | None = None
-        self._dv: np.ndarray | None = None
-        self._q = np.zeros(2)
-        self._was_slow = np.zeros(2, dtype=bool)
+        # per joint, as floats: this runs in the control loop (numpy on 2-vectors cost ~15 us)
+        self._v: list[float] | None = None
+        self._dv: list[float] | None = None
+        self._q = [0.0, 0.0]
+        self._was_slow = [False, False]
         self._h = 0.0
         self._n = 0
 
     def restart(self, q: np.ndarray, v: np.ndarray) -> None:
         """Start afresh at position ``q`` (2,) rad (continuous) and velocity ``v`` (2,) (first
         sample, a gap); keeps the windows."""
-        self._q, self._v, self._dv = np.array(q, dtype=float), np.array(v, dtype=float), None
-        self._was_slow[:] = False
+        self._q, self._v, self._dv = [float(q[0]), float(q[1])], [float(v[0]), float(v[1])], None
+        self._was_slow = [False, False]
 
     def add(self, h: float, q: np.ndarray, v: np.ndarray) -> bool:
         """Add a sample (position ``q`` (2,) rad continuous, velocity ``v`` (2,)) after a step of
         ``h`` > 0 s; True when ``sigma`` was updated."""
-        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
-        slow = np.abs(q - self._q) < self._slow * h
+        q = [float(q[0]), float(q[1])]
+        v = [float(v[0]), float(v[1])]
+        slow = [abs(q[j] - self._q[j]) < self._slow * h for j in range(2)]
         if self._v is not None:
-            dv = v - self._v
+            dv = [v[0] - self._v[0], v[1] - self._v[1]]
             if self._dv is not None:
                 r = h / self._h
-                d2 = (dv - r * self._dv) / math.sqrt(1.0 + (1.0 + r) ** 2 + r * r)
-                for j in np.flatnonzero(slow & self._was_slow):
-                    self._d2[j].append(abs(float(d2[j])))
+                norm = math.sqrt(1.0 + (1.0 + r) ** 2 + r * r)
+                for j in range(2):
+                    if slow[j] and self._was_slow[j]:
+                        self._d2[j].append(abs((dv[j] - r * self._dv[j]) / norm))
                 self._n += 1
             self._dv = dv
-        self._q, self._v, self._h, self._was_slow = q.copy(), v.copy(), h, slow
+        self._q, self._v, self._h, self._was_slow = q, v, h, slow
         if self._n < self._every:
             return False
         self._n = 0
