@@ -169,7 +169,7 @@ class StartupController(ControllerBase):
         self._log_t: list[float] = []
         self._log_q: list[np.ndarray] = []
         self._log_u: list[np.ndarray] = []
-        self._log_e: list[np.ndarray] = []       # effort applied after each logged sample
+        self._log_e: list[np.ndarray] = []       # per logged sample: its command's effort (NaN: not yet)
         self._effort: np.ndarray | None = None   # the newest observe_torque value
         self._amp = self.config.amplitude_nm
         self._swing = 0.0
@@ -248,14 +248,16 @@ class StartupController(ControllerBase):
         return rec, params, inner
 
     def _record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
-        """(t, q, torque, source) of the excitation: the measured effort where every sample but
-        the last two got one (theirs is still to come), else the commands."""
+        """(t, q, torque, source) of the excitation: the measured efforts, without the last one
+        or two samples whose effort is still to come, if every other sample got one; else the
+        commands (an effort filed under the wrong sample would shift the fit's torque)."""
         t, q, u = np.array(self._log_t), np.array(self._log_q), np.array(self._log_u)
-        n = len(self._log_e)
-        if self.config.torque_source == "effort" and n >= len(t) - 2 and n > 0:
-            e = np.array(self._log_e[: len(t)])
-            if e.shape == (n, 2) and np.isfinite(e).all():
-                return t[:n], q[:n], e, "effort"
+        e = np.array(self._log_e).reshape(-1, 2)
+        n = len(e)
+        while n > max(len(e) - 2, 0) and not np.isfinite(e[n - 1]).all():
+            n -= 1
+        if self.config.torque_source == "effort" and n > 0 and np.isfinite(e[:n]).all():
+            return t[:n], q[:n], e[:n], "effort"
         return t, q, u, "command"
 
     def _start_work(self, t: float) -> None:
@@ -309,16 +311,17 @@ class StartupController(ControllerBase):
         tau = t - self._t0
         if not self._working:
             vmax = float(np.max(np.abs(x[2:])))
-            if self._effort is not None and len(self._log_e) < len(self._log_t) - 1:
+            if self._effort is not None and len(self._log_t) >= 2:
                 # The torque over the step just ended is that of the command answering the
                 # sample two back (it acts from the next period on), the fit's convention.
-                self._log_e.append(self._effort)
+                self._log_e[len(self._log_t) - 2] = self._effort
             self._effort = None
             if tau < self.config.excitation_s and vmax <= self.config.velocity_guard_rad_s:
                 u = self._excite(tau, x)
                 self._log_t.append(float(t))
                 self._log_q.append(x[:2].copy())
                 self._log_u.append(u)
+                self._log_e.append(np.full(2, np.nan))
                 return u, Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
             self._working = True
             self._start_work(t)

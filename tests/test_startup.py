@@ -154,6 +154,41 @@ def test_startup_identifies_a_cell_the_nominal_controller_fails_on() -> None:
     assert ctrl.identification is ident and ctrl.inner is not None
 
 
+@pytest.mark.unit
+@pytest.mark.parametrize("missing", [None, 7])
+def test_effort_record_is_filed_by_sample_and_falls_back_when_one_is_missing(missing) -> None:
+    """Each effort goes to the command two samples back; with one effort missing the fit uses
+    the commands instead of every later effort shifted by a sample (a 20-sample excitation,
+    too short to fit: the record still says what it used)."""
+    from dp_nmpc.factory import build_controller
+
+    ctrl = build_controller("pendubot", "compliant", dp_model.load_shipped(),
+                            startup={"excitation_s": 0.0499, "ramp_s": 0.0})
+    try:
+        for k in range(1, 21):
+            if k != missing:
+                ctrl.observe_torque(k * 0.0025, [0.001 * k, 0.0])
+            ctrl.feedback(k * 0.0025, np.zeros(4))
+        assert len(ctrl._log_t) == 20
+        if missing is None:
+            t_s, _, e, source = ctrl._record()
+            assert source == "effort" and len(t_s) == 18
+            np.testing.assert_allclose(e[:, 0], 0.001 * np.arange(3, 21))
+        k = 21
+        while ctrl.identification is None and k < 400:      # the effort of sample 21, then the fit
+            ctrl.observe_torque(k * 0.0025, [0.001 * k, 0.0])
+            ctrl.feedback(k * 0.0025, np.zeros(4))
+            k += 1
+    finally:
+        ctrl.close()
+    rec = ctrl.identification
+    assert rec is not None
+    if missing is None:
+        assert rec["torque_source"] == "effort" and rec["samples"] == 19
+    else:
+        assert rec["torque_source"] == "command" and rec["samples"] == 20
+
+
 @pytest.mark.closed_loop
 @pytest.mark.parametrize("source", ["effort", "command"])
 def test_fit_on_the_measured_effort_is_unbiased_under_torque_noise(source: str) -> None:
