@@ -96,11 +96,11 @@ class ComposedConfig:
 
 
 def _startup(c: ComposedConfig) -> dict[str, Any] | bool:
-    """The robot file's startup section, its fit in a worker thread (real time), or off."""
+    """The robot file's startup section, its fit in a child process (real time), or off."""
     from dp_nmpc.startup import load_startup_config
 
     on = c.startup and c.recovery               # it hands over to a braking controller
-    return {"enabled": load_startup_config(c.robot).enabled, "executor": "thread"} if on else False
+    return {"enabled": load_startup_config(c.robot).enabled, "executor": "process"} if on else False
 
 
 def build_chain(node_config: ComposedConfig, control_period_s: float,

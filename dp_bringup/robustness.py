@@ -225,6 +225,11 @@ def _box_error(x: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, np.abs(x[:, 2]), np.abs(x[:, 3])], axis=1)
 
 
+#: the startup identification's verdict, kept with each trial
+STARTUP_FIELDS = ("adopt", "reason", "measurement_delay_samples", "torque_lag_s",
+                  "measurement_delay_compensated_s")
+
+
 def run_trial(spec: TrialSpec) -> dict[str, Any]:
     """Run one trial and judge it; returns a JSON-ready dict (never raises for a trial's failure)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -262,6 +267,7 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
     n = steps_for(pcfg, spec.duration_s)
     try:
         log = run_closed_loop(plant, ctrl, n * pcfg.period_s, est)
+        ident = next((a for a in ctrl.record().adaptations if a.get("kind") == "startup"), None)
     finally:
         ctrl.close()
     robot = get_robot(spec.robot)
@@ -286,6 +292,7 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
         "max_abs_dq_rad_s": float(np.abs(log.x_true[:, 2:]).max()) if len(log.t) else 0.0,
         "failed_solves": int((log.status != 0).sum()),
         "plant_overrides": over, "steps": int(len(log.t)), "wall_s": time.perf_counter() - t_wall,
+        "startup": None if ident is None else {k: ident.get(k) for k in STARTUP_FIELDS},
     }
 
 

@@ -277,13 +277,31 @@ def warm_up() -> bool:
     return build_step_functions()
 
 
+def normal_priority() -> None:
+    """The calling thread back to SCHED_OTHER at nice >= 0 (a worker thread or process started
+    from a real-time thread inherits its policy: a fit at SCHED_FIFO starves the loop beside
+    it); never raises."""
+    import os
+    import threading
+
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        tid = threading.get_native_id()
+        if os.getpriority(os.PRIO_PROCESS, tid) < 0:
+            os.setpriority(os.PRIO_PROCESS, tid, 0)
+    except (AttributeError, OSError):
+        pass
+
+
 def identification_pool() -> ProcessPoolExecutor:
-    """One spawned worker process for the work items (real time)."""
+    """One spawned worker process for the work items (real time), at normal priority."""
     import multiprocessing as mp
 
-    return ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+    return ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=normal_priority)
 
 
 __all__ = ["AdaptationConfig", "Alternatives", "Commissioning", "PlannedCandidate",
            "adopted_nmpc_overrides", "commission", "identification_pool", "load_adaptation_config",
+           "normal_priority",
            "plan_alternatives", "warm_up"]

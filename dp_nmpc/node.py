@@ -232,7 +232,7 @@ class NmpcNode(Node):
                 # Real time: the fit runs in a worker thread; simulated time: inline, adopted after
                 # its modelled compute time (the lock-step plant waits).
                 startup = {"enabled": load_startup_config(cfg.robot).enabled,
-                           "executor": "inline" if self.get_parameter("use_sim_time").value else "thread",
+                           "executor": "inline" if self.get_parameter("use_sim_time").value else "process",
                            **json.loads(cfg.startup_overrides or "{}")}
             ctrl = build_controller(cfg.robot, cfg.mode, self.params, reference=(X, U, dt),
                                     nmpc=self.nmpc_config,

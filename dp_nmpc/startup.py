@@ -16,12 +16,18 @@ unknown cell would:
    simulation the result is taken into use after the *modelled* compute time ``fit_compute_s``
    (measured CPU recorded beside it; docs/decisions/0022-startup-identification.md); meanwhile
    the driven joint brakes.
-   ``executor: thread`` (real time) runs fit and rebuild in a worker thread instead, so the loop
-   keeps its period; its result is taken when done.
+   ``executor: process`` (real time) runs the fit in a spawned child process and the rebuild in
+   a worker thread, so the loop keeps its period and its GIL (a fit in a thread of the loop's
+   process held the GIL for about 1 s of CPU: 8 % of the samples stale on an idle machine,
+   decision 0025); ``thread`` runs both in a worker thread.  The result is taken when done.
 3. The inner controller is rebuilt by the factory (``make``) with the identified model and the
    shipped reference re-timed and re-scaled by the similarity transform to it
    (``dp_reference.rescale.scaled_reference``); it brakes to rest and swings up as always.
    ``adopted_params`` of that update hands the model to the estimator.
+4. The excitation's command -> effort record also gives the measurement delay (whole samples,
+   told apart from a torque lag: ``dp_nmpc.delay.estimate_transport``).  If it is not zero,
+   each later state is rolled forward over it with the model and the torques of those periods
+   before the inner controller sees it (``compensate_delay``; decision 0026).
 
 Why: with the model's own parameters the shipped swing-up succeeds on single base-parameter
 errors of 10 % it otherwise fails on (measured in the decision record).  ``reset`` keeps the
@@ -32,6 +38,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
@@ -84,9 +91,15 @@ class StartupConfig:
                                        "(off: delay and torque lag are confounded; decision 0022)")
     max_compensation_s: float = setting(0.0125, "the most delay compensated (decision 0022)", unit="s",
                                         min=0.0)
-    executor: str = setting("inline", "inline (lock-step simulation: adopted after fit_compute_s) or "
-                            "thread (real time: the loop brakes until the fit is done)",
-                            choices=("inline", "thread"))
+    compensate_delay: bool = setting(True, "identify the measurement delay from the excitation's "
+                                     "command -> effort record and predict the state over it "
+                                     "(dp_nmpc/delay.py, decision 0026)")
+    max_delay_samples: int = setting(10, "the longest measurement delay identified and predicted "
+                                     "away, samples", min=0, max=40)
+    executor: str = setting("inline", "inline (lock-step simulation: adopted after fit_compute_s), "
+                            "process (real time: fit in a child process, rebuild in a thread; the "
+                            "loop brakes until both are done) or thread (both in a thread)",
+                            choices=("inline", "process", "thread"))
     fit_compute_s: float = setting(0.25, "modelled compute time of fit and rebuild (lock-step "
                                    "simulation; docs/decisions/0022-startup-identification.md)",
                                    unit="s", min=0.0)
@@ -124,6 +137,65 @@ def hanging_modes_hz(params: BaseParams) -> tuple[float, float]:
     return float(w[0] / (2 * math.pi)), float(w[1] / (2 * math.pi))
 
 
+def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, prior: BaseParams,
+                       config: StartupConfig, period_s: float,
+                       transport: tuple[np.ndarray, np.ndarray] | None = None
+                       ) -> tuple[dict[str, Any], BaseParams, dict[str, float]]:
+    """The fit of an excitation record and its verdict: (record, parameters to use, NMPC
+    overrides).  ``transport``: (commands, efforts as received) of the driven joint per logged
+    sample, for the measurement delay (``measurement_delay_samples`` in the record).  Pure
+    (picklable arguments), so it can run in a child process."""
+    from dp_sysid.quick_fit import fit_inverse_dynamics
+
+    from .delay import estimate_transport
+
+    c = config
+    cpu0 = time.thread_time()
+    rec: dict[str, Any] = {"samples": len(t_s), "torque_source": source}
+    params, overrides = prior, {}
+    if transport is not None and c.compensate_delay:
+        try:
+            tr = estimate_transport(transport[0], transport[1], period_s, c.max_delay_samples)
+            rec.update(tr.as_record())
+        except ValueError as e:
+            rec["measurement_delay_error"] = str(e)
+    try:
+        rel = {**{f"P{i}": c.prior_rel_sd_inertia for i in range(1, 7)},
+               **{n: c.prior_rel_sd_friction for n in ("b1", "b2", "cf1", "cf2")}}
+        fit = fit_inverse_dynamics(t_s, q, u, prior, prior_rel_sd=rel, window=c.window,
+                                   moving_rad_s=c.moving_rad_s, band_hz=c.band_hz)
+        v, v0 = fit.params.values(), prior.values()
+        change = max(abs(v[f"P{i}"] / v0[f"P{i}"] - 1.0) for i in range(1, 7))
+        rec.update({"params": v, "latency_samples": fit.latency_samples, "residual_nm": fit.residual_nm,
+                    "residual_prior_nm": fit.residual_prior_nm, "equations": list(fit.samples),
+                    "max_inertia_gravity_change": change, "delay_samples": fit.delay_samples})
+        if change > c.max_change:
+            rec["reason"] = f"rejected: a base parameter moved {change:.0%} (limit {c.max_change:.0%})"
+        elif not fit.residual_nm < c.min_improvement * fit.residual_prior_nm:
+            rec["reason"] = (f"kept the prior: residual {fit.residual_nm:.3g} N m vs the prior's "
+                             f"{fit.residual_prior_nm:.3g} N m (adopt below {c.min_improvement:g} x)")
+        else:
+            params = fit.params
+            rec["adopt"] = True
+        if c.compensate_latency:
+            # The loop delay is identified even where the parameters are not (noise); at most
+            # ``max_compensation_s`` of it is predicted away.
+            steps = min(max(1, round(fit.latency_samples - 0.5)),
+                        max(1, round(c.max_compensation_s / period_s)))
+            overrides["latency_compensation_s"] = steps * period_s
+            rec["latency_compensation_s"] = overrides["latency_compensation_s"]
+    except ValueError as e:
+        rec["reason"] = f"fit failed: {e}"
+    rec.setdefault("adopt", False)
+    rec["fit_cpu_s"] = time.thread_time() - cpu0
+    return rec, params, overrides
+
+
+def _warm_up_fit() -> None:
+    """Import the fit's modules in the worker process before the run (SciPy: about 0.5 s)."""
+    from dp_sysid import quick_fit  # noqa: F401
+
+
 #: make(params, nmpc_overrides) -> the product controller for that model.
 MakeController = Callable[[BaseParams, dict[str, float]], Controller]
 
@@ -141,6 +213,17 @@ class StartupController(ControllerBase):
         self._period = period_s
         self._f = hanging_modes_hz(params)
         from dp_sysid import quick_fit  # noqa: F401 - imported now, not in the loop (SciPy: ~0.5 s)
+
+        if config.compensate_delay:
+            from dp_model.dynamics import multi_step_function, stable_rk4_substeps
+
+            multi_step_function(max(5, stable_rk4_substeps(period_s, params)))   # now, not at hand-over
+        self._procs: Any = None          # executor "process": the fit's worker, spawned now
+        if config.executor == "process":
+            from .commissioning import identification_pool
+
+            self._procs = identification_pool()
+            self._procs.submit(_warm_up_fit)
 
         self.inner: Controller | None = None
         self.identification: dict[str, Any] | None = None
@@ -170,6 +253,10 @@ class StartupController(ControllerBase):
         self._log_q: list[np.ndarray] = []
         self._log_u: list[np.ndarray] = []
         self._log_e: list[np.ndarray] = []       # per logged sample: its command's effort (NaN: not yet)
+        self._log_eraw: list[float] = []         # per logged sample: the driven joint's effort received
+        self._predictor: Any = None              # StatePredictor once a measurement delay is known
+        self._delay = 0
+        self._sent: deque[np.ndarray] = deque(maxlen=self.config.max_delay_samples + 2)
         self._effort: np.ndarray | None = None   # the newest observe_torque value
         self._amp = self.config.amplitude_nm
         self._swing = 0.0
@@ -177,6 +264,7 @@ class StartupController(ControllerBase):
 
     def reset(self) -> None:
         """Back to the state before the first update; an identification is kept (it is the cell's)."""
+        self._sent.clear()
         if self.inner is not None:
             self.inner.reset()
         else:
@@ -200,49 +288,23 @@ class StartupController(ControllerBase):
         u[a] = self._amp * ramp * (math.sin(w1 * tau) + math.sin(w2 * tau + 1.0))
         return u
 
-    def _work(self, t: float, t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str = "command"
+    def _work(self, t: float, t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str = "command",
+              transport: tuple[np.ndarray, np.ndarray] | None = None
               ) -> tuple[dict[str, Any], BaseParams, Controller]:
-        """Fit the record and build the controller for the result (thread-safe: touches no state
-        of the loop)."""
-        from dp_sysid.quick_fit import fit_inverse_dynamics
-
+        """Fit the record (here, or in the worker process) and build the controller for the
+        result (thread-safe: touches no state of the loop)."""
         c = self.config
         wall0, cpu0 = time.perf_counter(), time.thread_time()
-        rec: dict[str, Any] = {"kind": "startup", "t": float(t), "samples": len(t_s),
-                               "excitation_hz": list(self._f), "amplitude_nm": self._amp,
-                               "torque_source": source}
-        params, overrides = self.prior, {}
-        try:
-            rel = {**{f"P{i}": c.prior_rel_sd_inertia for i in range(1, 7)},
-                   **{n: c.prior_rel_sd_friction for n in ("b1", "b2", "cf1", "cf2")}}
-            fit = fit_inverse_dynamics(t_s, q, u, self.prior, prior_rel_sd=rel, window=c.window,
-                                       moving_rad_s=c.moving_rad_s, band_hz=c.band_hz)
-            v, v0 = fit.params.values(), self.prior.values()
-            change = max(abs(v[f"P{i}"] / v0[f"P{i}"] - 1.0) for i in range(1, 7))
-            rec.update({"params": v, "latency_samples": fit.latency_samples, "residual_nm": fit.residual_nm,
-                        "residual_prior_nm": fit.residual_prior_nm, "equations": list(fit.samples),
-                        "max_inertia_gravity_change": change, "delay_samples": fit.delay_samples})
-            if change > c.max_change:
-                rec["reason"] = f"rejected: a base parameter moved {change:.0%} (limit {c.max_change:.0%})"
-            elif not fit.residual_nm < c.min_improvement * fit.residual_prior_nm:
-                rec["reason"] = (f"kept the prior: residual {fit.residual_nm:.3g} N m vs the prior's "
-                                 f"{fit.residual_prior_nm:.3g} N m (adopt below {c.min_improvement:g} x)")
-            else:
-                params = fit.params
-                rec["adopt"] = True
-            if c.compensate_latency:
-                # The loop delay is identified even where the parameters are not (noise); at most
-                # ``max_compensation_s`` of it is predicted away.
-                steps = min(max(1, round(fit.latency_samples - 0.5)),
-                            max(1, round(c.max_compensation_s / self._period)))
-                overrides["latency_compensation_s"] = steps * self._period
-                rec["latency_compensation_s"] = overrides["latency_compensation_s"]
-        except ValueError as e:
-            rec["reason"] = f"fit failed: {e}"
-        rec.setdefault("adopt", False)
-        fit_cpu = time.thread_time() - cpu0
+        args = (t_s, q, u, source, self.prior, c, self._period, transport)
+        if self._procs is not None:
+            fit, params, overrides = self._procs.submit(fit_startup_record, *args).result()
+        else:
+            fit, params, overrides = fit_startup_record(*args)
+        rec: dict[str, Any] = {"kind": "startup", "t": float(t), "excitation_hz": list(self._f),
+                               "amplitude_nm": self._amp, **fit}
         inner = self._make(params, overrides)
-        rec.update({"fit_cpu_s": fit_cpu, "cpu_s": time.thread_time() - cpu0,
+        here_cpu = time.thread_time() - cpu0
+        rec.update({"cpu_s": here_cpu + (rec["fit_cpu_s"] if self._procs is not None else 0.0),
                     "wall_s": time.perf_counter() - wall0, "compute_s": c.fit_compute_s,
                     "executor": c.executor})
         return rec, params, inner
@@ -262,12 +324,18 @@ class StartupController(ControllerBase):
 
     def _start_work(self, t: float) -> None:
         t_s, q, u, source = self._record()
-        args = (t, t_s, q, u, source)
-        self._log_t, self._log_q, self._log_u, self._log_e = [], [], [], []
-        if self.config.executor == "thread":
+        a = self.robot.active
+        transport = (np.array(self._log_u).reshape(-1, 2)[:, a], np.array(self._log_eraw, dtype=float))
+        args = (t, t_s, q, u, source, transport)
+        self._log_t, self._log_q, self._log_u, self._log_e, self._log_eraw = [], [], [], [], []
+        if self.config.executor in ("thread", "process"):
             from concurrent.futures import ThreadPoolExecutor
 
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix="startup-fit")
+            from .commissioning import normal_priority
+
+            # the loop thread may run under SCHED_FIFO: its worker must not inherit that
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="startup-fit",
+                                            initializer=normal_priority)
             self._future = self._pool.submit(self._work, *args)
         else:
             self._result = self._work(*args)
@@ -301,9 +369,24 @@ class StartupController(ControllerBase):
             self._effort = np.array(tau_nm, dtype=float).reshape(2)
 
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
+        u, d = self._feedback(t, x)
+        self._sent.append(np.array(u, dtype=float).reshape(2))
+        return u, d
+
+    def _now(self, x: np.ndarray) -> np.ndarray:
+        """The state of now: ``x`` rolled over the identified measurement delay with the
+        torques of those periods (the commands answering samples k-m-1 .. k-2)."""
+        m = self._delay
+        if self._predictor is None or x.shape != (4,) or not np.isfinite(x).all():
+            return x
+        sent = list(self._sent)[-(m + 1):-1] if len(self._sent) > 1 else []
+        taus = [np.zeros(2)] * (m - len(sent)) + sent
+        return self._predictor.predict(x, taus)
+
+    def _feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
         x = np.asarray(x, dtype=float).reshape(-1)
         if self.inner is not None:
-            return self.inner.feedback(t, x)
+            return self.inner.feedback(t, self._now(x))
         if x.shape != (4,) or not np.isfinite(x).all():
             return np.zeros(2), Diagnostics(Status.NAN_STATE, Mode.IDENTIFY, qp_iterations=0)
         if self._t0 is None:
@@ -311,6 +394,7 @@ class StartupController(ControllerBase):
         tau = t - self._t0
         if not self._working:
             vmax = float(np.max(np.abs(x[2:])))
+            e_now = self._effort
             if self._effort is not None and len(self._log_t) >= 2:
                 # The torque over the step just ended is that of the command answering the
                 # sample two back (it acts from the next period on), the fit's convention.
@@ -322,6 +406,7 @@ class StartupController(ControllerBase):
                 self._log_q.append(x[:2].copy())
                 self._log_u.append(u)
                 self._log_e.append(np.full(2, np.nan))
+                self._log_eraw.append(math.nan if e_now is None else float(e_now[self.robot.active]))
                 return u, Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
             self._working = True
             self._start_work(t)
@@ -331,7 +416,13 @@ class StartupController(ControllerBase):
         rec, params, inner = done
         self.identification = rec
         self.inner = inner
-        u, d = self.inner.feedback(t, x)
+        m = int(rec.get("measurement_delay_samples", 0) or 0)
+        if self.config.compensate_delay and m > 0:
+            from .delay import StatePredictor
+
+            self._predictor, self._delay = StatePredictor(params, self._period), m
+            rec["measurement_delay_compensated_s"] = m * self._period
+        u, d = self.inner.feedback(t, self._now(x))
         d.adopted_params = params.values()
         d.adaptation = rec
         return u, d
@@ -344,6 +435,9 @@ class StartupController(ControllerBase):
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+        if self._procs is not None:
+            self._procs.shutdown(wait=True, cancel_futures=True)
+            self._procs = None
         if self.inner is not None:
             self.inner.close()
 
@@ -354,4 +448,5 @@ class StartupController(ControllerBase):
         return r
 
 
-__all__ = ["StartupConfig", "StartupController", "hanging_modes_hz", "load_startup_config"]
+__all__ = ["StartupConfig", "StartupController", "fit_startup_record", "hanging_modes_hz",
+           "load_startup_config"]

@@ -185,3 +185,45 @@ def test_a_failed_real_time_check_is_skipped_only_when_the_host_stole_the_cpu(tm
         raise AssertionError("late")
     with unless_host_stole(steal, limit=0.05):                        # nothing failed: passes
         pass
+
+
+def _policy_and_nice() -> tuple[int, int]:
+    import threading
+
+    return os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+
+@pytest.mark.unit
+def test_identification_workers_drop_the_real_time_priority_they_inherit():
+    """A worker process or thread started from a SCHED_FIFO loop thread runs its fit at normal
+    priority (at SCHED_FIFO it would starve the loop on its core; decision 0025)."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from dp_nmpc.commissioning import identification_pool, normal_priority
+
+    out: dict[str, tuple[int, int]] = {}
+
+    def from_a_fifo_thread() -> None:
+        what, prev = set_thread_priority(10)
+        if not what.startswith("SCHED_FIFO"):
+            out["skip"] = (0, 0)
+            return
+        try:
+            pool = identification_pool()
+            out["process"] = pool.submit(_policy_and_nice).result(timeout=120)
+            pool.shutdown()
+            with ThreadPoolExecutor(1, initializer=normal_priority) as tp:
+                out["thread"] = tp.submit(_policy_and_nice).result()
+            out["self"] = _policy_and_nice()
+        finally:
+            runtime.restore_thread_priority(prev)
+
+    t = threading.Thread(target=from_a_fifo_thread)
+    t.start()
+    t.join()
+    if "skip" in out:
+        pytest.skip("SCHED_FIFO not permitted here: nothing is inherited")
+    assert out["self"][0] == os.SCHED_FIFO
+    assert out["process"][0] == os.SCHED_OTHER and out["process"][1] >= 0
+    assert out["thread"][0] == os.SCHED_OTHER and out["thread"][1] >= 0

@@ -157,6 +157,10 @@ def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
         s = doc["scores"][robot]
         assert s["overall"] == pytest.approx(np.mean([v["score"] for v in s["families"].values()]))
         assert s["families"]["model"]["successes"] >= {"acrobot": 8, "pendubot": 11}[robot]
+    # The startup identifies each delay trial's measurement delay exactly (decision 0026).
+    delays = [r for r in doc["trials"] if r["family"] == "delay"]
+    assert delays and all(r["startup"]["measurement_delay_samples"]
+                          == r["perturbation"]["measurement_delay_steps"] for r in delays)
     # Same seed, same trial: a few re-run inline give identical records.
     specs = rb.make_specs(["acrobot", "pendubot"], list(rb.FAMILIES), True, 0)
     for i in (0, 20, 31, 45, 63):

@@ -222,10 +222,13 @@ def test_fit_on_the_measured_effort_is_unbiased_under_torque_noise(source: str) 
 
 
 @pytest.mark.closed_loop
-def test_thread_executor_hands_over_when_the_fit_is_done() -> None:
-    """executor: thread (real time): the loop brakes while fit and rebuild run in a worker
-    thread, then swings up with the result; the passive torque stays exactly 0.  The loop waits
-    on the thread in wall time (a lock-step loop would run ahead of it), bounded at 60 s."""
+@pytest.mark.parametrize("executor", ["thread", "process"])
+def test_realtime_executor_hands_over_when_the_fit_is_done(executor: str) -> None:
+    """executor: thread / process (real time): the loop brakes while the fit runs in a worker
+    thread or child process (and the rebuild in a thread), then swings up with the result; the
+    passive torque stays exactly 0.  The loop waits on the work in wall time (a lock-step loop
+    would run ahead of it), bounded at 60 s."""
+    import os
     import time
 
     from dp_bringup.closed_loop import run_closed_loop
@@ -235,8 +238,10 @@ def test_thread_executor_hands_over_when_the_fit_is_done() -> None:
 
     nominal = dp_model.load_shipped()
     plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=2), nominal.scaled(P5=0.9))
-    ctrl = build_controller("pendubot", "compliant", nominal, startup={"executor": "thread"})
+    ctrl = build_controller("pendubot", "compliant", nominal, startup={"executor": executor})
     est = VelocityEstimator(EstimatorConfig())
+    worker_pid = (ctrl._procs.submit(os.getpid).result() if executor == "process"
+                  else os.getpid())
     try:
         run_closed_loop(plant, ctrl, 2.05, est)            # the excitation, and the work started
         assert ctrl.inner is None
@@ -255,7 +260,9 @@ def test_thread_executor_hands_over_when_the_fit_is_done() -> None:
     finally:
         ctrl.close()
     ident = rec.adaptations[0]
-    assert ident["executor"] == "thread" and ident["adopt"] and ident["cpu_s"] > 0.0
+    assert ident["executor"] == executor and ident["adopt"] and ident["cpu_s"] > 0.0
+    assert (worker_pid != os.getpid()) == (executor == "process")
+    assert ident["fit_cpu_s"] > 0.0 and ident["cpu_s"] >= ident["fit_cpu_s"]
     assert ident["params"]["P5"] == pytest.approx(nominal.P5 * 0.9, rel=0.03)
     assert rec.swing_ups >= 1 and np.all(log.u[:, 1] == 0.0) and not any(passive)
     assert log.exception is None

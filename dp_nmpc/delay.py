@@ -1,0 +1,129 @@
+"""Measurement delay: identified from the excitation's command -> effort record, predicted away.
+
+A sample whose values are m periods old (a transport delay of the whole measurement: position,
+velocity and effort alike) leaves the model fit untouched (effort and motion stay aligned), but
+the command -> effort relation shows it: the effort reported with sample k is the torque applied
+over the period before it, i.e. the response to the command answering sample ``k - 2 - m``
+(``NOMINAL_SHIFT`` = 2 with the platform's one period of command latency).  A first-order torque
+lag T (the motor's step response) also delays that response; at the excitation's frequencies it
+looks much like a delay of T, but it lowers the response's amplitude and smooths it, which a
+delay does not.  ``estimate_transport`` therefore fits both, a whole-sample shift and a time
+constant, by least squares on the open-loop record (the command is known exactly and does not
+react to the noise), and returns the shortest shift beyond the nominal one that the record
+supports: the measurement delay in samples (a torque lag taken for a delay would be predicted
+away wrongly; under noise the two trade at about one sample per period of lag).
+``StatePredictor`` rolls the model forward over that many periods with the commands that acted
+in them, so the controller sees the state of now (a Smith predictor on the state;
+docs/decisions/0026-measurement-delay-compensation.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from dp_model import BaseParams
+from dp_model.dynamics import BufferedFunction, multi_step_function, params_vector, stable_rk4_substeps
+
+#: effort of sample k = response to the command answering sample k - 2 (no measurement delay)
+NOMINAL_SHIFT = 2
+#: torque time constants tried, s (0 = no lag)
+LAG_GRID_S: tuple[float, ...] = tuple(0.0025 * i for i in range(13))
+
+
+def lag_response(u: np.ndarray, tau_s: float, period_s: float) -> np.ndarray:
+    """The mean torque over each period of a first-order lag (time constant ``tau_s``) driven by
+    the piecewise-constant command ``u`` (n,), from rest; ``tau_s`` 0: ``u`` itself."""
+    u = np.asarray(u, dtype=float)
+    if tau_s <= 0:
+        return u.copy()
+    a = math.exp(-period_s / tau_s)
+    c = (tau_s / period_s) * (1.0 - a)
+    y, out = 0.0, np.empty_like(u)
+    for k, uk in enumerate(u):
+        out[k] = uk + (y - uk) * c
+        y = uk + (y - uk) * a
+    return out
+
+
+@dataclass(frozen=True)
+class Transport:
+    """Result of ``estimate_transport`` (shift in samples; RMS in N m)."""
+
+    delay_samples: int           # measurement delay beyond the nominal shift (>= 0)
+    shift_samples: int           # fitted command -> effort shift
+    lag_s: float                 # fitted torque time constant
+    rms_nm: float                # residual of the best fit
+    rms_nominal_nm: float        # residual with the nominal shift (best lag)
+    signal_rms_nm: float         # RMS of the effort compared
+
+    def as_record(self) -> dict[str, float | int]:
+        return {"measurement_delay_samples": self.delay_samples, "effort_shift_samples": self.shift_samples,
+                "torque_lag_s": self.lag_s, "effort_rms_nm": self.rms_nm,
+                "effort_rms_nominal_nm": self.rms_nominal_nm, "effort_signal_rms_nm": self.signal_rms_nm}
+
+
+def estimate_transport(u: np.ndarray, effort: np.ndarray, period_s: float, max_delay: int = 10,
+                       lags_s: Sequence[float] = LAG_GRID_S) -> Transport:
+    """(shift, lag) of ``effort`` (n,) N m, as received with each sample, against the command
+    ``u`` (n,) N m given at the same samples (the driven joint), by least squares over the grid:
+    the shortest shift whose best lag fits about as well as the best of all (a lower bound of the
+    delay under noise; exact without).  NaN efforts are ignored.  Raises ValueError when fewer
+    than 50 samples remain."""
+    u = np.asarray(u, dtype=float).reshape(-1)
+    e = np.asarray(effort, dtype=float).reshape(-1)
+    if u.shape != e.shape:
+        raise ValueError(f"estimate_transport: command {u.shape} and effort {e.shape} differ")
+    max_shift = NOMINAL_SHIFT + int(max_delay)
+    k = np.arange(max_shift, len(u))
+    k = k[np.isfinite(e[k])]
+    if k.size < 50:
+        raise ValueError(f"estimate_transport: {k.size} usable samples (need 50)")
+    rms = np.empty((max_shift + 1, len(lags_s)))
+    for j, lag in enumerate(lags_s):
+        y = lag_response(u, float(lag), period_s)
+        for s in range(max_shift + 1):
+            rms[s, j] = float(np.sqrt(np.mean((e[k] - y[k - s]) ** 2)))
+    best = float(rms[NOMINAL_SHIFT:].min())       # a shift below the nominal is not physical
+    # At the excitation's frequencies a lag of one period looks much like a delay of one sample,
+    # and only the delay is predicted away: take the shortest shift that explains the record
+    # about as well as the best (BIC margin, log n), i.e. the delay the record proves.
+    for s in range(NOMINAL_SHIFT, max_shift + 1):
+        j = int(np.argmin(rms[s]))
+        r = float(rms[s, j])
+        if r <= best * (1.0 + 1e-9) or (best > 0 and k.size * math.log((r / best) ** 2) < math.log(k.size)):
+            break
+    return Transport(max(0, s - NOMINAL_SHIFT), s, float(lags_s[j]), r, float(rms[NOMINAL_SHIFT].min()),
+                     float(np.sqrt(np.mean(e[k] ** 2))))
+
+
+class StatePredictor:
+    """x(t_k) from x(t_k - m periods) and the m torques applied since (RK4 of the model)."""
+
+    def __init__(self, params: BaseParams, period_s: float, min_substeps: int = 5) -> None:
+        self.period_s = float(period_s)
+        # as fine as the simulator: the Coulomb term is steep where a velocity crosses zero
+        self.substeps = max(int(min_substeps), stable_rk4_substeps(period_s, params))
+        self._step = BufferedFunction(multi_step_function(self.substeps))
+        self._step.input("p")[...] = params_vector(params)
+        self._step.input("h")[...] = self.period_s / self.substeps
+
+    def predict(self, x: np.ndarray, taus: Sequence[np.ndarray]) -> np.ndarray:
+        """Roll ``x`` (4,) forward one period per torque (2,) N m of ``taus``, oldest first."""
+        xs, tau_in = self._step.input("x"), self._step.input("tau")
+        xs[...] = x
+        for tau in taus:
+            tau_in[...] = tau
+            self._step()
+            xs[...] = self._step.output("x_next")
+        out = xs.copy()
+        if not np.isfinite(out).all():
+            return np.asarray(x, dtype=float).copy()     # a diverged prediction: the measurement
+        return out
+
+
+__all__ = ["LAG_GRID_S", "NOMINAL_SHIFT", "StatePredictor", "Transport", "estimate_transport",
+           "lag_response"]

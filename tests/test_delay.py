@@ -1,0 +1,133 @@
+"""Measurement delay: identified from command -> effort, predicted away (dp_nmpc/delay.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import dp_model
+from dp_nmpc.delay import NOMINAL_SHIFT, StatePredictor, estimate_transport, lag_response
+
+PERIOD = 0.0025
+
+
+def _excitation(n: int = 800) -> np.ndarray:
+    t = np.arange(n) * PERIOD
+    return 0.04 * (np.sin(2 * math.pi * 1.7 * t) + np.sin(2 * math.pi * 2.9 * t + 1.0))
+
+
+def _effort(u: np.ndarray, delay: int, lag_s: float, noise_nm: float, seed: int = 0) -> np.ndarray:
+    """Effort as received: the response to the command 2 + delay samples back, plus noise."""
+    y = lag_response(u, lag_s, PERIOD)
+    s = NOMINAL_SHIFT + delay
+    e = np.full_like(u, np.nan)
+    e[s:] = y[:-s]
+    return e + noise_nm * np.random.default_rng(seed).standard_normal(len(u))
+
+
+@pytest.mark.unit
+def test_lag_response_is_the_mean_of_the_exact_first_order_response() -> None:
+    """Against the exact solution y(t) = u + (y0 - u) exp(-t / T), averaged over each period by
+    a fine midpoint rule."""
+    u = _excitation(200)
+    tc = 0.012
+    got = lag_response(u, tc, PERIOD)
+    s = (np.arange(4000) + 0.5) / 4000 * PERIOD
+    y0, ref = 0.0, np.empty_like(u)
+    for k, uk in enumerate(u):
+        ref[k] = np.mean(uk + (y0 - uk) * np.exp(-s / tc))
+        y0 = uk + (y0 - uk) * math.exp(-PERIOD / tc)
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-12)
+    np.testing.assert_array_equal(lag_response(u, 0.0, PERIOD), u)
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize(("delay", "lag_s"), [(0, 0.0), (3, 0.0), (8, 0.0), (0, 0.02), (0, 0.025),
+                                              (4, 0.01), (6, 0.0075)])
+def test_estimate_transport_separates_delay_from_torque_lag(delay: int, lag_s: float) -> None:
+    """Noise-free: the whole-sample delay exactly and the lag to 2.5 ms, together or alone (a
+    20-25 ms lag is not taken for an 8-10-sample delay: both shift the response about as much)."""
+    u = _excitation()
+    tr = estimate_transport(u, _effort(u, delay, lag_s, 0.0), PERIOD)
+    assert tr.delay_samples == delay, tr
+    assert tr.lag_s == pytest.approx(lag_s, abs=0.0026), tr
+    assert tr.rms_nm < 1e-9 and (tr.rms_nominal_nm > 1e-5 or delay == 0)
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize(("delay", "lag_s"), [(0, 0.0), (3, 0.0), (8, 0.0), (0, 0.0085), (0, 0.025),
+                                              (2, 0.0075), (6, 0.0075)])
+@pytest.mark.parametrize("seed", range(3))
+def test_estimate_transport_under_noise_proves_a_lower_bound(delay: int, lag_s: float,
+                                                             seed: int) -> None:
+    """Under 5 mN m of effort noise a lag of one period and a delay of one sample fit about
+    equally: the delay returned is never more than the true one (a torque lag is not predicted
+    away as a delay), and delay + lag / period stays within a sample of the truth."""
+    u = _excitation()
+    tr = estimate_transport(u, _effort(u, delay, lag_s, 0.005, seed=seed), PERIOD)
+    assert tr.delay_samples <= delay, tr
+    assert abs(tr.delay_samples + tr.lag_s / PERIOD - (delay + lag_s / PERIOD)) <= 1.0, tr
+
+
+@pytest.mark.unit
+def test_estimate_transport_rejects_bad_input() -> None:
+    u = _excitation(100)
+    with pytest.raises(ValueError, match="differ"):
+        estimate_transport(u, u[:-1], PERIOD)
+    with pytest.raises(ValueError, match="usable samples"):
+        estimate_transport(u, np.full_like(u, np.nan), PERIOD)
+
+
+@pytest.mark.unit
+def test_state_predictor_matches_the_plant() -> None:
+    """m periods of the model from x(t - m) with the torques applied meanwhile land on the
+    simulated plant's state (its own integrator: 5 RK4 substeps per period)."""
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+
+    p = dp_model.load_shipped()
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=0), p)
+    plant.x = np.array([0.4, -0.3, 2.0, -1.0])
+    x0 = plant.x.copy()
+    taus = []
+    for k in range(6):
+        u = np.array([0.05 * math.sin(k), 0.0])
+        plant.step(u)
+        taus.append(plant.tau_applied.copy())
+    pred = StatePredictor(p, PERIOD).predict(x0, taus)
+    np.testing.assert_allclose(pred, plant.x, atol=1e-5)
+    assert np.abs(x0 - plant.x).max() > 0.01              # it did move
+    bad = StatePredictor(p, PERIOD).predict(np.array([0.0, 0.0, np.nan, 0.0]), taus)
+    assert np.isnan(bad[2])                       # nothing invented for a bad state
+
+
+@pytest.mark.closed_loop
+def test_pendubot_swings_up_under_a_15ms_measurement_delay() -> None:
+    """6 samples of measurement delay: the startup identifies them from the excitation and the
+    state predictor makes the first swing-up hold; without the predictor it does not (the
+    grid's delay family measures the rest)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    upright = {}
+    for compensate in (True, False):
+        plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=4, measurement_latency_steps=6),
+                         nominal)
+        ctrl = build_controller("pendubot", "compliant", nominal,
+                                startup={"compensate_delay": compensate})
+        try:
+            log = run_closed_loop(plant, ctrl, 10.0, VelocityEstimator(EstimatorConfig()))
+        finally:
+            ctrl.close()
+        err = np.abs(dp_model.wrap_angle(plant.x - np.array([math.pi, 0.0, 0.0, 0.0])))
+        upright[compensate] = bool(np.all(err < np.array([0.1, 0.1, 0.5, 0.5])))
+        assert np.all(log.u[:, 1] == 0.0)
+        if compensate:
+            ident = ctrl.identification
+            assert ident["measurement_delay_samples"] == 6
+            assert ident["measurement_delay_compensated_s"] == pytest.approx(6 * PERIOD)
+    assert upright == {True: True, False: False}
