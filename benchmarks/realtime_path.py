@@ -18,7 +18,8 @@ platform requests after the stamp, half of get_position + get_velocity + get_tor
 than that: the misses the platform's stalls left time for); the SD of the sample period
 (median); and the first swing-up's success over the runs: the measured positions inside the
 organisers' upright box (wrapped |q1 - pi|, |q2| < 0.2 rad) for ``--hold`` s without a break,
-entered before the controller's first brake (recovery), no abort.
+entered before the controller's first brake after its first swing-up began (recovery; a
+brake to rest before it, at the startup's hand-over, does not count), no abort.
 
 Defaults are the full protocol (400 and 500 Hz x 0 and 2 burners x composed and separate x
 instant and replayed x pendubot and acrobot, 40 runs each, priority 0: 640 runs of about 25 s
@@ -52,6 +53,7 @@ from dp_bringup.benchmark import upright_mask
 
 BIN = Path(sys.executable).parent
 MODE_BRAKE = 2.0                 # /nmpc/diagnostics ``mode`` code of the recovery's brake
+MODE_SWING_UP = 0.0              # ... and of the swing-up
 
 
 @contextlib.contextmanager
@@ -74,7 +76,11 @@ def first_swing_up_ok(run_dir: Path, hold_s: float) -> tuple[bool, float | None]
     if not len(js.t) or "state_stamp_s" not in diag or not len(diag["state_stamp_s"]):
         return False, None
     t0 = float(diag["state_stamp_s"][0])
-    brake = np.asarray(diag["mode"]) == MODE_BRAKE
+    mode = np.asarray(diag["mode"])
+    # the first swing-up may follow a brake to rest (the startup's hand-over while it swings)
+    swinging = mode == MODE_SWING_UP
+    after = np.cumsum(swinging) > 0
+    brake = (mode == MODE_BRAKE) & after
     t_brake = float(diag["state_stamp_s"][np.argmax(brake)]) if brake.any() else math.inf
     up = upright_mask(js.position)
     t = js.t
