@@ -96,6 +96,9 @@ class StartupConfig:
                                      "(dp_nmpc/delay.py, decision 0026)")
     max_delay_samples: int = setting(10, "the longest measurement delay identified and predicted "
                                      "away, samples", min=0, max=40)
+    min_delay_samples: int = setting(3, "the shortest identified delay predicted away, samples: "
+                                     "1-2 the loop tolerates, and predicting them cost the "
+                                     "organizer benchmark's cell 204 (decision 0026)", min=1)
     executor: str = setting("inline", "inline (lock-step simulation: adopted after fit_compute_s), "
                             "process (real time: fit in a child process, rebuild in a thread; the "
                             "loop brakes until both are done) or thread (both in a thread)",
@@ -417,7 +420,7 @@ class StartupController(ControllerBase):
         self.identification = rec
         self.inner = inner
         m = int(rec.get("measurement_delay_samples", 0) or 0)
-        if self.config.compensate_delay and m > 0:
+        if self.config.compensate_delay and m >= max(1, self.config.min_delay_samples):
             from .delay import StatePredictor
 
             self._predictor, self._delay = StatePredictor(params, self._period), m

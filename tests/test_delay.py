@@ -131,3 +131,26 @@ def test_pendubot_swings_up_under_a_15ms_measurement_delay() -> None:
             assert ident["measurement_delay_samples"] == 6
             assert ident["measurement_delay_compensated_s"] == pytest.approx(6 * PERIOD)
     assert upright == {True: True, False: False}
+
+
+@pytest.mark.closed_loop
+def test_a_two_sample_delay_is_identified_but_not_predicted() -> None:
+    """Below ``min_delay_samples`` (3) the delay is reported and the state passed on as measured:
+    1-2 samples the loop tolerates, and predicting them cost the organizer benchmark's cell 204
+    (1 measurement + 1 extra command sample) 4-12 points of its first minute (decision 0026)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=1, measurement_latency_steps=2),
+                     nominal)
+    ctrl = build_controller("pendubot", "compliant", nominal)
+    try:
+        run_closed_loop(plant, ctrl, 3.0, VelocityEstimator(EstimatorConfig()))
+    finally:
+        ctrl.close()
+    ident = ctrl.identification
+    assert ident is not None and ident["measurement_delay_samples"] == 2
+    assert "measurement_delay_compensated_s" not in ident and ctrl._predictor is None
