@@ -25,9 +25,10 @@ unknown cell would:
    (``dp_reference.rescale.scaled_reference``); it brakes to rest and swings up as always.
    ``adopted_params`` of that update hands the model to the estimator.
 4. The excitation's command -> effort record also gives the measurement delay (whole samples,
-   told apart from a torque lag: ``dp_nmpc.delay.estimate_transport``).  If it is not zero,
-   each later state is rolled forward over it with the model and the torques of those periods
-   before the inner controller sees it (``compensate_delay``; decision 0026).
+   told apart from a torque lag: ``dp_nmpc.delay.estimate_transport``).  From
+   ``min_delay_samples`` (3) on, each later state is rolled forward over it with the model and
+   the torques of those periods before the inner controller sees it (``compensate_delay``;
+   decision 0026).
 
 Why: with the model's own parameters the shipped swing-up succeeds on single base-parameter
 errors of 10 % it otherwise fails on (measured in the decision record).  ``reset`` keeps the
