@@ -66,6 +66,7 @@ class ControlChain:
                  wall_s: Callable[[], float] = time.time, records_max: int = RECORDS_MAX) -> None:
         self.estimator = estimator
         self.controller = controller
+        self._observe = getattr(controller, "observe_torque", None)   # looked up once, not per sample
         self.supervisor = supervisor
         self._wall = wall_s
         self.records: deque[Sample] = deque(maxlen=records_max)
@@ -116,9 +117,8 @@ class ControlChain:
             if self.started:
                 t0 = time.perf_counter()
                 try:
-                    observe = getattr(self.controller, "observe_torque", None)
-                    if observe is not None:
-                        observe(t, tau_est)
+                    if self._observe is not None:
+                        self._observe(t, tau_est)
                     u, d = self.controller.feedback(t, np.concatenate([q, dq]))
                     u = np.array(u, dtype=float).reshape(2)
                 except Exception:  # noqa: BLE001 - zero torque, the loop goes on

@@ -100,13 +100,18 @@ def estimate_transport(u: np.ndarray, effort: np.ndarray, period_s: float, max_d
                      float(np.sqrt(np.mean(e[k] ** 2))))
 
 
+def predictor_substeps(params: BaseParams, period_s: float, min_substeps: int = 5) -> int:
+    """RK4 substeps per period of ``StatePredictor``: as fine as the simulator (the Coulomb term
+    is steep where a velocity crosses zero), finer where the model needs it to be stable."""
+    return max(int(min_substeps), stable_rk4_substeps(period_s, params))
+
+
 class StatePredictor:
     """x(t_k) from x(t_k - m periods) and the m torques applied since (RK4 of the model)."""
 
     def __init__(self, params: BaseParams, period_s: float, min_substeps: int = 5) -> None:
         self.period_s = float(period_s)
-        # as fine as the simulator: the Coulomb term is steep where a velocity crosses zero
-        self.substeps = max(int(min_substeps), stable_rk4_substeps(period_s, params))
+        self.substeps = predictor_substeps(params, period_s, min_substeps)
         self._step = BufferedFunction(multi_step_function(self.substeps))
         self._step.input("p")[...] = params_vector(params)
         self._step.input("h")[...] = self.period_s / self.substeps
@@ -126,4 +131,4 @@ class StatePredictor:
 
 
 __all__ = ["LAG_GRID_S", "NOMINAL_SHIFT", "StatePredictor", "Transport", "estimate_transport",
-           "lag_response"]
+           "lag_response", "predictor_substeps"]

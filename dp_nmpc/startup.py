@@ -219,9 +219,11 @@ class StartupController(ControllerBase):
         from dp_sysid import quick_fit  # noqa: F401 - imported now, not in the loop (SciPy: ~0.5 s)
 
         if config.compensate_delay:
-            from dp_model.dynamics import multi_step_function, stable_rk4_substeps
+            from dp_model.dynamics import multi_step_function
 
-            multi_step_function(max(5, stable_rk4_substeps(period_s, params)))   # now, not at hand-over
+            from .delay import predictor_substeps
+
+            multi_step_function(predictor_substeps(params, period_s))   # built now, not at hand-over
         self._procs: Any = None          # executor "process": the fit's worker, spawned now
         if config.executor == "process":
             from .commissioning import identification_pool
@@ -374,7 +376,8 @@ class StartupController(ControllerBase):
 
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
         u, d = self._feedback(t, x)
-        self._sent.append(np.array(u, dtype=float).reshape(2))
+        if self.inner is None or self._predictor is not None:    # no history kept without a use
+            self._sent.append(np.array(u, dtype=float).reshape(2))
         return u, d
 
     def _now(self, x: np.ndarray) -> np.ndarray:
@@ -398,12 +401,11 @@ class StartupController(ControllerBase):
         tau = t - self._t0
         if not self._working:
             vmax = float(np.max(np.abs(x[2:])))
-            e_now = self._effort
-            if self._effort is not None and len(self._log_t) >= 2:
+            e_now, self._effort = self._effort, None
+            if e_now is not None and len(self._log_t) >= 2:
                 # The torque over the step just ended is that of the command answering the
                 # sample two back (it acts from the next period on), the fit's convention.
-                self._log_e[len(self._log_t) - 2] = self._effort
-            self._effort = None
+                self._log_e[len(self._log_t) - 2] = e_now
             if tau < self.config.excitation_s and vmax <= self.config.velocity_guard_rad_s:
                 u = self._excite(tau, x)
                 self._log_t.append(float(t))
