@@ -24,8 +24,10 @@ computes the command:
     (docs/decisions/0005-counter-pumping-brake.md; ``tests/test_recovery.py`` checks it settles
     faster than damping).  When the state has stayed near hanging at rest (wrapped |q1|, |q2|
     < ``settle_pos_rad``, |dq| < ``settle_vel_rad_s``) for ``settle_time_s``, the RTI is
-    ``reset()`` and -> ``SWING_UP`` from the start of the reference.  Hanging at q1 = 2 pi k is
-    fine: the RTI moves measured angles onto the branch of its iterate.
+    ``reset()`` and -> ``SWING_UP`` from the start of the reference; also once the positions
+    alone have stayed that near hanging for ``settle_timeout_s`` (> 0): on a cell whose torque
+    noise keeps the velocities above ``settle_vel_rad_s``, the brake never gets it to rest.
+    Hanging at q1 = 2 pi k is fine: the RTI moves measured angles onto the branch of its iterate.
 
 In every RTI mode a velocity guard (|dq| > ``velocity_guard_rad_s``) and ``max_qp_failures``
 consecutive failed QPs also switch to ``BRAKE``.  A non-finite state gives a zero command and no
@@ -74,6 +76,10 @@ class RecoveryConfig:
     settle_pos_rad: float = setting(0.1, "'hanging': wrapped |q1|, |q2| below this", unit="rad", min=0.0)
     settle_vel_rad_s: float = setting(0.3, "'at rest': |dq1|, |dq2| below this", unit="rad/s", min=0.0)
     settle_time_s: float = setting(0.3, "hanging at rest this long, then SWING_UP", unit="s", min=0.0)
+    settle_timeout_s: float = setting(
+        0.0, "hanging (positions within settle_pos_rad) this long without coming to rest: SWING_UP "
+        "anyway, the motion left is the cell's own torque noise (0: off; "
+        "docs/decisions/0027-settle-timeout.md)", unit="s", min=0.0)
     min_brake_s: float = setting(0.0, "stay in BRAKE at least this long", unit="s", min=0.0)
     counter_pump_amplitude_rad: float = setting(
         0.0, "acrobot brake: amplitude a of the elbow target q2* = -a (2/pi) atan(dq1 / v); 0: plain "
@@ -164,6 +170,7 @@ class RecoveringController(ControllerBase):
         self.mode: Mode | None = None
         self.transitions: list[dict[str, Any]] = []
         self._settled_since: float | None = None
+        self._hanging_since: float | None = None
         self._off_upright_since: float | None = None
         self._brake_since = -math.inf
         self._qp_fail_run = 0
@@ -178,16 +185,17 @@ class RecoveringController(ControllerBase):
         self._off_upright_since = None
         if mode == BRAKE:
             self._brake_since = t
-            self._settled_since = None
+            self._settled_since = self._hanging_since = None
         elif mode == SWING_UP:
             self.rti.reset()          # the reference clock restarts at this update
             self.swing_ups += 1
         self._qp_fail_run = 0
 
+    def _hanging(self, x: np.ndarray) -> bool:
+        return bool(np.all(np.abs(wrap_angle(x[:2])) < self.config.settle_pos_rad))
+
     def _at_rest(self, x: np.ndarray) -> bool:
-        c = self.config
-        return bool(np.all(np.abs(wrap_angle(x[:2])) < c.settle_pos_rad)
-                    and np.all(np.abs(x[2:]) < c.settle_vel_rad_s))
+        return self._hanging(x) and bool(np.all(np.abs(x[2:]) < self.config.settle_vel_rad_s))
 
     def reference_state(self, t: float) -> np.ndarray:
         """Reference state (4,) at the RTI's reference time ``t - t0`` (interpolated)."""
@@ -236,14 +244,25 @@ class RecoveringController(ControllerBase):
                                           f"|q1 - pi| = {e1:.2f}, |q2| = {e2:.2f} rad")
             return
         if self.mode == BRAKE:
+            braked = t - self._brake_since >= c.min_brake_s - 1e-9
             if self._at_rest(x):
                 if self._settled_since is None:
                     self._settled_since = t
-                if (t - self._settled_since >= c.settle_time_s - 1e-9
-                        and t - self._brake_since >= c.min_brake_s - 1e-9):
+                if t - self._settled_since >= c.settle_time_s - 1e-9 and braked:
                     self._enter(t, SWING_UP, f"settled hanging at rest for {t - self._settled_since:.2f} s")
+                    return
             else:
                 self._settled_since = None
+            if not self._hanging(x):
+                self._hanging_since = None
+                return
+            if self._hanging_since is None:
+                self._hanging_since = t
+            if (c.settle_timeout_s > 0.0 and braked
+                    and t - self._hanging_since >= c.settle_timeout_s - 1e-9):
+                vmax = float(np.max(np.abs(x[2:])))
+                self._enter(t, SWING_UP, f"hanging for {t - self._hanging_since:.2f} s without "
+                                         f"coming to rest (|dq| = {vmax:.2f} rad/s): noise")
 
     def brake_command(self, x: np.ndarray) -> np.ndarray:
         """Damping (or acrobot counter-pumping) on the main joint, saturated; passive exactly 0."""

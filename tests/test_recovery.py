@@ -142,6 +142,58 @@ def test_hold_lost_and_settle_to_swing_up():
     assert info.mode == SWING_UP and c.rti.t0 == pytest.approx(0.04)
 
 
+@pytest.mark.unit
+def test_settle_timeout_swings_up_from_a_hanging_state_that_never_comes_to_rest():
+    c = _controller("acrobot", settle_timeout_s=1.5)
+    shaken = [np.array([0.05, -0.1, 2.0, -3.0]), np.array([-0.05, 0.1, -2.0, 3.0])]
+    c.step(0.0, np.array([2.0, 0.0, 0.0, 0.0]))                 # not hanging: brake
+    for k in range(1, 200):                                       # hanging from 0.01 s, shaken
+        _, info = c.step(0.01 * k, shaken[k % 2])
+        if info.mode != BRAKE:
+            break
+    assert info.mode == SWING_UP and c.transitions[-1]["t"] == pytest.approx(1.51)
+    assert "without coming to rest" in c.transitions[-1]["reason"]
+    c.reset()                                                     # leaving the box restarts it
+    c.step(0.0, np.array([2.0, 0.0, 0.0, 0.0]))
+    for k in range(1, 300):
+        x = np.array([0.5, 0.0, 0.0, 0.0]) if k == 100 else shaken[k % 2]
+        _, info = c.step(0.01 * k, x)
+        if info.mode != BRAKE:
+            break
+    assert c.transitions[-1]["t"] == pytest.approx(2.51)
+    off = _controller("acrobot", settle_timeout_s=0.0)            # off: brakes for ever
+    off.step(0.0, np.array([2.0, 0.0, 0.0, 0.0]))
+    for k in range(1, 400):
+        _, info = off.step(0.01 * k, shaken[k % 2])
+    assert info.mode == BRAKE and len(off.transitions) == 1
+
+
+@pytest.mark.closed_loop
+@pytest.mark.parametrize("timeout_s", [0.0, 1.5])
+def test_acrobot_under_torque_noise_leaves_the_brake_only_with_the_settle_timeout(timeout_s):
+    """16 mN m of torque noise keeps the hanging acrobot's elbow above the 0.6-rad/s 'at rest'
+    bound: without the timeout the run brakes from the startup's hand-over to its end (6 s
+    here, the whole 10-s trial in the robustness grid)."""
+    from dp_bringup.robustness import TrialSpec
+    from dp_bringup.robustness import build_controller as trial_controller
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+
+    spec = TrialSpec(0, "acrobot", "torque_noise", {}, 1,
+                     recovery_overrides={"settle_timeout_s": timeout_s})
+    ctrl = trial_controller(spec, P)
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="acrobot", seed=1, torque_noise_nm=0.016), P)
+    try:
+        log = run_closed_loop(plant, ctrl, 6.0, VelocityEstimator(EstimatorConfig()))
+    finally:
+        ctrl.close()
+    assert np.all(log.u[:, 0] == 0.0)
+    swung = np.flatnonzero(log.mode == SWING_UP.code)
+    if timeout_s == 0.0:
+        assert log.exception is None and swung.size == 0 and log.mode[-1] == BRAKE.code
+    else:   # how that swing-up ends under this noise is the robustness grid's business
+        assert swung.size > 0 and log.t[swung[0]] < 4.0
+
+
 @pytest.mark.closed_loop
 def test_hold_gives_up_after_hold_stuck_s_off_upright():
     c = _controller("acrobot", hold_q1_tol_rad=1.2, hold_q2_tol_rad=3.2, hold_stuck_s=1.0, hold_box_rad=0.2)

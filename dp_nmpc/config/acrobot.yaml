@@ -27,6 +27,9 @@ recovery:
   settle_pos_rad: 0.2
   settle_vel_rad_s: 0.6
   settle_time_s: 0.1
+  # Hanging this long without coming to rest: torque noise keeps it moving; swing up anyway
+  # (decision 0027).
+  settle_timeout_s: 1.5
   # The hold gives up on the shoulder angle or after 1 s outside the upright box, never on the
   # elbow angle: catching a passive pulse swings the elbow far out and back (decision 0010).
   hold_q1_tol_rad: 1.2

@@ -19,6 +19,9 @@ recovery:
   settle_pos_rad: 0.3
   settle_vel_rad_s: 1.0
   settle_time_s: 0.05
+  # Hanging this long without coming to rest: torque noise keeps it moving; swing up anyway
+  # (decision 0027).
+  settle_timeout_s: 1.5
 # Online identification and re-planning (dp_nmpc/adaptive.py): every setting at the default of
 # dp_nmpc.commissioning.AdaptationConfig (decision 0012); an `adaptation:` section would hold only
 # overrides. Whether it runs is chosen where the controller is built (--adapt).

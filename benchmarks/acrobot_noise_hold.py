@@ -1,0 +1,91 @@
+"""Why the acrobot's upright hold is lost under torque noise: an LQR hold with the true state.
+
+Usage: ``python benchmarks/acrobot_noise_hold.py [--seconds 10] [--seed 0]``
+
+A discrete LQR (the NMPC's stage weights Q, R) on the friction-free linearisation of the
+shipped cell-203 model at upright holds the acrobot with the *true* state (no estimator, no
+delay) against white torque noise on the elbow (one draw per 2.5-ms period), on four plants:
+Coulomb friction off, on the elbow only, on the passive shoulder only, on both (the elbow's is
+cancelled by feed-forward, as the NMPC's model does). Prints the state's SD over the second
+half of the run and the largest |q1 - pi| there. Decision record:
+docs/decisions/0027-settle-timeout.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg as sl
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import dp_model  # noqa: E402
+from dp_model import rk4_step  # noqa: E402
+from dp_model.robots import MAIN_TORQUE_LIMIT_NM  # noqa: E402
+
+PERIOD_S = 0.0025
+SUBSTEPS = 5
+UPRIGHT = np.array([np.pi, 0.0, 0.0, 0.0])
+Q = np.diag([120.0, 50.0, 2.0, 2.0])     # dp_nmpc.config.NmpcConfig.Q
+R = 0.05
+
+
+def _step(x: np.ndarray, u_elbow: float, p: np.ndarray) -> np.ndarray:
+    for _ in range(SUBSTEPS):
+        x = np.asarray(rk4_step(x, np.array([0.0, u_elbow]), PERIOD_S / SUBSTEPS, p)).ravel()
+    return x
+
+
+def lqr_gain(params: dp_model.BaseParams) -> np.ndarray:
+    """(4,) gain of u = -K (x - upright) on the friction-free discrete linearisation."""
+    p = params.scaled(cf1=0.0, cf2=0.0).to_vector()
+    e = 1e-6
+    A = np.column_stack([(_step(UPRIGHT + e * v, 0.0, p) - _step(UPRIGHT - e * v, 0.0, p)) / (2 * e)
+                         for v in np.eye(4)])
+    B = ((_step(UPRIGHT, e, p) - _step(UPRIGHT, -e, p)) / (2 * e)).reshape(4, 1)
+    S = sl.solve_discrete_are(A, B, Q, np.array([[R]]))
+    return np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A).ravel()
+
+
+def hold(params: dp_model.BaseParams, K: np.ndarray, noise_nm: float, seconds: float,
+         rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """(SD (4,) of x - upright over the second half, max |q1 - pi| there) of one LQR hold."""
+    p = params.to_vector()
+    cf2 = params.cf2
+    x = UPRIGHT + np.array([0.01, 0.0, 0.0, 0.0])
+    n = int(round(seconds / PERIOD_S))
+    xs = np.empty((n, 4))
+    for k in range(n):
+        u = -K @ (x - UPRIGHT) + cf2 * np.tanh(x[3] / 0.05)   # the elbow's Coulomb cancelled
+        u = float(np.clip(u, -MAIN_TORQUE_LIMIT_NM, MAIN_TORQUE_LIMIT_NM))
+        x = _step(x, u + noise_nm * float(rng.standard_normal()), p)
+        xs[k] = x - UPRIGHT
+    half = xs[n // 2:]
+    return half.std(axis=0), float(np.abs(half[:, 0]).max())
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    P = dp_model.load_shipped()
+    K = lqr_gain(P)
+    rng = np.random.default_rng(a.seed)
+    print(f"acrobot LQR hold, true state, K = {np.round(K, 3).tolist()}")
+    print(f"{'plant Coulomb friction':>24s} {'noise mN m':>10s} {'SD q1, q2 (rad), dq1, dq2 (rad/s)':>36s}"
+          f" {'max|q1-pi|':>10s}")
+    plants = {"none": P.scaled(cf1=0.0, cf2=0.0), "elbow only": P.scaled(cf1=0.0),
+              "shoulder only": P.scaled(cf2=0.0), "both (shipped)": P}
+    for name, plant in plants.items():
+        for noise in (0.0, 0.01, 0.02):
+            sd, peak = hold(plant, K, noise, a.seconds, rng)
+            print(f"{name:>24s} {noise * 1e3:10.0f} {np.array2string(sd, precision=4):>36s} {peak:10.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
