@@ -254,8 +254,10 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
             if d.adopted_params is not None:
                 source = ("candidate switch" if (d.adaptation or {}).get("event") == "switch"
                           else "online identification")          # as dp-nmpc labels it
-                self._pub_model.publish(String(data=json.dumps(
-                    {"t": s.stamp_ns * 1e-9, "params": d.adopted_params, "source": source})))
+                msg = {"t": s.stamp_ns * 1e-9, "params": d.adopted_params, "source": source}
+                if d.measurement_delay_samples is not None:
+                    msg["measurement_delay_samples"] = d.measurement_delay_samples
+                self._pub_model.publish(String(data=json.dumps(msg)))
         if s.supervisor_status is not None:
             self._pub_status.publish(json_msg(s.supervisor_status))
 

@@ -129,6 +129,9 @@ class ControlChain:
                     # the estimator predicts with the model the controller adopted (as the node does)
                     values = {k: float(v) for k, v in d.adopted_params.items()}
                     self.estimator.set_params(BaseParams(**values))
+                if d.measurement_delay_samples is not None and hasattr(self.estimator,
+                                                                       "set_measurement_delay"):
+                    self.estimator.set_measurement_delay(d.measurement_delay_samples)
                 self.updates += 1
                 self.failures += int(d.status != Status.OK)
                 self._prepare_due = d.status not in (Status.NAN_STATE, Status.ERROR)

@@ -29,6 +29,10 @@ Measured figures (velocity error p95 against the zero-phase reference, per recor
 the leave-one-out settings): README, "Velocity estimation"; the rationale:
 docs/velocity_estimator.md.
 
+Timing: with ``measurement_delay_samples`` = m > 0 (or ``set_measurement_delay``) the values of
+sample k are filtered at the stamp of sample k - m with the torque given then: under sample-time
+jitter the step before a late sample is not the step its values span (decision 0028).
+
 Robustness (both methods): a step ``dt <= 0`` (repeated or out-of-order sample) returns the last
 estimate unchanged; a gap longer than ``gap_s`` re-initialises the velocity from the hardware
 value instead of differentiating across it; a sample with a non-finite or out-of-range position
@@ -69,6 +73,7 @@ METHODS = ("fused", "kinematic", "kalman", "seed")
 #: Inputs of the compiled EKF steps (``ekf_lag_*`` has ``lag_rate`` in place of ``lag``).
 _EKF_IN = ["x", "P", "tau", "h", "z", "qn", "rn", "lag", "p"]
 _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
+_MAX_DELAY = 16      # samples of measurement delay the estimator can re-stamp
 
 
 @dataclass(frozen=True)
@@ -148,6 +153,11 @@ class EstimatorConfig:
         min_exclusive=True, length=2)
     noise_window: int = setting(800, "samples of the online noise measurement (a running "
                                 "median)", unit="samples", min=20)
+    # -- timing
+    measurement_delay_samples: int = setting(
+        0, "a sample's values are those of the sample this many before it: they are filtered at "
+        "that sample's stamp (set by the controller's startup identification; decision 0028)",
+        unit="samples", min=0, max=16, read_only=False)
     # -- robustness (both)
     gap_s: float = setting(0.05, "longer steps re-initialise the velocity from the hardware",
                            unit="s", min=0.0, min_exclusive=True)
@@ -361,6 +371,7 @@ class VelocityEstimator:
         self._noise = NoiseMonitor(c.noise_window)
         self._gated = 0
         self._tau = np.zeros(2)
+        self._delay = self.config.measurement_delay_samples
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -376,6 +387,8 @@ class VelocityEstimator:
         self._lag_var = self.config.sigma_lag0_s**2  # its variance (kept across re-initialisations)
         self._hist: deque[np.ndarray] = deque(maxlen=self.config.median_window)
         self._ema = np.zeros(2)
+        # (stamp s, torque given) of the last distinct samples: the values' own stamps
+        self._stamps: deque[tuple[float, Any]] = deque(maxlen=_MAX_DELAY + 1)
 
     def set_config(self, config: EstimatorConfig) -> None:
         """Use ``config`` from the next update on; only its run-time fields may differ
@@ -384,10 +397,40 @@ class VelocityEstimator:
                  and getattr(config, f.name) != getattr(self.config, f.name)]
         if fixed:
             raise ValueError(f"EstimatorConfig: {fixed} cannot change while the estimator runs")
+        if config.measurement_delay_samples != self.config.measurement_delay_samples:
+            self.set_measurement_delay(config.measurement_delay_samples)
         self.config = c = config
         self._rn = np.array([c.sigma_q_rad] * 2 + list(c.sigma_dq_hw_rad_s * self.noise_scale))
         for f in self._fns.values():
             self._set_constants(f)
+
+    def set_measurement_delay(self, samples: int) -> None:
+        """From the next update on, a sample's values are those of the sample ``samples`` before
+        it (0-16; ValueError otherwise). The estimate is kept; the last sample's values are
+        re-stamped at once, so the change costs no step."""
+        if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or not \
+                0 <= int(samples) <= _MAX_DELAY:
+            raise ValueError(f"VelocityEstimator: measurement_delay_samples must be a whole number "
+                             f"in [0, {_MAX_DELAY}], got {samples!r}")
+        self._delay = int(samples)
+        if self._t is not None and self._stamps:
+            self._t = self._stamps[max(0, len(self._stamps) - 1 - self._delay)][0]
+
+    @property
+    def measurement_delay_samples(self) -> int:
+        return self._delay
+
+    def _restamp(self, t: float, tau: Any) -> tuple[float, Any]:
+        """(stamp, torque) the values of the sample stamped ``t`` belong to."""
+        if not math.isfinite(t):
+            return t, tau
+        if self._stamps and t < self._stamps[-1][0]:     # out of order: a repeat of the last
+            return (self._t if self._t is not None else t), None
+        if not self._stamps or t > self._stamps[-1][0]:
+            self._stamps.append((t, tau))
+        if self._delay == 0:
+            return t, tau
+        return self._stamps[max(0, len(self._stamps) - 1 - self._delay)]
 
     def set_params(self, params: BaseParams) -> None:
         """Predict with ``params`` from the next update on (a model identified online); the
@@ -444,6 +487,7 @@ class VelocityEstimator:
         """Process one raw sample; see the class docstring."""
         cfg = self.config
         self.counters.samples += 1
+        t, tau = self._restamp(t, tau)
         if tau is not None:
             tau_a = np.asarray(tau, dtype=float).reshape(2)
             if np.all(np.isfinite(tau_a)):

@@ -13,7 +13,8 @@ the supervisor's freshness rule zeroes the torque if rejections persist.
 
 With ``follow_controller_model`` (default true) the Kalman prediction switches to a model the
 NMPC adopted online (``/controller/model``, std_msgs/String JSON ``{t, params, source}``,
-latched; see dp_nmpc/adaptive.py).
+latched; see dp_nmpc/adaptive.py); the startup identification's message also carries
+``measurement_delay_samples``, and the estimator then times each sample's values by it.
 """
 
 from __future__ import annotations
@@ -79,13 +80,18 @@ class EstimatorNode(Node):
     def _on_model(self, msg: String) -> None:
         """A model the NMPC identified online: predict with it from now on."""
         try:
-            params = BaseParams(**{k: float(v) for k, v in json.loads(msg.data)["params"].items()})
-        except (ValueError, KeyError, TypeError) as e:
+            data = json.loads(msg.data)
+            params = BaseParams(**{k: float(v) for k, v in data["params"].items()})
+            delay = data.get("measurement_delay_samples")
+            if delay is not None:
+                self.estimator.set_measurement_delay(delay)
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
             self.get_logger().error(f"/controller/model: bad message ({type(e).__name__}: {e}); "
                                     "keeping the current model")
             return
         self.estimator.set_params(params)
-        self.get_logger().info(f"estimator model from /controller/model (sha256 {params.sha256()[:12]})")
+        self.get_logger().info(f"estimator model from /controller/model (sha256 {params.sha256()[:12]})"
+                               + ("" if delay is None else f", measurement delay {delay} samples"))
 
     def _on_command(self, msg: JointState) -> None:
         try:

@@ -96,6 +96,9 @@ def run_lockstep(plant: SimPlant, controller: Stepper, duration_s: float, estima
         if d.adopted_params is not None and hasattr(estimator, "set_params"):
             # The graph's /controller/model: the estimator predicts with the adopted model too.
             estimator.set_params(dp_model.BaseParams(**d.adopted_params))
+        m = getattr(d, "measurement_delay_samples", None)
+        if m is not None and hasattr(estimator, "set_measurement_delay"):
+            estimator.set_measurement_delay(m)        # ... and times the samples by the delay
         u[k] = cmd
         st[k] = int(d.status)
         ts[k] = d.solve_time_s

@@ -58,6 +58,7 @@ class Diagnostics:
     transitions: tuple[dict[str, Any], ...] = ()   # mode changes in this update {t, from, to, reason}
     adaptation: dict[str, Any] | None = None     # a finished online identification or switch (JSON)
     adopted_params: dict[str, float] | None = None   # model taken into use now (estimator follows)
+    measurement_delay_samples: int | None = None     # identified now: the estimator re-stamps by it
 
     @property
     def solve_time_s(self) -> float:

@@ -319,11 +319,13 @@ class NmpcNode(Node):
                                        f"{'adopted the fit' if a.get('adopt') else 'kept the prior'}"
                                        f" ({why})")
         if d.adopted_params is not None:
-            self._model_pub.publish(String(data=json.dumps(
-                {"t": t, "params": d.adopted_params,
-                 "source": "candidate switch" if (d.adaptation or {}).get("event") == "switch"
-                 else "startup identification" if (d.adaptation or {}).get("kind") == "startup"
-                 else "online identification"})))
+            msg = {"t": t, "params": d.adopted_params,
+                   "source": "candidate switch" if (d.adaptation or {}).get("event") == "switch"
+                   else "startup identification" if (d.adaptation or {}).get("kind") == "startup"
+                   else "online identification"}
+            if d.measurement_delay_samples is not None:
+                msg["measurement_delay_samples"] = d.measurement_delay_samples
+            self._model_pub.publish(String(data=json.dumps(msg)))
         t_prep = time.perf_counter()
         try:
             if d.status not in (Status.NAN_STATE, Status.ERROR):

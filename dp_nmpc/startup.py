@@ -97,6 +97,10 @@ class StartupConfig:
                                      "(dp_nmpc/delay.py, decision 0026)")
     max_delay_samples: int = setting(10, "the longest measurement delay identified and predicted "
                                      "away, samples", min=0, max=40)
+    jitter_ratio: float = setting(1.5, "an excitation record whose longest sample step exceeds this "
+                                  "x its median is jittered: an identified delay shorter than "
+                                  "min_delay_samples is then re-stamped as measurement delay "
+                                  "(decision 0028)", min=1.0)
     min_delay_samples: int = setting(3, "the shortest identified delay predicted away, samples: "
                                      "1-2 the loop tolerates, and predicting them cost the "
                                      "organizer benchmark's cell 204 (decision 0026)", min=1)
@@ -157,17 +161,36 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
     cpu0 = time.thread_time()
     rec: dict[str, Any] = {"samples": len(t_s), "torque_source": source}
     params, overrides = prior, {}
+    m = None
     if transport is not None and c.compensate_delay:
         try:
             tr = estimate_transport(transport[0], transport[1], period_s, c.max_delay_samples)
             rec.update(tr.as_record())
+            m = tr.delay_samples
         except ValueError as e:
             rec["measurement_delay_error"] = str(e)
     try:
         rel = {**{f"P{i}": c.prior_rel_sd_inertia for i in range(1, 7)},
                **{n: c.prior_rel_sd_friction for n in ("b1", "b2", "cf1", "cf2")}}
-        fit = fit_inverse_dynamics(t_s, q, u, prior, prior_rel_sd=rel, window=c.window,
-                                   moving_rad_s=c.moving_rad_s, band_hz=c.band_hz)
+
+        def fit_at(restamp: int | None) -> Any:
+            args = (t_s, q, u, {}) if restamp is None else _restamped(t_s, q, u, source, restamp)
+            return fit_inverse_dynamics(*args[:3], prior, prior_rel_sd=rel, window=c.window,
+                                        moving_rad_s=c.moving_rad_s, band_hz=c.band_hz, **args[3])
+
+        steps = np.diff(np.asarray(t_s, dtype=float))
+        jittered = steps.size > 0 and float(steps.max()) > c.jitter_ratio * float(np.median(steps))
+        if m is not None and m > 0 and (m >= c.min_delay_samples or jittered):
+            # Predicted (>= min_delay_samples) or under jitter, the delay is taken as measurement
+            # delay: the samples are re-stamped.  1-2 samples on even stamps may as well be
+            # command delay, on time at the sensor (cells 202 and 204 of the organizer
+            # benchmark); there re-stamping would only move the torque's pairing with the values
+            # by a sample either way, so they are left as they come.
+            fit, rec["restamp_samples"] = fit_at(m), m
+        else:
+            fit = fit_at(None)
+            if m is not None:
+                rec["restamp_samples"] = 0
         v, v0 = fit.params.values(), prior.values()
         change = max(abs(v[f"P{i}"] / v0[f"P{i}"] - 1.0) for i in range(1, 7))
         rec.update({"params": v, "latency_samples": fit.latency_samples, "residual_nm": fit.residual_nm,
@@ -193,6 +216,21 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
     rec.setdefault("adopt", False)
     rec["fit_cpu_s"] = time.thread_time() - cpu0
     return rec, params, overrides
+
+
+def _restamped(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, delay: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    """The record for a measurement delay of ``delay`` samples, and the fit's delay search
+    narrowed to it: sample k's values are those of sample k - delay, and under sample-time
+    jitter only their own stamps time them right (decision 0028).  Efforts came with the same
+    late samples as the positions, so both move back to the earlier stamps; commands are on
+    time, so only the positions do (the fit does that for ``delays=(delay,)``)."""
+    if delay <= 0:
+        return t_s, q, u, {"delays": (0,)}
+    if source == "effort":
+        n = len(t_s) - delay
+        return t_s[:n], q[delay:], u[delay:], {"delays": (0,)}
+    return t_s, q, u, {"delays": (int(delay),)}
 
 
 def _warm_up_fit() -> None:
@@ -431,6 +469,8 @@ class StartupController(ControllerBase):
         u, d = self.inner.feedback(t, self._now(x))
         d.adopted_params = params.values()
         d.adaptation = rec
+        if "restamp_samples" in rec:
+            d.measurement_delay_samples = int(rec["restamp_samples"])
         return u, d
 
     def prepare(self) -> None:

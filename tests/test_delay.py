@@ -154,3 +154,33 @@ def test_a_two_sample_delay_is_identified_but_not_predicted() -> None:
     ident = ctrl.identification
     assert ident is not None and ident["measurement_delay_samples"] == 2
     assert "measurement_delay_compensated_s" not in ident and ctrl._predictor is None
+    # without sample-time jitter a measurement delay and a command delay look the same to the
+    # fit: none of it is re-stamped (decision 0028)
+    assert ident["restamp_samples"] == 0
+
+
+@pytest.mark.closed_loop
+@pytest.mark.parametrize("robot", ["pendubot", "acrobot"])
+def test_the_estimator_is_told_a_delay_under_jitter_and_the_swing_up_holds(robot: str) -> None:
+    """Values 2 samples old under the real control run's step sequence (from step 5000: long
+    steps during the swing-up): the startup hands the delay to the estimator, which then times
+    each sample's values at their own stamp; the run ends upright. Told nothing, both robots
+    ended hanging here (decision 0028)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    plant = SimPlant(SimPlantConfig.from_yaml(robot=robot, seed=1, measurement_latency_steps=2,
+                                              jitter_replay="cell202", jitter_replay_start=5000),
+                     nominal)
+    est = VelocityEstimator(EstimatorConfig())
+    ctrl = build_controller(robot, "compliant", nominal)
+    try:
+        log = run_closed_loop(plant, ctrl, 10.0, est)
+    finally:
+        ctrl.close()
+    assert ctrl.identification["restamp_samples"] == 2 and est.measurement_delay_samples == 2
+    e1, e2 = log.final_error()
+    assert log.exception is None and e1 < 0.05 and e2 < 0.05, (e1, e2)

@@ -283,3 +283,66 @@ def test_kinematic_bank_row_equals_the_estimator():
         est = VelocityEstimator(candidate_config(c, base))
         out = np.array([est.update(t[k], q[k], dq[k])[1] for k in range(t.size)])
         np.testing.assert_allclose(out, v[i], rtol=0, atol=1e-9)   # unwrapping order only
+
+
+def _jittered_motion(n: int = 600, seed: int = 0):
+    """Stamps with CloudPendulum-like jitter (2.5 ms, some 10-40-ms steps) and smooth motion."""
+    rng = np.random.default_rng(seed)
+    h = np.full(n, 0.0025)
+    h[rng.choice(n, 12, replace=False)] = rng.uniform(0.01, 0.04, 12)
+    t = np.cumsum(h)
+    q = np.c_[0.8 * np.sin(3 * t), 1.2 * np.sin(5 * t + 0.3)]
+    dq = np.c_[2.4 * np.cos(3 * t), 6.0 * np.cos(5 * t + 0.3)] + rng.normal(0, 0.05, (n, 2))
+    tau = np.c_[np.zeros(n), 0.03 * np.sin(7 * t)]
+    return t, q, dq, tau
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("m", [1, 3])
+def test_a_measurement_delay_is_filtered_at_the_values_own_stamps(method, m):
+    """Sample k stamped t_k carries the values of sample k - m, as SimPlant's
+    ``measurement_latency_steps`` and a late platform reading do, while the torque given with it
+    is the one applied just now: told the delay, the estimator gives exactly what it gives on the
+    values at their own stamps with their own torques; not told, it differs (every step before
+    a late sample is mis-timed under jitter)."""
+    t, q, dq, tau = _jittered_motion()
+    ref = VelocityEstimator(EstimatorConfig(method=method))
+    told = VelocityEstimator(EstimatorConfig(method=method, measurement_delay_samples=m))
+    blind = VelocityEstimator(EstimatorConfig(method=method))
+    want = [ref.update(t[j], q[j], dq[j], tau[j])[1] for j in range(len(t))]
+    worst_told = worst_blind = 0.0
+    for k in range(len(t)):
+        j = max(0, k - m)
+        got = told.update(t[k], q[j], dq[j], tau[k])[1]
+        off = blind.update(t[k], q[j], dq[j], tau[k])[1]
+        if k >= m:
+            worst_told = max(worst_told, float(np.abs(got - want[j]).max()))
+            worst_blind = max(worst_blind, float(np.abs(off - want[j]).max()))
+    assert worst_told == 0.0
+    assert worst_blind > 0.05
+
+
+def test_set_measurement_delay_switches_without_a_lost_step_and_rejects_bad_values():
+    t, q, dq, tau = _jittered_motion()
+    a = VelocityEstimator()
+    ref = VelocityEstimator()
+    m, k_switch = 2, 300
+    for k in range(len(t)):
+        if k == k_switch:
+            a.set_measurement_delay(m)
+        j = max(0, k - m)          # late all along; told so at the switch (the startup's hand-over)
+        out = a.update(t[k], q[j], dq[j], tau[k])
+        if k >= k_switch:
+            assert a.status == "ok", (k, a.status)   # no repeat, gap or reset at the switch
+    np.testing.assert_allclose(out[1], [ref.update(t[i], q[i], dq[i], tau[i])[1]
+                                        for i in range(len(t) - m)][-1], atol=0.05)
+    assert a.measurement_delay_samples == m
+    for bad in (-1, 17, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="measurement_delay_samples"):
+            a.set_measurement_delay(bad)
+    with pytest.raises(ValueError, match="measurement_delay_samples"):
+        EstimatorConfig(measurement_delay_samples=-1)
+    b = VelocityEstimator()
+    b.update(0.0, [0.0, 0.0], [0.0, 0.0])
+    b.set_config(EstimatorConfig(measurement_delay_samples=3))   # changeable at run time
+    assert b.measurement_delay_samples == 3

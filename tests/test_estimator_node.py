@@ -81,6 +81,16 @@ def test_follows_the_model_adopted_on_controller_model(ros):
         np.testing.assert_allclose(est.estimator._p, dp_model.load_shipped().to_vector())
         pub.publish(String(data=json.dumps({"t": 1.0, "params": new.values(), "source": "test"})))
         assert spin_until(ex, lambda: np.allclose(est.estimator._p, new.to_vector()), 5.0)
+        assert est.estimator.measurement_delay_samples == 0
+        # the startup identification's message also times the samples (decision 0028); a bad
+        # delay leaves model and timing as they were
+        pub.publish(String(data=json.dumps({"t": 2.0, "params": new.values(), "source": "startup",
+                                            "measurement_delay_samples": -3})))
+        spin_until(ex, lambda: False, 0.3)
+        assert est.estimator.measurement_delay_samples == 0
+        pub.publish(String(data=json.dumps({"t": 3.0, "params": new.values(), "source": "startup",
+                                            "measurement_delay_samples": 2})))
+        assert spin_until(ex, lambda: est.estimator.measurement_delay_samples == 2, 5.0)
     finally:
         ex.shutdown(timeout_sec=1.0)
         est.destroy_node()

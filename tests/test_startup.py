@@ -266,3 +266,36 @@ def test_realtime_executor_hands_over_when_the_fit_is_done(executor: str) -> Non
     assert ident["params"]["P5"] == pytest.approx(nominal.P5 * 0.9, rel=0.03)
     assert rec.swing_ups >= 1 and np.all(log.u[:, 1] == 0.0) and not any(passive)
     assert log.exception is None
+
+
+@pytest.mark.closed_loop
+@pytest.mark.parametrize("compensate", [True, False])
+def test_fit_restamps_a_measurement_delay_under_sample_time_jitter(compensate: bool) -> None:
+    """Pendubot, P4 x 1.1, values 2 samples old, the real control run's step sequence (long
+    steps up to 50 ms), samples as they come (no filter between): with the delay identified from
+    command -> effort the record is re-stamped and P1..P6 come out within 3 %; left to the fit's
+    own delay search P4 came out about 10 % high (decision 0028)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_hardware_bridge.lockstep import PerfectEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    cell = nominal.scaled(P4=1.1)
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=1, velocity_noise_rad_s=0.0,
+                                              measurement_latency_steps=2, jitter_replay="cell202"),
+                     cell)
+    ctrl = build_controller("pendubot", "compliant", nominal, startup={"compensate_delay": compensate})
+    try:
+        run_closed_loop(plant, ctrl, 3.0, PerfectEstimator())
+    finally:
+        ctrl.close()
+    ident = ctrl.identification
+    fit = np.array([ident["params"][f"P{i}"] for i in range(1, 7)])
+    true = np.array([getattr(cell, f"P{i}") for i in range(1, 7)])
+    if compensate:
+        assert ident["measurement_delay_samples"] == 2 and ident["restamp_samples"] == 2, ident
+        assert ident["adopt"], ident
+        np.testing.assert_allclose(fit, true, rtol=0.03)
+    else:
+        assert abs(fit[3] / true[3] - 1.0) > 0.05, ident
