@@ -51,6 +51,7 @@ from dp_model.robots import MAIN_TORQUE_LIMIT_NM, get_robot
 from dp_model.settings import check_settings, from_mapping, setting
 
 from .config import check_fields
+from .delay import estimate_transport
 from .interface import Controller, ControllerBase, Diagnostics, Mode, RunRecord, Status
 
 
@@ -97,6 +98,11 @@ class StartupConfig:
                                      "(dp_nmpc/delay.py, decision 0026)")
     max_delay_samples: int = setting(10, "the longest measurement delay identified and predicted "
                                      "away, samples", min=0, max=40)
+    delay_probe_s: float = setting(0.8, "excitation time at which the delay is identified from the "
+                                   "record so far; one that will be re-stamped goes to the estimator "
+                                   "at once, the excitation runs this much longer and the fit uses "
+                                   "only what came after (0: at the end only; decision 0028)",
+                                   unit="s", min=0.0)
     jitter_ratio: float = setting(1.5, "an excitation record whose longest sample step exceeds this "
                                   "x its median is jittered: an identified delay shorter than "
                                   "min_delay_samples is then re-stamped as measurement delay "
@@ -147,15 +153,14 @@ def hanging_modes_hz(params: BaseParams) -> tuple[float, float]:
 
 def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, prior: BaseParams,
                        config: StartupConfig, period_s: float,
-                       transport: tuple[np.ndarray, np.ndarray] | None = None
+                       transport: tuple[np.ndarray, np.ndarray] | None = None,
+                       restamp: int | None = None
                        ) -> tuple[dict[str, Any], BaseParams, dict[str, float]]:
     """The fit of an excitation record and its verdict: (record, parameters to use, NMPC
     overrides).  ``transport``: (commands, efforts as received) of the driven joint per logged
     sample, for the measurement delay (``measurement_delay_samples`` in the record).  Pure
     (picklable arguments), so it can run in a child process."""
     from dp_sysid.quick_fit import fit_inverse_dynamics
-
-    from .delay import estimate_transport
 
     c = config
     cpu0 = time.thread_time()
@@ -178,19 +183,14 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             return fit_inverse_dynamics(*args[:3], prior, prior_rel_sd=rel, window=c.window,
                                         moving_rad_s=c.moving_rad_s, band_hz=c.band_hz, **args[3])
 
-        steps = np.diff(np.asarray(t_s, dtype=float))
-        jittered = steps.size > 0 and float(steps.max()) > c.jitter_ratio * float(np.median(steps))
-        if m is not None and m > 0 and (m >= c.min_delay_samples or jittered):
-            # Predicted (>= min_delay_samples) or under jitter, the delay is taken as measurement
-            # delay: the samples are re-stamped.  1-2 samples on even stamps may as well be
-            # command delay, on time at the sensor (cells 202 and 204 of the organizer
-            # benchmark); there re-stamping would only move the torque's pairing with the values
-            # by a sample either way, so they are left as they come.
-            fit, rec["restamp_samples"] = fit_at(m), m
+        if restamp is None and m is not None:
+            restamp = restamp_delay(t_s, m, c)
+        if restamp:               # the estimator was (or will be) told the same
+            fit = fit_at(restamp)
         else:
             fit = fit_at(None)
-            if m is not None:
-                rec["restamp_samples"] = 0
+        if restamp is not None:
+            rec["restamp_samples"] = int(restamp)
         v, v0 = fit.params.values(), prior.values()
         change = max(abs(v[f"P{i}"] / v0[f"P{i}"] - 1.0) for i in range(1, 7))
         rec.update({"params": v, "latency_samples": fit.latency_samples, "residual_nm": fit.residual_nm,
@@ -216,6 +216,19 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
     rec.setdefault("adopt", False)
     rec["fit_cpu_s"] = time.thread_time() - cpu0
     return rec, params, overrides
+
+
+def restamp_delay(t_s: Any, delay: int, config: StartupConfig) -> int:
+    """The part of an identified delay taken as measurement delay and re-stamped: all of it when
+    it is predicted (>= ``min_delay_samples``) or the stamps ``t_s`` jitter (longest step >
+    ``jitter_ratio`` x the median), else none.  1-2 samples on even stamps may as well be command
+    delay, on time at the sensor (cells 202 and 204 of the organizer benchmark); there
+    re-stamping would only move the torque's pairing with the values by a sample either way."""
+    if delay <= 0:
+        return 0
+    steps = np.diff(np.asarray(t_s, dtype=float))
+    jittered = steps.size > 0 and float(steps.max()) > config.jitter_ratio * float(np.median(steps))
+    return int(delay) if delay >= config.min_delay_samples or jittered else 0
 
 
 def _restamped(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, delay: int
@@ -305,6 +318,10 @@ class StartupController(ControllerBase):
         self._amp = self.config.amplitude_nm
         self._swing = 0.0
         self._tau_last: float | None = None
+        self._excite_s = self.config.excitation_s   # longer once a delay was handed on early
+        self._probed = False
+        self._probe_delay: int | None = None       # delay handed to the estimator mid-excitation
+        self._probe_index = 0                      # first logged sample filtered with it
 
     def reset(self) -> None:
         """Back to the state before the first update; an identification is kept (it is the cell's)."""
@@ -326,7 +343,7 @@ class StartupController(ControllerBase):
         if tau > c.ramp_s:             # the ramp-in is not a sign of a stiff cell
             self._amp *= math.exp(c.adapt_rate_1_s * dt * (1.0 - self._swing / c.target_rad))
         self._amp = min(self._amp, c.torque_limit_nm / 2.0)
-        ramp = 1.0 if c.ramp_s <= 0 else min(1.0, tau / c.ramp_s, max(0.0, (c.excitation_s - tau) / c.ramp_s))
+        ramp = 1.0 if c.ramp_s <= 0 else min(1.0, tau / c.ramp_s, max(0.0, (self._excite_s - tau) / c.ramp_s))
         w1, w2 = 2 * math.pi * self._f[0], 2 * math.pi * self._f[1]
         u = np.zeros(2)
         u[a] = self._amp * ramp * (math.sin(w1 * tau) + math.sin(w2 * tau + 1.0))
@@ -339,7 +356,7 @@ class StartupController(ControllerBase):
         result (thread-safe: touches no state of the loop)."""
         c = self.config
         wall0, cpu0 = time.perf_counter(), time.thread_time()
-        args = (t_s, q, u, source, self.prior, c, self._period, transport)
+        args = (t_s, q, u, source, self.prior, c, self._period, transport, self._probe_delay)
         if self._procs is not None:
             fit, params, overrides = self._procs.submit(fit_startup_record, *args).result()
         else:
@@ -353,12 +370,33 @@ class StartupController(ControllerBase):
                     "executor": c.executor})
         return rec, params, inner
 
+    def _probe(self, d: Diagnostics) -> None:
+        """Identify the delay on the record so far; one that will be re-stamped is handed to the
+        estimator now (``d``), so that the record the fit uses is filtered at the right stamps."""
+        c = self.config
+        self._probed = True
+        if not c.compensate_delay:
+            return
+        try:
+            tr = estimate_transport(np.array(self._log_u).reshape(-1, 2)[:, self.robot.active],
+                                    np.array(self._log_eraw, dtype=float), self._period,
+                                    c.max_delay_samples)
+        except ValueError:
+            return
+        if restamp_delay(self._log_t, tr.delay_samples, c) > 0:
+            self._probe_delay = d.measurement_delay_samples = tr.delay_samples
+            self._probe_index = len(self._log_t)
+            self._excite_s = c.excitation_s + c.delay_probe_s
+
     def _record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """(t, q, torque, source) of the excitation: the measured efforts, without the last one
         or two samples whose effort is still to come, if every other sample got one; else the
         commands (an effort filed under the wrong sample would shift the fit's torque)."""
-        t, q, u = np.array(self._log_t), np.array(self._log_q), np.array(self._log_u)
-        e = np.array(self._log_e).reshape(-1, 2)
+        # Before the probe the estimator filtered at the wrong stamps; if the velocity guard cut
+        # the excitation short after it, the whole record is still worth more than its rest.
+        i = self._probe_index if len(self._log_t) >= 2 * self._probe_index else 0
+        t, q, u = np.array(self._log_t[i:]), np.array(self._log_q[i:]), np.array(self._log_u[i:])
+        e = np.array(self._log_e[i:]).reshape(-1, 2)
         n = len(e)
         while n > max(len(e) - 2, 0) and not np.isfinite(e[n - 1]).all():
             n -= 1
@@ -444,14 +482,17 @@ class StartupController(ControllerBase):
                 # The torque over the step just ended is that of the command answering the
                 # sample two back (it acts from the next period on), the fit's convention.
                 self._log_e[len(self._log_t) - 2] = e_now
-            if tau < self.config.excitation_s and vmax <= self.config.velocity_guard_rad_s:
+            if tau < self._excite_s and vmax <= self.config.velocity_guard_rad_s:
                 u = self._excite(tau, x)
                 self._log_t.append(float(t))
                 self._log_q.append(x[:2].copy())
                 self._log_u.append(u)
                 self._log_e.append(np.full(2, np.nan))
                 self._log_eraw.append(math.nan if e_now is None else float(e_now[self.robot.active]))
-                return u, Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
+                d = Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)
+                if not self._probed and 0.0 < self.config.delay_probe_s <= tau:
+                    self._probe(d)
+                return u, d
             self._working = True
             self._start_work(t)
         done = self._take(t)
