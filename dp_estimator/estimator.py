@@ -424,12 +424,13 @@ class VelocityEstimator:
         """(stamp, torque) the values of the sample stamped ``t`` belong to."""
         if not math.isfinite(t):
             return t, tau
-        if self._stamps and t < self._stamps[-1][0]:     # out of order: a repeat of the last
-            return (self._t if self._t is not None else t), None
-        if not self._stamps or t > self._stamps[-1][0]:
+        last = self._stamps[-1][0] if self._stamps else -math.inf
+        if t > last:
             self._stamps.append((t, tau))
         if self._delay == 0:
             return t, tau
+        if t < last:                                      # out of order: a repeat of the last
+            return (self._t if self._t is not None else t), None
         return self._stamps[max(0, len(self._stamps) - 1 - self._delay)]
 
     def set_params(self, params: BaseParams) -> None:

@@ -337,6 +337,9 @@ def test_set_measurement_delay_switches_without_a_lost_step_and_rejects_bad_valu
     np.testing.assert_allclose(out[1], [ref.update(t[i], q[i], dq[i], tau[i])[1]
                                         for i in range(len(t) - m)][-1], atol=0.05)
     assert a.measurement_delay_samples == m
+    before = a.estimate[1]
+    np.testing.assert_array_equal(a.update(t[-3], q[-5], dq[-5], tau[-3])[1], before)  # out of order
+    assert a.status == "repeat"
     for bad in (-1, 17, 1.5, True, "2"):
         with pytest.raises(ValueError, match="measurement_delay_samples"):
             a.set_measurement_delay(bad)
