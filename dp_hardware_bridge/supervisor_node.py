@@ -11,6 +11,8 @@ the others are read-only (``SupervisorConfig``).
 
 from __future__ import annotations
 
+import time
+
 from builtin_interfaces.msg import Time
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -105,8 +107,14 @@ class SupervisorNode(Node):
         self._status_pub.publish(json_msg(self.sup.status()))
 
     def on_shutdown(self) -> None:
-        """Publish one zero /command before the context goes down."""
-        self._send(self._state_stamp or self.get_clock().now().to_msg(), [0.0, 0.0])
+        """Publish the zero /command before the context goes down: three times, 5 ms apart, since
+        /command is best-effort and the last word must be zero (once, a loaded CI machine lost
+        the single one and the run's bag ended on 16 mN m)."""
+        stamp = self._state_stamp or self.get_clock().now().to_msg()
+        for i in range(3):
+            if i:
+                time.sleep(0.005)
+            self._send(stamp, [0.0, 0.0])
 
 
 def main(args: list[str] | None = None) -> int:
