@@ -251,13 +251,9 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
                 self._pub_mode.publish(String(data=json.dumps(tr)))
             if d.adaptation is not None:
                 self._pub_mode.publish(String(data=json.dumps({"adaptation": d.adaptation}, default=float)))
-            if d.adopted_params is not None:
-                source = ("candidate switch" if (d.adaptation or {}).get("event") == "switch"
-                          else "online identification")          # as dp-nmpc labels it
-                msg = {"t": s.stamp_ns * 1e-9, "params": d.adopted_params, "source": source}
-                if d.measurement_delay_samples is not None:
-                    msg["measurement_delay_samples"] = d.measurement_delay_samples
-                self._pub_model.publish(String(data=json.dumps(msg)))
+            model = d.model_message(s.stamp_ns * 1e-9)
+            if model is not None:
+                self._pub_model.publish(String(data=json.dumps(model)))
         if s.supervisor_status is not None:
             self._pub_status.publish(json_msg(s.supervisor_status))
 

@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from dp_hardware_bridge.lockstep import follow_controller
 from dp_hardware_bridge.supervisor import SafetySupervisor
-from dp_model import BaseParams
 from dp_nmpc.interface import Controller, Diagnostics, Status
 
 #: Records kept for the publisher (about 1 s at 400 Hz).
@@ -125,13 +125,7 @@ class ControlChain:
                     self.errors += 1
                     u, d = np.zeros(2), Diagnostics(Status.ERROR)
                 d.feedback_time_s = time.perf_counter() - t0
-                if d.adopted_params is not None and hasattr(self.estimator, "set_params"):
-                    # the estimator predicts with the model the controller adopted (as the node does)
-                    values = {k: float(v) for k, v in d.adopted_params.items()}
-                    self.estimator.set_params(BaseParams(**values))
-                if d.measurement_delay_samples is not None and hasattr(self.estimator,
-                                                                       "set_measurement_delay"):
-                    self.estimator.set_measurement_delay(d.measurement_delay_samples)
+                follow_controller(self.estimator, d)    # as the estimator node does
                 self.updates += 1
                 self.failures += int(d.status != Status.OK)
                 self._prepare_due = d.status not in (Status.NAN_STATE, Status.ERROR)

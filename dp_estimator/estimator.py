@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -157,7 +157,7 @@ class EstimatorConfig:
     measurement_delay_samples: int = setting(
         0, "a sample's values are those of the sample this many before it: they are filtered at "
         "that sample's stamp (set by the controller's startup identification; decision 0028)",
-        unit="samples", min=0, max=16, read_only=False)
+        unit="samples", min=0, max=_MAX_DELAY, read_only=False)
     # -- robustness (both)
     gap_s: float = setting(0.05, "longer steps re-initialise the velocity from the hardware",
                            unit="s", min=0.0, min_exclusive=True)
@@ -371,7 +371,6 @@ class VelocityEstimator:
         self._noise = NoiseMonitor(c.noise_window)
         self._gated = 0
         self._tau = np.zeros(2)
-        self._delay = self.config.measurement_delay_samples
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -398,7 +397,7 @@ class VelocityEstimator:
         if fixed:
             raise ValueError(f"EstimatorConfig: {fixed} cannot change while the estimator runs")
         if config.measurement_delay_samples != self.config.measurement_delay_samples:
-            self.set_measurement_delay(config.measurement_delay_samples)
+            self._restamp_last(config.measurement_delay_samples)
         self.config = c = config
         self._rn = np.array([c.sigma_q_rad] * 2 + list(c.sigma_dq_hw_rad_s * self.noise_scale))
         for f in self._fns.values():
@@ -412,13 +411,17 @@ class VelocityEstimator:
                 0 <= int(samples) <= _MAX_DELAY:
             raise ValueError(f"VelocityEstimator: measurement_delay_samples must be a whole number "
                              f"in [0, {_MAX_DELAY}], got {samples!r}")
-        self._delay = int(samples)
+        self._restamp_last(int(samples))
+        self.config = replace(self.config, measurement_delay_samples=int(samples))
+
+    def _restamp_last(self, delay: int) -> None:
+        """The last sample's values re-stamped for ``delay``, so a change costs no step."""
         if self._t is not None and self._stamps:
-            self._t = self._stamps[max(0, len(self._stamps) - 1 - self._delay)][0]
+            self._t = self._stamps[max(0, len(self._stamps) - 1 - delay)][0]
 
     @property
     def measurement_delay_samples(self) -> int:
-        return self._delay
+        return self.config.measurement_delay_samples
 
     def _restamp(self, t: float, tau: Any) -> tuple[float, Any]:
         """(stamp, torque) the values of the sample stamped ``t`` belong to."""
@@ -427,11 +430,12 @@ class VelocityEstimator:
         last = self._stamps[-1][0] if self._stamps else -math.inf
         if t > last:
             self._stamps.append((t, tau))
-        if self._delay == 0:
+        delay = self.config.measurement_delay_samples
+        if delay == 0:
             return t, tau
         if t < last:                                      # out of order: a repeat of the last
             return (self._t if self._t is not None else t), None
-        return self._stamps[max(0, len(self._stamps) - 1 - self._delay)]
+        return self._stamps[max(0, len(self._stamps) - 1 - delay)]
 
     def set_params(self, params: BaseParams) -> None:
         """Predict with ``params`` from the next update on (a model identified online); the

@@ -63,6 +63,17 @@ class ClosedLoopLog:
         return abs(float(dp_model.wrap_angle(q[0] - np.pi))), abs(float(dp_model.wrap_angle(q[1])))
 
 
+def follow_controller(estimator: Any, d: Any) -> None:
+    """What the graph's ``/controller/model`` does, in-process: the estimator predicts with the
+    model the controller adopted in this update (diagnostics ``d``) and times the samples by the
+    measurement delay it identified, where the estimator takes either."""
+    if d.adopted_params is not None and hasattr(estimator, "set_params"):
+        estimator.set_params(dp_model.BaseParams(**{k: float(v) for k, v in d.adopted_params.items()}))
+    m = getattr(d, "measurement_delay_samples", None)
+    if m is not None and hasattr(estimator, "set_measurement_delay"):
+        estimator.set_measurement_delay(m)
+
+
 def run_lockstep(plant: SimPlant, controller: Stepper, duration_s: float, estimator: Estimator,
                  stop: Callable[[float, np.ndarray], bool] | None = None) -> ClosedLoopLog:
     """Run ``duration_s`` of lock-step simulation; ends early on a platform exception, or when
@@ -93,12 +104,7 @@ def run_lockstep(plant: SimPlant, controller: Stepper, duration_s: float, estima
             stopped = True
             break
         cmd, d = controller.step(s.t, x)
-        if d.adopted_params is not None and hasattr(estimator, "set_params"):
-            # The graph's /controller/model: the estimator predicts with the adopted model too.
-            estimator.set_params(dp_model.BaseParams(**d.adopted_params))
-        m = getattr(d, "measurement_delay_samples", None)
-        if m is not None and hasattr(estimator, "set_measurement_delay"):
-            estimator.set_measurement_delay(m)        # ... and times the samples by the delay
+        follow_controller(estimator, d)
         u[k] = cmd
         st[k] = int(d.status)
         ts[k] = d.solve_time_s
@@ -113,4 +119,4 @@ def run_lockstep(plant: SimPlant, controller: Stepper, duration_s: float, estima
                          exception=plant.exception, stopped=stopped)
 
 
-__all__ = ["ClosedLoopLog", "Estimator", "PerfectEstimator", "Stepper", "run_lockstep"]
+__all__ = ["ClosedLoopLog", "Estimator", "PerfectEstimator", "Stepper", "follow_controller", "run_lockstep"]

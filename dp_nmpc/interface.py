@@ -65,6 +65,20 @@ class Diagnostics:
         """One full RTI iteration: feedback + preparation."""
         return self.feedback_time_s + self.preparation_time_s
 
+    def model_message(self, t: float) -> dict[str, Any] | None:
+        """The ``/controller/model`` JSON of this update, None when it adopted no model:
+        ``{t, params, source[, measurement_delay_samples]}``."""
+        if self.adopted_params is None:
+            return None
+        a = self.adaptation or {}
+        source = ("candidate switch" if a.get("event") == "switch"
+                  else "startup identification" if a.get("kind") == "startup"
+                  else "online identification")
+        msg: dict[str, Any] = {"t": t, "params": self.adopted_params, "source": source}
+        if self.measurement_delay_samples is not None:
+            msg["measurement_delay_samples"] = self.measurement_delay_samples
+        return msg
+
 
 @dataclass
 class RunRecord:

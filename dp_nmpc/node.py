@@ -318,14 +318,9 @@ class NmpcNode(Node):
                 self.get_logger().info(f"startup identification at t = {t:.2f} s: "
                                        f"{'adopted the fit' if a.get('adopt') else 'kept the prior'}"
                                        f" ({why})")
-        if d.adopted_params is not None:
-            msg = {"t": t, "params": d.adopted_params,
-                   "source": "candidate switch" if (d.adaptation or {}).get("event") == "switch"
-                   else "startup identification" if (d.adaptation or {}).get("kind") == "startup"
-                   else "online identification"}
-            if d.measurement_delay_samples is not None:
-                msg["measurement_delay_samples"] = d.measurement_delay_samples
-            self._model_pub.publish(String(data=json.dumps(msg)))
+        model = d.model_message(t)
+        if model is not None:
+            self._model_pub.publish(String(data=json.dumps(model)))
         t_prep = time.perf_counter()
         try:
             if d.status not in (Status.NAN_STATE, Status.ERROR):

@@ -178,19 +178,14 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
         rel = {**{f"P{i}": c.prior_rel_sd_inertia for i in range(1, 7)},
                **{n: c.prior_rel_sd_friction for n in ("b1", "b2", "cf1", "cf2")}}
 
-        def fit_at(restamp: int | None) -> Any:
-            args = (t_s, q, u, {}) if restamp is None else _restamped(t_s, q, u, source, restamp)
-            return fit_inverse_dynamics(*args[:3], prior, prior_rel_sd=rel, window=c.window,
-                                        moving_rad_s=c.moving_rad_s, band_hz=c.band_hz, **args[3])
-
         if restamp is None and m is not None:
             restamp = restamp_delay(t_s, m, c)
-        if restamp:               # the estimator was (or will be) told the same
-            fit = fit_at(restamp)
-        else:
-            fit = fit_at(None)
         if restamp is not None:
             rec["restamp_samples"] = int(restamp)
+        # re-stamped as the estimator was (or will be) told; else the fit searches a delay itself
+        rt, rq, ru, delays = _restamped(t_s, q, u, source, restamp) if restamp else (t_s, q, u, {})
+        fit = fit_inverse_dynamics(rt, rq, ru, prior, prior_rel_sd=rel, window=c.window,
+                                   moving_rad_s=c.moving_rad_s, band_hz=c.band_hz, **delays)
         v, v0 = fit.params.values(), prior.values()
         change = max(abs(v[f"P{i}"] / v0[f"P{i}"] - 1.0) for i in range(1, 7))
         rec.update({"params": v, "latency_samples": fit.latency_samples, "residual_nm": fit.residual_nm,
@@ -237,9 +232,7 @@ def _restamped(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, delay
     narrowed to it: sample k's values are those of sample k - delay, and under sample-time
     jitter only their own stamps time them right (decision 0028).  Efforts came with the same
     late samples as the positions, so both move back to the earlier stamps; commands are on
-    time, so only the positions do (the fit does that for ``delays=(delay,)``)."""
-    if delay <= 0:
-        return t_s, q, u, {"delays": (0,)}
+    time, so only the positions do (the fit does that for ``delays=(delay,)``); ``delay`` > 0."""
     if source == "effort":
         n = len(t_s) - delay
         return t_s[:n], q[delay:], u[delay:], {"delays": (0,)}
@@ -378,15 +371,18 @@ class StartupController(ControllerBase):
         if not c.compensate_delay:
             return
         try:
-            tr = estimate_transport(np.array(self._log_u).reshape(-1, 2)[:, self.robot.active],
-                                    np.array(self._log_eraw, dtype=float), self._period,
-                                    c.max_delay_samples)
+            tr = estimate_transport(*self._transport(), self._period, c.max_delay_samples)
         except ValueError:
             return
         if restamp_delay(self._log_t, tr.delay_samples, c) > 0:
             self._probe_delay = d.measurement_delay_samples = tr.delay_samples
             self._probe_index = len(self._log_t)
             self._excite_s = c.excitation_s + c.delay_probe_s
+
+    def _transport(self) -> tuple[np.ndarray, np.ndarray]:
+        """(commands, efforts as received) of the driven joint per logged sample."""
+        u = np.array(self._log_u).reshape(-1, 2)[:, self.robot.active]
+        return u, np.array(self._log_eraw, dtype=float)
 
     def _record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """(t, q, torque, source) of the excitation: the measured efforts, without the last one
@@ -406,9 +402,7 @@ class StartupController(ControllerBase):
 
     def _start_work(self, t: float) -> None:
         t_s, q, u, source = self._record()
-        a = self.robot.active
-        transport = (np.array(self._log_u).reshape(-1, 2)[:, a], np.array(self._log_eraw, dtype=float))
-        args = (t, t_s, q, u, source, transport)
+        args = (t, t_s, q, u, source, self._transport())
         self._log_t, self._log_q, self._log_u, self._log_e, self._log_eraw = [], [], [], [], []
         if self.config.executor in ("thread", "process"):
             from concurrent.futures import ThreadPoolExecutor
