@@ -11,8 +11,8 @@ unknown cell would:
    under 5 mN m of torque noise).  The passive torque is exactly 0.
 2. The record (measured positions, commands) is fitted by inverse-dynamics least squares
    (``dp_sysid.quick_fit``) with a prior around the current model; the fit is adopted if it
-   explains the record clearly better than the prior (``min_improvement``: torque noise alone
-   makes the prior look wrong too, and biases the fit) and stays physical.  In lock-step
+   explains the record clearly better than the prior (``min_improvement``: noise leaves the
+   prior's residual almost as it is on a cell equal to it) and stays physical.  In lock-step
    simulation the result is taken into use after the *modelled* compute time ``fit_compute_s``
    (measured CPU recorded beside it; docs/decisions/0022-startup-identification.md); meanwhile
    the driven joint brakes.
@@ -73,8 +73,11 @@ class StartupConfig:
                                    min_exclusive=True)
     torque_limit_nm: float = setting(0.06, "excitation torque bound (sum of the two sines)", unit="N m",
                                      min=0.0, max=MAIN_TORQUE_LIMIT_NM)
-    velocity_guard_rad_s: float = setting(25.0, "excitation ends early beyond this |dq|", unit="rad/s",
-                                          min=0.0)
+    velocity_guard_rad_s: float = setting(25.0, "beyond this |dq| the excitation brakes and its "
+                                          "amplitude halves, until |dq| is below half of it "
+                                          "(decision 0029)", unit="rad/s", min=0.0)
+    abort_rad_s: float = setting(35.0, "beyond this |dq| the excitation ends early", unit="rad/s",
+                                 min=0.0)
     window: int = setting(21, "Savitzky-Golay window of the fit (odd, samples)", min=7)
     band_hz: float = setting(12.0, "the fit's equations low-passed to this (0 = off)", unit="Hz", min=0.0)
     moving_rad_s: float = setting(0.3, "a joint's equation uses only samples faster than this",
@@ -86,9 +89,10 @@ class StartupConfig:
     max_change: float = setting(0.5, "a fit moving any P beyond this fraction is rejected", min=0.0)
     torque_source: str = setting("effort", "torque of the fit: the measured effort (observe_torque), "
                                  "or the commands sent (decision 0024)", choices=("effort", "command"))
-    min_improvement: float = setting(0.1, "adopt only if the fit's RMS torque residual is below this x "
-                                     "the prior's (noise alone improves it less; decisions 0022, 0024)",
-                                     min=0.0)
+    min_improvement: float = setting(0.3, "adopt only if the fit's RMS torque residual is below this x "
+                                     "the prior's: on a cell equal to the prior it stayed above 0.5 "
+                                     "(torque noise, jitter, delay), on one 5 % off below 0.22 "
+                                     "(decisions 0022, 0024, 0029)", min=0.0)
     compensate_latency: bool = setting(False, "the rebuilt NMPC compensates the identified loop delay "
                                        "(off: delay and torque lag are confounded; decision 0022)")
     max_compensation_s: float = setting(0.0125, "the most delay compensated (decision 0022)", unit="s",
@@ -126,6 +130,9 @@ class StartupConfig:
                 raise ValueError(f"StartupConfig.{f.name} must be a finite number, got {v!r}")
         if self.window % 2 == 0:
             raise ValueError(f"StartupConfig.window must be odd, got {self.window}")
+        if self.abort_rad_s < self.velocity_guard_rad_s:
+            raise ValueError(f"StartupConfig.abort_rad_s ({self.abort_rad_s}) must be at least "
+                             f"velocity_guard_rad_s ({self.velocity_guard_rad_s})")
         if 2 * self.ramp_s > self.excitation_s:
             raise ValueError(f"StartupConfig.ramp_s ({self.ramp_s}) must be at most half of "
                              f"excitation_s ({self.excitation_s})")
@@ -310,6 +317,8 @@ class StartupController(ControllerBase):
         self._effort: np.ndarray | None = None   # the newest observe_torque value
         self._amp = self.config.amplitude_nm
         self._swing = 0.0
+        self._guarding = False                   # braking after a velocity-guard crossing
+        self._guard_brakes = 0                   # crossings so far
         self._tau_last: float | None = None
         self._excite_s = self.config.excitation_s   # longer once a delay was handed on early
         self._probed = False
@@ -342,6 +351,20 @@ class StartupController(ControllerBase):
         u[a] = self._amp * ramp * (math.sin(w1 * tau) + math.sin(w2 * tau + 1.0))
         return u
 
+    def _guarded(self, tau: float, x: np.ndarray, vmax: float) -> np.ndarray:
+        """The excitation, or the brake while a velocity-guard crossing lasts: a stuck joint lets
+        the amplitude grow, and breaking free overshoots the target; ending the excitation there
+        left the acrobot 0.7 s of record (decision 0029).  The braked samples are fitted too."""
+        c = self.config
+        if not self._guarding and vmax > c.velocity_guard_rad_s:
+            self._guarding = True
+            self._guard_brakes += 1
+            self._amp *= 0.5
+        elif self._guarding and vmax < 0.5 * c.velocity_guard_rad_s:
+            self._guarding = False
+        u = self._excite(tau, x)            # the amplitude keeps adapting to the swing
+        return self._brake(x) if self._guarding else u
+
     def _work(self, t: float, t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str = "command",
               transport: tuple[np.ndarray, np.ndarray] | None = None
               ) -> tuple[dict[str, Any], BaseParams, Controller]:
@@ -355,7 +378,7 @@ class StartupController(ControllerBase):
         else:
             fit, params, overrides = fit_startup_record(*args)
         rec: dict[str, Any] = {"kind": "startup", "t": float(t), "excitation_hz": list(self._f),
-                               "amplitude_nm": self._amp, **fit}
+                               "amplitude_nm": self._amp, "guard_brakes": self._guard_brakes, **fit}
         inner = self._make(params, overrides)
         here_cpu = time.thread_time() - cpu0
         rec.update({"cpu_s": here_cpu + (rec["fit_cpu_s"] if self._procs is not None else 0.0),
@@ -388,7 +411,7 @@ class StartupController(ControllerBase):
         """(t, q, torque, source) of the excitation: the measured efforts, without the last one
         or two samples whose effort is still to come, if every other sample got one; else the
         commands (an effort filed under the wrong sample would shift the fit's torque)."""
-        # Before the probe the estimator filtered at the wrong stamps; if the velocity guard cut
+        # Before the probe the estimator filtered at the wrong stamps; if the velocity abort cut
         # the excitation short after it, the whole record is still worth more than its rest.
         i = self._probe_index if len(self._log_t) >= 2 * self._probe_index else 0
         t, q, u = np.array(self._log_t[i:]), np.array(self._log_q[i:]), np.array(self._log_u[i:])
@@ -476,8 +499,8 @@ class StartupController(ControllerBase):
                 # The torque over the step just ended is that of the command answering the
                 # sample two back (it acts from the next period on), the fit's convention.
                 self._log_e[len(self._log_t) - 2] = e_now
-            if tau < self._excite_s and vmax <= self.config.velocity_guard_rad_s:
-                u = self._excite(tau, x)
+            if tau < self._excite_s and vmax <= self.config.abort_rad_s:
+                u = self._guarded(tau, x, vmax)
                 self._log_t.append(float(t))
                 self._log_q.append(x[:2].copy())
                 self._log_u.append(u)

@@ -17,6 +17,7 @@ identification.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -101,7 +102,9 @@ def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: 
     tu = ts[0] + dt * np.arange(int(math.floor((ts[-1] - ts[0]) / dt + 1e-9)) + 1)
     qu = CubicSpline(ts, qd, axis=0)(tu)      # linear interpolation would put kinks into ddq
     held = np.vstack([np.zeros((1, 2)), u[:-1]])
-    uu = held[np.clip(np.searchsorted(t, tu, side="right") - 1, 0, len(t) - 1)]
+    # The torque over grid step [tu_i, tu_i+1): looked up mid-step, since tu_i on a sample lies
+    # an ulp either side of it (median step vs stamps) and would pick the step before at random.
+    uu = held[np.clip(np.searchsorted(t, tu + 0.5 * dt, side="right") - 1, 0, len(t) - 1)]
     # Equations next to a long step are left out: what the record says there is least certain.
     clean = np.ones(len(tu), dtype=bool)
     for k in np.flatnonzero(np.diff(t) > 1.5 * dt):
@@ -189,7 +192,14 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
         if not band_hz < 0.5 / e.dt:
             raise ValueError(f"quick fit: band_hz {band_hz} must be below half the sample rate")
         bb, aa = butter(4, 2.0 * band_hz * e.dt)
-        y1, y2, ud = (filtfilt(bb, aa, a, axis=0) for a in (y1, y2, ud))
+        # Only the rows between the Savitzky-Golay edges: in motion an edge row is off by up to
+        # 0.2 N m (the record after the delay probe starts mid-swing) and the low-pass would
+        # spread that over the rows used; then its own settling, half a band period, is left out.
+        inner = slice(window, len(e.use) - window)
+        y1, y2, ud = (filtfilt(bb, aa, a[inner], axis=0) for a in (y1, y2, ud))
+        e = dataclasses.replace(e, use=e.use[inner].copy())
+        settle = int(math.ceil(0.5 / (band_hz * e.dt)))
+        e.use[:settle] = e.use[len(e.use) - settle:] = False
         corr = 0.5 / (band_hz * e.dt)        # grid samples per independent one after the filter
     y, tau = rows(e, y1, y2, ud)
     th = solve(y, tau, sigma_tau_nm)

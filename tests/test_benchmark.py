@@ -164,11 +164,12 @@ def _burn(stop) -> None:  # noqa: ANN001 - a multiprocessing Event
 @pytest.mark.closed_loop
 def test_adaptive_trial_is_the_same_on_a_loaded_machine(tmp_path):
     """Same seed, same trial: the adoption waits for the work's modelled compute time, not a
-    clock reading, so two CPU-bound processes beside the second run change nothing."""
+    clock reading, so two CPU-bound processes beside the second run change nothing.  Without the
+    startup identification, so that the online one has failed swing-ups to adopt a model for."""
     import multiprocessing as mp
 
     spec = dict(robot="acrobot", cell=201, trial=0, duration_s=60.0, protocol=bm.load_protocol("default"),
-                seed=0, cell_spec=bm.load_cells()[201], adaptation={"enabled": True})
+                seed=0, cell_spec=bm.load_cells()[201], adaptation={"enabled": True}, startup=False)
     first = bm.run_trial(bm.TrialSpec(out_dir=str(tmp_path / "a"), **spec))
     ctx = mp.get_context("spawn")
     stop = ctx.Event()

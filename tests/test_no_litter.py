@@ -210,7 +210,7 @@ def test_fit_functions_equal_casadis_jit_bit_for_bit(cache, compiles, tmp_path, 
 def _run_benchmark(cwd: Path, cache: Path) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "dp_bringup.cli", "benchmark", "--robot", "acrobot",
            "--cells", "201,203", "--trials", "1", "--duration", "20", "--jobs", "2", "-o", "out",
-           "--quiet"]
+           "--no-startup", "--quiet"]     # no startup fit: the online one must run and compile
     env = {**os.environ, "DP_CACHE_DIR": str(cache)}
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=1500)
 

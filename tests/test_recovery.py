@@ -172,8 +172,9 @@ def test_settle_timeout_swings_up_from_a_hanging_state_that_never_comes_to_rest(
 @pytest.mark.parametrize("timeout_s", [0.0, 1.5])
 def test_acrobot_under_torque_noise_leaves_the_brake_only_with_the_settle_timeout(timeout_s):
     """16 mN m of torque noise keeps the hanging acrobot's elbow above the 0.6-rad/s 'at rest'
-    bound: without the timeout the run brakes from the startup's hand-over to its end (6 s
-    here, the whole 10-s trial in the robustness grid)."""
+    bound: without the timeout the run brakes from the startup's hand-over to its end (8 s
+    here, the whole 10-s trial in the robustness grid); with it, it swings up at most 1.5 s
+    after the positions have settled."""
     from dp_bringup.robustness import TrialSpec
     from dp_bringup.robustness import build_controller as trial_controller
     from dp_estimator import EstimatorConfig, VelocityEstimator
@@ -183,15 +184,17 @@ def test_acrobot_under_torque_noise_leaves_the_brake_only_with_the_settle_timeou
     ctrl = trial_controller(spec, P)
     plant = SimPlant(SimPlantConfig.from_yaml(robot="acrobot", seed=1, torque_noise_nm=0.016), P)
     try:
-        log = run_closed_loop(plant, ctrl, 6.0, VelocityEstimator(EstimatorConfig()))
+        log = run_closed_loop(plant, ctrl, 8.0, VelocityEstimator(EstimatorConfig()))
     finally:
         ctrl.close()
     assert np.all(log.u[:, 0] == 0.0)
     swung = np.flatnonzero(log.mode == SWING_UP.code)
+    braking = np.flatnonzero(log.mode == BRAKE.code)
+    assert braking.size > 0
     if timeout_s == 0.0:
         assert log.exception is None and swung.size == 0 and log.mode[-1] == BRAKE.code
     else:   # how that swing-up ends under this noise is the robustness grid's business
-        assert swung.size > 0 and log.t[swung[0]] < 4.0
+        assert swung.size > 0 and log.t[swung[0]] - log.t[braking[0]] < 3.5
 
 
 @pytest.mark.closed_loop

@@ -65,12 +65,40 @@ def test_quick_fit_recovers_a_perturbed_cell(robot_active: int) -> None:
     fit = fit_inverse_dynamics(t, q, u, prior)
     got, want = fit.params.to_vector(), true.to_vector()
     for i, name in enumerate(PARAM_NAMES[:6]):
-        # P2 (the cos q2 coupling) is seen only through the elbow's swing: weakly near hanging.
-        # The others within 3 %: the regressor is computed from smoothed positions (nonlinear in
-        # them), which biases even a noise-free record by up to about 2.5 %.
-        assert got[i] == pytest.approx(want[i], rel=0.1 if name == "P2" else 0.03), name
+        # Noise-free: within 0.5 % (0.14 % measured); before the torque was looked up mid-step,
+        # a grid an ulp before each sample took the torque a step late and P2 came out 2.3 % low.
+        assert got[i] == pytest.approx(want[i], rel=0.005), name
     assert fit.latency_samples == pytest.approx(1.5)     # held one sample, then half a sample on average
     assert fit.residual_nm < 0.2 * fit.residual_prior_nm
+
+
+@pytest.mark.unit
+def test_quick_fit_does_not_depend_on_where_rounding_puts_the_stamps() -> None:
+    """The same record with its steps 1 ps shorter over 2 s: the fit's grid (the median step)
+    then lands an ulp after each sample instead of before it, and the fit must not change
+    (it did by 1-2 % when the torque was looked up at the grid point itself)."""
+    prior = dp_model.load_shipped()
+    true = prior.scaled(P3=1.1, P6=0.95)
+    t, q, u = _excited(true, 1)
+    shorter = t - 1e-12 * np.arange(len(t)) / len(t)
+    a = fit_inverse_dynamics(t, q, u, prior).params.to_vector()
+    b = fit_inverse_dynamics(shorter, q, u, prior).params.to_vector()
+    np.testing.assert_allclose(a[:6], b[:6], rtol=1e-3)
+    np.testing.assert_allclose(a[:6], true.to_vector()[:6], rtol=0.01)
+
+
+@pytest.mark.unit
+def test_quick_fit_of_a_record_that_starts_in_motion() -> None:
+    """The record after its first 0.7 s (the part after the delay probe starts in motion): the
+    low-pass's edge transients are left out, P1..P6 within 1 % (without that, 10-26 % off on
+    the acrobot's excitation records)."""
+    prior = dp_model.load_shipped()
+    true = prior.scaled(P1=1.1, P4=0.9)
+    t, q, u = _excited(true, 1, 2.5)
+    k = int(0.7 / 0.0025)
+    assert np.abs(np.diff(q[k - 1:k + 1, 1])).max() > 1e-3        # moving where it is cut
+    fit = fit_inverse_dynamics(t[k:], q[k:], u[k:], prior)
+    np.testing.assert_allclose(fit.params.to_vector()[:6], true.to_vector()[:6], rtol=0.01)
 
 
 @pytest.mark.unit
@@ -193,9 +221,9 @@ def test_effort_record_is_filed_by_sample_and_falls_back_when_one_is_missing(mis
 @pytest.mark.parametrize("source", ["effort", "command"])
 def test_fit_on_the_measured_effort_is_unbiased_under_torque_noise(source: str) -> None:
     """Pendubot, P4 x 1.1, 10 mN m of torque noise and an 8-ms torque lag: fitted on the
-    measured effort, the startup adopts P1..P6 within 3 %; fitted on its commands it cannot
-    (the motion answers the noise the commands do not contain: P4 came out 15 % low and the
-    residual barely improved on the prior's, so it was not adopted; decision 0024)."""
+    measured effort, the startup adopts P1..P6 within 1 % (0.2 % measured); fitted on its
+    commands it cannot (the motion answers the noise the commands do not contain: 3-6 % off and
+    the residual only halved, so it was not adopted; decision 0024)."""
     from dp_bringup.closed_loop import run_closed_loop
     from dp_estimator import EstimatorConfig, VelocityEstimator
     from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
@@ -216,9 +244,9 @@ def test_fit_on_the_measured_effort_is_unbiased_under_torque_noise(source: str) 
     true = np.array([getattr(cell, f"P{i}") for i in range(1, 7)])
     if source == "effort":
         assert ident["adopt"]
-        np.testing.assert_allclose(fit, true, rtol=0.03)
+        np.testing.assert_allclose(fit, true, rtol=0.01)
     else:
-        assert not ident["adopt"] and abs(fit[3] / true[3] - 1.0) > 0.08, ident
+        assert not ident["adopt"] and np.abs(fit / true - 1.0).max() > 0.03, ident
 
 
 @pytest.mark.closed_loop
@@ -273,8 +301,8 @@ def test_realtime_executor_hands_over_when_the_fit_is_done(executor: str) -> Non
 def test_fit_restamps_a_measurement_delay_under_sample_time_jitter(compensate: bool) -> None:
     """Pendubot, P4 x 1.1, values 2 samples old, the real control run's step sequence (long
     steps up to 50 ms), samples as they come (no filter between): with the delay identified from
-    command -> effort the record is re-stamped and P1..P6 come out within 3 %; left to the fit's
-    own delay search P4 came out about 10 % high (decision 0028)."""
+    command -> effort the record is re-stamped and P1..P6 come out within 1 % (0.4 % measured);
+    left to the fit's own delay search P2 came out 10 % low, P6 6 % (decision 0028)."""
     from dp_bringup.closed_loop import run_closed_loop
     from dp_hardware_bridge.lockstep import PerfectEstimator
     from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
@@ -296,6 +324,66 @@ def test_fit_restamps_a_measurement_delay_under_sample_time_jitter(compensate: b
     if compensate:
         assert ident["measurement_delay_samples"] == 2 and ident["restamp_samples"] == 2, ident
         assert ident["adopt"], ident
-        np.testing.assert_allclose(fit, true, rtol=0.03)
+        np.testing.assert_allclose(fit, true, rtol=0.01)
     else:
-        assert abs(fit[3] / true[3] - 1.0) > 0.05, ident
+        assert np.abs(fit / true - 1.0).max() > 0.05, ident
+
+
+@pytest.mark.closed_loop
+def test_acrobot_excitation_brakes_at_the_guard_and_fits_the_whole_record() -> None:
+    """Acrobot, P6 x 1.1: the elbow sticks, the amplitude grows, and breaking free it overshoots
+    the 25 rad/s guard (at about 0.7 s on every cell).  The excitation brakes, halves its
+    amplitude and goes on: the record covers the full 2 s, no |dq| reached the 35 rad/s abort, and
+    P1..P6 come out within 1 % (the 0.7 s that ended at the guard left P3 1-9 % off;
+    decision 0029)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    cell = nominal.scaled(P6=1.1)
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="acrobot", seed=3), cell)
+    ctrl = build_controller("acrobot", "compliant", nominal, startup=True)
+    try:
+        log = run_closed_loop(plant, ctrl, 2.4, VelocityEstimator(EstimatorConfig()))
+    finally:
+        ctrl.close()
+    ident = ctrl.identification
+    assert ident is not None and ident["adopt"], ident
+    assert ident["guard_brakes"] >= 1
+    assert ident["samples"] >= int(ctrl.config.excitation_s / 0.0025) - 2
+    excite = log.mode == Mode.IDENTIFY.code
+    assert np.abs(log.x_true[excite, 2:]).max() < ctrl.config.abort_rad_s
+    fit = np.array([ident["params"][f"P{i}"] for i in range(1, 7)])
+    np.testing.assert_allclose(fit, [getattr(cell, f"P{i}") for i in range(1, 7)], rtol=0.01)
+    assert np.all(log.u[:, 0] == 0.0) and np.abs(log.u[:, 1]).max() <= 0.13
+
+
+@pytest.mark.closed_loop
+def test_fit_after_the_delay_probe_starts_in_motion() -> None:
+    """Acrobot, P4 x 1.1, values 3 samples old: the probe at 0.8 s re-stamps, and the fit uses
+    only the record after it, which starts mid-swing.  The low-pass's edge transients are left
+    out: P1..P6 within 1 % (10-26 % off with them in)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    cell = nominal.scaled(P4=1.1)
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="acrobot", seed=4, measurement_latency_steps=3),
+                     cell)
+    ctrl = build_controller("acrobot", "compliant", nominal, startup=True)
+    try:
+        run_closed_loop(plant, ctrl, 3.2, VelocityEstimator(EstimatorConfig()))
+    finally:
+        ctrl.close()
+    ident = ctrl.identification
+    assert ident is not None and ident["restamp_samples"] == 3, ident
+    probe_samples = int(ctrl.config.delay_probe_s / 0.0025)
+    assert ident["samples"] <= int(ctrl.config.excitation_s / 0.0025) + 1   # only after the probe
+    assert ident["adopt"], ident
+    fit = np.array([ident["params"][f"P{i}"] for i in range(1, 7)])
+    np.testing.assert_allclose(fit, [getattr(cell, f"P{i}") for i in range(1, 7)], rtol=0.01)
+    assert probe_samples > 0

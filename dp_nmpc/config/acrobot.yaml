@@ -43,5 +43,5 @@ recovery:
 startup:
   enabled: true
   # Swing of the driven joint the excitation's amplitude adapts to: a fit within about 1 %
-  # without reaching the excitation's 25 rad/s guard (decision 0022).
+  # without often reaching the excitation's 25 rad/s guard, where it brakes (decisions 0022, 0029).
   target_rad: 0.9

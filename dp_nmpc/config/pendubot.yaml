@@ -30,8 +30,5 @@ recovery:
 startup:
   enabled: true
   # Swing of the driven joint the excitation's amplitude adapts to: a fit within about 1 %
-  # without reaching the excitation's 25 rad/s guard (decision 0022).
+  # without often reaching the excitation's 25 rad/s guard, where it brakes (decisions 0022, 0029).
   target_rad: 0.45
-  # Adopt a fit leaving below 0.3 x the prior's residual (the acrobot keeps 0.1): on the
-  # measured effort, model errors of 5-10 % leave 0.1-0.3 here (decision 0024).
-  min_improvement: 0.3
