@@ -231,6 +231,11 @@ class _Progress:
         if observe is not None:
             observe(t, tau_nm)
 
+    def observe_position(self, t: float, q_rad: np.ndarray) -> None:
+        observe = getattr(self.inner, "observe_position", None)
+        if observe is not None:
+            observe(t, q_rad)
+
     def step(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Any]:
         out = self.inner.step(t, x)
         self.k += 1

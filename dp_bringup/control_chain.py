@@ -67,6 +67,7 @@ class ControlChain:
         self.estimator = estimator
         self.controller = controller
         self._observe = getattr(controller, "observe_torque", None)   # looked up once, not per sample
+        self._observe_q = getattr(controller, "observe_position", None)
         self.supervisor = supervisor
         self._wall = wall_s
         self.records: deque[Sample] = deque(maxlen=records_max)
@@ -119,6 +120,8 @@ class ControlChain:
                 try:
                     if self._observe is not None:
                         self._observe(t, tau_est)
+                    if self._observe_q is not None:
+                        self._observe_q(t, q_raw)
                     u, d = self.controller.feedback(t, np.concatenate([q, dq]))
                     u = np.array(u, dtype=float).reshape(2)
                 except Exception:  # noqa: BLE001 - zero torque, the loop goes on

@@ -92,11 +92,14 @@ def run_lockstep(plant: SimPlant, controller: Stepper, duration_s: float, estima
     used = 0
     stopped = False
     observe = getattr(controller, "observe_torque", None)
+    observe_q = getattr(controller, "observe_position", None)
     for k in range(n):
         s = plant.measure()
         q, dq = estimator.update(s.t, s.q, s.dq, tau_applied)
         if observe is not None:
             observe(s.t, s.effort)
+        if observe_q is not None:
+            observe_q(s.t, s.q)
         x = np.concatenate([q, dq])
         t[k], xt[k], qm[k], xe[k] = s.t, plant.x, s.q, x
         used = k + 1

@@ -52,6 +52,7 @@ from __future__ import annotations
 import gc
 import json
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any
 
@@ -91,6 +92,10 @@ def _json_object(text: str, name: str) -> None:
         raise ValueError(f"NmpcNodeConfig.{name}: not JSON ({e})") from None
     if not ok:
         raise ValueError(f"NmpcNodeConfig.{name}: expected a JSON object of config fields")
+
+
+#: raw samples kept for their /state (it follows within a few samples)
+_RAW_KEPT = 64
 
 
 @dataclass(frozen=True)
@@ -154,6 +159,10 @@ class NmpcNode(Node):
         self._mode_pub = self.create_publisher(String, topics.CONTROLLER_MODE, qos.RELIABLE)
         self._model_pub = self.create_publisher(String, topics.CONTROLLER_MODEL, qos.LATCHED)
         self.create_subscription(JointState, topics.STATE, self._on_state, qos.CONTROL)
+        # The raw samples' positions by stamp, for a controller that fits them (the startup's
+        # identification: /state's are filtered through the estimator's model; decision 0029).
+        self._raw_q: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        self.create_subscription(JointState, topics.JOINT_STATES, self._on_raw, qos.CONTROL)
         self.create_subscription(JointTrajectory, topics.REFERENCE, self._on_reference, qos.LATCHED)
         self.create_subscription(String, topics.REFERENCE_INFO, self._on_reference_info, qos.LATCHED)
         self.create_service(Trigger, "~/start", self._on_start)
@@ -276,6 +285,16 @@ class NmpcNode(Node):
 
     # -------------------------------------------------------- control loop
 
+    def _on_raw(self, msg: JointState) -> None:
+        ctrl = self.controller
+        if ctrl is None or getattr(ctrl, "observe_position", None) is None:
+            return
+        _, q, _, _ = joint_state_to_arrays(msg)
+        if q is not None:
+            if len(self._raw_q) >= _RAW_KEPT:
+                self._raw_q.popitem(last=False)           # the oldest; one call: thread-safe
+            self._raw_q[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = q
+
     def _on_state(self, msg: JointState) -> None:
         ctrl = self.controller
         if ctrl is None:
@@ -292,6 +311,9 @@ class NmpcNode(Node):
             observe = getattr(ctrl, "observe_torque", None)
             if observe is not None and effort is not None and np.all(np.isfinite(effort)):
                 observe(t, effort)     # /state's effort: the torque over the step just ended
+            q_raw = self._raw_q.pop((stamp.sec, stamp.nanosec), None)
+            if q_raw is not None:
+                ctrl.observe_position(t, q_raw)
             u, d = ctrl.feedback(t, x)
         except Exception as e:  # noqa: BLE001 - zero torque, keep the node alive
             self.errors += 1

@@ -315,6 +315,7 @@ class StartupController(ControllerBase):
         self._delay = 0
         self._sent: deque[np.ndarray] = deque(maxlen=self.config.max_delay_samples + 2)
         self._effort: np.ndarray | None = None   # the newest observe_torque value
+        self._q_meas: tuple[float, np.ndarray] | None = None   # the newest observe_position value
         self._amp = self.config.amplitude_nm
         self._swing = 0.0
         self._guarding = False                   # braking after a velocity-guard crossing
@@ -467,6 +468,13 @@ class StartupController(ControllerBase):
         if self.inner is None and not self._working:
             self._effort = np.array(tau_nm, dtype=float).reshape(2)
 
+    def observe_position(self, t: float, q_rad: np.ndarray) -> None:
+        """The sample's measured positions (2,) rad, given before its ``feedback``: the fit's
+        positions.  The estimator's are filtered through its model, and under a delay it has
+        not been told and jitter they were off by enough to leave fits 15 % off (decision 0029)."""
+        if self.inner is None and not self._working:
+            self._q_meas = (float(t), np.array(q_rad, dtype=float).reshape(2))
+
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
         u, d = self._feedback(t, x)
         if self.inner is None or self._predictor is not None:    # no history kept without a use
@@ -502,7 +510,8 @@ class StartupController(ControllerBase):
             if tau < self._excite_s and vmax <= self.config.abort_rad_s:
                 u = self._guarded(tau, x, vmax)
                 self._log_t.append(float(t))
-                self._log_q.append(x[:2].copy())
+                qm, self._q_meas = self._q_meas, None
+                self._log_q.append(qm[1] if qm is not None and qm[0] == float(t) else x[:2].copy())
                 self._log_u.append(u)
                 self._log_e.append(np.full(2, np.nan))
                 self._log_eraw.append(math.nan if e_now is None else float(e_now[self.robot.active]))

@@ -88,6 +88,18 @@ class _Equations:
     use: np.ndarray               # (n, 2) rows of each joint's equation to use
 
 
+def _grid_mean(t: np.ndarray, held: np.ndarray, tu: np.ndarray, dt: float) -> np.ndarray:
+    """Mean over each grid step [tu_i, tu_i + dt) of the torque ``held`` (n, 2) over each sample
+    step [t_k, t_k+1) (the last one held on): exact for a held torque, so jittered sample steps
+    put no timing error into it; on an even grid it is the held torque of step i, whichever side
+    of a sample rounding puts tu_i (a lookup at tu_i took the step before on most records)."""
+    tk = np.append(t, t[-1] + dt)
+    area = np.vstack([np.zeros((1, held.shape[1])), np.cumsum(held * np.diff(tk)[:, None], axis=0)])
+    ends = np.append(tu, tu[-1] + dt)
+    a = np.column_stack([np.interp(ends, tk, area[:, j]) for j in range(held.shape[1])])
+    return np.diff(a, axis=0) / dt
+
+
 def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: int,
                moving_rad_s: float) -> _Equations:
     """Positions of sample k re-stamped to the time of sample k - ``delay`` (a delay counted in
@@ -102,9 +114,7 @@ def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: 
     tu = ts[0] + dt * np.arange(int(math.floor((ts[-1] - ts[0]) / dt + 1e-9)) + 1)
     qu = CubicSpline(ts, qd, axis=0)(tu)      # linear interpolation would put kinks into ddq
     held = np.vstack([np.zeros((1, 2)), u[:-1]])
-    # The torque over grid step [tu_i, tu_i+1): looked up mid-step, since tu_i on a sample lies
-    # an ulp either side of it (median step vs stamps) and would pick the step before at random.
-    uu = held[np.clip(np.searchsorted(t, tu + 0.5 * dt, side="right") - 1, 0, len(t) - 1)]
+    uu = _grid_mean(t, held, tu, dt)
     # Equations next to a long step are left out: what the record says there is least certain.
     clean = np.ones(len(tu), dtype=bool)
     for k in np.flatnonzero(np.diff(t) > 1.5 * dt):

@@ -119,3 +119,26 @@ def test_answers_each_state_with_its_stamp(ros):
         assert [x["tau1_nm"] for x in d] == pytest.approx(u[:, 0].tolist())
     finally:
         _teardown(ex, node, h)
+
+
+def test_startup_fits_the_raw_positions_of_each_state(ros):
+    """With the startup identification on, each /state's raw sample (/joint_states, same stamp)
+    gives the fit its positions (/state's are the estimator's, filtered through its model); a
+    /state without one falls back to its own."""
+    node, h, ex = _graph(ros, {}, robot="pendubot", mode="compliant", recovery=True)
+    raw_pub = h.create_publisher(JointState, topics.JOINT_STATES, qos.CONTROL)
+    try:
+        assert spin_until(ex, lambda: node.controller is not None or node.refused, timeout_s=120.0)
+        assert node.refused is None and hasattr(node.controller, "observe_position")
+        want = []
+        for k in range(1, 21):
+            stamp, raw = k * 0.0025, np.array([0.001 * k, -0.002 * k])
+            if k != 7:
+                raw_pub.publish(arrays_to_joint_state(stamp, raw, [0.0, 0.0]))
+                spin_until(ex, lambda: False, timeout_s=0.005)
+            h.state_pub.publish(arrays_to_joint_state(stamp, raw + 0.05, [0.0, 0.0]))
+            want.append(raw + 0.05 if k == 7 else raw)
+            assert spin_until(ex, lambda k=k: len(h.diags) >= k, timeout_s=5.0)
+        np.testing.assert_allclose(np.array(node.controller._log_q), np.array(want), atol=1e-12)
+    finally:
+        _teardown(ex, node, h)

@@ -387,3 +387,36 @@ def test_fit_after_the_delay_probe_starts_in_motion() -> None:
     fit = np.array([ident["params"][f"P{i}"] for i in range(1, 7)])
     np.testing.assert_allclose(fit, [getattr(cell, f"P{i}") for i in range(1, 7)], rtol=0.01)
     assert probe_samples > 0
+
+
+@pytest.mark.unit
+def test_lockstep_and_composed_chain_hand_the_raw_positions_to_the_startup() -> None:
+    """The lock-step loop and the composed chain give the startup each sample's measured
+    positions before its feedback: the excitation record holds those, not the estimator's."""
+    from dp_bringup.control_chain import ControlChain
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.lockstep import run_lockstep
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_hardware_bridge.supervisor import SafetySupervisor, SupervisorConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=0), nominal)
+    ctrl = build_controller("pendubot", "compliant", nominal, startup=True)
+    try:
+        log = run_lockstep(plant, ctrl, 0.5, VelocityEstimator(EstimatorConfig()))
+        np.testing.assert_array_equal(np.array(ctrl._log_q), log.q_meas)
+        assert np.abs(log.q_meas - log.x_est[:, :2]).max() > 0.0    # the two do differ
+    finally:
+        ctrl.close()
+    ctrl = build_controller("pendubot", "compliant", nominal, startup=True)
+    sup = SafetySupervisor(SupervisorConfig(robot="pendubot", control_period_s=0.0025))
+    chain = ControlChain(VelocityEstimator(EstimatorConfig()), ctrl, sup, wall_s=lambda: 0.0)
+    try:
+        chain.go_live()
+        raw = [np.array([0.001 * k, -0.003 * k]) for k in range(1, 11)]
+        for k, q in enumerate(raw, start=1):
+            chain.answer(k * 2_500_000, q, [0.0, 0.0], [0.0, 0.0])
+        np.testing.assert_array_equal(np.array(ctrl._log_q), np.array(raw))
+    finally:
+        ctrl.close()
