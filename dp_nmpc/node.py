@@ -34,7 +34,9 @@ commands to the cell from then on, so the swing-up does not start behind its ref
 it stops (zero commands) when it says false.  Until then each /state is answered with a zero
 command and no diagnostics. A nonzero solver status gives a zero
 command (the controller's rule) and is counted; any exception in the callback gives a zero
-command and an error log line, never a dead node.
+command and an error log line, never a dead node.  ``/joint_states``' positions are kept by
+stamp (the last 64) and handed to a controller with ``observe_position`` (the startup's fit)
+before the feedback of the /state with that stamp (docs/decisions/0029-startup-record-whole-and-on-time.md).
 
 Diagnostics (``DIAGNOSTICS_FIELDS``): ``preparation_time_s`` is the preparation that set up the
 QP this feedback solved (run after the previous update), so ``solve_time_s`` = that preparation
