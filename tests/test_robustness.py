@@ -137,9 +137,10 @@ def test_scores_are_family_means_and_overall_their_mean():
 def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
     """The CI-sized grid (32 trials per robot) with --jobs 2; every trial is judged and recorded.
 
-    Not asserted: that all succeed (issue 18, item 2: the controller is not robust enough yet).
-    Asserted: the model family keeps what the identification before the swing-up gained (quick
-    grid before it: acrobot 2/14, pendubot 8/14).
+    Not asserted: that all succeed (issue 18: the acrobot is not robust enough yet; at 4aabe30
+    0.810 overall, the pendubot 1.000).  Asserted: the model family keeps what the identification
+    before the swing-up gained (quick grid before it: acrobot 2/14, pendubot 8/14; at 4aabe30
+    14/14 both), and the pendubot's overall score.
     """
     from dp_bringup.cli import main
 
@@ -156,7 +157,8 @@ def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
     for robot in ("acrobot", "pendubot"):
         s = doc["scores"][robot]
         assert s["overall"] == pytest.approx(np.mean([v["score"] for v in s["families"].values()]))
-        assert s["families"]["model"]["successes"] >= {"acrobot": 8, "pendubot": 11}[robot]
+        assert s["families"]["model"]["successes"] >= {"acrobot": 12, "pendubot": 13}[robot]
+    assert doc["scores"]["pendubot"]["overall"] >= 0.95
     # The startup identifies each delay trial's measurement delay exactly (decision 0026).
     delays = [r for r in doc["trials"] if r["family"] == "delay"]
     assert delays and all(r["startup"]["measurement_delay_samples"]
