@@ -34,9 +34,10 @@ commands to the cell from then on, so the swing-up does not start behind its ref
 it stops (zero commands) when it says false.  Until then each /state is answered with a zero
 command and no diagnostics. A nonzero solver status gives a zero
 command (the controller's rule) and is counted; any exception in the callback gives a zero
-command and an error log line, never a dead node.  ``/joint_states``' positions are kept by
-stamp (the last 64) and handed to a controller with ``observe_position`` (the startup's fit)
-before the feedback of the /state with that stamp (docs/decisions/0029-startup-record-whole-and-on-time.md).
+command and an error log line, never a dead node.  While the controller is ``recording``
+(the startup's excitation), ``/joint_states``' positions are kept by stamp (the last 64) and
+handed to its ``observe_position`` before the feedback of the /state with that stamp
+(docs/decisions/0029-startup-record-whole-and-on-time.md).
 
 Diagnostics (``DIAGNOSTICS_FIELDS``): ``preparation_time_s`` is the preparation that set up the
 QP this feedback solved (run after the previous update), so ``solve_time_s`` = that preparation
@@ -288,8 +289,8 @@ class NmpcNode(Node):
     # -------------------------------------------------------- control loop
 
     def _on_raw(self, msg: JointState) -> None:
-        ctrl = self.controller
-        if ctrl is None or getattr(ctrl, "observe_position", None) is None:
+        # Only while the startup records its excitation: afterwards nothing would use them.
+        if not getattr(self.controller, "recording", False):
             return
         _, q, _, _ = joint_state_to_arrays(msg)
         if q is not None:

@@ -462,17 +462,23 @@ class StartupController(ControllerBase):
 
     # ------------------------------------------------------------------ the loop
 
+    @property
+    def recording(self) -> bool:
+        """True while the excitation is being recorded: only then do ``observe_torque`` and
+        ``observe_position`` keep what they are given (a caller may skip them otherwise)."""
+        return self.inner is None and not self._working
+
     def observe_torque(self, t: float, tau_nm: np.ndarray) -> None:
         """The torque applied over the step that ended at the sample of ``t`` (its measured
         effort), given before that sample's ``feedback``: the fit's torque (decision 0024)."""
-        if self.inner is None and not self._working:
+        if self.recording:
             self._effort = np.array(tau_nm, dtype=float).reshape(2)
 
     def observe_position(self, t: float, q_rad: np.ndarray) -> None:
         """The sample's measured positions (2,) rad, given before its ``feedback``: the fit's
         positions.  The estimator's are filtered through its model, and under a delay it has
         not been told and jitter they were off by enough to leave fits 15 % off (decision 0029)."""
-        if self.inner is None and not self._working:
+        if self.recording:
             self._q_meas = (float(t), np.array(q_rad, dtype=float).reshape(2))
 
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
