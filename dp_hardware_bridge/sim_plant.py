@@ -9,9 +9,11 @@ One control period of the plant, from sample k (time t_k, true state x_k) to sam
    is clipped to +-``passive_assist_nm`` (default 0: zeroed).  With ``torque_time_constant_s``
    T > 0 the motor follows the command as a first-order lag, exact over the period: the lag
    state y jumps to u + (y - u) exp(-h/T) and the torque applied over the period is the exact
-   response's mean, u + (y - u) (T/h) (1 - exp(-h/T)) (the impulse is exact).  Gaussian torque
-   noise (``torque_noise_nm``, one draw per period) is added on the active joint, then torque
-   pulses (all act through the motor and appear in the measured effort).  After a safety
+   response's mean, u + (y - u) (T/h) (1 - exp(-h/T)) (the impulse is exact).  White torque
+   noise is added on the active joint: one Gaussian draw per period of SD ``torque_noise_nm``
+   x sqrt(``period_s`` / h), i.e. a constant spectral density, so a stalled step of h carries
+   the impulse white noise would, not one draw held for the whole stall (decision 0030).  Then
+   torque pulses are added (all act through the motor and appear in the measured effort).  After a safety
    exception, or while an organiser reset holds the pendulum, the applied torque is zero.
 3. ``substeps`` RK4 steps over the actual period h, one call of
    ``dp_model.multi_step_function(substeps)``: h = ``period_s``, plus (``jitter_replay``) the
@@ -106,8 +108,9 @@ class SimPlantConfig:
     command_latency_steps: int = setting(1, "the command answering sample k acts from period "
                                          "k + this", unit="periods", min=0)
     jitter_s: float = setting(0.0, "SD of the actual period", unit="s", min=0.0)
-    torque_noise_nm: float = setting(0.0, "SD of white torque noise on the active joint, one draw "
-                                     "a period", unit="N m", min=0.0)
+    torque_noise_nm: float = setting(0.0, "SD of white torque noise on the active joint per "
+                                     "period_s (one draw a period, SD scaled by sqrt(period_s / h) "
+                                     "on a step of h)", unit="N m", min=0.0)
     torque_time_constant_s: float = setting(0.0, "first-order lag of the motor torque; "
                                             "0 = instantaneous", unit="s", min=0.0)
     jitter_replay: str = setting("", "replayed sample steps: \"\" off, \"cell202\" (shipped real "
@@ -331,7 +334,9 @@ class SimPlant:
             tau = mean
         if c.torque_noise_nm > 0:
             tau = tau.copy()
-            tau[self._robot.active] += c.torque_noise_nm * float(self._torque_rng.standard_normal())
+            # constant spectral density: the impulse's variance grows with h, not with h**2
+            tau[self._robot.active] += (c.torque_noise_nm * math.sqrt(c.period_s / h)
+                                        * float(self._torque_rng.standard_normal()))
         return tau
 
     def _actuated(self, tau_cmd: np.ndarray) -> np.ndarray:

@@ -92,6 +92,11 @@ class BaseParams:
         m12 = self.P3 + self.P2 * c
         return np.array([[self.P1 + 2 * self.P2 * c, m12], [m12, self.P6]])
 
+    def min_inertia(self) -> float:
+        """Smallest eigenvalue of the mass matrix over all elbow angles, kg m^2.  M is affine in
+        cos(q2), so its smallest eigenvalue is concave in it: the minimum is at q2 = 0 or pi."""
+        return float(min(np.linalg.eigvalsh(self.mass_matrix(q2))[0] for q2 in (0.0, math.pi)))
+
 
 def validate_values(values: dict[str, Any], source: str = "parameters") -> dict[str, float]:
     """Check names, finiteness and physical sense; return floats. Errors name ``source`` and field."""

@@ -87,6 +87,10 @@ class StartupConfig:
     prior_rel_sd_friction: float = setting(1.0, "prior relative SD of b1, b2, cf1, cf2", min=0.0,
                                            min_exclusive=True)
     max_change: float = setting(0.5, "a fit moving any P beyond this fraction is rejected", min=0.0)
+    min_inertia_ratio: float = setting(0.2, "a fit whose mass matrix's smallest eigenvalue (over the "
+                                       "elbow angle) is below this x the prior's is rejected: nearly "
+                                       "singular (cells drawn +-20 % per P stay above 0.36; "
+                                       "decision 0030)", min=0.0)
     torque_source: str = setting("effort", "torque of the fit: the measured effort (observe_torque), "
                                  "or the commands sent (decision 0024)", choices=("effort", "command"))
     min_improvement: float = setting(0.3, "adopt only if the fit's RMS torque residual is below this x "
@@ -195,11 +199,18 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
                                    moving_rad_s=c.moving_rad_s, band_hz=c.band_hz, **delays)
         v, v0 = fit.params.values(), prior.values()
         change = max(abs(v[f"P{i}"] / v0[f"P{i}"] - 1.0) for i in range(1, 7))
+        inertia = fit.params.min_inertia() / prior.min_inertia()
         rec.update({"params": v, "latency_samples": fit.latency_samples, "residual_nm": fit.residual_nm,
                     "residual_prior_nm": fit.residual_prior_nm, "equations": list(fit.samples),
-                    "max_inertia_gravity_change": change, "delay_samples": fit.delay_samples})
+                    "max_inertia_gravity_change": change, "min_inertia_ratio": inertia,
+                    "delay_samples": fit.delay_samples})
         if change > c.max_change:
             rec["reason"] = f"rejected: a base parameter moved {change:.0%} (limit {c.max_change:.0%})"
+        elif not inertia >= c.min_inertia_ratio:
+            # the excitation stays near hanging, where only P1 + 2 P2 is seen: the fit can trade
+            # P1 against P2 into a mass matrix no cell has (and an RK4 step of microseconds)
+            rec["reason"] = (f"rejected: nearly singular mass matrix (smallest eigenvalue "
+                             f"{inertia:.3g} x the prior's, limit {c.min_inertia_ratio:g})")
         elif not fit.residual_nm < c.min_improvement * fit.residual_prior_nm:
             rec["reason"] = (f"kept the prior: residual {fit.residual_nm:.3g} N m vs the prior's "
                              f"{fit.residual_prior_nm:.3g} N m (adopt below {c.min_improvement:g} x)")

@@ -130,6 +130,31 @@ def test_torque_noise_on_the_active_joint_only_seeded(robot: str):
     assert not np.array_equal(a, noise(2))
 
 
+def test_torque_noise_has_a_constant_spectral_density_under_jitter():
+    """On a jittered step of h the draw's SD is sigma sqrt(period / h): the impulse over the step
+    has variance sigma**2 period h, as white noise of the nominal period's density gives; a
+    stall is not one draw held for 20 periods (decision 0030)."""
+    sigma, n = 0.01, 6000
+    cfg = SimPlantConfig.ideal(robot="pendubot", torque_noise_nm=sigma, seed=3, jitter_replay="cell202",
+                               jitter_replay_scale=2.0)
+    plant = SimPlant(cfg, P)
+    noise, h = [], []
+    for _ in range(n):
+        t0 = plant.t
+        plant.step(np.zeros(2))
+        noise.append(plant.tau_applied[0])
+        h.append(plant.t - t0)
+    noise, h = np.array(noise), np.array(h)
+    z = noise * np.sqrt(h / cfg.period_s)            # N(0, sigma**2) if the density is constant
+    assert abs(np.std(z) - sigma) < 0.05 * sigma
+    long = h > 8 * cfg.period_s
+    assert long.sum() >= 30                          # the replay's stalls, doubled
+    # impulse SD on the stalls: sigma sqrt(period h), far below a held draw's sigma h
+    imp = np.abs(noise[long] * h[long])
+    assert np.sqrt(np.mean(imp**2)) < 1.3 * sigma * np.sqrt(cfg.period_s * np.mean(h[long]))
+    assert np.sqrt(np.mean(imp**2)) < 0.4 * sigma * np.mean(h[long])
+
+
 def test_new_noise_streams_leave_the_velocity_noise_unchanged():
     taus = swing_commands(100)
     base = dict(velocity_noise_rad_s=0.05, seed=4)

@@ -141,6 +141,31 @@ def test_quick_fit_rejects_bad_input_naming_the_field() -> None:
 
 
 @pytest.mark.unit
+def test_startup_rejects_a_fit_with_a_nearly_singular_mass_matrix() -> None:
+    """A record of a cell whose mass matrix nearly vanishes with the elbow folded (P1 x 0.6,
+    P2 x 1.1: smallest eigenvalue 0.07 x the prior's) is fitted as such; that model is rejected
+    with the reason and the prior kept.  With the limit below the fit's ratio it is adopted."""
+    from dp_nmpc.startup import fit_startup_record
+
+    prior = dp_model.load_shipped()
+    cell = prior.scaled(P1=0.6, P2=1.1)
+    t, q, u = _excited(cell, 0)
+    cfg = StartupConfig(max_change=1.0)
+    rec, params, _ = fit_startup_record(t, q, u, "effort", prior, cfg, 0.0025)
+    ratio = rec["min_inertia_ratio"]
+    assert ratio == pytest.approx(cell.min_inertia() / prior.min_inertia(), abs=0.1)   # 0.13 fitted
+    assert ratio < cfg.min_inertia_ratio
+    assert not rec["adopt"] and "nearly singular mass matrix" in rec["reason"] and params is prior
+    lower = StartupConfig(max_change=1.0, min_inertia_ratio=0.5 * ratio)
+    rec2, params2, _ = fit_startup_record(t, q, u, "effort", prior, lower, 0.0025)
+    assert rec2["adopt"] and params2 is not prior
+    # a fit of a cell 10 % off in P1 passes the check
+    t, q, u = _excited(prior.scaled(P1=0.9), 0)
+    rec3, _, _ = fit_startup_record(t, q, u, "effort", prior, StartupConfig(), 0.0025)
+    assert rec3["adopt"] and rec3["min_inertia_ratio"] > 0.8
+
+
+@pytest.mark.unit
 def test_startup_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="unknown"):
         StartupConfig.from_dict({"amplitude": 0.3})

@@ -16,7 +16,7 @@ sim_plant:
     measurement_latency_steps: 0    # samples carry values this many periods old [periods]; range [0, inf]
     command_latency_steps: 1    # the command answering sample k acts from period k + this [periods]; range [0, inf]
     jitter_s: 0.0    # SD of the actual period [s]; range [0, inf]
-    torque_noise_nm: 0.0    # SD of white torque noise on the active joint, one draw a period [N m]; range [0, inf]
+    torque_noise_nm: 0.0    # SD of white torque noise on the active joint per period_s (one draw a period, SD scaled by sqrt(period_s / h) on a step of h) [N m]; range [0, inf]
     torque_time_constant_s: 0.0    # first-order lag of the motor torque; 0 = instantaneous [s]; range [0, inf]
     jitter_replay: ""    # replayed sample steps: "" off, "cell202" (shipped real control run) or a .npy/.txt file of steps in s
     jitter_replay_scale: 1.0    # factor on the replayed steps' deviation from 2.5 ms; range [0, inf]
