@@ -66,7 +66,7 @@ from dp_model import (
 )
 from dp_model.settings import check_settings, setting, setting_of
 
-from .kinematic import KinematicBank
+from .kinematic import KinematicFilter
 from .noise import NoiseMonitor, noise_scale
 
 METHODS = ("fused", "kinematic", "kalman", "seed")
@@ -362,7 +362,7 @@ class VelocityEstimator:
         self._fns: dict[int, BufferedFunction] = {}
         self._build_steps()
         c = self.config
-        self._bank = KinematicBank(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
+        self._bank = KinematicFilter(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
                                    c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
                                    reset_rad=c.reset_innovation_rad, lag_rate=c.kin_lag_rate,
                                    sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s)

@@ -13,15 +13,21 @@ stamp) is not used for that step (the hardware velocity still is); one beyond ``
 re-initialises the joint's filter from the measurement.
 
 ``KinematicBank`` runs C filters with different settings side by side on the same samples
-(leading axis C): the estimator uses C = 1, the tuning (``dp_estimator.tuning``) a whole grid
-at once, so the scored filter and the shipped one are the same code.
+(leading axis C): the tuning (``dp_estimator.tuning``) a whole grid at once.  The estimator runs
+one filter, ``KinematicFilter``: the same step as one CasADi function (a sixth of the bank's
+NumPy time per sample on the real-time path); ``tests/test_estimator_kinematic.py`` holds the
+two to the same estimates.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import cache
 
+import casadi as ca
 import numpy as np
+
+from dp_model.dynamics import BufferedFunction
 
 from .noise import NoiseMonitor, noise_scale
 
@@ -113,6 +119,83 @@ class KinematicBank:
         return self.x[:, :, 1]
 
 
+@cache
+def _filter_step_function() -> ca.Function:
+    """``KinematicBank.step`` of one filter as a CasADi function: (x (8,) [q, dq, ddq, lag] per
+    joint, P (32,) each joint's 4x4 row-major, dt, z (4,) [q0, dq_hw0, q1, dq_hw1], s (6,)
+    [sigma_jerk**2, sigma_q**2, sigma_t, lag_rate**2, gate, max_lag], sv2 (2,) the hardware
+    velocity's variance per joint) -> (x+, P+, gated (2,), position innovation (2,))."""
+    x, P, dt = ca.SX.sym("x", 8), ca.SX.sym("P", 32), ca.SX.sym("dt")
+    z, s, sv2 = ca.SX.sym("z", 4), ca.SX.sym("s", 6), ca.SX.sym("sv2", 2)
+    sj2, sq2, st, sl2, gate, max_lag = (s[i] for i in range(6))
+    F = ca.SX([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    F[0, 1], F[0, 2], F[1, 2] = dt, 0.5 * dt * dt, dt
+    Qb = ca.SX.zeros(4, 4)
+    for (i, j), v in {(0, 0): dt**5 / 20, (0, 1): dt**4 / 8, (0, 2): dt**3 / 6, (1, 1): dt**3 / 3,
+                      (1, 2): dt**2 / 2, (2, 2): dt}.items():
+        Qb[i, j] = Qb[j, i] = v
+    xs, Ps, gated, innov_q = [], [], [], []
+    for j in range(2):
+        xp = F @ x[4 * j:4 * j + 4]
+        Pp = F @ ca.reshape(P[16 * j:16 * j + 16], 4, 4).T @ F.T + sj2 * Qb
+        Pp[3, 3] += sl2 * dt
+        H = ca.SX.zeros(2, 4)
+        H[0, 0], H[1, 1], H[1, 2], H[1, 3] = 1, 1, -xp[3], -xp[2]
+        innov = ca.vertcat(z[2 * j] - xp[0], z[2 * j + 1] - (xp[1] - xp[3] * xp[2]))
+        HPHt = H @ Pp @ H.T
+        S = HPHt + ca.diag(ca.vertcat(sq2 + (st * xp[1]) ** 2, sv2[j]))
+        g = ca.fabs(innov[0]) > gate * ca.sqrt(S[0, 0])
+        S[0, 0] = ca.if_else(g, HPHt[0, 0] + _IGNORE_VAR, S[0, 0])
+        K = Pp @ H.T @ ca.inv(S)
+        xn = xp + K @ innov
+        Pn = Pp - K @ H @ Pp
+        out = ca.logic_or(xn[3] < 0, xn[3] > max_lag)      # kept in range, decoupled from the state
+        xn[3] = ca.fmin(ca.fmax(xn[3], 0), max_lag)
+        for i in range(3):
+            Pn[3, i] = ca.if_else(out, 0, Pn[3, i])
+            Pn[i, 3] = ca.if_else(out, 0, Pn[i, 3])
+        xs.append(xn)
+        Ps.append(ca.reshape(Pn.T, 16, 1))
+        gated.append(g)
+        innov_q.append(innov[0])
+    return ca.Function("kinematic_step", [x, P, dt, z, s, sv2],
+                       [ca.vertcat(*xs), ca.vertcat(*Ps), ca.vertcat(*gated), ca.vertcat(*innov_q)],
+                       ["x", "P", "dt", "z", "s", "sv2"], ["x_next", "P_next", "gated", "innov_q"])
+
+
+class KinematicFilter(KinematicBank):
+    """One kinematic filter (C = 1) whose step is ``_filter_step_function``: the bank's
+    attributes (``x`` (1, 2, 4), ``P`` (1, 2, 4, 4), ``gated``, ``resets``, ``sv_scale2``) and
+    ``init``, with ``step`` on preallocated buffers.  Settings are scalars."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        if self.C != 1:
+            raise ValueError(f"KinematicFilter: one filter, got {self.C} settings")
+        self._fn = fn = BufferedFunction(_filter_step_function())
+        fn.input("s")[...] = [self.sj2[0], self.sq2[0], self.st[0], self.sl2[0], self.gate, self.max_lag_s]
+        self._x_in, self._P_in = fn.input("x"), fn.input("P")
+        self._dt, self._z, self._sv2 = fn.input("dt"), fn.input("z"), fn.input("sv2")
+        self._x_out, self._P_out = fn.output("x_next"), fn.output("P_next")
+        self._g, self._iq = fn.output("gated"), fn.output("innov_q")
+
+    def step(self, dt: float, q: np.ndarray, dq_hw: np.ndarray) -> np.ndarray:
+        self._x_in[...] = self.x.reshape(8)
+        self._P_in[...] = self.P.reshape(32)
+        self._dt[0] = dt
+        z = self._z
+        z[0], z[1], z[2], z[3] = q[0], dq_hw[0], q[1], dq_hw[1]
+        self._sv2[...] = self.sv2[0] * self.sv_scale2
+        self._fn()
+        self.x = self._x_out.reshape(1, 2, 4).copy()
+        self.P = self._P_out.reshape(1, 2, 4, 4).copy()
+        self.gated = self._g.reshape(1, 2) > 0.5
+        self.resets = np.abs(self._iq.reshape(1, 2)) > self.reset_rad
+        if self.resets.any():
+            self.init(q, dq_hw, self.resets)
+        return self.x[:, :, 1]
+
+
 def replay_bank(bank: KinematicBank, t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
                 gap_s: float, noise: NoiseMonitor | None = None,
                 noise_ref: Sequence[float] = (1.0, 1.0)) -> np.ndarray:
@@ -145,4 +228,4 @@ def replay_bank(bank: KinematicBank, t: np.ndarray, q: np.ndarray, dq_hw: np.nda
     return out
 
 
-__all__ = ["KinematicBank", "replay_bank", "INIT_SIGMA_ACC_RAD_S2"]
+__all__ = ["KinematicBank", "KinematicFilter", "replay_bank", "INIT_SIGMA_ACC_RAD_S2"]

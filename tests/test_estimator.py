@@ -265,8 +265,41 @@ def test_kinematic_compensates_the_hardware_lag():
     assert abs(dq[0] - a * t) < 0.1 * a * lag, dq
 
 
+def test_kinematic_filter_step_equals_the_bank_through_gates_resets_and_the_lag_clip():
+    """The estimator's CasADi step and the tuning's NumPy bank, one filter, on a jittered record
+    with a gated position, a reset and a lag estimate driven into its bound: the same gates,
+    resets and estimates (4e-13 measured)."""
+    from dp_estimator.kinematic import KinematicBank, KinematicFilter
+
+    args = (300.0, 0.002, 0.0005, 0.05, 0.003)
+    kw = dict(gate=8.0, reset_rad=0.5, lag_rate=1e-3, sigma_lag0=1e-3, max_lag_s=0.01)
+    bank, filt = KinematicBank(*args, **kw), KinematicFilter(*args, **kw)
+    rng = np.random.default_rng(0)
+    n = 8000
+    t = np.cumsum(0.0025 + 0.0003 * rng.standard_normal(n))
+    q = np.c_[2 * np.sin(3 * t), np.cos(5 * t)] + 1e-3 * rng.standard_normal((n, 2))
+    dq = np.c_[6 * np.cos(3 * t), -5 * np.sin(5 * t)] + 0.1 * rng.standard_normal((n, 2))
+    q[4000, 0] += 0.05                                  # gated
+    q[6000, 1] += 1.0                                   # reset
+    for f in (bank, filt):
+        f.init(q[0], dq[0])
+    gated = resets = 0
+    for k in range(1, n):
+        np.testing.assert_allclose(filt.step(t[k] - t[k - 1], q[k], dq[k]),
+                                   bank.step(t[k] - t[k - 1], q[k], dq[k]), rtol=0, atol=1e-9)
+        assert np.array_equal(filt.gated, bank.gated) and np.array_equal(filt.resets, bank.resets), k
+        gated += int(bank.gated.sum())
+        resets += int(bank.resets.sum())
+    assert gated >= 1 and resets >= 1
+    assert bank.x[0, 1, 3] == filt.x[0, 1, 3] == 0.01   # the lag held at its bound
+    np.testing.assert_allclose(filt.P, bank.P, rtol=1e-8, atol=1e-15)
+    with pytest.raises(ValueError, match="one filter"):
+        KinematicFilter([300.0, 400.0], *args[1:], **kw)
+
+
 def test_kinematic_bank_row_equals_the_estimator():
-    """The tuning's batched filter (one row per candidate) gives the estimator's output exactly."""
+    """The tuning's batched NumPy filter (one row per candidate) gives the estimator's output
+    (``KinematicFilter``, the same step as one CasADi function) to 1e-9."""
     from dp_estimator.tuning import TUNING_GRID, candidate_config, grid_velocities
 
     rng = np.random.default_rng(3)
