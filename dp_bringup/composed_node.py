@@ -8,12 +8,16 @@ read -> estimate -> feedback -> supervise -> send, then prepare, ros2_control-st
 message, executor or other process is on that path, so the answer does not depend on a
 scheduling privilege.
 
-The topics of the separate nodes are still published, for monitoring and recording, by a
-publisher thread that drains the chain's records once the loop has finished an iteration
-(``/joint_states``, ``/state``, ``/nmpc/command``, ``/nmpc/diagnostics``, ``/command``,
-``/safety/status`` of the supervisor on each change, ``/controller/mode``, ``/controller/model``,
-``/bridge/timing``, ``/reference`` and ``/reference/info`` latched); the bridge's own
-``/safety/status`` and ``/hardware/torque_live`` as before.  The loop never waits for it.
+The topics of the separate nodes are still published, for monitoring and recording, from the
+chain's records once the loop has finished an iteration (``/joint_states``, ``/state``,
+``/nmpc/command``, ``/nmpc/diagnostics``, ``/command``, ``/safety/status`` of the supervisor on
+each change, ``/controller/mode``, ``/controller/model``, ``/bridge/timing``, ``/reference`` and
+``/reference/info`` latched).  By default (``chain.publisher: inline``) the loop thread
+publishes them itself, after the send and the preparation.  A publisher thread (``thread``)
+holds the GIL while the scheduler may preempt it: beside two CPU-bound processes it gave 5x the
+late answers (decision 0031).  The bridge's own
+``/safety/status`` and ``/hardware/torque_live`` as before.  Nothing published comes before the
+sample's send, and a publishing error never reaches the loop.
 
 Parameters besides the bridge's: ``chain.*`` (``ComposedConfig``: robot, mode, model and
 reference files, recovery, adaptation, NMPC overrides), ``estimator.*`` (``EstimatorConfig``),
@@ -24,7 +28,7 @@ the cell is booked only once the controller exists (docs/decisions/0013); a fail
 nothing (exit code 2).  Every exit path ends as the bridge's do: zero torque, stop_experiment;
 a zero ``/command`` is published last.  GC is frozen after the build and generation 0 collected
 after each ``prepare``; the GIL switch interval is ``chain.switch_interval_s`` (the loop thread
-waits at most that long for the publisher thread).
+waits at most that long for another thread: the executor's, or a publisher thread).
 """
 
 from __future__ import annotations
@@ -81,6 +85,9 @@ class ComposedConfig:
     startup: bool = setting(True, "with recovery: identify the cell before the first swing-up as the "
                             "robot file's startup: section says (false = never)")
     nmpc_overrides: str = setting("{}", "JSON object of NmpcConfig fields")
+    publisher: str = setting("inline", "who publishes the monitoring topics: the loop thread after "
+                             "the send and the preparation (inline), or a publisher thread (thread: "
+                             "it competes for the GIL, decision 0031)", choices=("inline", "thread"))
     switch_interval_s: float = setting(0.0002, "GIL switch interval (sys.setswitchinterval): "
                                        "the longest the loop waits for the publisher thread",
                                        unit="s", min=0.0, min_exclusive=True, max=0.005)
@@ -174,9 +181,10 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
                           f"recovery {cc.recovery}, adaptation {cc.adaptation}; controller built")
         sys.setswitchinterval(cc.switch_interval_s)
         self._gc.start()
-        self._monitor_thread = threading.Thread(target=self._monitor, name="composed_publisher",
-                                                daemon=True)
-        self._monitor_thread.start()
+        if cc.publisher == "thread":
+            self._monitor_thread = threading.Thread(target=self._monitor, name="composed_publisher",
+                                                    daemon=True)
+            self._monitor_thread.start()
 
     # -------------------------------------------------------- loop thread (the critical path)
 
@@ -191,13 +199,22 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
         self._gc.idle()
         if self._pub_timing is not None:
             self._timing_rows.append([values[k] for k in TIMING_FIELDS])
-        self._wake.set()
+        if self._monitor_thread is not None:
+            self._wake.set()
+        elif self.chain_config.publisher == "inline":
+            self._publish_now()
 
     def _on_live(self, r: Reading) -> None:
         self.chain.go_live()
         self._live_pending = True                  # published by the publisher thread
 
-    # -------------------------------------------------------- publisher thread
+    # -------------------------------------------------------- publishing (inline or thread)
+
+    def _publish_now(self) -> None:
+        try:
+            self._drain()
+        except Exception as e:  # noqa: BLE001 - monitoring must never touch the loop
+            self._log("warning", f"publishing failed: {type(e).__name__}: {e}")
 
     def _monitor(self) -> None:
         while not self._monitor_stop.is_set():
@@ -259,13 +276,12 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
 
     def _stop_monitor(self) -> None:
         t = self._monitor_thread
-        if t is None:
-            return
-        self._monitor_thread = None
-        self._monitor_stop.set()
-        self._wake.set()
-        t.join(timeout=2.0)
-        self._drain()                                # what is left, from this thread
+        if t is not None:
+            self._monitor_thread = None
+            self._monitor_stop.set()
+            self._wake.set()
+            t.join(timeout=2.0)
+        self._publish_now()                          # what is left, from this thread
 
     # -------------------------------------------------------- every exit path
 

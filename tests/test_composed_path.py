@@ -302,9 +302,11 @@ def _composed_node(ctx, client, **params):
 
 @pytest.mark.ros
 @pytest.mark.closed_loop
-def test_composed_node_publishes_the_graph_topics_and_ends_with_zero(ros, monkeypatch):
+@pytest.mark.parametrize("publisher", ["inline", "thread"])
+def test_composed_node_publishes_the_graph_topics_and_ends_with_zero(ros, monkeypatch, publisher):
     """In-process, wall clock (no timing asserted): the topics of the separate nodes appear, the
-    last /command is zero, the booking ends normally, no token needed."""
+    last /command is zero, the booking ends normally, no token needed; published by the loop
+    thread (the default) or by a publisher thread."""
     import rclpy
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
@@ -314,8 +316,9 @@ def test_composed_node_publishes_the_graph_topics_and_ends_with_zero(ros, monkey
 
     monkeypatch.delenv("CLOUDPENDULUM_TOKEN", raising=False)
     client = FakeClient(SimPlantConfig(), robot="pendubot")
-    node = _composed_node(ros, client)
+    node = _composed_node(ros, client, **{"chain.publisher": publisher})
     assert node.loop is not None and node.chain is not None, node.setup_error
+    assert (node._monitor_thread is not None) == (publisher == "thread")
     mon = rclpy.create_node("monitor", context=ros)
     got: dict[str, list] = {t: [] for t in (topics.JOINT_STATES, topics.STATE, topics.NMPC_COMMAND,
                                             topics.COMMAND)}
