@@ -15,9 +15,9 @@ each change, ``/controller/mode``, ``/controller/model``, ``/bridge/timing``, ``
 ``/reference/info`` latched).  By default (``chain.publisher: inline``) the loop thread
 publishes them itself, after the send and the preparation.  A publisher thread (``thread``)
 holds the GIL while the scheduler may preempt it: beside two CPU-bound processes it gave 5x the
-late answers (decision 0031).  The bridge's own
-``/safety/status`` and ``/hardware/torque_live`` as before.  Nothing published comes before the
-sample's send, and a publishing error never reaches the loop.
+late answers (decision 0031).  The bridge's own ``/safety/status`` and ``/hardware/torque_live``
+as before.  Nothing published comes before the sample's send, and a publishing error never
+reaches the loop.
 
 Parameters besides the bridge's: ``chain.*`` (``ComposedConfig``: robot, mode, model and
 reference files, recovery, adaptation, NMPC overrides), ``estimator.*`` (``EstimatorConfig``),
@@ -89,7 +89,7 @@ class ComposedConfig:
                              "the send and the preparation (inline), or a publisher thread (thread: "
                              "it competes for the GIL, decision 0031)", choices=("inline", "thread"))
     switch_interval_s: float = setting(0.0002, "GIL switch interval (sys.setswitchinterval): "
-                                       "the longest the loop waits for the publisher thread",
+                                       "the longest the loop waits for another thread",
                                        unit="s", min=0.0, min_exclusive=True, max=0.005)
 
     def __post_init__(self) -> None:
@@ -146,6 +146,7 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
         self._wake = threading.Event()
         self._monitor_stop = threading.Event()
         self._monitor_thread: threading.Thread | None = None
+        self._publish_errors = 0
         self._timing_rows: deque[list[float]] = deque(maxlen=512)
         self._live_pending = False
         self._last_stamp_ns: int | None = None
@@ -206,7 +207,7 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
 
     def _on_live(self, r: Reading) -> None:
         self.chain.go_live()
-        self._live_pending = True                  # published by the publisher thread
+        self._live_pending = True                  # published with the records
 
     # -------------------------------------------------------- publishing (inline or thread)
 
@@ -214,16 +215,16 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
         try:
             self._drain()
         except Exception as e:  # noqa: BLE001 - monitoring must never touch the loop
-            self._log("warning", f"publishing failed: {type(e).__name__}: {e}")
+            self._publish_errors += 1
+            if self._publish_errors in (1, 10, 100) or self._publish_errors % 1000 == 0:
+                self._log("warning", f"publishing failed ({self._publish_errors} times): "
+                                     f"{type(e).__name__}: {e}")
 
     def _monitor(self) -> None:
         while not self._monitor_stop.is_set():
             self._wake.wait(0.05)
             self._wake.clear()
-            try:
-                self._drain()
-            except Exception as e:  # noqa: BLE001 - monitoring must never touch the loop
-                self._log("warning", f"publishing failed: {type(e).__name__}: {e}")
+            self._publish_now()
 
     def _drain(self) -> None:
         if self._live_pending:

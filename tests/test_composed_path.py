@@ -350,6 +350,37 @@ def test_composed_node_publishes_the_graph_topics_and_ends_with_zero(ros, monkey
 
 
 @pytest.mark.ros
+@pytest.mark.closed_loop
+def test_a_publishing_error_never_reaches_the_loop(ros, monkeypatch):
+    """Inline publishing (the default) that raises on every sample: the booking still runs to
+    its end, every sample answered, zero torque last; the failures are counted."""
+    from dp_msgs_py.runtime import make_executor, spin_until
+
+    monkeypatch.delenv("CLOUDPENDULUM_TOKEN", raising=False)
+    client = FakeClient(SimPlantConfig(), robot="pendubot")
+    node = _composed_node(ros, client)
+    assert node.loop is not None, node.setup_error
+
+    def broken(s):
+        raise RuntimeError("middleware gone")
+
+    monkeypatch.setattr(node, "_publish_sample", broken)
+    ex = make_executor(ros)
+    ex.add_node(node)
+    try:
+        assert spin_until(ex, lambda: node.done, 30.0)
+    finally:
+        node.on_shutdown()
+        ex.remove_node(node)
+        node.destroy_node()
+        ex.shutdown(timeout_sec=1.0)
+    assert node.exit_code == 0 and node.loop.reason == "end_of_booking"
+    assert node.chain.answers == node.loop.iterations > 100
+    assert node._publish_errors >= node.loop.iterations
+    assert client.torque_log[-1][1:] == (0.0, 0.0) and client.calls["stop_experiment"] == 1
+
+
+@pytest.mark.ros
 def test_composed_node_books_nothing_when_the_reference_is_for_another_model(ros):
     from dp_model import shipped_params_path
 
