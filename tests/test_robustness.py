@@ -138,9 +138,10 @@ def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
     """The CI-sized grid (32 trials per robot) with --jobs 2; every trial is judged and recorded.
 
     Not asserted: that all succeed (issue 18: the acrobot is not robust enough yet; at 4aabe30
-    0.810 overall, the pendubot 1.000).  Asserted: the model family keeps what the identification
-    before the swing-up gained (quick grid before it: acrobot 2/14, pendubot 8/14; at 4aabe30
-    14/14 both), and the pendubot's overall score.
+    0.810 overall, the pendubot 1.000; at 70bca14 0.762 and 0.952, their velocity-noise trials
+    at 0.5 rad/s being marginal, decision 0031).  Asserted: the model family keeps what the
+    identification before the swing-up gained (quick grid before it: acrobot 2/14, pendubot
+    8/14; since 4aabe30 14/14 both), and the pendubot's overall score.
     """
     from dp_bringup.cli import main
 
