@@ -115,6 +115,9 @@ class StartupConfig:
                                   "x its median is jittered: an identified delay shorter than "
                                   "min_delay_samples is then re-stamped as measurement delay "
                                   "(decision 0028)", min=1.0)
+    restamp_search: bool = setting(True, "a delay of 1 to min_delay_samples - 1 samples on near-even "
+                                   "stamps: fit it re-stamped by 0..delay samples and keep the lowest "
+                                   "residual (BIC margin; the estimator follows; decision 0032)")
     min_delay_samples: int = setting(3, "the shortest identified delay predicted away, samples: "
                                      "1-2 the loop tolerates, and predicting them cost the "
                                      "organizer benchmark's cell 204 (decision 0026)", min=1)
@@ -189,14 +192,33 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
         rel = {**{f"P{i}": c.prior_rel_sd_inertia for i in range(1, 7)},
                **{n: c.prior_rel_sd_friction for n in ("b1", "b2", "cf1", "cf2")}}
 
+        search: range | tuple[()] = ()
         if restamp is None and m is not None:
             restamp = restamp_delay(t_s, m, c)
+            # 1-2 samples on near-even stamps: measurement delay or command latency, which the
+            # command -> effort record cannot tell apart; the stamps' own jitter can (decision 0032)
+            if restamp == 0 and m > 0 and c.restamp_search:
+                search = range(m + 1)
+
+        def fit_at(r: int | None) -> Any:
+            # re-stamped as the estimator was (or will be) told; else the fit searches a delay itself
+            rt, rq, ru, delays = _restamped(t_s, q, u, source, r) if r else (t_s, q, u, {})
+            return fit_inverse_dynamics(rt, rq, ru, prior, prior_rel_sd=rel, window=c.window,
+                                        moving_rad_s=c.moving_rad_s, band_hz=c.band_hz, **delays)
+
+        if search:
+            fits = {r: fit_at(r) for r in search}
+            rec["restamp_residuals_nm"] = {str(r): f.residual_nm for r, f in fits.items()}
+            n = sum(fits[0].samples)
+            best = min(search, key=lambda r: fits[r].residual_nm)
+            # a re-stamp must beat none by more than one parameter's BIC penalty
+            better = n * math.log((fits[best].residual_nm / fits[0].residual_nm) ** 2) < -math.log(n)
+            restamp = best if best > 0 and better else 0
+            fit = fits[restamp]
+        else:
+            fit = fit_at(restamp)
         if restamp is not None:
             rec["restamp_samples"] = int(restamp)
-        # re-stamped as the estimator was (or will be) told; else the fit searches a delay itself
-        rt, rq, ru, delays = _restamped(t_s, q, u, source, restamp) if restamp else (t_s, q, u, {})
-        fit = fit_inverse_dynamics(rt, rq, ru, prior, prior_rel_sd=rel, window=c.window,
-                                   moving_rad_s=c.moving_rad_s, band_hz=c.band_hz, **delays)
         v, v0 = fit.params.values(), prior.values()
         change = max(abs(v[f"P{i}"] / v0[f"P{i}"] - 1.0) for i in range(1, 7))
         inertia = fit.params.min_inertia() / prior.min_inertia()
