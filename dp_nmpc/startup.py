@@ -256,9 +256,9 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
 def restamp_delay(t_s: Any, delay: int, config: StartupConfig) -> int:
     """The part of an identified delay taken as measurement delay and re-stamped: all of it when
     it is predicted (>= ``min_delay_samples``) or the stamps ``t_s`` jitter (longest step >
-    ``jitter_ratio`` x the median), else none.  1-2 samples on even stamps may as well be command
-    delay, on time at the sensor (cells 202 and 204 of the organizer benchmark); there
-    re-stamping would only move the torque's pairing with the values by a sample either way."""
+    ``jitter_ratio`` x the median), else none.  1-2 samples on near-even stamps may as well be
+    command delay, on time at the sensor (cell 202 of the organizer benchmark); there the fit
+    decides by its residual (``restamp_search``, decision 0032)."""
     if delay <= 0:
         return 0
     steps = np.diff(np.asarray(t_s, dtype=float))

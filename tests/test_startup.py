@@ -355,6 +355,42 @@ def test_fit_restamps_a_measurement_delay_under_sample_time_jitter(compensate: b
 
 
 @pytest.mark.closed_loop
+@pytest.mark.parametrize("measurement, command", [(1, 1), (0, 2)])
+def test_a_one_sample_delay_is_restamped_only_where_the_values_are_late(measurement: int,
+                                                                        command: int) -> None:
+    """Pendubot, P4 x 1.1, stamps with 0.2 ms of Gaussian jitter (as cell 204): one sample of
+    loop delay beyond the nominal, either in the measurement or in the command.  The command ->
+    effort record sees the same delay both times; the fit re-stamped by 0 and by 1 sample tells
+    them apart, and keeps the values' own stamps (decision 0032).  P1..P6 within 0.3 % both
+    times; without the search the late-values case came out up to 5 % off (P2, P5, P6)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_hardware_bridge.lockstep import PerfectEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    cell = nominal.scaled(P4=1.1)
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=2, velocity_noise_rad_s=0.0,
+                                              measurement_latency_steps=measurement,
+                                              command_latency_steps=command, jitter_s=2.0e-4), cell)
+    ctrl = build_controller("pendubot", "compliant", nominal)
+    try:
+        run_closed_loop(plant, ctrl, 3.0, PerfectEstimator())
+    finally:
+        ctrl.close()
+    ident = ctrl.identification
+    assert ident["measurement_delay_samples"] == 1, ident
+    res = ident["restamp_residuals_nm"]
+    assert set(res) == {"0", "1"}
+    assert ident["restamp_samples"] == measurement
+    assert res[str(measurement)] < 0.9 * res[str(1 - measurement)], res
+    fit = np.array([ident["params"][f"P{i}"] for i in range(1, 7)])
+    true = np.array([getattr(cell, f"P{i}") for i in range(1, 7)])
+    assert ident["adopt"], ident
+    np.testing.assert_allclose(fit, true, rtol=0.01)
+
+
+@pytest.mark.closed_loop
 def test_acrobot_excitation_brakes_at_the_guard_and_fits_the_whole_record() -> None:
     """Acrobot, P6 x 1.1: the elbow sticks, the amplitude grows, and breaking free it overshoots
     the 25 rad/s guard (at about 0.7 s on every cell).  The excitation brakes, halves its
