@@ -15,8 +15,8 @@ re-initialises the joint's filter from the measurement.
 ``KinematicBank`` runs C filters with different settings side by side on the same samples
 (leading axis C): the tuning (``dp_estimator.tuning``) a whole grid at once.  The estimator runs
 one filter, ``KinematicFilter``: the same step as one CasADi function (a sixth of the bank's
-NumPy time per sample on the real-time path); ``tests/test_estimator_kinematic.py`` holds the
-two to the same estimates.
+NumPy time per sample on the real-time path); ``tests/test_estimator.py`` holds the two to
+the same estimates.
 """
 
 from __future__ import annotations

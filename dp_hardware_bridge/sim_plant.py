@@ -13,8 +13,9 @@ One control period of the plant, from sample k (time t_k, true state x_k) to sam
    noise is added on the active joint: one Gaussian draw per period of SD ``torque_noise_nm``
    x sqrt(``period_s`` / h), i.e. a constant spectral density, so a stalled step of h carries
    the impulse white noise would, not one draw held for the whole stall (decision 0030).  Then
-   torque pulses are added (all act through the motor and appear in the measured effort).  After a safety
-   exception, or while an organiser reset holds the pendulum, the applied torque is zero.
+   torque pulses are added (all act through the motor and appear in the measured effort).
+   After a safety exception, or while an organiser reset holds the pendulum, the applied torque
+   is zero.
 3. ``substeps`` RK4 steps over the actual period h, one call of
    ``dp_model.multi_step_function(substeps)``: h = ``period_s``, plus (``jitter_replay``) the
    replayed step sequence's deviation from its nominal period times ``jitter_replay_scale``,
