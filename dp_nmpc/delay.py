@@ -14,7 +14,8 @@ supports: the measurement delay in samples (a torque lag taken for a delay would
 away wrongly; under noise the two trade at about one sample per period of lag).
 ``StatePredictor`` rolls the model forward over that many periods with the commands that acted
 in them, so the controller sees the state of now (a Smith predictor on the state;
-docs/decisions/0026-measurement-delay-compensation.md).
+docs/decisions/0026-measurement-delay-compensation.md).  ``LagCompensator`` leads the commands
+by the identified torque lag (decision 0033).
 """
 
 from __future__ import annotations
@@ -130,5 +131,48 @@ class StatePredictor:
         return out
 
 
-__all__ = ["LAG_GRID_S", "NOMINAL_SHIFT", "StatePredictor", "Transport", "estimate_transport",
-           "lag_response", "predictor_substeps"]
+class LagCompensator:
+    """Commands for a motor whose torque follows them with a first-order lag ``lag_s``.
+
+    The controller plans as if its torque ``w`` acted at once.  The command sent is the one that
+    takes the lag's output from its present value y to ``w`` within ``horizon_s`` if held:
+    ``u = (w - b y) / (1 - b)``, ``b = exp(-horizon_s / lag_s)``, clipped to ``bound_nm``.  That
+    is a lead filter: per period it turns the lag's pole ``a = exp(-period_s / lag_s)`` into
+    ``(a - b) / (1 - b)``, with a high-frequency gain ``1 / (1 - b)`` (a 10-ms horizon: 20 ms
+    of lag act as 7.1 ms, gain 2.5; 5 ms as 4.1 ms, gain 1.16).  y is the lag driven by what
+    was sent, so a clipped command is accounted for; ``sent`` returns the mean torque over each
+    period, for the state predictor (decision 0033).
+    """
+
+    def __init__(self, lag_s: float, period_s: float, horizon_s: float, bound_nm: float) -> None:
+        if not (lag_s > 0 and period_s > 0 and horizon_s > 0 and bound_nm > 0):
+            raise ValueError(f"LagCompensator: lag {lag_s} s, period {period_s} s, horizon "
+                             f"{horizon_s} s and bound {bound_nm} N m must all be > 0")
+        self.lag_s, self.period_s, self.horizon_s = float(lag_s), float(period_s), float(horizon_s)
+        self.bound_nm = float(bound_nm)
+        self._a = math.exp(-period_s / lag_s)
+        self._c = (lag_s / period_s) * (1.0 - self._a)      # mean over a period (lag_response)
+        self._b = math.exp(-horizon_s / lag_s)
+        self.y = np.zeros(2)                                 # the lag's output now, N m
+
+    def reset(self) -> None:
+        self.y[...] = 0.0
+
+    def command(self, w: np.ndarray) -> np.ndarray:
+        """The command (2,) N m for the planned torque ``w`` (2,); a zero stays zero (a joint
+        without a motor, a stop)."""
+        w = np.asarray(w, dtype=float).reshape(2)
+        u = np.clip((w - self._b * self.y) / (1.0 - self._b), -self.bound_nm, self.bound_nm)
+        u[w == 0.0] = 0.0
+        return u
+
+    def sent(self, u: np.ndarray) -> np.ndarray:
+        """Advance the lag over the period the command ``u`` (2,) acts; its mean torque there."""
+        u = np.asarray(u, dtype=float).reshape(2)
+        mean = u + (self.y - u) * self._c
+        self.y = u + (self.y - u) * self._a
+        return mean
+
+
+__all__ = ["LAG_GRID_S", "NOMINAL_SHIFT", "LagCompensator", "StatePredictor", "Transport",
+           "estimate_transport", "lag_response", "predictor_substeps"]

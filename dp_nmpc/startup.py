@@ -29,6 +29,8 @@ unknown cell would:
    ``min_delay_samples`` (3) on, each later state is rolled forward over it with the model and
    the torques of those periods before the inner controller sees it (``compensate_delay``;
    decision 0026).
+5. The same record gives the motor's torque lag; each later command is led by it
+   (``dp_nmpc.delay.LagCompensator``, ``lag_horizon_s``; decision 0033).
 
 Why: with the model's own parameters the shipped swing-up succeeds on single base-parameter
 errors of 10 % it otherwise fails on (measured in the decision record).  ``reset`` keeps the
@@ -104,6 +106,10 @@ class StartupConfig:
     compensate_delay: bool = setting(True, "identify the measurement delay from the excitation's "
                                      "command -> effort record and predict the state over it "
                                      "(dp_nmpc/delay.py, decision 0026)")
+    lag_horizon_s: float = setting(0.01, "the identified torque lag is compensated: each command takes "
+                                   "the lag's output to the controller's torque within this time "
+                                   "(a lead filter, dp_nmpc.delay.LagCompensator; 0: off; "
+                                   "decision 0033)", unit="s", min=0.0)
     max_delay_samples: int = setting(10, "the longest measurement delay identified and predicted "
                                      "away, samples", min=0, max=40)
     delay_probe_s: float = setting(0.8, "excitation time at which the delay is identified from the "
@@ -115,9 +121,14 @@ class StartupConfig:
                                   "x its median is jittered: an identified delay shorter than "
                                   "min_delay_samples is then re-stamped as measurement delay "
                                   "(decision 0028)", min=1.0)
-    restamp_search: bool = setting(True, "a delay of 1 to min_delay_samples - 1 samples on near-even "
-                                   "stamps: fit it re-stamped by 0..delay samples and keep the lowest "
-                                   "residual (BIC margin; the estimator follows; decision 0032)")
+    restamp_search: bool = setting(True, "fit the record re-stamped by several delays and keep the "
+                                   "lowest residual (BIC margin over the rule's choice; the estimator "
+                                   "follows): 0..delay for 1 to min_delay_samples - 1 samples on "
+                                   "near-even stamps (decision 0032), and restamp_extra_samples "
+                                   "beyond the identified delay (decision 0034)")
+    restamp_extra_samples: int = setting(1, "restamp_search also fits this many samples beyond the "
+                                         "identified delay (a torque lag hides up to about one; "
+                                         "decision 0034)", min=0, max=3)
     min_delay_samples: int = setting(3, "the shortest identified delay predicted away, samples: "
                                      "1-2 the loop tolerates, and predicting them cost the "
                                      "organizer benchmark's cell 204 (decision 0026)", min=1)
@@ -199,6 +210,11 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             # command -> effort record cannot tell apart; the stamps' own jitter can (decision 0032)
             if restamp == 0 and m > 0 and c.restamp_search:
                 search = range(m + 1)
+        if c.restamp_search and m is not None and restamp is not None:
+            # The transport's delay is the least the record proves: a torque lag hides up to a
+            # sample of it, so more are tried too (decision 0034)
+            top = min(max(m, restamp) + c.restamp_extra_samples, c.max_delay_samples)
+            search = range(0 if restamp == 0 else restamp, top + 1)
 
         def fit_at(r: int | None) -> Any:
             # re-stamped as the estimator was (or will be) told; else the fit searches a delay itself
@@ -207,14 +223,28 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
                                         moving_rad_s=c.moving_rad_s, band_hz=c.band_hz, **delays)
 
         if search:
-            fits = {r: fit_at(r) for r in search}
-            rec["restamp_residuals_nm"] = {str(r): f.residual_nm for r, f in fits.items()}
-            n = sum(fits[0].samples)
-            best = min(search, key=lambda r: fits[r].residual_nm)
-            # a re-stamp must beat none by more than one parameter's BIC penalty
-            better = n * math.log((fits[best].residual_nm / fits[0].residual_nm) ** 2) < -math.log(n)
-            restamp = best if best > 0 and better else 0
+            fits, errors = {}, {}
+            for r in search:
+                try:
+                    fits[r] = fit_at(r)
+                except ValueError as e:          # that stamping gave an unphysical model
+                    errors[r] = e
+            rec["restamp_residuals_nm"] = {str(r): fits[r].residual_nm if r in fits else None
+                                           for r in search}
+            default = restamp if restamp else 0
+            if not fits:
+                raise errors[default]
+            best = min(fits, key=lambda r: fits[r].residual_nm)
+            if default in fits:
+                # another re-stamp must beat the rule's by more than one parameter's BIC penalty
+                n, r0 = sum(fits[default].samples), fits[default].residual_nm
+                ratio = fits[best].residual_nm / r0 if r0 > 0 else 1.0
+                best = best if ratio <= 0 or n * math.log(ratio**2) < -math.log(n) else default
+            restamp = best
             fit = fits[restamp]
+            if restamp > (m or 0):      # more than the transport proved: the stamps' verdict
+                rec["transport_delay_samples"] = m
+                rec["measurement_delay_samples"] = m = restamp
         else:
             fit = fit_at(restamp)
         if restamp is not None:
@@ -345,6 +375,7 @@ class StartupController(ControllerBase):
         self._log_e: list[np.ndarray] = []       # per logged sample: its command's effort (NaN: not yet)
         self._log_eraw: list[float] = []         # per logged sample: the driven joint's effort received
         self._predictor: Any = None              # StatePredictor once a measurement delay is known
+        self._lag: Any = None                    # LagCompensator once a torque lag is known
         self._delay = 0
         self._sent: deque[np.ndarray] = deque(maxlen=self.config.max_delay_samples + 2)
         self._effort: np.ndarray | None = None   # the newest observe_torque value
@@ -362,6 +393,8 @@ class StartupController(ControllerBase):
     def reset(self) -> None:
         """Back to the state before the first update; an identification is kept (it is the cell's)."""
         self._sent.clear()
+        if self._lag is not None:
+            self._lag.reset()
         if self.inner is not None:
             self.inner.reset()
         else:
@@ -516,8 +549,12 @@ class StartupController(ControllerBase):
 
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
         u, d = self._feedback(t, x)
+        applied = np.array(u, dtype=float).reshape(2)
+        if self._lag is not None:
+            u = self._lag.command(u)
+            applied = self._lag.sent(u)       # the predictor rolls the torque the motor gives
         if self.inner is None or self._predictor is not None:    # no history kept without a use
-            self._sent.append(np.array(u, dtype=float).reshape(2))
+            self._sent.append(applied)
         return u, d
 
     def _now(self, x: np.ndarray) -> np.ndarray:
@@ -572,6 +609,16 @@ class StartupController(ControllerBase):
 
             self._predictor, self._delay = StatePredictor(params, self._period), m
             rec["measurement_delay_compensated_s"] = m * self._period
+        lag = float(rec.get("torque_lag_s", 0.0) or 0.0)
+        if self.config.lag_horizon_s > 0 and lag > 0:
+            from dp_model.robots import MAIN_TORQUE_LIMIT_NM
+
+            from .delay import LagCompensator
+
+            self._lag = LagCompensator(lag, self._period, self.config.lag_horizon_s, MAIN_TORQUE_LIMIT_NM)
+            for u_old in self._sent:           # the excitation's and the brake's torque still acting
+                self._lag.sent(u_old)
+            rec["torque_lag_compensated_s"] = lag
         u, d = self.inner.feedback(t, self._now(x))
         d.adopted_params = params.values()
         d.adaptation = rec

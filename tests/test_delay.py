@@ -184,3 +184,75 @@ def test_the_estimator_is_told_a_delay_under_jitter_and_the_swing_up_holds(robot
     assert ctrl.identification["restamp_samples"] == 2 and est.measurement_delay_samples == 2
     e1, e2 = log.final_error()
     assert log.exception is None and e1 < 0.05 and e2 < 0.05, (e1, e2)
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("lag_s", [0.005, 0.02, 0.025])
+def test_lag_compensator_replaces_the_lag_by_a_faster_one(lag_s: float) -> None:
+    """Against the lag driven by what it sent (``lag_response``, independent of the
+    compensator): a held torque is approached with the pole (a - b) / (1 - b) per period, and a
+    single command from y would reach w in exactly the horizon."""
+    from dp_nmpc.delay import LagCompensator
+
+    comp = LagCompensator(lag_s, PERIOD, 0.01, 0.13)
+    w = np.array([0.0, 0.04])
+    sent, applied = [], []
+    for _ in range(40):
+        u = comp.command(w)
+        sent.append(u[1])
+        assert u[0] == 0.0                     # no torque where none is planned
+        applied.append(comp.sent(u)[1])
+    np.testing.assert_allclose(applied, lag_response(np.array(sent), lag_s, PERIOD), rtol=0, atol=1e-15)
+    a, b = math.exp(-PERIOD / lag_s), math.exp(-0.01 / lag_s)
+    pole = (a - b) / (1 - b)
+    y_end = np.array([w[1] * (1 - pole ** (k + 1)) for k in range(40)])
+    y = 0.0
+    for k, u in enumerate(sent):               # the lag's end-of-period output, step by step
+        y = u + (y - u) * a
+        assert y == pytest.approx(y_end[k], abs=1e-15)
+    # the first command, held from y = 0 over the 4 periods of the horizon, would reach w
+    assert sent[0] * (1 - a ** 4) == pytest.approx(w[1])
+    assert max(sent) < 0.13                    # unclipped throughout
+
+
+@pytest.mark.unit
+def test_lag_compensator_clips_keeps_zeros_and_rejects_bad_settings() -> None:
+    from dp_nmpc.delay import LagCompensator
+
+    comp = LagCompensator(0.025, PERIOD, 0.01, 0.13)
+    u = comp.command(np.array([0.0, 0.1]))           # 3 x 0.1 wanted
+    assert u[0] == 0.0 and u[1] == 0.13
+    comp.sent(u)
+    assert comp.y[1] == pytest.approx(0.13 * (1 - math.exp(-0.1)))   # the clipped command acted
+    assert comp.command(np.zeros(2)).tolist() == [0.0, 0.0]      # a stop stays a stop
+    for bad in ((0.0, PERIOD, 0.01, 0.13), (0.02, PERIOD, 0.0, 0.13), (0.02, PERIOD, 0.01, -1.0)):
+        with pytest.raises(ValueError, match="LagCompensator"):
+            LagCompensator(*bad)
+
+
+@pytest.mark.closed_loop
+def test_acrobot_holds_under_a_20ms_torque_lag_only_when_it_is_compensated() -> None:
+    """A motor whose torque follows the command with a 20-ms time constant: the startup
+    identifies the lag from the excitation and the compensator keeps the hold (the full grid's
+    torque-response family: 15/21 without, 21/21 with; decision 0033)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    upright = {}
+    for horizon in (0.01, 0.0):
+        plant = SimPlant(SimPlantConfig.from_yaml(robot="acrobot", seed=0, torque_time_constant_s=0.02),
+                         nominal)
+        ctrl = build_controller("acrobot", "compliant", nominal, startup={"lag_horizon_s": horizon})
+        try:
+            log = run_closed_loop(plant, ctrl, 10.0, VelocityEstimator(EstimatorConfig()))
+        finally:
+            ctrl.close()
+        err = np.abs(dp_model.wrap_angle(plant.x - np.array([math.pi, 0.0, 0.0, 0.0])))
+        upright[horizon] = bool(np.all(err < np.array([0.1, 0.1, 0.5, 0.5])))
+        assert np.all(log.u[:, 0] == 0.0) and np.abs(log.u[:, 1]).max() <= 0.13
+        assert ctrl.identification["torque_lag_s"] == pytest.approx(0.02)
+        assert ("torque_lag_compensated_s" in ctrl.identification) == (horizon > 0)
+    assert upright == {0.01: True, 0.0: False}
