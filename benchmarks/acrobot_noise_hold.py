@@ -1,14 +1,16 @@
 """Why the acrobot's upright hold is lost under torque noise: an LQR hold with the true state.
 
-Usage: ``python benchmarks/acrobot_noise_hold.py [--seconds 10] [--seed 0]``
+Usage: ``python benchmarks/acrobot_noise_hold.py [--seconds 10] [--seed 0] [--noise-sweep]``
 
 A discrete LQR (the NMPC's stage weights Q, R) on the friction-free linearisation of the
 shipped cell-203 model at upright holds the acrobot with the *true* state (no estimator, no
 delay) against white torque noise on the elbow (one draw per 2.5-ms period), on four plants:
 Coulomb friction off, on the elbow only, on the passive shoulder only, on both (the elbow's is
 cancelled by feed-forward, as the NMPC's model does). Prints the state's SD over the second
-half of the run and the largest |q1 - pi| there. Decision record:
-docs/decisions/0027-settle-timeout.md.
+half of the run, the largest |q1 - pi| there and the share of its samples inside the robustness
+box. ``--noise-sweep``: the friction-free plant over the torque-noise family's 0-20 mN m, whose
+mean share is what a perfect hold would score there on the final-state test (the light elbow is
+kicked between samples). Decision record: docs/decisions/0027-settle-timeout.md.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from dp_model.robots import MAIN_TORQUE_LIMIT_NM  # noqa: E402
 PERIOD_S = 0.0025
 SUBSTEPS = 5
 UPRIGHT = np.array([np.pi, 0.0, 0.0, 0.0])
+BOX = np.array([0.1, 0.1, 0.5, 0.5])     # dp_bringup.robustness.BOX (rad, rad, rad/s, rad/s)
 Q = np.diag([120.0, 50.0, 2.0, 2.0])     # dp_nmpc.config.NmpcConfig.Q
 R = 0.05
 
@@ -51,8 +54,9 @@ def lqr_gain(params: dp_model.BaseParams) -> np.ndarray:
 
 
 def hold(params: dp_model.BaseParams, K: np.ndarray, noise_nm: float, seconds: float,
-         rng: np.random.Generator) -> tuple[np.ndarray, float]:
-    """(SD (4,) of x - upright over the second half, max |q1 - pi| there) of one LQR hold."""
+         rng: np.random.Generator) -> tuple[np.ndarray, float, float]:
+    """(SD (4,) of x - upright over the second half, max |q1 - pi| there, share of its samples
+    inside the robustness box) of one LQR hold."""
     p = params.to_vector()
     cf2 = params.cf2
     x = UPRIGHT + np.array([0.01, 0.0, 0.0, 0.0])
@@ -64,26 +68,37 @@ def hold(params: dp_model.BaseParams, K: np.ndarray, noise_nm: float, seconds: f
         x = _step(x, u + noise_nm * float(rng.standard_normal()), p)
         xs[k] = x - UPRIGHT
     half = xs[n // 2:]
-    return half.std(axis=0), float(np.abs(half[:, 0]).max())
+    inside = np.all(np.abs(half) < BOX, axis=1)
+    return half.std(axis=0), float(np.abs(half[:, 0]).max()), float(inside.mean())
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise-sweep", action="store_true",
+                    help="the friction-free plant over the torque-noise family's 0-20 mN m: the share "
+                         "of samples inside the box is the chance that a perfect hold passes the "
+                         "final-state test")
     a = ap.parse_args(argv)
     P = dp_model.load_shipped()
     K = lqr_gain(P)
     rng = np.random.default_rng(a.seed)
     print(f"acrobot LQR hold, true state, K = {np.round(K, 3).tolist()}")
     print(f"{'plant Coulomb friction':>24s} {'noise mN m':>10s} {'SD q1, q2 (rad), dq1, dq2 (rad/s)':>36s}"
-          f" {'max|q1-pi|':>10s}")
+          f" {'max|q1-pi|':>10s} {'in box':>7s}")
     plants = {"none": P.scaled(cf1=0.0, cf2=0.0), "elbow only": P.scaled(cf1=0.0),
               "shoulder only": P.scaled(cf2=0.0), "both (shipped)": P}
-    for name, plant in plants.items():
-        for noise in (0.0, 0.01, 0.02):
-            sd, peak = hold(plant, K, noise, a.seconds, rng)
-            print(f"{name:>24s} {noise * 1e3:10.0f} {np.array2string(sd, precision=4):>36s} {peak:10.3f}")
+    rows = ([("none", n / 1e3) for n in range(0, 21)] if a.noise_sweep
+            else [(name, noise) for name in plants for noise in (0.0, 0.01, 0.02)])
+    shares = []
+    for name, noise in rows:
+        sd, peak, share = hold(plants[name], K, noise, a.seconds, rng)
+        shares.append(share)
+        print(f"{name:>24s} {noise * 1e3:10.0f} {np.array2string(sd, precision=4):>36s} {peak:10.3f}"
+              f" {share:7.3f}")
+    if a.noise_sweep:
+        print(f"mean share in the box over the family's 21 values: {np.mean(shares):.3f}")
     return 0
 
 
