@@ -126,10 +126,9 @@ class StartupConfig:
                                    "follows): 0..delay for 1 to min_delay_samples - 1 samples on "
                                    "near-even stamps (decision 0032), and restamp_extra_samples "
                                    "beyond the identified delay (decision 0034)")
-    restamp_extra_samples: int = setting(2, "restamp_search also fits up to this many samples beyond "
-                                         "the identified delay (a torque lag of a few ms hides about "
-                                         "one; Monte Carlo lags up to 10 ms hid two; decision 0034)",
-                                         min=0, max=3)
+    restamp_extra_samples: int = setting(1, "restamp_search also fits this many samples beyond the "
+                                         "identified delay (a torque lag hides up to about one; "
+                                         "decision 0034)", min=0, max=3)
     min_delay_samples: int = setting(3, "the shortest identified delay predicted away, samples: "
                                      "1-2 the loop tolerates, and predicting them cost the "
                                      "organizer benchmark's cell 204 (decision 0026)", min=1)

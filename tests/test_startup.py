@@ -361,8 +361,8 @@ def test_a_one_sample_delay_is_restamped_only_where_the_values_are_late(measurem
     """Pendubot, P4 x 1.1, stamps with 0.2 ms of Gaussian jitter (as cell 204): one sample of
     loop delay beyond the nominal, either in the measurement or in the command.  The command ->
     effort record sees the same delay both times; the fit re-stamped by 0 and by 1 sample tells
-    them apart, and keeps the values' own stamps (decision 0032; 2 and 3 samples are tried too,
-    decision 0034).  P1..P6 within 0.3 % both
+    them apart, and keeps the values' own stamps (decision 0032; 2 samples are tried too, decision
+    0034).  P1..P6 within 0.3 % both
     times; without the search the late-values case came out up to 5 % off (P2, P5, P6)."""
     from dp_bringup.closed_loop import run_closed_loop
     from dp_hardware_bridge.lockstep import PerfectEstimator
@@ -382,7 +382,7 @@ def test_a_one_sample_delay_is_restamped_only_where_the_values_are_late(measurem
     ident = ctrl.identification
     assert ident["measurement_delay_samples"] == 1, ident
     res = ident["restamp_residuals_nm"]
-    assert set(res) == {"0", "1", "2", "3"}      # 0..delay, and two more (decision 0034)
+    assert set(res) == {"0", "1", "2"}           # 0..delay, and one more (decision 0034)
     assert ident["restamp_samples"] == measurement
     assert res[str(measurement)] < 0.9 * res[str(1 - measurement)], res
     fit = np.array([ident["params"][f"P{i}"] for i in range(1, 7)])
@@ -397,8 +397,8 @@ def test_a_delay_the_torque_lag_hides_is_found_by_the_restamp_search() -> None:
     late, a 9.5-ms torque lag, the real run's sample times x 0.63, model and friction errors.
     The command -> effort record proves only 1 sample of delay (the lag explains the rest).
     Re-stamped by 1 the fit is unphysical or moves P1 by 53 % (noise seeds differ), and the
-    prior is kept; the search also fits 2 and 3 samples, the residual at 2 is 100x lower where
-    both exist, and that fit is within 1 % (decision 0034)."""
+    prior is kept; the search also fits 2 samples, whose residual is 100x lower where both
+    exist, and that fit is within 1 % (decision 0034)."""
     from dp_bringup import robustness as rb
     from dp_bringup.closed_loop import run_closed_loop
     from dp_estimator import EstimatorConfig, VelocityEstimator
@@ -412,7 +412,7 @@ def test_a_delay_the_torque_lag_hides_is_found_by_the_restamp_search() -> None:
             "jitter_scale": 0.6279, "jitter_start": 260}
     cell, over = rb.plant_setup(draw, nominal)
     idents = {}
-    for extra in (2, 0):
+    for extra in (1, 0):
         plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=82, **over), cell)
         ctrl = build_controller("pendubot", "compliant", nominal, startup={"restamp_extra_samples": extra})
         try:
@@ -420,11 +420,11 @@ def test_a_delay_the_torque_lag_hides_is_found_by_the_restamp_search() -> None:
         finally:
             ctrl.close()
         idents[extra] = ctrl.identification
-    found, old = idents[2], idents[0]
+    found, old = idents[1], idents[0]
     assert set(old["restamp_residuals_nm"]) == {"1"} and not old["adopt"], old
     assert found["restamp_samples"] == 2 and found["measurement_delay_samples"] == 2, found
     res = found["restamp_residuals_nm"]                 # None: that stamping's fit was unphysical
-    assert set(res) == {"1", "2", "3"} and (res["1"] is None or res["2"] < 0.1 * res["1"]), res
+    assert set(res) == {"1", "2"} and (res["1"] is None or res["2"] < 0.1 * res["1"]), res
     assert found["adopt"], found
     fit = np.array([found["params"][f"P{i}"] for i in range(1, 7)])
     true = np.array([getattr(cell, f"P{i}") for i in range(1, 7)])
