@@ -25,13 +25,13 @@ import scipy.linalg as sl
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import dp_model  # noqa: E402
+from dp_bringup.robustness import BOX  # noqa: E402
 from dp_model import rk4_step  # noqa: E402
 from dp_model.robots import MAIN_TORQUE_LIMIT_NM  # noqa: E402
 
 PERIOD_S = 0.0025
 SUBSTEPS = 5
 UPRIGHT = np.array([np.pi, 0.0, 0.0, 0.0])
-BOX = np.array([0.1, 0.1, 0.5, 0.5])     # dp_bringup.robustness.BOX (rad, rad, rad/s, rad/s)
 Q = np.diag([120.0, 50.0, 2.0, 2.0])     # dp_nmpc.config.NmpcConfig.Q
 R = 0.05
 
@@ -68,7 +68,7 @@ def hold(params: dp_model.BaseParams, K: np.ndarray, noise_nm: float, seconds: f
         x = _step(x, u + noise_nm * float(rng.standard_normal()), p)
         xs[k] = x - UPRIGHT
     half = xs[n // 2:]
-    inside = np.all(np.abs(half) < BOX, axis=1)
+    inside = np.all(np.abs(half) < np.array(BOX), axis=1)
     return half.std(axis=0), float(np.abs(half[:, 0]).max()), float(inside.mean())
 
 

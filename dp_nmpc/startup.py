@@ -206,13 +206,12 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
         search: range | tuple[()] = ()
         if restamp is None and m is not None:
             restamp = restamp_delay(t_s, m, c)
-            # 1-2 samples on near-even stamps: measurement delay or command latency, which the
-            # command -> effort record cannot tell apart; the stamps' own jitter can (decision 0032)
-            if restamp == 0 and m > 0 and c.restamp_search:
-                search = range(m + 1)
         if c.restamp_search and m is not None and restamp is not None:
-            # The transport's delay is the least the record proves: a torque lag hides up to a
-            # sample of it, so more are tried too (decision 0034)
+            # Where the rule re-stamps none, 0..m: 1-2 samples on near-even stamps are measurement
+            # delay or command latency, which the command -> effort record cannot tell apart and
+            # the stamps' own jitter can (decision 0032).  The transport's delay is the least the
+            # record proves, and a torque lag hides up to a sample of it: more are tried too
+            # (decision 0034).
             top = min(max(m, restamp) + c.restamp_extra_samples, c.max_delay_samples)
             search = range(0 if restamp == 0 else restamp, top + 1)
 
@@ -231,7 +230,7 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
                     errors[r] = e
             rec["restamp_residuals_nm"] = {str(r): fits[r].residual_nm if r in fits else None
                                            for r in search}
-            default = restamp if restamp else 0
+            default = restamp                    # the rule's choice
             if not fits:
                 raise errors[default]
             best = min(fits, key=lambda r: fits[r].residual_nm)
@@ -242,7 +241,7 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
                 best = best if ratio <= 0 or n * math.log(ratio**2) < -math.log(n) else default
             restamp = best
             fit = fits[restamp]
-            if restamp > (m or 0):      # more than the transport proved: the stamps' verdict
+            if restamp > m:             # more than the transport proved: the stamps' verdict
                 rec["transport_delay_samples"] = m
                 rec["measurement_delay_samples"] = m = restamp
         else:
