@@ -1,6 +1,6 @@
 """Why the acrobot's upright hold is lost under torque noise: an LQR hold with the true state.
 
-Usage: ``python benchmarks/acrobot_noise_hold.py [--seconds 10] [--seed 0] [--noise-sweep]``
+Usage: ``python benchmarks/acrobot_noise_hold.py [--seconds 10] [--seed 0] [--noise-sweep | --damping-sweep]``
 
 A discrete LQR (the NMPC's stage weights Q, R) on the friction-free linearisation of the
 shipped cell-203 model at upright holds the acrobot with the *true* state (no estimator, no
@@ -10,7 +10,12 @@ cancelled by feed-forward, as the NMPC's model does). Prints the state's SD over
 half of the run, the largest |q1 - pi| there and the share of its samples inside the robustness
 box. ``--noise-sweep``: the friction-free plant over the torque-noise family's 0-20 mN m, whose
 mean share is what a perfect hold would score there on the final-state test (the light elbow is
-kicked between samples). Decision record: docs/decisions/0027-settle-timeout.md.
+kicked between samples). ``--damping-sweep``: the linearisation with extra viscous damping b on the
+passive shoulder (what its Coulomb friction is, near rest, to a small oscillation): each
+unstable mode's rate and controllability (PBH: |w' B| of its left eigenvector w), the b = 0
+LQR's closed-loop spectral radius, and the static gain that minimises the worst spectral
+radius over all b of the sweep. Decision records: docs/decisions/0027-settle-timeout.md,
+docs/decisions/0035-acrobot-shoulder-damping.md.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.linalg as sl
+import scipy.optimize as so
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -42,15 +48,60 @@ def _step(x: np.ndarray, u_elbow: float, p: np.ndarray) -> np.ndarray:
     return x
 
 
-def lqr_gain(params: dp_model.BaseParams) -> np.ndarray:
-    """(4,) gain of u = -K (x - upright) on the friction-free discrete linearisation."""
+def linearisation(params: dp_model.BaseParams, b1_extra: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(A (4, 4), B (4, 1)) of one period at upright, Coulomb friction off, ``b1_extra``
+    N m s/rad of viscous damping added on the shoulder."""
     p = params.scaled(cf1=0.0, cf2=0.0).to_vector()
+    p[6] += b1_extra                     # b1: BaseParams.to_vector's order P1..P6, b1, b2, ...
     e = 1e-6
     A = np.column_stack([(_step(UPRIGHT + e * v, 0.0, p) - _step(UPRIGHT - e * v, 0.0, p)) / (2 * e)
                          for v in np.eye(4)])
     B = ((_step(UPRIGHT, e, p) - _step(UPRIGHT, -e, p)) / (2 * e)).reshape(4, 1)
+    return A, B
+
+
+def lqr_gain(params: dp_model.BaseParams) -> np.ndarray:
+    """(4,) gain of u = -K (x - upright) on the friction-free discrete linearisation."""
+    A, B = linearisation(params)
     S = sl.solve_discrete_are(A, B, Q, np.array([[R]]))
     return np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A).ravel()
+
+
+def unstable_modes(A: np.ndarray, B: np.ndarray) -> list[tuple[float, float]]:
+    """(rate 1/s, |w' B| with w the unit left eigenvector) of each mode outside the unit circle."""
+    lam, W = np.linalg.eig(A.T)
+    return [(float(np.log(abs(lam[i])) / PERIOD_S), float(abs(W[:, i] @ B[:, 0]) / np.linalg.norm(W[:, i])))
+            for i in np.argsort(-np.abs(lam)) if abs(lam[i]) > 1.0]
+
+
+def spectral_radius(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(A - B @ K[None]))))
+
+
+def damping_sweep(params: dp_model.BaseParams) -> int:
+    """Print the ``--damping-sweep`` table (module docstring)."""
+    bs = (0.0, 0.001, 0.002, 0.003, 0.0035, 0.005, 0.01, 0.02, params.cf1 / 0.05, 0.05)
+    K = lqr_gain(params)
+    mats = [linearisation(params, b) for b in bs]
+    print(f"acrobot at upright, extra shoulder damping b; b = 0 LQR K = {np.round(K, 3).tolist()}")
+    print(f"{'b N m s/rad':>11s} {'unstable modes: rate 1/s (|w^T B|)':>44s} {'rho(A - B K)':>12s}")
+    for b, (A, B) in zip(bs, mats, strict=True):
+        modes = "  ".join(f"{r:6.2f} ({c:.3f})" for r, c in unstable_modes(A, B))
+        print(f"{b:11.4f} {modes:>44s} {spectral_radius(A, B, K):12.4f}")
+    # where the slow mode loses its input: the minimum of |w' B| between the sweep's neighbours
+    slow = so.minimize_scalar(lambda b: unstable_modes(*linearisation(params, b))[-1][1],
+                              bounds=(0.002, 0.005), method="bounded")
+    rate = unstable_modes(*linearisation(params, slow.x))[-1][0]
+    print(f"slow mode uncontrollable at b = {slow.x:.5f} N m s/rad (|w^T B| {slow.fun:.1e}, "
+          f"rate {rate:.2f} 1/s, i.e. {np.exp(rate * PERIOD_S):.4f} per period); the Coulomb "
+          f"friction's smoothed band is {params.cf1 / 0.05:.3f} N m s/rad, and a slip of velocity "
+          f"amplitude a acts as about 4 cf1 / (pi a): {slow.x:.4f} at a = "
+          f"{4 * params.cf1 / (np.pi * slow.x):.2f} rad/s")
+    worst = lambda k: max(spectral_radius(A, B, k) for A, B in mats)  # noqa: E731
+    r = so.minimize(worst, K, method="Nelder-Mead", options={"maxiter": 4000, "xatol": 1e-7, "fatol": 1e-9})
+    print(f"best static gain over the sweep: K = {np.round(r.x, 3).tolist()}, worst spectral radius "
+          f"{r.fun:.4f} (b = 0 LQR: {worst(K):.4f}); no gain is stable at every b")
+    return 0
 
 
 def hold(params: dp_model.BaseParams, K: np.ndarray, noise_nm: float, seconds: float,
@@ -80,8 +131,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="the friction-free plant over the torque-noise family's 0-20 mN m: the share "
                          "of samples inside the box is the chance that a perfect hold passes the "
                          "final-state test")
+    ap.add_argument("--damping-sweep", action="store_true",
+                    help="controllability and stability of the upright against viscous damping on the "
+                         "passive shoulder (decision 0035)")
     a = ap.parse_args(argv)
     P = dp_model.load_shipped()
+    if a.damping_sweep:
+        return damping_sweep(P)
     K = lqr_gain(P)
     rng = np.random.default_rng(a.seed)
     print(f"acrobot LQR hold, true state, K = {np.round(K, 3).tolist()}")

@@ -127,8 +127,12 @@ class StartupConfig:
                                    "near-even stamps (decision 0032), and restamp_extra_samples "
                                    "beyond the identified delay (decision 0034)")
     restamp_extra_samples: int = setting(1, "restamp_search also fits this many samples beyond the "
-                                         "identified delay (a torque lag hides up to about one; "
-                                         "decision 0034)", min=0, max=3)
+                                         "identified delay on near-even stamps (a torque lag hides "
+                                         "up to about one; decision 0034)", min=0, max=3)
+    restamp_extra_jittered_samples: int = setting(2, "as restamp_extra_samples, on jittered stamps "
+                                                  "(only there do re-stamps differ inside the record, "
+                                                  "so the residual can tell them; decision 0034)",
+                                                  min=0, max=3)
     min_delay_samples: int = setting(3, "the shortest identified delay predicted away, samples: "
                                      "1-2 the loop tolerates, and predicting them cost the "
                                      "organizer benchmark's cell 204 (decision 0026)", min=1)
@@ -212,7 +216,8 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             # the stamps' own jitter can (decision 0032).  The transport's delay is the least the
             # record proves, and a torque lag hides up to a sample of it: more are tried too
             # (decision 0034).
-            top = min(max(m, restamp) + c.restamp_extra_samples, c.max_delay_samples)
+            extra = c.restamp_extra_jittered_samples if _jittered(t_s, c) else c.restamp_extra_samples
+            top = min(max(m, restamp) + extra, c.max_delay_samples)
             search = range(0 if restamp == 0 else restamp, top + 1)
 
         def fit_at(r: int | None) -> Any:
@@ -290,9 +295,13 @@ def restamp_delay(t_s: Any, delay: int, config: StartupConfig) -> int:
     decides by its residual (``restamp_search``, decision 0032)."""
     if delay <= 0:
         return 0
+    return int(delay) if delay >= config.min_delay_samples or _jittered(t_s, config) else 0
+
+
+def _jittered(t_s: Any, config: StartupConfig) -> bool:
+    """Whether the stamps ``t_s`` jitter: longest step > ``jitter_ratio`` x the median."""
     steps = np.diff(np.asarray(t_s, dtype=float))
-    jittered = steps.size > 0 and float(steps.max()) > config.jitter_ratio * float(np.median(steps))
-    return int(delay) if delay >= config.min_delay_samples or jittered else 0
+    return steps.size > 0 and float(steps.max()) > config.jitter_ratio * float(np.median(steps))
 
 
 def _restamped(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, delay: int

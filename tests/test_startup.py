@@ -397,8 +397,8 @@ def test_a_delay_the_torque_lag_hides_is_found_by_the_restamp_search() -> None:
     late, a 9.5-ms torque lag, the real run's sample times x 0.63, model and friction errors.
     The command -> effort record proves only 1 sample of delay (the lag explains the rest).
     Re-stamped by 1 the fit is unphysical or moves P1 by 53 % (noise seeds differ), and the
-    prior is kept; the search also fits 2 samples, whose residual is 100x lower where both
-    exist, and that fit is within 1 % (decision 0034)."""
+    prior is kept; on these jittered stamps the search also fits 2 and 3 samples, picks 2, whose
+    residual is 100x lower than 1's where both exist, and that fit is within 1 % (decision 0034)."""
     from dp_bringup import robustness as rb
     from dp_bringup.closed_loop import run_closed_loop
     from dp_estimator import EstimatorConfig, VelocityEstimator
@@ -412,19 +412,21 @@ def test_a_delay_the_torque_lag_hides_is_found_by_the_restamp_search() -> None:
             "jitter_scale": 0.6279, "jitter_start": 260}
     cell, over = rb.plant_setup(draw, nominal)
     idents = {}
-    for extra in (1, 0):
+    for extra in (None, 0):                              # None: the shipped settings
         plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=82, **over), cell)
-        ctrl = build_controller("pendubot", "compliant", nominal, startup={"restamp_extra_samples": extra})
+        knobs = {} if extra is None else {"restamp_extra_jittered_samples": extra}
+        ctrl = build_controller("pendubot", "compliant", nominal, startup=knobs)
         try:
             run_closed_loop(plant, ctrl, 3.2, VelocityEstimator(EstimatorConfig()))
         finally:
             ctrl.close()
         idents[extra] = ctrl.identification
-    found, old = idents[1], idents[0]
+    found, old = idents[None], idents[0]
     assert set(old["restamp_residuals_nm"]) == {"1"} and not old["adopt"], old
     assert found["restamp_samples"] == 2 and found["measurement_delay_samples"] == 2, found
     res = found["restamp_residuals_nm"]                 # None: that stamping's fit was unphysical
-    assert set(res) == {"1", "2"} and (res["1"] is None or res["2"] < 0.1 * res["1"]), res
+    assert set(res) == {"1", "2", "3"}, res            # jittered stamps: two samples beyond
+    assert res["1"] is None or res["2"] < 0.1 * res["1"], res
     assert found["adopt"], found
     fit = np.array([found["params"][f"P{i}"] for i in range(1, 7)])
     true = np.array([getattr(cell, f"P{i}") for i in range(1, 7)])
