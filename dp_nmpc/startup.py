@@ -125,7 +125,8 @@ class StartupConfig:
                                    "lowest residual (BIC margin over the rule's choice; the estimator "
                                    "follows): 0..delay for 1 to min_delay_samples - 1 samples on "
                                    "near-even stamps (decision 0032), and restamp_extra_samples "
-                                   "beyond the identified delay (decision 0034)")
+                                   "(restamp_extra_jittered_samples on jittered stamps) beyond the "
+                                   "identified delay (decision 0034)")
     restamp_extra_samples: int = setting(1, "restamp_search also fits this many samples beyond the "
                                          "identified delay on near-even stamps (a torque lag hides "
                                          "up to about one; decision 0034)", min=0, max=3)
