@@ -53,7 +53,7 @@ from dp_model.robots import MAIN_TORQUE_LIMIT_NM, get_robot
 from dp_model.settings import check_settings, from_mapping, setting
 
 from .config import check_fields
-from .delay import estimate_transport
+from .delay import LagCompensator, StatePredictor, estimate_transport
 from .interface import Controller, ControllerBase, Diagnostics, Mode, RunRecord, Status
 
 
@@ -558,12 +558,12 @@ class StartupController(ControllerBase):
 
     def feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
         u, d = self._feedback(t, x)
-        applied = np.array(u, dtype=float).reshape(2)
+        applied = None
         if self._lag is not None:
             u = self._lag.command(u)
             applied = self._lag.sent(u)       # the predictor rolls the torque the motor gives
         if self.inner is None or self._predictor is not None:    # no history kept without a use
-            self._sent.append(applied)
+            self._sent.append(np.array(u, dtype=float).reshape(2) if applied is None else applied)
         return u, d
 
     def _now(self, x: np.ndarray) -> np.ndarray:
@@ -614,16 +614,10 @@ class StartupController(ControllerBase):
         self.inner = inner
         m = int(rec.get("measurement_delay_samples", 0) or 0)
         if self.config.compensate_delay and m >= max(1, self.config.min_delay_samples):
-            from .delay import StatePredictor
-
             self._predictor, self._delay = StatePredictor(params, self._period), m
             rec["measurement_delay_compensated_s"] = m * self._period
         lag = float(rec.get("torque_lag_s", 0.0) or 0.0)
         if self.config.lag_horizon_s > 0 and lag > 0:
-            from dp_model.robots import MAIN_TORQUE_LIMIT_NM
-
-            from .delay import LagCompensator
-
             self._lag = LagCompensator(lag, self._period, self.config.lag_horizon_s, MAIN_TORQUE_LIMIT_NM)
             for u_old in self._sent:           # the excitation's and the brake's torque still acting
                 self._lag.sent(u_old)
