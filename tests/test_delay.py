@@ -236,6 +236,7 @@ def test_acrobot_holds_under_a_20ms_torque_lag_only_when_it_is_compensated() -> 
     identifies the lag from the excitation and the compensator keeps the hold (the full grid's
     torque-response family: 15/21 without, 21/21 with; decision 0033)."""
     from dp_bringup.closed_loop import run_closed_loop
+    from dp_bringup.robustness import BOX, _box_error
     from dp_estimator import EstimatorConfig, VelocityEstimator
     from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
     from dp_nmpc.factory import build_controller
@@ -250,8 +251,7 @@ def test_acrobot_holds_under_a_20ms_torque_lag_only_when_it_is_compensated() -> 
             log = run_closed_loop(plant, ctrl, 10.0, VelocityEstimator(EstimatorConfig()))
         finally:
             ctrl.close()
-        err = np.abs(dp_model.wrap_angle(plant.x - np.array([math.pi, 0.0, 0.0, 0.0])))
-        upright[horizon] = bool(np.all(err < np.array([0.1, 0.1, 0.5, 0.5])))
+        upright[horizon] = bool(np.all(_box_error(plant.x)[0] < np.array(BOX)))
         assert np.all(log.u[:, 0] == 0.0) and np.abs(log.u[:, 1]).max() <= 0.13
         assert ctrl.identification["torque_lag_s"] == pytest.approx(0.02)
         assert ("torque_lag_compensated_s" in ctrl.identification) == (horizon > 0)
