@@ -19,10 +19,9 @@ from dp_bringup import robustness as rb
 from dp_bringup.closed_loop import run_closed_loop
 from dp_estimator import EstimatorConfig, VelocityEstimator
 from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
-from dp_nmpc.factory import build_controller
-from dp_reference.generate import append_hold
+from dp_model.robots import MAIN_TORQUE_LIMIT_NM
+from dp_nmpc.factory import build_controller, rescaled_reference
 from dp_reference.reference_file import load_shipped_reference
-from dp_reference.rescale import scaled_reference, similarity_scales
 
 
 def trial(robot: str, pert: dict, seed: int, oracle: bool) -> bool:
@@ -33,13 +32,11 @@ def trial(robot: str, pert: dict, seed: int, oracle: bool) -> bool:
     est = VelocityEstimator(EstimatorConfig())
     if oracle:
         ref = load_shipped_reference(robot, "compliant", params=nominal)
-        sigma, g = similarity_scales(params, nominal)
-        xs, us = scaled_reference(ref.X, ref.U, ref.swing_up_nodes, ref.dt, sigma, g)
-        xh, uh = append_hold(xs, np.clip(us, -0.13, 0.13), (ref.X.shape[1] - 1 - ref.swing_up_nodes) * ref.dt,
-                             ref.dt)
+        xh, uh, n_up = rescaled_reference((ref.X, ref.U, ref.dt), ref.swing_up_nodes, nominal, params,
+                                          MAIN_TORQUE_LIMIT_NM)
         est.set_params(params)
         ctrl = build_controller(robot, "compliant", params, reference=(xh, uh, ref.dt), startup=False,
-                                swing_up_nodes=us.shape[1])
+                                swing_up_nodes=n_up)
     else:
         ctrl = build_controller(robot, "compliant", nominal, startup=False)
     run_closed_loop(plant, ctrl, rb.steps_for(pcfg, rb.DURATION_S) * pcfg.period_s, est)

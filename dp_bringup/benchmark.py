@@ -611,7 +611,7 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
                    + (["--recovery", shlex.quote(json.dumps(recovery))] if recovery else [])
                    + (["--adaptation", shlex.quote(json.dumps(adapt_extra))] if adapt_extra else [])
                    + ["-o", str(out_dir)])
-    from .provenance import controller_configs, provenance
+    from .provenance import controller_configs, describe_machine, provenance
 
     config = {"protocol": prot, "cells": {str(c): cell_specs[c] for c in run_cells},
               "controllers": {rb: controller_configs(rb, "compliant", recovery, adaptation) for rb in robots}}
@@ -642,7 +642,7 @@ def run_benchmark(robots: list[str], cells: list[int], trials: int, duration_s: 
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     pv = summary["provenance"]
     report = table + (f"\n\ncommand: {cmd}\ncommit {pv['git_commit']}, config sha256 "
-                      f"{pv['config_sha256'][:16]}, seed {seed}\n"
+                      f"{pv['config_sha256'][:16]}, seed {seed}; {describe_machine()}\n"
                       f"wall time: {summary['wall_s']:.0f} s ({steal.describe()})\n")
     if skipped:
         report += "".join(f"skipped: {m}\n" for m in skipped.values())

@@ -1,10 +1,13 @@
-"""Where a result came from: the code's git commit, a hash of the configuration, the seed."""
+"""Where a result came from: the code's git commit, a hash of the configuration, the seed, and
+the machine: a lock-step result repeats bit for bit on one machine, not across machines (the
+closed loop amplifies the last bits of the floating-point kernels a CPU runs)."""
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
 import json
+import platform
 import subprocess
 from functools import cache
 from pathlib import Path
@@ -27,6 +30,36 @@ def git_commit() -> str:
     return head + ("+dirty" if dirty else "")
 
 
+@cache
+def machine() -> dict[str, Any]:
+    """{cpu, simd, arch}: the CPU model and the SIMD extensions numpy dispatches to (e.g. X86_V3
+    = AVX2, X86_V4 = AVX-512).  Measured 2026-12-18: the acrobot's quick robustness grid gave
+    0.905 on an AVX2 AMD EPYC and 0.857 on the machine of the earlier sessions, same commit and
+    seed; with numpy's AVX2 kernels disabled (NPY_DISABLE_CPU_FEATURES=X86_V3) it stayed 0.905,
+    so numpy's dispatch is not the (unisolated) source."""
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as feats
+        simd = [k for k in ("X86_V2", "X86_V3", "X86_V4", "AVX512_SKX", "AVX512_ICL", "AVX512_SPR",
+                            "ASIMD", "SVE") if feats.get(k)]
+    except ImportError:        # numpy's private module moved: say so rather than guess
+        simd = ["unknown"]
+    return {"cpu": cpu, "simd": simd, "arch": platform.machine()}
+
+
+def describe_machine() -> str:
+    """One line for reports: ``AMD EPYC, x86_64, numpy SIMD X86_V2+X86_V3``."""
+    m = machine()
+    return f"{m['cpu']}, {m['arch']}, numpy SIMD {'+'.join(m['simd']) or 'baseline'}"
+
+
 def _plain(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
@@ -44,8 +77,9 @@ def config_sha256(config: Any) -> str:
 
 
 def provenance(config: Any, seed: int | None) -> dict[str, Any]:
-    """{git_commit, config_sha256, seed}: what reports and benchmark summaries carry."""
-    return {"git_commit": git_commit(), "config_sha256": config_sha256(config), "seed": seed}
+    """{git_commit, config_sha256, seed, machine}: what reports and benchmark summaries carry."""
+    return {"git_commit": git_commit(), "config_sha256": config_sha256(config), "seed": seed,
+            "machine": machine()}
 
 
 def controller_configs(robot: str, mode: str = "compliant", recovery: dict[str, Any] | None = None,
@@ -62,4 +96,4 @@ def controller_configs(robot: str, mode: str = "compliant", recovery: dict[str, 
             "startup": load_startup_config(robot)}
 
 
-__all__ = ["config_sha256", "controller_configs", "git_commit", "provenance"]
+__all__ = ["config_sha256", "controller_configs", "describe_machine", "git_commit", "machine", "provenance"]

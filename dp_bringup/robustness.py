@@ -476,13 +476,17 @@ def run_robustness(robots: list[str], out_dir: Path, families: list[str] | None 
     summary = {r: scores(results, r) for r in robots}
     table = format_table(summary)
     out_dir.mkdir(parents=True, exist_ok=True)
-    doc = {"command": command, "grid": "quick" if quick else "full", "families": families, "seed": seed,
+    from .provenance import describe_machine, git_commit, machine
+
+    doc = {"command": command, "commit": git_commit(), "machine": machine(),
+           "grid": "quick" if quick else "full", "families": families, "seed": seed,
            "monte_carlo": monte_carlo, "mc_seed": mc_seed, "duration_s": DURATION_S, "box": BOX,
            "delay": "whole samples (SimPlant measurement_latency_steps)", "controller": dict(controller),
            "wall_s": wall, "scores": summary,
            "trials": [{k: v for k, v in r.items() if k != "traceback"} for r in results]}
     (out_dir / "robustness.json").write_text(json.dumps(doc, indent=1, default=float))
-    report = table + f"\n\ncommand: {command}\nwall time: {wall:.0f} s ({where})\n"
+    report = table + (f"\n\ncommand: {command}\ncommit {git_commit()}; {describe_machine()}\n"
+                      f"wall time: {wall:.0f} s ({where})\n")
     (out_dir / "report.txt").write_text(report)
     fig = plot_results(results, out_dir / "figure.png")
     if not quiet:

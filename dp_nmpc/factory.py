@@ -83,28 +83,40 @@ def _startup(robot: str, mode: str, params: BaseParams,
              nmpc: NmpcConfig | dict[str, Any] | None, recovery: bool | RecoveryConfig | dict[str, Any],
              adaptation: bool | AdaptationConfig | dict[str, Any], st: StartupConfig,
              swing_up_nodes: int | None) -> Controller:
-    from dp_reference.generate import append_hold
-    from dp_reference.rescale import scaled_reference, similarity_scales
-
     X, U, dt = reference
     nodes = int(swing_up_nodes if swing_up_nodes is not None else U.shape[1])
     base_cfg = nmpc if isinstance(nmpc, NmpcConfig) else load_config(robot, mode, **(nmpc or {}))
+    bound = float(np.max(base_cfg.torque_upper()))
 
     def make(identified: BaseParams, overrides: dict[str, float]) -> Controller:
         import dataclasses
 
-        sigma, g = similarity_scales(identified, params)
-        Xs, Us = scaled_reference(X, U, nodes, dt, sigma, g)
-        bound = float(np.max(base_cfg.torque_upper()))
-        Xh, Uh = append_hold(Xs, np.clip(Us, -bound, bound), (X.shape[1] - 1 - nodes) * dt, dt)
+        Xh, Uh, n_up = rescaled_reference(reference, nodes, params, identified, bound)
         return build_controller(robot, mode, identified, reference=(Xh, Uh, dt),
                                 nmpc=dataclasses.replace(base_cfg, **overrides), recovery=recovery,
-                                adaptation=adaptation, startup=False, swing_up_nodes=Us.shape[1])
+                                adaptation=adaptation, startup=False, swing_up_nodes=n_up)
 
     rec = (recovery if isinstance(recovery, RecoveryConfig)
            else load_recovery_config(robot, **({} if recovery is True else recovery)))
     brake = functools.partial(brake_command, rec, get_robot(robot))     # no RTI built for braking
     return StartupController(make, params, robot, st, brake, base_cfg.control_period_s)
+
+
+def rescaled_reference(reference: tuple[np.ndarray, np.ndarray, float], swing_up_nodes: int,
+                       prior: BaseParams, params: BaseParams, torque_bound_nm: float
+                       ) -> tuple[np.ndarray, np.ndarray, int]:
+    """``reference`` (planned for ``prior``) re-timed and re-scaled to ``params`` by the similarity
+    transform, its torque clipped to the bound, the upright hold appended as long as before:
+    (X, U, swing-up nodes).  What the startup identification adopts (decision 0022)."""
+    from dp_reference.generate import append_hold
+    from dp_reference.rescale import scaled_reference, similarity_scales
+
+    X, U, dt = reference
+    sigma, g = similarity_scales(params, prior)
+    Xs, Us = scaled_reference(X, U, swing_up_nodes, dt, sigma, g)
+    Xh, Uh = append_hold(Xs, np.clip(Us, -torque_bound_nm, torque_bound_nm),
+                         (X.shape[1] - 1 - swing_up_nodes) * dt, dt)
+    return Xh, Uh, Us.shape[1]
 
 
 def _startup_config(robot: str, startup: bool | StartupConfig | dict[str, Any] | None) -> StartupConfig:
@@ -125,4 +137,4 @@ def _adaptation_config(robot: str, adaptation: bool | AdaptationConfig | dict[st
     return load_adaptation_config(robot, **{"enabled": True, **adaptation})
 
 
-__all__ = ["build_controller"]
+__all__ = ["build_controller", "rescaled_reference"]

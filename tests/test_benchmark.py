@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import platform
 import shlex
 
 import numpy as np
@@ -206,3 +207,5 @@ def test_provenance_names_commit_config_and_seed():
     p = provenance(a, 7)
     assert p["seed"] == 7 and p["git_commit"] == git_commit() and len(p["config_sha256"]) == 64
     assert p["git_commit"] == "unknown" or len(p["git_commit"].split("+")[0]) == 40
+    m = p["machine"]                    # results are reproducible per CPU feature set: name it
+    assert m["arch"] == platform.machine() and m["cpu"] and m["simd"]
