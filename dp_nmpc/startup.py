@@ -10,7 +10,8 @@ unknown cell would:
    that caused it and biases the fit (measured: a PD excitation gave 15-20 % low parameters
    under 5 mN m of torque noise).  The passive torque is exactly 0.
 2. The record (measured positions, commands) is fitted by inverse-dynamics least squares
-   (``dp_sysid.quick_fit``) with a prior around the current model; the fit is adopted if it
+   (``dp_sysid.quick_fit``) with a prior around the current model (its SD on viscous friction
+   has an absolute floor, decision 0037); the fit is adopted if it
    explains the record clearly better than the prior (``min_improvement``: noise leaves the
    prior's residual almost as it is on a cell equal to it) and stays physical.  In lock-step
    simulation the result is taken into use after the *modelled* compute time ``fit_compute_s``
@@ -88,6 +89,9 @@ class StartupConfig:
                                           min_exclusive=True)
     prior_rel_sd_friction: float = setting(1.0, "prior relative SD of b1, b2, cf1, cf2", min=0.0,
                                            min_exclusive=True)
+    prior_sd_floor_viscous_nm_s: float = setting(2e-4, "least prior SD of b1 and b2: a relative SD "
+                                                 "around a prior near zero would pin it there "
+                                                 "(decision 0037)", unit="N m s/rad", min=0.0)
     max_change: float = setting(0.5, "a fit moving any P beyond this fraction is rejected", min=0.0)
     min_inertia_ratio: float = setting(0.2, "a fit whose mass matrix's smallest eigenvalue (over the "
                                        "elbow angle) is below this x the prior's is rejected: nearly "
@@ -207,6 +211,7 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
     try:
         rel = {**{f"P{i}": c.prior_rel_sd_inertia for i in range(1, 7)},
                **{n: c.prior_rel_sd_friction for n in ("b1", "b2", "cf1", "cf2")}}
+        floor = {"b1": c.prior_sd_floor_viscous_nm_s, "b2": c.prior_sd_floor_viscous_nm_s}
 
         search: range | tuple[()] = ()
         if restamp is None and m is not None:
@@ -224,8 +229,9 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
         def fit_at(r: int | None) -> Any:
             # re-stamped as the estimator was (or will be) told; else the fit searches a delay itself
             rt, rq, ru, delays = _restamped(t_s, q, u, source, r) if r else (t_s, q, u, {})
-            return fit_inverse_dynamics(rt, rq, ru, prior, prior_rel_sd=rel, window=c.window,
-                                        moving_rad_s=c.moving_rad_s, band_hz=c.band_hz, **delays)
+            return fit_inverse_dynamics(rt, rq, ru, prior, prior_rel_sd=rel, prior_sd_floor=floor,
+                                        window=c.window, moving_rad_s=c.moving_rad_s,
+                                        band_hz=c.band_hz, **delays)
 
         if search:
             fits, errors = {}, {}

@@ -31,6 +31,10 @@ from dp_model.params import EPS_RAD_S, PARAM_NAMES, V0_RAD_S
 DEFAULT_PRIOR_REL_SD = {**{f"P{i}": 0.3 for i in range(1, 7)},
                         "b1": 1.0, "b2": 1.0, "cf1": 1.0, "cf2": 1.0, "d1": 0.01, "d2": 0.01}
 
+#: Least prior SD, in the parameter's unit (N m s/rad): the viscous terms of the cells range over
+#: 1e-6-3e-4 N m s/rad.
+DEFAULT_PRIOR_SD_FLOOR = {"b1": 2e-4, "b2": 2e-4}
+
 
 @dataclass(frozen=True)
 class QuickFit:
@@ -130,6 +134,7 @@ def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: 
 
 def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, prior: BaseParams, *,
                          prior_rel_sd: dict[str, float] | None = None,
+                         prior_sd_floor: dict[str, float] | None = None,
                          delays: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 8),
                          lags: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 3.0),
                          window: int = 21, moving_rad_s: float = 0.3, sigma_tau_nm: float = 2e-3,
@@ -144,7 +149,9 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     grid both are a shift and only their sum is identified.  ``band_hz`` > 0: every regressor
     column and the torque are then low-passed to that band by the same zero-phase filter (the
     equation stays exact, being linear in the parameters; noise outside the excitation's band
-    leaves it).  Raises ``ValueError`` naming the field on bad input.
+    leaves it).  The prior's SD of a parameter is ``prior_rel_sd`` x its value, at least
+    ``prior_sd_floor`` (default ``DEFAULT_PRIOR_SD_FLOOR``).  Raises ``ValueError`` naming the
+    field on bad input.
     """
     t = np.asarray(t_s, dtype=float)
     q = np.unwrap(np.asarray(q_rad, dtype=float), axis=0)
@@ -164,7 +171,11 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     cpu0 = time.process_time()
     sd_rel = {**DEFAULT_PRIOR_REL_SD, **(prior_rel_sd or {})}
     th0 = prior.to_vector()
-    sd = np.maximum(np.abs(th0) * np.array([sd_rel[n] for n in PARAM_NAMES]), 1e-12)
+    floor = {**DEFAULT_PRIOR_SD_FLOOR, **(prior_sd_floor or {})}
+    # A relative SD around a prior near zero would pin the parameter there (cell 203's b2 is
+    # 1e-6 N m s/rad; cell 202's 1.3e-4): its absolute floor lets the data move it (decision 0037).
+    sd = np.maximum(np.abs(th0) * np.array([sd_rel[n] for n in PARAM_NAMES]),
+                    np.array([floor.get(n, 1e-12) for n in PARAM_NAMES]))
 
     def rows(e: _Equations, y1: np.ndarray, y2: np.ndarray, ud: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         m1, m2 = e.use[:, 0], e.use[:, 1]
@@ -224,4 +235,4 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
                     (int(e.use[:, 0].sum()), int(e.use[:, 1].sum())), time.process_time() - cpu0)
 
 
-__all__ = ["DEFAULT_PRIOR_REL_SD", "QuickFit", "fit_inverse_dynamics", "regressor"]
+__all__ = ["DEFAULT_PRIOR_REL_SD", "DEFAULT_PRIOR_SD_FLOOR", "QuickFit", "fit_inverse_dynamics", "regressor"]

@@ -73,6 +73,24 @@ def test_quick_fit_recovers_a_perturbed_cell(robot_active: int) -> None:
 
 
 @pytest.mark.unit
+@pytest.mark.parametrize("robot_active", [0, 1])
+def test_quick_fit_finds_viscous_friction_its_prior_puts_at_zero(robot_active: int) -> None:
+    """Cell 203's b2 is 1e-6 N m s/rad, cell 202's 1.3e-4.  A prior SD relative to the prior's
+    value pins b2 at zero, and cf2 takes up the viscous part (decision 0037: it cost the
+    acrobot's hold on cell 202 most pushes); the SD's absolute floor lets the data move b2."""
+    prior, true = dp_model.load_shipped(), dp_model.load_shipped("cell202")
+    assert prior.values()["b2"] < 0.01 * true.values()["b2"]
+    t, q, u = _excited(true, robot_active)
+    got = fit_inverse_dynamics(t, q, u, prior).params.values()
+    want = true.values()
+    assert got["b2"] == pytest.approx(want["b2"], rel=0.25)
+    assert got["cf2"] == pytest.approx(want["cf2"], rel=0.10)
+    assert got["P4"] == pytest.approx(want["P4"], rel=0.005)
+    pinned = fit_inverse_dynamics(t, q, u, prior, prior_sd_floor={"b1": 0.0, "b2": 0.0}).params.values()
+    assert pinned["b2"] < 0.05 * want["b2"] and pinned["cf2"] > 1.2 * want["cf2"]
+
+
+@pytest.mark.unit
 def test_quick_fit_does_not_depend_on_where_rounding_puts_the_stamps() -> None:
     """The same record with its steps 1 ps shorter over 2 s: the fit's grid (the median step)
     then lands an ulp after each sample instead of before it, and the fit must not change
