@@ -175,7 +175,7 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     # A relative SD around a prior near zero would pin the parameter there (cell 203's b2 is
     # 1e-6 N m s/rad; cell 202's 1.3e-4): its absolute floor lets the data move it (decision 0037).
     sd = np.maximum(np.abs(th0) * np.array([sd_rel[n] for n in PARAM_NAMES]),
-                    np.array([floor.get(n, 1e-12) for n in PARAM_NAMES]))
+                    np.array([max(floor.get(n, 0.0), 1e-12) for n in PARAM_NAMES]))
 
     def rows(e: _Equations, y1: np.ndarray, y2: np.ndarray, ud: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         m1, m2 = e.use[:, 0], e.use[:, 1]
