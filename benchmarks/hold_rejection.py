@@ -73,16 +73,22 @@ def main() -> None:
                          "perfect identification) or a JSON file with P1..d2 (e.g. a startup fit)")
     a = ap.parse_args()
     recovery, nmpc = json.loads(a.recovery), json.loads(a.nmpc)
-    plant_params, plant_kw = dp_model.load_shipped(), {}
+    nominal = dp_model.load_shipped()
+    plant_params, plant_kw = nominal, {}
     if a.cell is not None:
         spec = load_cells()[a.cell]
         plant_params, plant_kw = cell_params(a.cell, spec), dict(spec.get("plant") or {})
-    nominal = dp_model.load_shipped()
     if a.model in ("shipped", "plant"):
         model = plant_params if a.model == "plant" else nominal
     else:
-        d = json.loads(Path(a.model).read_text())
-        model = dp_model.BaseParams(**{n: float(d.get("params", d)[n]) for n in dp_model.PARAM_NAMES})
+        doc = json.loads(Path(a.model).read_text())
+        model = dp_model.BaseParams(**{n: float(doc.get("params", doc)[n]) for n in dp_model.PARAM_NAMES})
+    reference: dict = {}             # the shipped reference (shipped model), else re-scaled to the model
+    if a.model != "shipped":
+        ref = load_shipped_reference(a.robot, "compliant", params=nominal)
+        X, U, n_up = rescaled_reference((ref.X, ref.U, ref.dt), ref.swing_up_nodes, nominal, model,
+                                        MAIN_TORQUE_LIMIT_NM)
+        reference = {"reference": (X, U, ref.dt), "swing_up_nodes": n_up}
     ok = 0
     all_cases = cases(a.robot)
     for name, d in all_cases:
@@ -91,14 +97,9 @@ def main() -> None:
         # The pushes are timed from the swing-up's start: no identification before it.
         est = VelocityEstimator(EstimatorConfig())
         if a.model != "shipped":
-            ref = load_shipped_reference(a.robot, "compliant", params=nominal)
-            X, U, n_up = rescaled_reference((ref.X, ref.U, ref.dt), ref.swing_up_nodes, nominal, model,
-                                            MAIN_TORQUE_LIMIT_NM)
             est.set_params(model)
-            ctrl = build_controller(a.robot, "compliant", model, reference=(X, U, ref.dt), recovery=recovery,
-                                    nmpc=nmpc, startup=False, swing_up_nodes=n_up)
-        else:
-            ctrl = build_controller(a.robot, "compliant", model, recovery=recovery, nmpc=nmpc, startup=False)
+        ctrl = build_controller(a.robot, "compliant", model, recovery=recovery, nmpc=nmpc, startup=False,
+                                **reference)
         log = run_closed_loop(plant, ctrl, T_DISTURBANCE_S + AFTER_S, est)
         braked = any(tr["to"] == "BRAKE" for tr in ctrl.transitions)
         e1, e2 = log.final_error()
