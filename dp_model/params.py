@@ -31,6 +31,14 @@ PARAM_UNITS: dict[str, str] = {
 
 _FRICTION = ("b1", "b2", "cf1", "cf2", "d1", "d2")
 
+#: How far an unseen cell's parameters may lie from a prior model, as the quick fits' Gaussian
+#: prior: SD = relative SD x the prior's value (inertia and gravity terms, friction, sqrt-drag) ...
+PRIOR_REL_SD: dict[str, float] = {**{f"P{i}": 0.3 for i in range(1, 7)},
+                                  "b1": 1.0, "b2": 1.0, "cf1": 1.0, "cf2": 1.0, "d1": 0.01, "d2": 0.01}
+#: ... and at least this, in the parameter's unit (N m s/rad): the cells' viscous terms range
+#: over 1e-6-3e-4, so a relative SD around a prior near zero would pin it there (decision 0037).
+PRIOR_SD_FLOOR: dict[str, float] = {"b1": 2e-4, "b2": 2e-4}
+
 
 class ParamsError(ValueError):
     """A parameter file or value is missing, unknown, non-finite or physically impossible."""
@@ -223,6 +231,7 @@ def as_param_vector(p: Any) -> Any:
 
 __all__ = [
     "BaseParams", "ParamsError", "PARAM_NAMES", "PARAM_UNITS", "EPS_RAD_S", "V0_RAD_S",
+    "PRIOR_REL_SD", "PRIOR_SD_FLOOR",
     "load_params", "save_params", "validate_values", "shipped_params_path", "load_shipped",
     "as_param_vector",
 ]

@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from dp_model import BaseParams
+from dp_model.params import PRIOR_REL_SD, PRIOR_SD_FLOOR
 from dp_model.robots import MAIN_TORQUE_LIMIT_NM, get_robot
 from dp_model.settings import check_settings, from_mapping, setting
 
@@ -85,13 +86,14 @@ class StartupConfig:
     band_hz: float = setting(12.0, "the fit's equations low-passed to this (0 = off)", unit="Hz", min=0.0)
     moving_rad_s: float = setting(0.3, "a joint's equation uses only samples faster than this",
                                   unit="rad/s", min=0.0)
-    prior_rel_sd_inertia: float = setting(0.3, "prior relative SD of P1..P6", min=0.0,
-                                          min_exclusive=True)
-    prior_rel_sd_friction: float = setting(1.0, "prior relative SD of b1, b2, cf1, cf2", min=0.0,
-                                           min_exclusive=True)
-    prior_sd_floor_viscous_nm_s: float = setting(2e-4, "least prior SD of b1 and b2: a relative SD "
-                                                 "around a prior near zero would pin it there "
-                                                 "(decision 0037)", unit="N m s/rad", min=0.0)
+    # defaults: the quick fit's prior (dp_model.params, the one source)
+    prior_rel_sd_inertia: float = setting(PRIOR_REL_SD["P1"], "prior relative SD of P1..P6",
+                                          min=0.0, min_exclusive=True)
+    prior_rel_sd_friction: float = setting(PRIOR_REL_SD["b1"], "prior relative SD of b1, b2, cf1, "
+                                           "cf2", min=0.0, min_exclusive=True)
+    prior_sd_floor_viscous_nm_s: float = setting(PRIOR_SD_FLOOR["b1"], "least prior SD of b1 and b2: "
+                                                 "a relative SD around a prior near zero would pin "
+                                                 "it there (decision 0037)", unit="N m s/rad", min=0.0)
     max_change: float = setting(0.5, "a fit moving any P beyond this fraction is rejected", min=0.0)
     min_inertia_ratio: float = setting(0.2, "a fit whose mass matrix's smallest eigenvalue (over the "
                                        "elbow angle) is below this x the prior's is rejected: nearly "

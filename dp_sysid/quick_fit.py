@@ -25,15 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from dp_model import BaseParams
-from dp_model.params import EPS_RAD_S, PARAM_NAMES, V0_RAD_S
+from dp_model.params import EPS_RAD_S, PARAM_NAMES, PRIOR_REL_SD, PRIOR_SD_FLOOR, V0_RAD_S
 
-#: Prior relative standard deviations: inertia and gravity terms, friction, sqrt-drag.
-DEFAULT_PRIOR_REL_SD = {**{f"P{i}": 0.3 for i in range(1, 7)},
-                        "b1": 1.0, "b2": 1.0, "cf1": 1.0, "cf2": 1.0, "d1": 0.01, "d2": 0.01}
-
-#: Least prior SD, in the parameter's unit (N m s/rad): the viscous terms of the cells range over
-#: 1e-6-3e-4 N m s/rad.
-DEFAULT_PRIOR_SD_FLOOR = {"b1": 2e-4, "b2": 2e-4}
+#: The prior's relative SDs and least SDs (one source: dp_model.params).
+DEFAULT_PRIOR_REL_SD = PRIOR_REL_SD
+DEFAULT_PRIOR_SD_FLOOR = PRIOR_SD_FLOOR
 
 
 @dataclass(frozen=True)
