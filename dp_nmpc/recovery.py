@@ -30,7 +30,11 @@ computes the command:
     Hanging at q1 = 2 pi k is fine: the RTI moves measured angles onto the branch of its iterate.
 
 In every RTI mode a velocity guard (|dq| > ``velocity_guard_rad_s``) and ``max_qp_failures``
-consecutive failed QPs also switch to ``BRAKE``.  A non-finite state gives a zero command and no
+consecutive failed QPs also switch to ``BRAKE``, and with ``speed_cap_rad_s`` > 0 no command may
+drive the main joint faster once |dq_main| is beyond it (u_main dq_main > 0 -> u_main = 0): a
+command is held until the next one arrives, through a platform stall of up to 50 ms, and a full
+torque held that long at 25 rad/s adds more energy than the passive joint can take below 50 rad/s
+(docs/decisions/0038-speed-cap.md).  A non-finite state gives a zero command and no
 transition.  The passive joint's command is always exactly 0.0 in compliant mode.
 
 ``transitions`` lists every mode change as a dict ``{t, from, to, reason}`` (the node publishes
@@ -92,6 +96,9 @@ class RecoveryConfig:
                                           unit="N m s/rad", min=0.0)
     full_brake_above_rad_s: float = setting(0.0, "|dq_main| beyond this: full torque against it "
                                             "(0: off)", unit="rad/s", min=0.0)
+    speed_cap_rad_s: float = setting(0.0, "any RTI mode: beyond this |dq_main| a command that would "
+                                     "drive the main joint faster is cut to 0 (0: off)", unit="rad/s",
+                                     min=0.0)
     hold_stuck_s: float = setting(0.0, "HOLD lost: outside the upright box this long (0: off)", unit="s",
                                   min=0.0)
     hold_box_rad: float = setting(0.2, "upright box of hold_stuck_s: wrapped |q1 - pi| and |q2| below "
@@ -264,6 +271,15 @@ class RecoveringController(ControllerBase):
                 self._enter(t, SWING_UP, f"hanging for {t - self._hanging_since:.2f} s without "
                                          f"coming to rest (|dq| = {vmax:.2f} rad/s): noise")
 
+    def speed_capped(self, u: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """``u`` with the main joint's command cut to 0 where it would drive |dq_main| further
+        beyond ``speed_cap_rad_s`` (it never adds energy there)."""
+        cap, a = self.config.speed_cap_rad_s, self.robot.active
+        if cap > 0.0 and abs(float(x[2 + a])) > cap and float(u[a]) * float(x[2 + a]) > 0.0:
+            u = u.copy()
+            u[a] = 0.0
+        return u
+
     def brake_command(self, x: np.ndarray) -> np.ndarray:
         """Damping (or acrobot counter-pumping) on the main joint, saturated; passive exactly 0."""
         return brake_command(self.config, self.robot, x)
@@ -286,6 +302,7 @@ class RecoveringController(ControllerBase):
             u, d = self.rti.feedback(t, x)
             u = np.array(u, dtype=float)
             u[self.robot.passive] = 0.0 if self.rti.config.mode == "compliant" else u[self.robot.passive]
+            u = self.speed_capped(u, x)
             self._qp_fail_run = self._qp_fail_run + 1 if d.status != Status.OK else 0
             self._last_mode_rti = d.status != Status.NAN_STATE
             d.mode = self.mode

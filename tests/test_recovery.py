@@ -30,6 +30,7 @@ from dp_nmpc.recovery import (
 )
 
 P = dp_model.load_shipped()
+ROBOTS = ["pendubot", "acrobot"]
 
 
 @functools.cache
@@ -143,6 +144,58 @@ def test_hold_lost_and_settle_to_swing_up():
 
 
 @pytest.mark.unit
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_speed_cap_never_drives_the_main_joint_faster_beyond_it(robot):
+    """Beyond ``speed_cap_rad_s`` the RTI's command is cut to 0 where it would speed the main
+    joint up; against the motion, and below the cap, it passes unchanged."""
+    capped = _controller(robot, track_pos_tol_rad=100.0, track_vel_tol_rad_s=1e3, velocity_guard_rad_s=45.0)
+    free = _controller(robot, track_pos_tol_rad=100.0, track_vel_tol_rad_s=1e3, velocity_guard_rad_s=45.0,
+                       speed_cap_rad_s=0.0)
+    assert capped.config.speed_cap_rad_s == 25.0          # the shipped robot files set it
+    a = capped.robot.active
+
+    def _first_swing_up_command(c: RecoveringController, x: np.ndarray, t: float):
+        c.reset()                                         # both wrap the same (cached) RTI
+        c.step(0.0, np.zeros(4))                          # hanging at rest: SWING_UP
+        return c.feedback(t, x)                           # the reference at t: mid-swing
+
+    rng = np.random.default_rng(3)
+    cut = kept = 0
+    for _ in range(100):
+        x = np.array([*rng.uniform(-3, 3, 2), *rng.uniform(-35, 35, 2)])
+        x[2 + a] = rng.choice([-1.0, 1.0]) * rng.uniform(5.0, 35.0)
+        t = float(rng.uniform(0.01, 2.5))
+        (u, d), (u0, d0) = (_first_swing_up_command(c, x, t) for c in (capped, free))
+        assert d.mode == d0.mode == SWING_UP and u[capped.robot.passive] == 0.0
+        if abs(x[2 + a]) > 25.0 and u0[a] * x[2 + a] > 0.0:
+            assert u[a] == 0.0
+            cut += 1
+        else:
+            assert u[a] == u0[a]
+            kept += 1
+    assert cut >= 3 and kept >= 3, (cut, kept)
+
+
+@pytest.mark.closed_loop
+def test_speed_cap_keeps_a_stalled_pendubot_swing_up_off_the_velocity_limit():
+    """A combined-perturbation plant (Monte Carlo seed 101, draw 37 of ``--robot pendubot,acrobot``)
+    whose replayed sample steps stall for 40-50 ms while the swing-up drives the shoulder at
+    27 rad/s with full torque: without the cap the held command pumps the passive elbow past the
+    platform's 50 rad/s; with it the run stays below the supervisor's 40 rad/s soft limit."""
+    from dataclasses import replace
+
+    from dp_bringup import robustness as rb
+
+    spec = replace(rb.make_specs(["pendubot", "acrobot"], [], False, 0, 38, 101)[37], duration_s=6.5)
+    assert spec.robot == "pendubot" and spec.perturbation["jitter_scale"] > 0.8
+    on = rb.run_trial(spec)
+    off = rb.run_trial(replace(spec, recovery_overrides={"speed_cap_rad_s": 0.0}))
+    assert "velocity limit" in str(off["exception"]), off["exception"]
+    assert on["exception"] is None and on["max_abs_dq_rad_s"] < 40.0, on["max_abs_dq_rad_s"]
+    assert on["max_abs_u_passive_nm"] == 0.0 and on["max_abs_u_main_nm"] <= 0.13
+
+
+@pytest.mark.unit
 def test_settle_timeout_swings_up_from_a_hanging_state_that_never_comes_to_rest():
     c = _controller("acrobot", settle_timeout_s=1.5)
     shaken = [np.array([0.05, -0.1, 2.0, -3.0]), np.array([-0.05, 0.1, -2.0, 3.0])]
@@ -247,7 +300,6 @@ def _check_recovered(robot: str, log, c: RecoveringController, expect_brake: boo
     assert e1 < 0.1 and e2 < 0.1, (e1, e2, c.transitions)
 
 
-ROBOTS = ["pendubot", "acrobot"]
 
 
 @pytest.mark.closed_loop

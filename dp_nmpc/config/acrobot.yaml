@@ -23,6 +23,9 @@ recovery:
   counter_pump_kp_nm_rad: 0.015
   # Full torque against an elbow whip beyond this (decision 0008).
   full_brake_above_rad_s: 25.0
+  # No command drives the main joint faster beyond 25 rad/s (the reference peaks at 20): a
+  # command held through a platform stall must not pump energy into a whip (decision 0038).
+  speed_cap_rad_s: 25.0
   # Restart from near hanging at rest; the RTI absorbs the offset (decision 0009).
   settle_pos_rad: 0.2
   settle_vel_rad_s: 0.6

@@ -22,6 +22,9 @@ recovery:
   # Hanging this long without coming to rest: torque noise keeps it moving; swing up anyway
   # (decision 0027).
   settle_timeout_s: 1.5
+  # No command drives the main joint faster beyond 25 rad/s (the reference peaks at 20): a
+  # command held through a platform stall must not pump energy into a whip (decision 0038).
+  speed_cap_rad_s: 25.0
 # Online identification and re-planning (dp_nmpc/adaptive.py): every setting at the default of
 # dp_nmpc.commissioning.AdaptationConfig (decision 0012); an `adaptation:` section would hold only
 # overrides. Whether it runs is chosen where the controller is built (--adapt).
