@@ -51,7 +51,7 @@ import numpy as np
 
 from dp_model import BaseParams
 from dp_model.params import PRIOR_REL_SD, PRIOR_SD_FLOOR
-from dp_model.robots import MAIN_TORQUE_LIMIT_NM, get_robot
+from dp_model.robots import MAIN_TORQUE_LIMIT_NM, PLATFORM_TORQUE_LIMIT_NM, get_robot
 from dp_model.settings import check_settings, from_mapping, setting
 
 from .config import check_fields
@@ -143,6 +143,13 @@ class StartupConfig:
     min_delay_samples: int = setting(3, "the shortest identified delay predicted away, samples: "
                                      "1-2 the loop tolerates, and predicting them cost the "
                                      "organizer benchmark's cell 204 (decision 0026)", min=1)
+    torque_headroom_sd: float = setting(
+        4.0, "the driven joint's torque bound keeps this many SDs of the identified torque noise "
+        "(the command -> effort residual) below the platform's limit: the platform raises on the "
+        "measured effort (0: off; decision 0039)", min=0.0)
+    min_torque_bound_nm: float = setting(0.10, "the least bound the headroom may leave (the "
+                                         "references peak at 0.08 N m)", unit="N m", min=0.0,
+                                         max=MAIN_TORQUE_LIMIT_NM)
     executor: str = setting("inline", "inline (lock-step simulation: adopted after fit_compute_s), "
                             "process (real time: fit in a child process, rebuild in a thread; the "
                             "loop brakes until both are done) or thread (both in a thread)",
@@ -208,6 +215,9 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             tr = estimate_transport(transport[0], transport[1], period_s, c.max_delay_samples)
             rec.update(tr.as_record())
             m = tr.delay_samples
+            bound = torque_bound(tr.rms_nm, c)
+            if bound < MAIN_TORQUE_LIMIT_NM:
+                overrides["main_torque_limit_nm"] = rec["torque_bound_nm"] = bound
         except ValueError as e:
             rec["measurement_delay_error"] = str(e)
     try:
@@ -294,6 +304,16 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
     rec.setdefault("adopt", False)
     rec["fit_cpu_s"] = time.thread_time() - cpu0
     return rec, params, overrides
+
+
+def torque_bound(noise_sd_nm: float, config: StartupConfig) -> float:
+    """The driven joint's torque bound, N m, for a torque noise of ``noise_sd_nm``: at most
+    ``MAIN_TORQUE_LIMIT_NM``, ``torque_headroom_sd`` SDs below the platform's limit, at least
+    ``min_torque_bound_nm``."""
+    if config.torque_headroom_sd <= 0.0 or not math.isfinite(noise_sd_nm):
+        return MAIN_TORQUE_LIMIT_NM
+    room = PLATFORM_TORQUE_LIMIT_NM - config.torque_headroom_sd * max(noise_sd_nm, 0.0)
+    return float(min(MAIN_TORQUE_LIMIT_NM, max(config.min_torque_bound_nm, room)))
 
 
 def restamp_delay(t_s: Any, delay: int, config: StartupConfig) -> int:
@@ -626,7 +646,8 @@ class StartupController(ControllerBase):
             rec["measurement_delay_compensated_s"] = m * self._period
         lag = float(rec.get("torque_lag_s", 0.0) or 0.0)
         if self.config.lag_horizon_s > 0 and lag > 0:
-            self._lag = LagCompensator(lag, self._period, self.config.lag_horizon_s, MAIN_TORQUE_LIMIT_NM)
+            bound = float(rec.get("torque_bound_nm", MAIN_TORQUE_LIMIT_NM))
+            self._lag = LagCompensator(lag, self._period, self.config.lag_horizon_s, bound)
             for u_old in self._sent:           # the excitation's and the brake's torque still acting
                 self._lag.sent(u_old)
             rec["torque_lag_compensated_s"] = lag

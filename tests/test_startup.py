@@ -292,6 +292,55 @@ def test_fit_on_the_measured_effort_is_unbiased_under_torque_noise(source: str) 
         assert not ident["adopt"] and np.abs(fit / true - 1.0).max() > 0.03, ident
 
 
+@pytest.mark.unit
+def test_torque_bound_keeps_four_noise_sds_below_the_platform_limit() -> None:
+    from dp_nmpc.startup import torque_bound
+
+    c = StartupConfig()
+    assert c.torque_headroom_sd == 4.0 and c.min_torque_bound_nm == 0.10
+    assert torque_bound(0.0, c) == 0.13 and torque_bound(0.005, c) == pytest.approx(0.13)
+    assert torque_bound(0.0075, c) == pytest.approx(0.12) and torque_bound(0.01, c) == pytest.approx(0.11)
+    assert torque_bound(0.02, c) == 0.10 and torque_bound(math.nan, c) == 0.13     # floor; unknown
+    assert torque_bound(0.02, StartupConfig(torque_headroom_sd=0.0)) == 0.13          # off
+
+
+@pytest.mark.closed_loop
+@pytest.mark.parametrize("noise_nm", [0.0, 0.01])
+def test_the_product_controller_leaves_headroom_for_the_identified_torque_noise(noise_nm: float) -> None:
+    """The excitation's command -> effort residual measures the torque noise (10.1 mN m for a
+    plant with 10); after the hand-over the driven joint's commands, the NMPC's and the brake's,
+    stay within 0.15 - 4 x that, so the noise does not carry the measured effort past the
+    platform's 0.15 N m (decision 0039).  Without noise the bound stays 0.13 N m."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=2, torque_noise_nm=noise_nm),
+                     nominal.scaled(P1=1.08))
+    ctrl = build_controller("pendubot", "compliant", nominal)
+    try:
+        log = run_closed_loop(plant, ctrl, 8.0, VelocityEstimator(EstimatorConfig()))
+    finally:
+        ctrl.close()
+    ident = ctrl.identification
+    assert ident is not None and ident["effort_rms_nm"] == pytest.approx(noise_nm, rel=0.05, abs=1e-6)
+    u = np.abs(log.u[log.t >= ctrl.inner.transitions[0]["t"] - 1e-9, 0])    # from the hand-over
+    if noise_nm:
+        bound = 0.15 - 4 * ident["effort_rms_nm"]
+        assert ident["torque_bound_nm"] == pytest.approx(bound, rel=1e-12)
+        assert u.max() <= bound + 1e-12, (u.max(), bound)
+    else:
+        assert "torque_bound_nm" not in ident
+        bound = 0.13
+    assert ctrl.inner.rti.config.main_torque_limit_nm == pytest.approx(bound, rel=1e-12)
+    assert ctrl.inner.config.torque_limit_nm == pytest.approx(bound, rel=1e-12)        # the brake's
+    assert ctrl.inner.brake_command(np.array([0.0, 0.0, 30.0, 0.0]))[0] == pytest.approx(-bound)
+    assert plant.exception is None and np.all(log.u[:, 1] == 0.0)
+    assert max(log.final_error()) < 0.1, log.final_error()          # and the swing-up still holds
+
+
 @pytest.mark.closed_loop
 @pytest.mark.parametrize("executor", ["thread", "process"])
 def test_realtime_executor_hands_over_when_the_fit_is_done(executor: str) -> None:
