@@ -34,8 +34,8 @@ consecutive failed QPs also switch to ``BRAKE``, and with ``speed_cap_rad_s`` > 
 drive the main joint faster once |dq_main| is beyond it (u_main dq_main > 0 -> u_main = 0): a
 command is held until the next one arrives, through a platform stall of up to 50 ms; a full
 torque held that long at 27.5 rad/s added 0.2 J, which the brake then moved into the pendubot's
-passive elbow past 50 rad/s (docs/decisions/0038-speed-cap.md).  A non-finite state gives a zero command and no
-transition.  The passive joint's command is always exactly 0.0 in compliant mode.
+passive elbow past 50 rad/s (docs/decisions/0038-speed-cap.md).  A non-finite state gives a zero
+command and no transition.  The passive joint's command is always exactly 0.0 in compliant mode.
 
 ``transitions`` lists every mode change as a dict ``{t, from, to, reason}`` (the node publishes
 them on ``/controller/mode``); each update's diagnostics carry its mode and the changes it made.
