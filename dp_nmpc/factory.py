@@ -88,34 +88,22 @@ def _startup(robot: str, mode: str, params: BaseParams,
     base_cfg = nmpc if isinstance(nmpc, NmpcConfig) else load_config(robot, mode, **(nmpc or {}))
     bound = float(np.max(base_cfg.torque_upper()))
 
+    rec = (recovery if isinstance(recovery, RecoveryConfig)
+           else load_recovery_config(robot, **({} if recovery is True else recovery)))
+
     def make(identified: BaseParams, overrides: dict[str, float]) -> Controller:
         import dataclasses
 
         limit = float(overrides.get("main_torque_limit_nm", bound))     # noise headroom (0039)
         Xh, Uh, n_up = rescaled_reference(reference, nodes, params, identified, min(bound, limit))
+        brake_cfg = (dataclasses.replace(rec, torque_limit_nm=min(rec.torque_limit_nm, limit))
+                     if limit < bound else rec)
         return build_controller(robot, mode, identified, reference=(Xh, Uh, dt),
-                                nmpc=dataclasses.replace(base_cfg, **overrides),
-                                recovery=_with_brake_limit(recovery, limit) if limit < bound else recovery,
+                                nmpc=dataclasses.replace(base_cfg, **overrides), recovery=brake_cfg,
                                 adaptation=adaptation, startup=False, swing_up_nodes=n_up)
 
-    rec = (recovery if isinstance(recovery, RecoveryConfig)
-           else load_recovery_config(robot, **({} if recovery is True else recovery)))
     brake = functools.partial(brake_command, rec, get_robot(robot))     # no RTI built for braking
     return StartupController(make, params, robot, st, brake, base_cfg.control_period_s)
-
-
-def _with_brake_limit(recovery: bool | RecoveryConfig | dict[str, Any], limit_nm: float
-                      ) -> bool | RecoveryConfig | dict[str, Any]:
-    """``recovery`` with its brake's torque bound at most ``limit_nm`` N m (False stays False)."""
-    import dataclasses
-
-    if recovery is False:
-        return False
-    if isinstance(recovery, RecoveryConfig):
-        return dataclasses.replace(recovery, torque_limit_nm=min(recovery.torque_limit_nm, limit_nm))
-    over = {} if recovery is True else dict(recovery)
-    over["torque_limit_nm"] = min(float(over.get("torque_limit_nm", limit_nm)), limit_nm)
-    return over
 
 
 def rescaled_reference(reference: tuple[np.ndarray, np.ndarray, float], swing_up_nodes: int,

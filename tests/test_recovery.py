@@ -300,8 +300,6 @@ def _check_recovered(robot: str, log, c: RecoveringController, expect_brake: boo
     assert e1 < 0.1 and e2 < 0.1, (e1, e2, c.transitions)
 
 
-
-
 @pytest.mark.closed_loop
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_recovery_from_reset_to_hanging_at_rest(robot):
