@@ -12,12 +12,15 @@ The topics of the separate nodes are still published, for monitoring and recordi
 chain's records once the loop has finished an iteration (``/joint_states``, ``/state``,
 ``/nmpc/command``, ``/nmpc/diagnostics``, ``/command``, ``/safety/status`` of the supervisor on
 each change, ``/controller/mode``, ``/controller/model``, ``/bridge/timing``, ``/reference`` and
-``/reference/info`` latched).  By default (``chain.publisher: inline``) the loop thread
-publishes them itself, after the send and the preparation.  A publisher thread (``thread``)
-holds the GIL while the scheduler may preempt it: beside two CPU-bound processes it gave 5x the
-late answers (decision 0031).  The bridge's own ``/safety/status`` and ``/hardware/torque_live``
-as before.  Nothing published comes before the sample's send, and a publishing error never
-reaches the loop.
+``/reference/info`` latched).  With ``chain.publisher: inline`` the loop thread publishes them
+itself, after the send and the preparation; those rclpy calls were about 45 % of its CPU.  With
+``process`` it only pickles each iteration's records into a non-blocking pipe, and a child
+process at a higher nice value publishes the same topics (``publisher_process``; decision
+0041); ``/reference``, ``/reference/info`` and ``/hardware/torque_live`` stay with this node.  A
+publisher thread (``thread``) holds the GIL while the scheduler may preempt it: beside two
+CPU-bound processes it gave 5x the late answers (decision 0031).  The bridge's own
+``/safety/status`` as before.  Nothing published comes before the sample's send, and a
+publishing error never reaches the loop.
 
 Parameters besides the bridge's: ``chain.*`` (``ComposedConfig``: robot, mode, model and
 reference files, recovery, adaptation, NMPC overrides), ``estimator.*`` (``EstimatorConfig``),
@@ -41,8 +44,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
 import dp_model
@@ -53,9 +55,7 @@ from dp_hardware_bridge.supervisor import SafetySupervisor, SupervisorConfig
 from dp_model.robots import ROBOTS
 from dp_model.settings import check_settings, setting
 from dp_msgs_py import (
-    arrays_to_joint_state,
     command_to_joint_state,
-    diagnostics_to_msg,
     json_msg,
     ns_to_time,
     qos,
@@ -67,7 +67,8 @@ from dp_nmpc.config import load_config
 from dp_nmpc.factory import build_controller
 from dp_reference.reference_file import load_reference, shipped_reference_path
 
-from .control_chain import ControlChain, Sample, diagnostics_values
+from .control_chain import ControlChain, Sample
+from .publisher_process import PublisherProcess, SamplePublishers, encode, frame
 
 
 @dataclass(frozen=True)
@@ -85,9 +86,13 @@ class ComposedConfig:
     startup: bool = setting(True, "with recovery: identify the cell before the first swing-up as the "
                             "robot file's startup: section says (false = never)")
     nmpc_overrides: str = setting("{}", "JSON object of NmpcConfig fields")
-    publisher: str = setting("inline", "who publishes the monitoring topics: the loop thread after "
-                             "the send and the preparation (inline), or a publisher thread (thread: "
-                             "it competes for the GIL, decision 0031)", choices=("inline", "thread"))
+    publisher: str = setting("process", "who publishes the monitoring topics: the loop thread after "
+                             "the send and the preparation (inline), a publisher thread (thread: "
+                             "it competes for the GIL, decision 0031), or a child process fed "
+                             "through a pipe (process, decision 0041)",
+                             choices=("inline", "thread", "process"))
+    publisher_nice: int = setting(10, "process: the publisher's nice value, so the loop thread "
+                                  "preempts it (raising nice needs no privilege)", min=0, max=19)
     switch_interval_s: float = setting(0.0002, "GIL switch interval (sys.setswitchinterval): "
                                        "the longest the loop waits for another thread",
                                        unit="s", min=0.0, min_exclusive=True, max=0.005)
@@ -147,6 +152,7 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
         self._monitor_stop = threading.Event()
         self._monitor_thread: threading.Thread | None = None
         self._publish_errors = 0
+        self._pubproc: PublisherProcess | None = None
         self._timing_rows: deque[list[float]] = deque(maxlen=512)
         self._live_pending = False
         self._last_stamp_ns: int | None = None
@@ -168,12 +174,10 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
             self.loop = None
             self._fail_setup(e)
             return
-        self._pub_state = self.create_publisher(JointState, topics.STATE, qos.CONTROL)
-        self._pub_nmpc = self.create_publisher(JointState, topics.NMPC_COMMAND, qos.CONTROL)
-        self._pub_cmd = self.create_publisher(JointState, topics.COMMAND, qos.CONTROL)
-        self._pub_diag = self.create_publisher(Float64MultiArray, topics.NMPC_DIAGNOSTICS, qos.RELIABLE)
-        self._pub_mode = self.create_publisher(String, topics.CONTROLLER_MODE, qos.RELIABLE)
-        self._pub_model = self.create_publisher(String, topics.CONTROLLER_MODEL, qos.LATCHED)
+        # the per-sample topics, as the publisher process has them (one definition of each)
+        self._pubs = SamplePublishers(self, js=self._pub_js, status=self._pub_status,
+                                      timing=self._pub_timing, with_timing=False)
+        self._pub_cmd = self._pubs.cmd
         self._pub_ref = self.create_publisher(JointTrajectory, topics.REFERENCE, qos.LATCHED)
         self._pub_ref_info = self.create_publisher(String, topics.REFERENCE_INFO, qos.LATCHED)
         self._pub_ref.publish(reference_to_trajectory(ref.X, ref.U, ref.dt, self.get_clock().now().to_msg()))
@@ -186,11 +190,18 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
             self._monitor_thread = threading.Thread(target=self._monitor, name="composed_publisher",
                                                     daemon=True)
             self._monitor_thread.start()
+        elif cc.publisher == "process":
+            try:
+                wait = min(self.node_config.wait_for_graph_s, 2.0)   # for the recorder to match it
+                self._pubproc = PublisherProcess.start(self.context.get_domain_id(), nice=cc.publisher_nice,
+                                                       wait_for_subscribers_s=wait)
+            except (OSError, RuntimeError) as e:     # monitoring falls back; the control path is the same
+                self._log("warning", f"publisher process failed to start ({e}); publishing inline")
 
     # -------------------------------------------------------- loop thread (the critical path)
 
     def _on_sample(self, r: Reading) -> None:
-        """Nothing here: the sample is published with its answer, by the publisher thread."""
+        """Nothing here: the sample is published with its answer, after the iteration."""
 
     def _command(self, reading: Reading, deadline: float) -> tuple[np.ndarray, int] | None:
         return self.chain.answer(reading.stamp_ns, reading.q, reading.dq, reading.tau)
@@ -202,8 +213,10 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
             self._timing_rows.append([values[k] for k in TIMING_FIELDS])
         if self._monitor_thread is not None:
             self._wake.set()
-        elif self.chain_config.publisher == "inline":
-            self._publish_now()
+        elif self._pubproc is not None:
+            self._send_now()
+        else:
+            self._publish_now()                      # inline (or the process failed to start)
 
     def _on_live(self, r: Reading) -> None:
         self.chain.go_live()
@@ -214,6 +227,41 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
     def _publish_now(self) -> None:
         try:
             self._drain()
+        except Exception as e:  # noqa: BLE001 - monitoring must never touch the loop
+            self._publish_errors += 1
+            if self._publish_errors in (1, 10, 100) or self._publish_errors % 1000 == 0:
+                self._log("warning", f"publishing failed ({self._publish_errors} times): "
+                                     f"{type(e).__name__}: {e}")
+
+    def _send_now(self) -> None:
+        """``process``: this iteration's records into the publisher's pipe (never blocks)."""
+        try:
+            if self._live_pending:
+                self._live_pending = False
+                super()._on_live(None)              # /hardware/torque_live true, from here
+            recs, rows = self.chain.records, self._timing_rows
+            samples = [recs.popleft() for _ in range(len(recs))]
+            timing = [rows.popleft() for _ in range(len(rows))]
+            if not samples and not timing:
+                return
+            if samples:
+                self._last_stamp_ns = samples[-1].stamp_ns
+            pp = self._pubproc
+            enc = [encode(x) for x in samples]
+            try:
+                if pp.send(frame(enc, timing)):
+                    return
+                for x, e in zip(samples, enc, strict=True):   # too large for one write: one by one
+                    if not pp.send(frame([e], [])):
+                        self._publish_sample(x)      # a long adaptation record: inline
+                for row in timing:
+                    pp.send(frame([], [row]))
+            except BrokenPipeError:                  # the child is gone: publish inline from now on
+                self._pubproc = None
+                self._log("warning", f"publisher process ended (exit code {pp.proc.poll()}); "
+                                     "publishing inline")
+                for x in samples:
+                    self._publish_sample(x)
         except Exception as e:  # noqa: BLE001 - monitoring must never touch the loop
             self._publish_errors += 1
             if self._publish_errors in (1, 10, 100) or self._publish_errors % 1000 == 0:
@@ -243,37 +291,11 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
                 row = rows.popleft()
             except IndexError:
                 break
-            self._timing_msg.data = row
-            self._pub_timing.publish(self._timing_msg)
+            self._pubs.timing_row(row)
 
     def _publish_sample(self, s: Sample) -> None:
-        stamp = ns_to_time(s.stamp_ns)
         self._last_stamp_ns = s.stamp_ns
-        js = JointState()
-        js.header.stamp = stamp
-        js.name = list(topics.JOINT_NAMES)
-        js.position = [float(s.q_raw[0]), float(s.q_raw[1])]
-        js.velocity = [float(s.dq_hw[0]), float(s.dq_hw[1])]
-        js.effort = [float(s.tau_measured[0]), float(s.tau_measured[1])]
-        self._pub_js.publish(js)
-        if s.q is None:
-            return                                   # rejected by the estimator: no /state
-        self._pub_state.publish(arrays_to_joint_state(stamp, s.q, s.dq, s.tau_measured))
-        self._pub_nmpc.publish(command_to_joint_state(stamp, s.u))
-        self._pub_cmd.publish(command_to_joint_state(stamp, s.tau))
-        values = diagnostics_values(s)
-        if values is not None:
-            self._pub_diag.publish(diagnostics_to_msg(values))
-            d = s.diagnostics
-            for tr in d.transitions:
-                self._pub_mode.publish(String(data=json.dumps(tr)))
-            if d.adaptation is not None:
-                self._pub_mode.publish(String(data=json.dumps({"adaptation": d.adaptation}, default=float)))
-            model = d.model_message(s.stamp_ns * 1e-9)
-            if model is not None:
-                self._pub_model.publish(String(data=json.dumps(model)))
-        if s.supervisor_status is not None:
-            self._pub_status.publish(json_msg(s.supervisor_status))
+        self._pubs.sample(encode(s))
 
     def _stop_monitor(self) -> None:
         t = self._monitor_thread
@@ -282,6 +304,15 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
             self._monitor_stop.set()
             self._wake.set()
             t.join(timeout=2.0)
+        pp = self._pubproc
+        if pp is not None:
+            self._send_now()                         # what is left, then the child ends
+            self._pubproc = None
+            code = pp.close()
+            self._log("info" if code == 0 and not pp.dropped else "warning",
+                      f"publisher process: {pp.frames} frames, {pp.dropped} dropped (pipe full), "
+                      f"exit code {code}")
+            return
         self._publish_now()                          # what is left, from this thread
 
     # -------------------------------------------------------- every exit path

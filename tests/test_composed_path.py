@@ -300,19 +300,38 @@ def _composed_node(ctx, client, **params):
                               parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
 
 
+def _run_to_the_end(ctx, node, mon, executor=None) -> None:
+    """Spin ``node`` (the composed bridge) and ``mon`` until the booking ends, 0.5 s more for the
+    last messages, then shut the node down as ``run_nodes`` does."""
+    from dp_msgs_py.runtime import make_executor, spin_until
+
+    ex = executor or make_executor(ctx)
+    for n in (node, mon):
+        if n not in ex.get_nodes():
+            ex.add_node(n)
+    try:
+        assert spin_until(ex, lambda: node.done, 30.0)
+        spin_until(ex, lambda: False, 0.5)
+    finally:
+        node.on_shutdown()
+        ex.remove_node(node)
+        node.destroy_node()
+        ex.remove_node(mon)
+        ex.shutdown(timeout_sec=1.0)
+
+
 @pytest.mark.ros
 @pytest.mark.closed_loop
 @pytest.mark.parametrize("publisher", ["inline", "thread"])
 def test_composed_node_publishes_the_graph_topics_and_ends_with_zero(ros, monkeypatch, publisher):
     """In-process, wall clock (no timing asserted): the topics of the separate nodes appear, the
     last /command is zero, the booking ends normally, no token needed; published by the loop
-    thread (the default) or by a publisher thread."""
+    thread or by a publisher thread (the default, a child process, has its own test below)."""
     import rclpy
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
 
     from dp_msgs_py import qos, topics
-    from dp_msgs_py.runtime import make_executor, spin_until
 
     monkeypatch.delenv("CLOUDPENDULUM_TOKEN", raising=False)
     client = FakeClient(SimPlantConfig(), robot="pendubot")
@@ -328,18 +347,7 @@ def test_composed_node_publishes_the_graph_topics_and_ends_with_zero(ros, monkey
     status: list = []
     mon.create_subscription(Float64MultiArray, topics.NMPC_DIAGNOSTICS, diag.append, qos.RELIABLE)
     mon.create_subscription(String, topics.SAFETY_STATUS, status.append, qos.RELIABLE)
-    ex = make_executor(ros)
-    ex.add_node(node)
-    ex.add_node(mon)
-    try:
-        assert spin_until(ex, lambda: node.done, 30.0)
-        spin_until(ex, lambda: False, 0.3)
-    finally:
-        node.on_shutdown()
-        ex.remove_node(node)
-        node.destroy_node()
-        ex.remove_node(mon)
-        ex.shutdown(timeout_sec=1.0)
+    _run_to_the_end(ros, node, mon)
     assert node.exit_code == 0 and node.loop.reason == "end_of_booking"
     assert all(got[t] for t in got) and diag, {t: len(v) for t, v in got.items()}
     assert list(got[topics.COMMAND][-1].effort) == [0.0, 0.0]
@@ -352,13 +360,13 @@ def test_composed_node_publishes_the_graph_topics_and_ends_with_zero(ros, monkey
 @pytest.mark.ros
 @pytest.mark.closed_loop
 def test_a_publishing_error_never_reaches_the_loop(ros, monkeypatch):
-    """Inline publishing (the default) that raises on every sample: the booking still runs to
-    its end, every sample answered, zero torque last; the failures are counted."""
+    """Inline publishing that raises on every sample: the booking still runs to its end, every
+    sample answered, zero torque last; the failures are counted."""
     from dp_msgs_py.runtime import make_executor, spin_until
 
     monkeypatch.delenv("CLOUDPENDULUM_TOKEN", raising=False)
     client = FakeClient(SimPlantConfig(), robot="pendubot")
-    node = _composed_node(ros, client)
+    node = _composed_node(ros, client, **{"chain.publisher": "inline"})
     assert node.loop is not None, node.setup_error
 
     def broken(s):
@@ -393,3 +401,123 @@ def test_composed_node_books_nothing_when_the_reference_is_for_another_model(ros
     finally:
         node.on_shutdown()
         node.destroy_node()
+
+
+@pytest.mark.unit
+def test_publisher_pipe_drops_frames_when_full_and_refuses_oversized_ones():
+    """The loop's end of ``chain.publisher: process`` never blocks: a pipe nobody reads fills
+    and further frames are dropped and counted; a frame over one atomic write is handed back."""
+    import os
+
+    from dp_bringup.publisher_process import FRAME_MAX, PublisherProcess, frame
+
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    pp = PublisherProcess(proc=None, fd=w)          # type: ignore[arg-type]: no child needed
+    small = frame([(1, (0.0, 0.0))], [[0.0] * 4])
+    try:
+        for _ in range(100_000 // len(small) + 100):  # more than a 64-KiB pipe holds
+            assert pp.send(small)
+        assert pp.dropped > 0 and pp.frames * len(small) <= 1 << 20
+        big = frame([("x" * FRAME_MAX,)], [])
+        assert len(big) > FRAME_MAX and not pp.send(big)
+        # what was written is whole frames, in order
+        data = b""
+        while True:
+            try:
+                data += os.read(r, 1 << 16)
+            except BlockingIOError:
+                break
+            if len(data) >= pp.frames * len(small):
+                break
+        assert data == small * pp.frames
+    finally:
+        os.close(r)
+        os.close(w)
+
+
+@pytest.mark.ros
+@pytest.mark.closed_loop
+def test_process_publisher_publishes_what_the_loop_answered(monkeypatch):
+    """``chain.publisher: process``: a child process publishes the graph topics from the loop's
+    pipe (discovery on localhost: the child is another participant); the samples arrive with
+    the loop's stamps, the child exits cleanly with nothing dropped, the last /command is zero."""
+    import rclpy
+    from rclpy.context import Context
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, String
+
+    from dp_msgs_py import qos, topics
+    from dp_msgs_py.runtime import make_executor, spin_until
+
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.delenv("CLOUDPENDULUM_TOKEN", raising=False)
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        mon = rclpy.create_node("monitor", context=ctx)
+        got: dict[str, list] = {t: [] for t in (topics.JOINT_STATES, topics.STATE, topics.COMMAND)}
+        deep = rclpy.qos.QoSProfile(depth=5000, reliability=qos.CONTROL.reliability)
+        for t in got:
+            mon.create_subscription(JointState, t, got[t].append, deep)
+        diag: list = []
+        status: list = []
+        mon.create_subscription(Float64MultiArray, topics.NMPC_DIAGNOSTICS, diag.append, qos.RELIABLE)
+        mon.create_subscription(String, topics.SAFETY_STATUS, status.append, qos.RELIABLE)
+        client = FakeClient(SimPlantConfig(), robot="pendubot")
+        # the child waits (up to 2 s of wait_for_graph_s) until the monitor has matched it
+        node = _composed_node(ctx, client, **{"chain.publisher": "process", "wait_for_graph_s": 2.0})
+        assert node.loop is not None and node._pubproc is not None, node.setup_error
+        pp = node._pubproc
+        ex = make_executor(ctx)
+        ex.add_node(mon)
+
+        def matched() -> bool:     # the monitor has discovered the child's writer too
+            return any(i.node_name == "composed_publisher"
+                       for i in mon.get_publishers_info_by_topic(topics.JOINT_STATES))
+
+        assert spin_until(ex, matched, 10.0)
+        spin_until(ex, lambda: False, 0.3)
+        _run_to_the_end(ctx, node, mon, ex)
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    n = node.loop.iterations
+    assert node.exit_code == 0 and node.loop.reason == "end_of_booking"
+    assert pp.proc.returncode == 0 and pp.dropped == 0 and pp.frames >= n
+    js = got[topics.JOINT_STATES]
+    assert 0.9 * n <= len(js) <= n, (len(js), n)
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in js]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    assert diag and got[topics.STATE]
+    # the zero /command of the parent comes after the child has published its last one
+    assert list(got[topics.COMMAND][-1].effort) == [0.0, 0.0]
+    assert all(m.effort[1] == 0.0 for m in got[topics.COMMAND])
+    final = [json.loads(m.data) for m in status if '"cloudpendulum_bridge"' in m.data][-1]
+    assert final["timing"]["iterations"] == n
+
+
+@pytest.mark.ros
+@pytest.mark.closed_loop
+def test_a_dead_publisher_process_falls_back_to_inline_publishing(ros, monkeypatch):
+    """The publisher child killed before the booking: the loop still answers every sample, the
+    node notices the broken pipe and publishes the rest itself; zero torque last."""
+    import rclpy
+    from sensor_msgs.msg import JointState
+
+    from dp_msgs_py import qos, topics
+
+    monkeypatch.delenv("CLOUDPENDULUM_TOKEN", raising=False)
+    client = FakeClient(SimPlantConfig(), robot="pendubot")
+    node = _composed_node(ros, client, **{"chain.publisher": "process"})
+    assert node._pubproc is not None, node.setup_error
+    child = node._pubproc.proc
+    child.kill()
+    child.wait()
+    mon = rclpy.create_node("monitor", context=ros)
+    js: list = []
+    mon.create_subscription(JointState, topics.JOINT_STATES, js.append, qos.CONTROL)
+    _run_to_the_end(ros, node, mon)
+    assert node.exit_code == 0 and node.loop.reason == "end_of_booking"
+    assert node._pubproc is None and node.chain.answers == node.loop.iterations > 100
+    assert js and node._publish_errors == 0
+    assert client.torque_log[-1][1:] == (0.0, 0.0) and client.calls["stop_experiment"] == 1
