@@ -251,17 +251,19 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
             try:
                 if pp.send(frame(enc, timing)):
                     return
-                for x, e in zip(samples, enc, strict=True):   # too large for one write: one by one
+                for e in enc:                        # too large for one write: one by one
                     if not pp.send(frame([e], [])):
-                        self._publish_sample(x)      # a long adaptation record: inline
+                        self._pubs.sample(e)         # a long adaptation record: inline
                 for row in timing:
                     pp.send(frame([], [row]))
             except BrokenPipeError:                  # the child is gone: publish inline from now on
                 self._pubproc = None
                 self._log("warning", f"publisher process ended (exit code {pp.proc.poll()}); "
                                      "publishing inline")
-                for x in samples:
-                    self._publish_sample(x)
+                for e in enc:
+                    self._pubs.sample(e)
+                for row in timing:
+                    self._pubs.timing_row(row)
         except Exception as e:  # noqa: BLE001 - monitoring must never touch the loop
             self._publish_errors += 1
             if self._publish_errors in (1, 10, 100) or self._publish_errors % 1000 == 0:

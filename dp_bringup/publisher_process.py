@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
-import functools
 import json
 import os
 import pickle
@@ -48,12 +47,12 @@ def encode(s: Sample) -> tuple[Any, ...]:
     trans = list(d.transitions) if d is not None else []
     adaptation = d.adaptation if d is not None else None
     model = d.model_message(s.stamp_ns * 1e-9) if d is not None else None
+    return (int(s.stamp_ns), _pair(s.q_raw), _pair(s.dq_hw), _pair(s.tau_measured), _pair(s.q),
+            _pair(s.dq), _pair(s.u), _pair(s.tau), values, trans, adaptation, model, s.supervisor_status)
 
-    def pair(v: Any) -> tuple[float, float] | None:
-        return None if v is None else (float(v[0]), float(v[1]))
 
-    return (int(s.stamp_ns), pair(s.q_raw), pair(s.dq_hw), pair(s.tau_measured), pair(s.q),
-            pair(s.dq), pair(s.u), pair(s.tau), values, trans, adaptation, model, s.supervisor_status)
+def _pair(v: Any) -> tuple[float, float] | None:
+    return None if v is None else (float(v[0]), float(v[1]))
 
 
 def frame(samples: list[tuple[Any, ...]], timing_rows: list[list[float]]) -> bytes:
@@ -82,15 +81,14 @@ class PublisherProcess:
         ready_r, ready_w = os.pipe()
         argv = [sys.executable, "-m", "dp_bringup.publisher_process", "--fd", str(r),
                 "--ready-fd", str(ready_w), "--domain-id", str(int(domain_id)),
-                "--wait-for-subscribers", str(float(wait_for_subscribers_s))]
+                "--wait-for-subscribers", str(float(wait_for_subscribers_s)), "--nice", str(int(nice))]
         try:
             with contextlib.suppress(OSError):     # room for seconds of samples, not 64 KiB
                 fcntl.fcntl(w, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
             env = dict(os.environ)
             if env.get("ROS_AUTOMATIC_DISCOVERY_RANGE") == "OFF":   # OFF works inside one process only
                 env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-            proc = subprocess.Popen(argv, pass_fds=(r, ready_w), stdin=subprocess.DEVNULL, env=env,
-                                    preexec_fn=functools.partial(os.nice, nice) if nice else None)
+            proc = subprocess.Popen(argv, pass_fds=(r, ready_w), stdin=subprocess.DEVNULL, env=env)
         finally:
             os.close(r)
             os.close(ready_w)
@@ -157,10 +155,9 @@ class SamplePublishers:
     def __init__(self, node: Any, js: Any = None, status: Any = None, timing: Any = None,
                  with_timing: bool = True) -> None:
         from sensor_msgs.msg import JointState
-        from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+        from std_msgs.msg import Float64MultiArray, String
 
-        from dp_hardware_bridge.cloudpendulum import TIMING_FIELDS
-        from dp_hardware_bridge.cloudpendulum_node import BRIDGE_TIMING
+        from dp_hardware_bridge.cloudpendulum_node import BRIDGE_TIMING, timing_message
         from dp_msgs_py import qos, topics
 
         def pub(msg_type: Any, topic: str, profile: Any) -> Any:
@@ -175,9 +172,7 @@ class SamplePublishers:
         self.model = pub(String, topics.CONTROLLER_MODEL, qos.LATCHED)
         self.status = status or pub(String, topics.SAFETY_STATUS, qos.RELIABLE)
         self.timing = timing or (pub(Float64MultiArray, BRIDGE_TIMING, qos.RELIABLE) if with_timing else None)
-        self.timing_msg = Float64MultiArray()
-        n = len(TIMING_FIELDS)
-        self.timing_msg.layout.dim = [MultiArrayDimension(label=",".join(TIMING_FIELDS), size=n, stride=n)]
+        self.timing_msg = timing_message()
         self._String = String
         self._JointState = JointState
 
@@ -228,7 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ready-fd", type=int, required=True)
     ap.add_argument("--domain-id", type=int, required=True)
     ap.add_argument("--wait-for-subscribers", type=float, default=2.0)
+    ap.add_argument("--nice", type=int, default=0, help="added to this process's nice value")
     a = ap.parse_args(argv)
+    if a.nice > 0:
+        os.nice(a.nice)                             # before the work: the loop preempts it
     import rclpy
 
     rclpy.init(args=[], domain_id=a.domain_id)

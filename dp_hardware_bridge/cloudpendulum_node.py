@@ -77,6 +77,14 @@ from .cloudpendulum import (
 )
 
 BRIDGE_TIMING = "/bridge/timing"
+
+
+def timing_message() -> Float64MultiArray:
+    """An empty ``/bridge/timing`` message whose layout names the ``TIMING_FIELDS`` columns."""
+    msg = Float64MultiArray()
+    n = len(TIMING_FIELDS)
+    msg.layout.dim = [MultiArrayDimension(label=",".join(TIMING_FIELDS), size=n, stride=n)]
+    return msg
 #: std_msgs/Bool, LATCHED: true while /command is forwarded to the cell.
 TORQUE_LIVE = topics.TORQUE_LIVE
 
@@ -151,9 +159,7 @@ class CloudPendulumBridgeNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0 / self.node_config.status_rate_hz, self._on_status_timer, clock=steady)
         self.create_timer(0.05, self._supervise, clock=steady)
-        self._timing_msg = Float64MultiArray()
-        n = len(TIMING_FIELDS)
-        self._timing_msg.layout.dim = [MultiArrayDimension(label=",".join(TIMING_FIELDS), size=n, stride=n)]
+        self._timing_msg = timing_message()
         c = self.config
         dry = getattr(client, "dry_run_token", None)
         source = ("the fake client (dry run)" if dry and self._token.reveal() == dry
