@@ -19,6 +19,7 @@ zero command (``Status.ERROR``), counted in ``errors``; a supervisor trip gives 
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -99,7 +100,7 @@ class ControlChain:
         dq_hw = np.array(dq_hw, dtype=float).reshape(2)
         tau_m = np.array(tau_measured, dtype=float).reshape(2)
         # the torque over the step just ended: the measured effort (the estimator node's default)
-        tau_est = tau_m if np.all(np.isfinite(tau_m)) else self._last_tau
+        tau_est = tau_m if math.isfinite(tau_m[0]) and math.isfinite(tau_m[1]) else self._last_tau
         q, dq = self.estimator.update(t, q_raw, dq_hw, tau_est)
         self._prepare_due = False
         if getattr(self.estimator, "rejected", False):

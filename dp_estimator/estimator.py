@@ -43,6 +43,7 @@ adds the wrapped difference of consecutive raw angles, so any number of turns is
 from __future__ import annotations
 
 import math
+import warnings
 from collections import deque
 from dataclasses import dataclass, fields, replace
 from functools import cache
@@ -57,16 +58,16 @@ from dp_model import (
     RK4_STABLE_Z_MAX,
     BaseParams,
     BufferedFunction,
+    compile_cache,
     load_params,
     load_shipped,
     multi_step_function,
     stable_rk4_step_s,
-    wrap_angle,
     xdot_function,
 )
 from dp_model.settings import check_settings, setting, setting_of
 
-from .kinematic import KinematicFilter
+from .kinematic import KinematicFilter, filter_step_function
 from .noise import NoiseMonitor, noise_scale
 
 METHODS = ("fused", "kinematic", "kalman", "seed")
@@ -74,6 +75,13 @@ METHODS = ("fused", "kinematic", "kalman", "seed")
 _EKF_IN = ["x", "P", "tau", "h", "z", "qn", "rn", "lag", "p"]
 _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
 _MAX_DELAY = 16      # samples of measurement delay the estimator can re-stamp
+_TWO_PI = 2 * math.pi
+#: EKF steps of up to this many substeps (a sample step up to 8 x 2.59 ms on cell 203) are
+#: compiled, with the kinematic step; longer ones (gaps) run in CasADi's virtual machine.
+COMPILED_SUBSTEPS = 8
+#: Their compiler flags: without -march no FMA contraction, so the C code gives the virtual
+#: machine's results bit for bit (checked on the real closed-loop run, tests/test_estimator.py).
+CODEGEN_FLAGS = ("-O1", "-fPIC", "-shared")
 
 
 @dataclass(frozen=True)
@@ -153,6 +161,9 @@ class EstimatorConfig:
         min_exclusive=True, length=2)
     noise_window: int = setting(800, "samples of the online noise measurement (a running "
                                 "median)", unit="samples", min=20)
+    codegen: bool = setting(True, "the filter steps compiled with the system C compiler (the same "
+                            "results, 3-5x faster in the control loop); false: CasADi's virtual "
+                            "machine")
     # -- timing
     measurement_delay_samples: int = setting(
         0, "a sample's values are those of the sample this many before it: they are filtered at "
@@ -312,6 +323,22 @@ def _ekf_lag_function(substeps: int) -> ca.Function:
                        ["x_post", "P_post", "innov", "nis"])
 
 
+@cache
+def compiled_steps(estimate_lag: bool) -> dict[str, ca.Function]:
+    """Function name -> compiled function: the EKF steps of 1..``COMPILED_SUBSTEPS`` substeps
+    (``estimate_lag``: the lag as a state) and the kinematic step, one library in the compile
+    cache (``dp_model.compile_cache``, built once per machine); {} without a C compiler (warned)."""
+    step = _ekf_lag_function if estimate_lag else _ekf_function
+    fs = [step(n) for n in range(1, COMPILED_SUBSTEPS + 1)] + [filter_step_function()]
+    try:
+        out = compile_cache.compiled_functions(fs, CODEGEN_FLAGS, "estimator", {"with_header": False})
+    except compile_cache.CompileError as e:
+        warnings.warn(f"{e}: the velocity estimator runs in CasADi's virtual machine (slower); "
+                      "install gcc for the compiled path", stacklevel=2)
+        return {}
+    return {f.name(): c for f, c in zip(fs, out, strict=True)}
+
+
 def _load_model(spec: str | BaseParams) -> BaseParams:
     if isinstance(spec, BaseParams):
         return spec
@@ -360,12 +387,15 @@ class VelocityEstimator:
         if self.config.method in ("kalman", "fused"):
             self._use_model(_load_model(params if params is not None else self.config.params))
         self._fns: dict[int, BufferedFunction] = {}
-        self._build_steps()
+        self._views: dict[int, tuple[Any, ...]] = {}
         c = self.config
+        self._compiled = compiled_steps(c.estimate_lag) if c.codegen and c.method != "seed" else {}
+        self._build_steps()
         self._bank = KinematicFilter(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
                                    c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
                                    reset_rad=c.reset_innovation_rad, lag_rate=c.kin_lag_rate,
-                                   sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s)
+                                   sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s,
+                                   step_function=self._compiled.get("kinematic_step"))
         c = self.config
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
         self._noise = NoiseMonitor(c.noise_window)
@@ -482,8 +512,15 @@ class VelocityEstimator:
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
         """Last good (q (2,) rad, dq (2,) rad/s) (copies)."""
         if self.config.method == "fused" and self._t is not None:
-            return self._x[0:2].copy(), fuse(self._x[2:4], self._bank.x[0, :, 1],
-                                             self.config.fuse_speed_rad_s)
+            s0, s1 = self.config.fuse_speed_rad_s
+            xk, vk = self._x, self._bank.x
+            # ``fuse`` per joint on floats (the same arithmetic; array ops cost ~1 us each here)
+            out = []
+            for j in range(2):
+                dk = float(vk[0, j, 1])
+                w = min(max((abs(dk) - s0) / (s1 - s0), 0.0), 1.0)
+                out.append((1.0 - w) * float(xk[2 + j]) + w * dk)
+            return self._x[0:2].copy(), np.array(out)
         return self._x[0:2].copy(), self._x[2:4].copy()
 
     # ------------------------------------------------------------------ update
@@ -494,14 +531,17 @@ class VelocityEstimator:
         self.counters.samples += 1
         t, tau = self._restamp(t, tau)
         if tau is not None:
-            tau_a = np.asarray(tau, dtype=float).reshape(2)
-            if np.all(np.isfinite(tau_a)):
+            tau_a = np.array(tau, dtype=float).reshape(2)
+            if math.isfinite(tau_a[0]) and math.isfinite(tau_a[1]):
                 self._tau = tau_a
-        qr = np.asarray(q_raw, dtype=float).reshape(2)
-        dqh = np.asarray(dq_hw, dtype=float).reshape(2) if dq_hw is not None else np.full(2, np.nan)
-        if (not math.isfinite(t) or not np.all(np.isfinite(qr)) or not np.all(np.isfinite(dqh))
-                or np.any(np.abs(qr) > cfg.max_abs_position_rad)
-                or np.any(np.abs(dqh) > cfg.max_abs_velocity_rad_s)):
+        qr = np.array(q_raw, dtype=float).reshape(2)
+        dqh = np.array(dq_hw, dtype=float).reshape(2) if dq_hw is not None else np.full(2, np.nan)
+        # Checks on floats: numpy reductions on 2-vectors cost microseconds each in the loop.
+        q0, q1, v0, v1 = float(qr[0]), float(qr[1]), float(dqh[0]), float(dqh[1])
+        mp, mv = cfg.max_abs_position_rad, cfg.max_abs_velocity_rad_s
+        if not (math.isfinite(t) and math.isfinite(q0) and math.isfinite(q1) and math.isfinite(v0)
+                and math.isfinite(v1) and abs(q0) <= mp and abs(q1) <= mp and abs(v0) <= mv
+                and abs(v1) <= mv):
             return self._reject()
         if self._t is None:
             self._init(t, qr, qr.copy(), dqh)
@@ -513,7 +553,9 @@ class VelocityEstimator:
             self.rejected = False
             self.status = "repeat"
             return self.estimate
-        q = self._q + wrap_angle(qr - self._q_raw)
+        qp, qrp = self._q, self._q_raw       # wrap_angle's arithmetic on floats
+        q = np.array([float(qp[0]) + ((q0 - float(qrp[0]) + math.pi) % _TWO_PI - math.pi),
+                      float(qp[1]) + ((q1 - float(qrp[1]) + math.pi) % _TWO_PI - math.pi)])
         if dt > cfg.gap_s:
             self.counters.gaps += 1
             self._init(t, qr, q, dqh)
@@ -583,32 +625,30 @@ class VelocityEstimator:
         """
         cfg = self.config
         n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
-        fn = self._ekf_step(n)
-        x_in, P_in, rn = fn.input("x"), fn.input("P"), fn.input("rn")
-        x_out, P_out, innov, nis = (fn.output(n) for n in ("x_post", "P_post", "innov", "nis"))
+        fn, x_in, P_in, tau_in, h_in, z, rn, x_out, P_out, innov, nis = self._ekf_views(n)
         if cfg.estimate_lag:         # the augmented state [q, dq, lag] and its covariance
             x_in[0:NX] = self._x
             x_in[NX] = self._lag
-            Pa = np.zeros((NX + 1, NX + 1))
-            Pa[:NX, :NX] = self._P
-            Pa[NX, NX] = self._lag_var
-            if self._P_cross is not None:
-                Pa[NX, :NX] = Pa[:NX, NX] = self._P_cross
-            P_in[...] = Pa.reshape(-1, order="F")
+            P_in[:NX, :NX] = self._P
+            P_in[NX, NX] = self._lag_var
+            cross = 0.0 if self._P_cross is None else self._P_cross
+            P_in[NX, :NX] = cross
+            P_in[:NX, NX] = cross
         else:
             x_in[...] = self._x
-            P_in[...] = self._P.reshape(-1, order="F")
-        fn.input("tau")[...] = self._tau
-        fn.input("h")[...] = dt / n
-        fn.input("z")[0:2] = q
-        fn.input("z")[2:4] = dqh
+            P_in[...] = self._P
+        tau_in[...] = self._tau
+        h_in[0] = dt / n
+        z[0], z[1], z[2], z[3] = q[0], q[1], dqh[0], dqh[1]
         rn[...] = self._rn
         if cfg.sigma_t_s > 0.0:      # a stamp error of sigma_t_s moves the position by dq * sigma_t_s
             rn[0:2] = np.sqrt(self._rn[0:2] ** 2 + (cfg.sigma_t_s * self._x[2:4]) ** 2)
         fn()
-        if np.any(np.abs(innov[0:2]) > cfg.reset_innovation_rad) or not np.all(np.isfinite(x_out)):
+        lim = cfg.reset_innovation_rad
+        if (abs(innov[0]) > lim or abs(innov[1]) > lim
+                or not all(map(math.isfinite, x_out.tolist()))):
             return self._reinit(q, dqh)
-        if np.any(np.abs(nis[0:2]) > cfg.gate_sigma):
+        if abs(nis[0]) > cfg.gate_sigma or abs(nis[1]) > cfg.gate_sigma:
             self._gated += 1
             self.counters.gated += 1
             if self._gated > cfg.max_gated:
@@ -618,19 +658,35 @@ class VelocityEstimator:
         else:
             self._gated = 0
         if cfg.estimate_lag:
-            Pa = P_out.reshape(NX + 1, NX + 1, order="F")
             self._x[...] = x_out[0:NX]
-            self._P[...] = Pa[:NX, :NX]
+            self._P[...] = P_out[:NX, :NX]
             self._lag = float(x_out[NX])
-            self._lag_var = float(Pa[NX, NX])
-            self._P_cross = Pa[NX, :NX].copy()
+            self._lag_var = float(P_out[NX, NX])
+            self._P_cross = P_out[NX, :NX].copy()
             if not 0.0 <= self._lag <= cfg.max_lag_s:   # kept in range, decoupled there
                 self._lag = min(max(self._lag, 0.0), cfg.max_lag_s)
                 self._P_cross = None
             return False
         self._x[...] = x_out
-        self._P[...] = P_out.reshape(NX, NX, order="F")
+        self._P[...] = P_out
         return False
+
+    def _ekf_views(self, n: int) -> tuple[Any, ...]:
+        """The EKF step of ``n`` substeps and views of its buffers, looked up once per ``n``:
+        (fn, x, P (square, column-major view), tau, h, z, rn in; x, P (square view), innov,
+        nis out)."""
+        v = self._views.get(n)
+        if v is None:
+            fn = self._ekf_step(n)
+            na = fn.input("x").size
+            v = self._views[n] = (
+                fn, fn.input("x"), fn.input("P").reshape((na, na), order="F"), fn.input("tau"),
+                fn.input("h"), fn.input("z"), fn.input("rn"), fn.output("x_post"),
+                fn.output("P_post").reshape((na, na), order="F"), fn.output("innov"),
+                fn.output("nis"))
+            if not (np.shares_memory(v[2], fn.input("P")) and np.shares_memory(v[8], fn.output("P_post"))):
+                raise RuntimeError("EKF covariance views are copies")   # numpy would have copied
+        return v
 
     def _build_steps(self) -> None:
         """Build every substep count a step up to ``gap_s`` can need now, not in the loop."""
@@ -644,7 +700,7 @@ class VelocityEstimator:
         if fn is None:
             cfg = self.config
             f = _ekf_lag_function(n) if cfg.estimate_lag else _ekf_function(n)
-            fn = self._fns[n] = BufferedFunction(f)
+            fn = self._fns[n] = BufferedFunction(self._compiled.get(f.name(), f))
             self._set_constants(fn)
             fn.input("p")[...] = self._p
         return fn

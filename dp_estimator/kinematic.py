@@ -120,7 +120,7 @@ class KinematicBank:
 
 
 @cache
-def _filter_step_function() -> ca.Function:
+def filter_step_function() -> ca.Function:
     """``KinematicBank.step`` of one filter as a CasADi function: (x (8,) [q, dq, ddq, lag] per
     joint, P (32,) each joint's 4x4 row-major, dt, z (4,) [q0, dq_hw0, q1, dq_hw1], s (6,)
     [sigma_jerk**2, sigma_q**2, sigma_t, lag_rate**2, gate, max_lag], sv2 (2,) the hardware
@@ -164,15 +164,17 @@ def _filter_step_function() -> ca.Function:
 
 
 class KinematicFilter(KinematicBank):
-    """One kinematic filter (C = 1) whose step is ``_filter_step_function``: the bank's
+    """One kinematic filter (C = 1) whose step is ``filter_step_function``: the bank's
     attributes (``x`` (1, 2, 4), ``P`` (1, 2, 4, 4), ``gated``, ``resets``, ``sv_scale2``) and
     ``init``, with ``step`` on preallocated buffers.  Settings are scalars."""
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args, step_function: ca.Function | None = None, **kwargs) -> None:
+        """``KinematicBank``'s arguments; ``step_function``: ``filter_step_function()``
+        compiled (default: the CasADi function itself)."""
         super().__init__(*args, **kwargs)
         if self.C != 1:
             raise ValueError(f"KinematicFilter: one filter, got {self.C} settings")
-        self._fn = fn = BufferedFunction(_filter_step_function())
+        self._fn = fn = BufferedFunction(step_function or filter_step_function())
         fn.input("s")[...] = [self.sj2[0], self.sq2[0], self.st[0], self.sl2[0], self.gate, self.max_lag_s]
         self._x_in, self._P_in = fn.input("x"), fn.input("P")
         self._dt, self._z, self._sv2 = fn.input("dt"), fn.input("z"), fn.input("sv2")
@@ -228,4 +230,4 @@ def replay_bank(bank: KinematicBank, t: np.ndarray, q: np.ndarray, dq_hw: np.nda
     return out
 
 
-__all__ = ["KinematicBank", "KinematicFilter", "replay_bank", "INIT_SIGMA_ACC_RAD_S2"]
+__all__ = ["KinematicBank", "KinematicFilter", "filter_step_function", "replay_bank", "INIT_SIGMA_ACC_RAD_S2"]

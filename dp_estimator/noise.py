@@ -9,6 +9,7 @@ positions instead of passing the noise on: docs/decisions/0023-measured-velocity
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -31,6 +32,9 @@ class NoiseMonitor:
     def __init__(self, window: int = 800, every: int = 20, min_steps: int = 100,
                  slow: float = 0.5) -> None:
         self._d2 = [deque(maxlen=int(window)) for _ in range(2)]
+        # the same windows kept sorted: the median is read off, not recomputed (np.median of
+        # 800 values took up to 0.5 ms every ``every`` samples inside the control loop)
+        self._sorted: list[list[float]] = [[], []]
         self._every, self._min, self._slow = int(every), int(min(min_steps, window)), float(slow)
         self.sigma = np.full(2, np.nan)
         # per joint, as floats: this runs in the control loop (numpy on 2-vectors cost ~15 us)
@@ -60,7 +64,7 @@ class NoiseMonitor:
                 norm = math.sqrt(1.0 + (1.0 + r) ** 2 + r * r)
                 for j in range(2):
                     if slow[j] and self._was_slow[j]:
-                        self._d2[j].append(abs((dv[j] - r * self._dv[j]) / norm))
+                        self._push(j, abs((dv[j] - r * self._dv[j]) / norm))
                 self._n += 1
             self._dv = dv
         self._q, self._v, self._h, self._was_slow = q, v, h, slow
@@ -69,8 +73,24 @@ class NoiseMonitor:
         self._n = 0
         for j in range(2):
             if len(self._d2[j]) >= self._min:
-                self.sigma[j] = 1.4826 * float(np.median(self._d2[j]))
+                self.sigma[j] = 1.4826 * _median_sorted(self._sorted[j])
         return True
+
+    def _push(self, j: int, value: float) -> None:
+        if not math.isfinite(value):
+            return                                          # never a noise figure
+        win, srt = self._d2[j], self._sorted[j]
+        if len(win) == win.maxlen:
+            del srt[bisect.bisect_left(srt, win[0])]       # the value the deque drops now
+        win.append(value)
+        bisect.insort(srt, value)
+
+
+def _median_sorted(values: list[float]) -> float:
+    """The median of sorted ``values`` as ``np.median`` computes it (mean of the middle two)."""
+    n = len(values)
+    m = n // 2
+    return values[m] if n % 2 else (values[m - 1] + values[m]) / 2.0
 
 
 def noise_scale(sigma: np.ndarray, ref: Sequence[float]) -> np.ndarray:

@@ -387,10 +387,15 @@ class CloudPendulumSession:
     def clip(self, tau: Any) -> tuple[np.ndarray, bool]:
         """Torque (2,) N m within +-torque_limit_nm (non-finite -> 0); and whether it changed."""
         t = np.asarray(tau, dtype=float).reshape(2)
-        t = np.where(np.isfinite(t), t, 0.0)
         lim = self.config.torque_limit_nm
-        out = np.clip(t, -lim, lim)
-        return out, bool(np.any(out != t)) or not bool(np.all(np.isfinite(tau)))
+        out, changed = [], False
+        for v in (float(t[0]), float(t[1])):     # floats: numpy on 2-vectors costs us here
+            if not math.isfinite(v):
+                v, changed = 0.0, True
+            c = min(max(v, -lim), lim)
+            changed = changed or c != v
+            out.append(c)
+        return np.array(out), changed
 
     def send(self, tau: Any) -> tuple[np.ndarray, float]:
         """Clip and send; returns (the torque sent (2,), call duration s)."""
@@ -439,7 +444,7 @@ class CloudPendulumSession:
 
 def _pair(values: Any, what: str) -> np.ndarray:
     a = np.asarray(values, dtype=float).reshape(-1)
-    if a.shape != (2,) or not np.all(np.isfinite(a)):
+    if a.shape != (2,) or not (math.isfinite(a[0]) and math.isfinite(a[1])):
         raise ValueError(f"{what}: expected 2 finite values, got {values!r}")
     return a
 

@@ -146,15 +146,18 @@ class SafetySupervisor:
         if m.start is None:
             m.start = t if now is None else now
         q_a = np.asarray(q if q is not None else [math.nan] * 2, dtype=float).reshape(2)
-        dq_a = np.asarray(dq if dq is not None else [math.nan] * 2, dtype=float).reshape(2)
-        if not (math.isfinite(t) and np.all(np.isfinite(q_a)) and np.all(np.isfinite(dq_a))):
+        dq_a = np.array(dq if dq is not None else [math.nan] * 2, dtype=float).reshape(2)
+        # float checks: numpy reductions on 2-vectors cost microseconds each in the loop
+        v0, v1 = float(dq_a[0]), float(dq_a[1])
+        if not (math.isfinite(t) and math.isfinite(q_a[0]) and math.isfinite(q_a[1])
+                and math.isfinite(v0) and math.isfinite(v1)):
             m.state_nan = True
             self.counters["nan_state"] += 1
             return False
         m.state_nan = False
         m.state_t = t
         m.dq = dq_a
-        vmax = float(np.max(np.abs(dq_a)))
+        vmax = max(abs(v0), abs(v1))
         self.max_abs_velocity = max(self.max_abs_velocity, vmax)
         if vmax > self.config.trip_velocity_rad_s and not self.tripped:
             self.tripped = True
@@ -182,7 +185,7 @@ class SafetySupervisor:
             return self._zero(LIMITED, "stale_state")
         if not math.isfinite(t_stamp) or now - t_stamp > cfg.max_age_s or m.state_t - t_stamp > cfg.max_age_s:
             return self._zero(LIMITED, "stale_command")
-        if not np.all(np.isfinite(tau_a)):
+        if not (math.isfinite(tau_a[0]) and math.isfinite(tau_a[1])):
             return self._zero(LIMITED, "nan_command")
         out = tau_a.copy()
         reasons: list[str] = []
@@ -198,7 +201,7 @@ class SafetySupervisor:
         if abs(out[a]) > lim:
             out[a] = math.copysign(lim, out[a])
             reasons.append("clipped")
-        if float(np.max(np.abs(m.dq))) > cfg.soft_velocity_rad_s:
+        if max(abs(float(m.dq[0])), abs(float(m.dq[1]))) > cfg.soft_velocity_rad_s:
             out = zero.copy()
             if cfg.brake:
                 bmax = min(cfg.brake_max_nm, lim)

@@ -58,6 +58,7 @@ from .interface import ControllerBase, Diagnostics, Mode, RunRecord, Status
 from .rti import RtiController
 
 SWING_UP, HOLD, BRAKE = Mode.SWING_UP, Mode.HOLD, Mode.BRAKE
+_TWO_PI = 2 * math.pi
 
 
 @dataclass(frozen=True)
@@ -198,11 +199,16 @@ class RecoveringController(ControllerBase):
             self.swing_ups += 1
         self._qp_fail_run = 0
 
+    # The mode checks run in every feedback: on floats, as numpy reductions on 2-vectors cost
+    # microseconds each there (the same arithmetic as wrap_angle).
     def _hanging(self, x: np.ndarray) -> bool:
-        return bool(np.all(np.abs(wrap_angle(x[:2])) < self.config.settle_pos_rad))
+        tol = self.config.settle_pos_rad
+        return (abs((float(x[0]) + math.pi) % _TWO_PI - math.pi) < tol
+                and abs((float(x[1]) + math.pi) % _TWO_PI - math.pi) < tol)
 
     def _at_rest(self, x: np.ndarray) -> bool:
-        return self._hanging(x) and bool(np.all(np.abs(x[2:]) < self.config.settle_vel_rad_s))
+        tol = self.config.settle_vel_rad_s
+        return self._hanging(x) and abs(float(x[2])) < tol and abs(float(x[3])) < tol
 
     def reference_state(self, t: float) -> np.ndarray:
         """Reference state (4,) at the RTI's reference time ``t - t0`` (interpolated)."""
@@ -217,7 +223,7 @@ class RecoveringController(ControllerBase):
             self._enter(t, start, "start")
             return
         if self.mode in (SWING_UP, HOLD):
-            vmax = float(np.max(np.abs(x[2:])))
+            vmax = max(abs(float(x[2])), abs(float(x[3])))
             if vmax > c.velocity_guard_rad_s:
                 self._enter(t, BRAKE, f"velocity guard |dq| = {vmax:.1f} rad/s")
                 return
@@ -228,12 +234,14 @@ class RecoveringController(ControllerBase):
             if self.rti.t0 is not None and self.rti.reference_index(t) >= self.hold_start:
                 self._enter(t, HOLD, "reference reached the upright hold")
             else:
-                r = self.reference_state(t)
-                ep = np.abs(wrap_angle(x[:2] - r[:2]))
-                ev = np.abs(x[2:] - r[2:])
-                if ep.max() > c.track_pos_tol_rad or ev.max() > c.track_vel_tol_rad_s:
-                    self._enter(t, BRAKE, f"tracking lost: position error {ep.max():.2f} rad, "
-                                          f"velocity error {ev.max():.1f} rad/s")
+                r = self.reference_state(t).tolist()
+                xs = x.tolist()
+                ep = max(abs((xs[0] - r[0] + math.pi) % _TWO_PI - math.pi),
+                         abs((xs[1] - r[1] + math.pi) % _TWO_PI - math.pi))
+                ev = max(abs(xs[2] - r[2]), abs(xs[3] - r[3]))
+                if ep > c.track_pos_tol_rad or ev > c.track_vel_tol_rad_s:
+                    self._enter(t, BRAKE, f"tracking lost: position error {ep:.2f} rad, "
+                                          f"velocity error {ev:.1f} rad/s")
                     return
         if self.mode == HOLD:
             e1 = abs(float(wrap_angle(x[0] - math.pi)))

@@ -242,6 +242,39 @@ def test_every_step_up_to_the_gap_is_built_before_the_first_sample():
     assert set(e._fns) == built
 
 
+@pytest.mark.parametrize("estimate_lag", [True, False])
+def test_compiled_steps_give_the_virtual_machines_estimates_bit_for_bit(estimate_lag):
+    """``codegen`` (the default) runs the EKF steps of up to COMPILED_SUBSTEPS substeps and the
+    kinematic step as C; longer steps stay in CasADi's virtual machine.  On a jittered record
+    with gaps of several substeps, gated positions and a reset, every estimate and the lag
+    equal the virtual machine's exactly (the control loop's results must not depend on it)."""
+    from dp_estimator.estimator import COMPILED_SUBSTEPS, compiled_steps
+
+    if not compiled_steps(estimate_lag):
+        pytest.skip("no C compiler: nothing compiled to compare")
+    ests = [VelocityEstimator(EstimatorConfig(codegen=c, estimate_lag=estimate_lag))
+            for c in (True, False)]
+    assert ests[0]._fns[1].fn.class_name() == "External" and not ests[1]._fns[1].fn.class_name() == "External"
+    assert not ests[0]._fns[COMPILED_SUBSTEPS + 1].fn.class_name() == "External"
+    rng = np.random.default_rng(3)
+    n = 3000
+    dt = 0.0025 + 0.0004 * rng.standard_normal(n)
+    dt[[500, 1500]] = [0.012, 0.03]                       # 5 and 12 substeps: compiled, then not
+    t = np.cumsum(dt)
+    q = np.c_[2 * np.sin(3 * t), np.cos(5 * t)] + 1e-3 * rng.standard_normal((n, 2))
+    dq = np.c_[6 * np.cos(3 * t), -5 * np.sin(5 * t)] + 0.1 * rng.standard_normal((n, 2))
+    q[1000, 0] += 0.05                                    # gated
+    q[2000, 1] += 1.0                                     # reset
+    tau = 0.05 * np.sin(7 * t)
+    for k in range(n):
+        outs = [e.update(t[k], q[k], dq[k], [tau[k], 0.0]) for e in ests]
+        for a, b in zip(outs[0], outs[1], strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert ests[0].lag_s == ests[1].lag_s and ests[0].status == ests[1].status, k
+    assert ests[0].counters.as_dict() == ests[1].counters.as_dict()
+    assert ests[0].counters.gated >= 1 and ests[0].counters.resets >= 1
+
+
 def test_kinematic_ignores_the_torque():
     """The default filter does not use the torque: a torque timing error cannot move it."""
     outs = []

@@ -31,6 +31,24 @@ def test_monitor_measures_white_noise_on_uneven_steps(sigma):
 
 
 @pytest.mark.unit
+def test_monitor_median_equals_numpys_over_the_running_window():
+    """The monitor keeps its window sorted instead of calling np.median in the loop: the same
+    sigma as np.median over the last ``window`` values, at every update, while the window
+    fills and after it starts dropping values."""
+    t, q, _, dq_hw = _slow_record(n=3000, sigma=(0.1, 0.2), seed=5)
+    m = NoiseMonitor(window=301, every=7, min_steps=10)
+    m.restart(q[0], dq_hw[0])
+    updates = 0
+    for k in range(1, t.size):
+        if m.add(t[k] - t[k - 1], q[k], dq_hw[k]):
+            for j in range(2):
+                if len(m._d2[j]) >= 10:
+                    assert m.sigma[j] == 1.4826 * float(np.median(m._d2[j])), (k, j)
+                    updates += 1
+    assert updates > 500 and len(m._d2[0]) == 301
+
+
+@pytest.mark.unit
 def test_monitor_ignores_fast_motion_and_waits_for_enough_samples():
     """A noise-free swing at up to 20 rad/s (jerks of 1e4 rad/s^3) is not noise: its steps are
     not counted, so nothing is measured; slow noise-free motion measures ~0."""

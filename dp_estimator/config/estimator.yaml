@@ -32,6 +32,7 @@ estimator:
     adapt_dq_hw_noise: true    # measure the hardware velocity's white noise online and widen its measurement SD where it exceeds dq_hw_noise_ref_rad_s
     dq_hw_noise_ref_rad_s: [0.05, 0.34]    # hardware-velocity noise the SDs above were chosen at (shoulder, elbow): a measured noise k times larger widens the SDs k times [rad/s]; range (0, inf]; length 2
     noise_window: 800    # samples of the online noise measurement (a running median) [samples]; range [20, inf]
+    codegen: true    # the filter steps compiled with the system C compiler (the same results, 3-5x faster in the control loop); false: CasADi's virtual machine
     measurement_delay_samples: 0    # a sample's values are those of the sample this many before it: they are filtered at that sample's stamp (set by the controller's startup identification; decision 0028) [samples]; range [0, 16]; changeable at run time
     gap_s: 0.05    # longer steps re-initialise the velocity from the hardware [s]; range (0, inf]
     max_abs_position_rad: 10000.0    # |q_raw| above this: sample rejected [rad]; range (0, inf]; changeable at run time
