@@ -19,7 +19,8 @@ it is older than ``command_timeout_periods`` control periods relative to the cur
 
 The loop runs in its own thread (network requests never block the executor, executor callbacks
 never delay a request), at ``realtime_priority`` (SCHED_FIFO if permitted, else nice -10, else
-normal, logged; as ros2_control's controller manager does): see ``cloudpendulum.BridgeLoop``.
+normal, logged; as ros2_control's controller manager does), with a ``timer_slack_s`` timer slack
+(its sleeps end on time; no privilege needed): see ``cloudpendulum.BridgeLoop``.
 Before booking, the node waits up to ``wait_for_graph_s`` until every topic of
 ``require_subscribers`` has a subscriber and every one of ``require_publishers`` a publisher (so
 a slow controller start does not eat the booking).  The run ends (``done``, so ``run_nodes``
@@ -58,7 +59,7 @@ from dp_msgs_py.conversions import (
     json_default,
     time_to_ns,
 )
-from dp_msgs_py.runtime import declare_dataclass, run_nodes, set_thread_priority
+from dp_msgs_py.runtime import declare_dataclass, run_nodes, set_thread_priority, set_timer_slack
 
 from .cloudpendulum import (
     NODE_NAME,
@@ -106,6 +107,10 @@ class BridgeNodeConfig:
                                         unit="s", min=0.0)
     realtime_priority: int = setting(50, "SCHED_FIFO priority of the loop and executor threads; "
                                      "0 = normal", min=0, max=99)
+    timer_slack_s: float = setting(1e-6, "the loop thread's timer slack (prctl, no privilege): "
+                                   "how late its sleeps and timed waits may end; the kernel's "
+                                   "default 50 us made each 70 us late (decision 0043); 0 = "
+                                   "the default", unit="s", min=0.0, max=0.001)
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -252,6 +257,8 @@ class CloudPendulumBridgeNode(Node):
         if self.node_config.realtime_priority > 0:
             self._log("info" if self.priority.startswith("SCHED_FIFO") else "warning",
                       f"loop thread: {self.priority}")
+        if self.node_config.timer_slack_s > 0:
+            self._log("info", f"loop thread: {set_timer_slack(self.node_config.timer_slack_s)}")
         self.loop.run()
 
     def _on_live(self, r: Reading) -> None:

@@ -9,6 +9,8 @@ a finite timeout (rclpy 7.1.6's EventsExecutor hangs otherwise), clean shutdown 
 SIGTERM and ExternalShutdownException, with each node's ``on_shutdown()`` called while the
 context is still valid (so a torque-owning node can publish zero first).
 
+``set_timer_slack`` shortens the calling thread's timer slack (no privilege needed): its sleeps
+end within about 10 us of their deadline instead of about 70 us.
 ``set_thread_priority`` gives the calling thread a real-time scheduling priority (the
 CloudPendulum bridge's loop thread; on a machine shared with CPU-heavy work a normal-priority
 200-400 Hz Python loop waits milliseconds for a core), ``restore_thread_priority`` undoes it.
@@ -26,6 +28,7 @@ import gc
 import math
 import os
 import signal
+import sys
 import typing
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
@@ -222,6 +225,46 @@ def set_thread_priority(priority: int, nice: int = -10) -> tuple[str, Any]:
         return f"nice {nice} (SCHED_FIFO not permitted: {why})", prev
     except OSError as e:
         return f"normal priority (SCHED_FIFO and nice {nice} not permitted: {why}; {e.strerror})", prev
+
+
+#: prctl options (linux/prctl.h).
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
+
+
+def set_timer_slack(slack_s: float) -> str:
+    """Set the calling thread's timer slack to ``slack_s`` > 0 s (Linux ``prctl``
+    PR_SET_TIMERSLACK; a thread may set its own without privilege); never raises.
+
+    The kernel lets a normal thread's timed waits end up to its slack (default 50 us) late, to
+    batch wake-ups: a 0.2-ms ``time.sleep`` then takes about 0.27 ms.  SCHED_FIFO threads have
+    no slack.  Returns what was done, for the log.
+    """
+    if slack_s <= 0 or not sys.platform.startswith("linux"):
+        return "timer slack unchanged"
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        ns = max(1, int(round(slack_s * 1e9)))
+        if libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) != 0:
+            return f"timer slack unchanged ({os.strerror(ctypes.get_errno())})"
+        got = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        return f"timer slack {got} ns"
+    except (OSError, AttributeError) as e:
+        return f"timer slack unchanged ({e})"
+
+
+def timer_slack_ns() -> int | None:
+    """The calling thread's timer slack in ns (None where it cannot be read)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        v = int(ctypes.CDLL(None, use_errno=True).prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0))
+    except (OSError, AttributeError):
+        return None
+    return v if v >= 0 else None
 
 
 def restore_thread_priority(prev: Any) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import gc
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -227,3 +228,41 @@ def test_identification_workers_drop_the_real_time_priority_they_inherit():
     assert out["self"][0] == os.SCHED_FIFO
     assert out["process"][0] == os.SCHED_OTHER and out["process"][1] >= 0
     assert out["thread"][0] == os.SCHED_OTHER and out["thread"][1] >= 0
+
+
+@pytest.mark.unit
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl timer slack is Linux's")
+def test_timer_slack_is_per_thread_and_needs_no_privilege():
+    """``set_timer_slack`` sets the calling thread's slack only (read back with prctl), and an
+    unprivileged user (uid nobody, no capabilities) may do it: it is not a privilege."""
+    import shutil
+    import subprocess
+    import threading
+
+    from dp_msgs_py.runtime import set_timer_slack, timer_slack_ns
+
+    before = timer_slack_ns()
+    seen: dict[str, object] = {}
+
+    def worker() -> None:
+        seen["what"] = set_timer_slack(2e-6)
+        seen["slack"] = timer_slack_ns()
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == {"what": "timer slack 2000 ns", "slack": 2000}
+    assert timer_slack_ns() == before                  # this thread's own slack is untouched
+    assert set_timer_slack(0.0) == "timer slack unchanged"
+    setpriv = shutil.which("setpriv")
+    if os.geteuid() != 0 or setpriv is None:
+        pytest.skip("the unprivileged check needs root and setpriv to drop to uid nobody")
+    code = ("from dp_msgs_py.runtime import set_timer_slack, timer_slack_ns; import os; "
+            "print(os.geteuid(), set_timer_slack(1e-6), timer_slack_ns())")
+    out = subprocess.run([setpriv, "--reuid=65534", "--regid=65534", "--clear-groups",
+                          "--inh-caps=-all", "--bounding-set=-all", sys.executable, "-c", code],
+                         capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["65534", "timer", "slack", "1000", "ns", "1000"], out.stdout
+
