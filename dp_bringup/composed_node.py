@@ -225,50 +225,53 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
     # -------------------------------------------------------- publishing (inline or thread)
 
     def _publish_now(self) -> None:
+        self._guarded(self._drain)
+
+    def _send_now(self) -> None:
+        """``process``: this iteration's records into the publisher's pipe (never blocks)."""
+        self._guarded(self._send)
+
+    def _guarded(self, publish: Any) -> None:
         try:
-            self._drain()
+            publish()
         except Exception as e:  # noqa: BLE001 - monitoring must never touch the loop
             self._publish_errors += 1
             if self._publish_errors in (1, 10, 100) or self._publish_errors % 1000 == 0:
                 self._log("warning", f"publishing failed ({self._publish_errors} times): "
                                      f"{type(e).__name__}: {e}")
 
-    def _send_now(self) -> None:
-        """``process``: this iteration's records into the publisher's pipe (never blocks)."""
+    def _live_if_pending(self) -> None:
+        if self._live_pending:
+            self._live_pending = False
+            super()._on_live(None)                  # /hardware/torque_live true, from here
+
+    def _send(self) -> None:
+        self._live_if_pending()
+        recs, rows = self.chain.records, self._timing_rows
+        samples = [recs.popleft() for _ in range(len(recs))]
+        timing = [rows.popleft() for _ in range(len(rows))]
+        if not samples and not timing:
+            return
+        if samples:
+            self._last_stamp_ns = samples[-1].stamp_ns
+        pp = self._pubproc
+        enc = [encode(x) for x in samples]
         try:
-            if self._live_pending:
-                self._live_pending = False
-                super()._on_live(None)              # /hardware/torque_live true, from here
-            recs, rows = self.chain.records, self._timing_rows
-            samples = [recs.popleft() for _ in range(len(recs))]
-            timing = [rows.popleft() for _ in range(len(rows))]
-            if not samples and not timing:
+            if pp.send(frame(enc, timing)):
                 return
-            if samples:
-                self._last_stamp_ns = samples[-1].stamp_ns
-            pp = self._pubproc
-            enc = [encode(x) for x in samples]
-            try:
-                if pp.send(frame(enc, timing)):
-                    return
-                for e in enc:                        # too large for one write: one by one
-                    if not pp.send(frame([e], [])):
-                        self._pubs.sample(e)         # a long adaptation record: inline
-                for row in timing:
-                    pp.send(frame([], [row]))
-            except BrokenPipeError:                  # the child is gone: publish inline from now on
-                self._pubproc = None
-                self._log("warning", f"publisher process ended (exit code {pp.proc.poll()}); "
-                                     "publishing inline")
-                for e in enc:
-                    self._pubs.sample(e)
-                for row in timing:
-                    self._pubs.timing_row(row)
-        except Exception as e:  # noqa: BLE001 - monitoring must never touch the loop
-            self._publish_errors += 1
-            if self._publish_errors in (1, 10, 100) or self._publish_errors % 1000 == 0:
-                self._log("warning", f"publishing failed ({self._publish_errors} times): "
-                                     f"{type(e).__name__}: {e}")
+            for e in enc:                            # too large for one write: one by one
+                if not pp.send(frame([e], [])):
+                    self._pubs.sample(e)             # a long adaptation record: inline
+            for row in timing:
+                pp.send(frame([], [row]))
+        except BrokenPipeError:                      # the child is gone: publish inline from now on
+            self._pubproc = None
+            self._log("warning", f"publisher process ended (exit code {pp.proc.poll()}); "
+                                 "publishing inline")
+            for e in enc:
+                self._pubs.sample(e)
+            for row in timing:
+                self._pubs.timing_row(row)
 
     def _monitor(self) -> None:
         while not self._monitor_stop.is_set():
@@ -277,9 +280,7 @@ class ComposedBridgeNode(CloudPendulumBridgeNode):
             self._publish_now()
 
     def _drain(self) -> None:
-        if self._live_pending:
-            self._live_pending = False
-            super()._on_live(None)                  # /hardware/torque_live true
+        self._live_if_pending()
         recs = self.chain.records
         while recs:
             try:

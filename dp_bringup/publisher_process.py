@@ -30,6 +30,16 @@ import sys
 import time
 from typing import Any
 
+from dp_msgs_py import (
+    arrays_to_joint_state,
+    command_to_joint_state,
+    diagnostics_to_msg,
+    json_msg,
+    ns_to_time,
+    qos,
+    topics,
+)
+
 from .control_chain import Sample, diagnostics_values
 
 #: A pipe write of at most this many bytes is atomic (POSIX PIPE_BUF; 4096 on Linux).
@@ -158,7 +168,6 @@ class SamplePublishers:
         from std_msgs.msg import Float64MultiArray, String
 
         from dp_hardware_bridge.cloudpendulum_node import BRIDGE_TIMING, timing_message
-        from dp_msgs_py import qos, topics
 
         def pub(msg_type: Any, topic: str, profile: Any) -> Any:
             return node.create_publisher(msg_type, topic, profile)
@@ -179,15 +188,6 @@ class SamplePublishers:
     def sample(self, e: tuple[Any, ...]) -> None:
         """Publish one ``encode``-d sample: ``/joint_states`` always; ``/state``, the commands and
         the diagnostics unless the estimator rejected it; mode, model and status on change."""
-        from dp_msgs_py import (
-            arrays_to_joint_state,
-            command_to_joint_state,
-            diagnostics_to_msg,
-            json_msg,
-            ns_to_time,
-            topics,
-        )
-
         stamp_ns, q_raw, dq_hw, tau_m, q, dq, u, tau, values, trans, adaptation, model, status = e
         stamp = ns_to_time(stamp_ns)
         js = self._JointState()

@@ -63,6 +63,7 @@ from dp_model import (
     load_shipped,
     multi_step_function,
     stable_rk4_step_s,
+    wrap_float,
     xdot_function,
 )
 from dp_model.settings import check_settings, setting, setting_of
@@ -75,7 +76,6 @@ METHODS = ("fused", "kinematic", "kalman", "seed")
 _EKF_IN = ["x", "P", "tau", "h", "z", "qn", "rn", "lag", "p"]
 _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
 _MAX_DELAY = 16      # samples of measurement delay the estimator can re-stamp
-_TWO_PI = 2 * math.pi
 #: EKF steps of up to this many substeps (a sample step up to 8 x 2.59 ms on cell 203) are
 #: compiled, with the kinematic step; longer ones (gaps) run in CasADi's virtual machine.
 COMPILED_SUBSTEPS = 8
@@ -396,7 +396,6 @@ class VelocityEstimator:
                                    reset_rad=c.reset_innovation_rad, lag_rate=c.kin_lag_rate,
                                    sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s,
                                    step_function=self._compiled.get("kinematic_step"))
-        c = self.config
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
         self._noise = NoiseMonitor(c.noise_window)
         self._gated = 0
@@ -553,9 +552,9 @@ class VelocityEstimator:
             self.rejected = False
             self.status = "repeat"
             return self.estimate
-        qp, qrp = self._q, self._q_raw       # wrap_angle's arithmetic on floats
-        q = np.array([float(qp[0]) + ((q0 - float(qrp[0]) + math.pi) % _TWO_PI - math.pi),
-                      float(qp[1]) + ((q1 - float(qrp[1]) + math.pi) % _TWO_PI - math.pi)])
+        qp, qrp = self._q, self._q_raw
+        q = np.array([float(qp[0]) + wrap_float(q0 - float(qrp[0])),
+                      float(qp[1]) + wrap_float(q1 - float(qrp[1]))])
         if dt > cfg.gap_s:
             self.counters.gaps += 1
             self._init(t, qr, q, dqh)

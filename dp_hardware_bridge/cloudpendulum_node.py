@@ -78,6 +78,8 @@ from .cloudpendulum import (
 )
 
 BRIDGE_TIMING = "/bridge/timing"
+#: std_msgs/Bool, LATCHED: true while /command is forwarded to the cell.
+TORQUE_LIVE = topics.TORQUE_LIVE
 
 
 def timing_message() -> Float64MultiArray:
@@ -86,8 +88,6 @@ def timing_message() -> Float64MultiArray:
     n = len(TIMING_FIELDS)
     msg.layout.dim = [MultiArrayDimension(label=",".join(TIMING_FIELDS), size=n, stride=n)]
     return msg
-#: std_msgs/Bool, LATCHED: true while /command is forwarded to the cell.
-TORQUE_LIVE = topics.TORQUE_LIVE
 
 
 @dataclass(frozen=True)

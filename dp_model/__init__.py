@@ -35,7 +35,7 @@ from .params import (
     shipped_params_path,
     validate_values,
 )
-from .robots import ROBOTS, Robot, passive_joint, torque_bounds, wrap_angle
+from .robots import ROBOTS, Robot, passive_joint, torque_bounds, wrap_angle, wrap_float
 
 __all__ = [
     "NP", "NU", "NX", "RK4_STABILITY_LIMIT", "RK4_STABLE_Z", "RK4_STABLE_Z_MAX", "BufferedFunction",
@@ -44,5 +44,5 @@ __all__ = [
     "rk4_expr", "rk4_function", "rk4_step", "rollout", "xdot", "xdot_expr", "xdot_function",
     "EPS_RAD_S", "PARAM_NAMES", "PARAM_UNITS", "V0_RAD_S", "BaseParams", "ParamsError",
     "load_params", "load_shipped", "save_params", "shipped_params_path", "validate_values",
-    "ROBOTS", "Robot", "passive_joint", "torque_bounds", "wrap_angle",
+    "ROBOTS", "Robot", "passive_joint", "torque_bounds", "wrap_angle", "wrap_float",
 ]

@@ -9,6 +9,7 @@ import casadi as ca
 import numpy as np
 
 _CASADI_TYPES = (ca.SX, ca.MX, ca.DM)
+_TWO_PI = 2 * math.pi
 
 
 def wrap_angle(a: Any) -> Any:
@@ -29,4 +30,10 @@ def wrap_angle(a: Any) -> Any:
     return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
 
 
-__all__ = ["wrap_angle"]
+def wrap_float(a: float) -> float:
+    """``wrap_angle`` of one Python float, as a float: the same bits (Python's float ``%`` is
+    NumPy's ``remainder``), without NumPy's per-call cost in the control loop."""
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+__all__ = ["wrap_angle", "wrap_float"]

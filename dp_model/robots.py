@@ -7,7 +7,7 @@ from typing import Literal
 
 import numpy as np
 
-from .angles import wrap_angle  # noqa: F401 - re-exported (dp_model.wrap_angle)
+from .angles import wrap_angle, wrap_float  # noqa: F401 - re-exported (dp_model.wrap_angle)
 
 RobotName = Literal["acrobot", "pendubot"]
 Mode = Literal["compliant", "assisted"]

@@ -49,7 +49,13 @@ from typing import Any
 
 import numpy as np
 
-from dp_model.robots import MAIN_TORQUE_LIMIT_NM, PLATFORM_TORQUE_LIMIT_NM, get_robot, wrap_angle
+from dp_model.robots import (
+    MAIN_TORQUE_LIMIT_NM,
+    PLATFORM_TORQUE_LIMIT_NM,
+    get_robot,
+    wrap_angle,
+    wrap_float,
+)
 from dp_model.settings import check_settings, from_mapping, setting
 from dp_reference.rescale import reference_at
 
@@ -58,7 +64,6 @@ from .interface import ControllerBase, Diagnostics, Mode, RunRecord, Status
 from .rti import RtiController
 
 SWING_UP, HOLD, BRAKE = Mode.SWING_UP, Mode.HOLD, Mode.BRAKE
-_TWO_PI = 2 * math.pi
 
 
 @dataclass(frozen=True)
@@ -200,11 +205,10 @@ class RecoveringController(ControllerBase):
         self._qp_fail_run = 0
 
     # The mode checks run in every feedback: on floats, as numpy reductions on 2-vectors cost
-    # microseconds each there (the same arithmetic as wrap_angle).
+    # microseconds each there.
     def _hanging(self, x: np.ndarray) -> bool:
         tol = self.config.settle_pos_rad
-        return (abs((float(x[0]) + math.pi) % _TWO_PI - math.pi) < tol
-                and abs((float(x[1]) + math.pi) % _TWO_PI - math.pi) < tol)
+        return abs(wrap_float(float(x[0]))) < tol and abs(wrap_float(float(x[1]))) < tol
 
     def _at_rest(self, x: np.ndarray) -> bool:
         tol = self.config.settle_vel_rad_s
@@ -236,8 +240,7 @@ class RecoveringController(ControllerBase):
             else:
                 r = self.reference_state(t).tolist()
                 xs = x.tolist()
-                ep = max(abs((xs[0] - r[0] + math.pi) % _TWO_PI - math.pi),
-                         abs((xs[1] - r[1] + math.pi) % _TWO_PI - math.pi))
+                ep = max(abs(wrap_float(xs[0] - r[0])), abs(wrap_float(xs[1] - r[1])))
                 ev = max(abs(xs[2] - r[2]), abs(xs[3] - r[3]))
                 if ep > c.track_pos_tol_rad or ev > c.track_vel_tol_rad_s:
                     self._enter(t, BRAKE, f"tracking lost: position error {ep:.2f} rad, "

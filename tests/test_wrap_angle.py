@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from dp_model import wrap_angle
+from dp_model import wrap_angle, wrap_float
 
 pytestmark = pytest.mark.unit
 
@@ -68,3 +68,11 @@ def test_casadi_types_and_derivative():
     assert np.allclose([float(d(v)) for v in GRID], 1.0)          # smooth for the NLPs
     vec = ca.SX.sym("v", 3)
     assert wrap_angle(vec).shape == (3, 1)
+
+
+def test_float_wrap_gives_the_numpy_wraps_bits():
+    """``wrap_float`` (the control loop's scalar wrap) equals ``wrap_angle`` bit for bit on the
+    whole grid, the +-pi boundaries and their neighbours included."""
+    for a in GRID:
+        w = wrap_float(float(a))
+        assert type(w) is float and w == float(wrap_angle(a)), a
