@@ -26,7 +26,10 @@ instant and replayed x pendubot and acrobot, 40 runs each, priority 0: 640 runs 
 each, 4-5 hours): run it on a quiet machine.  A quick check:
 ``.venv/bin/python benchmarks/realtime_path.py --runs 2 --duration 10 --robots pendubot
 --rates 400 --burners 0 --call-times instant``.  ``--realtime-priority 0 50`` adds runs with
-the privilege (SCHED_FIFO 50 where permitted).  ``--json FILE`` writes every run's figures.
+the privilege (SCHED_FIFO 50 where permitted).  ``--json FILE`` writes every run's figures;
+``--keep DIR`` keeps each run's folder (bag, report) to look into a failed run;
+``--hardware-args ...`` (last) passes the rest to every ``dp-bringup hardware``, e.g.
+``--no-startup`` to tell the startup identification's part in a result (decision 0044).
 """
 
 from __future__ import annotations
@@ -116,7 +119,7 @@ def one_run(cfg: dict[str, Any], args: argparse.Namespace, k: int) -> dict[str, 
                 "--realtime-priority", str(cfg["priority"]),
                 "--composed" if cfg["layout"] == "composed" else "--separate-processes",
                 "--fake-call-times", cfg["call_times"], "--run-dir", str(run_dir),
-                "--domain-id", str(domain), "--no-plot"]
+                "--domain-id", str(domain), "--no-plot", *args.hardware_args]
         t0 = time.monotonic()
         proc = subprocess.run(argv, env=env, capture_output=True, text=True,
                               timeout=args.duration + 180)
@@ -181,6 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hold", type=float, default=2.0, help="upright this long = a swing-up, s")
     p.add_argument("--json", default="", help="write every run's figures here")
     p.add_argument("--keep", default="", help="keep each run's folder (bag, report) under this folder")
+    p.add_argument("--hardware-args", nargs=argparse.REMAINDER, default=[],
+                   help="the rest of the line is passed to dp-bringup hardware (e.g. --no-startup)")
     a = p.parse_args(argv)
     # SIGTERM (or SIGINT, which a background job ignores) ends the burners and the run in progress
     signal.signal(signal.SIGTERM, signal.default_int_handler)

@@ -31,6 +31,8 @@ from dp_model.dynamics import BufferedFunction, multi_step_function, params_vect
 
 #: effort of sample k = response to the command answering sample k - 2 (no measurement delay)
 NOMINAL_SHIFT = 2
+#: a sample step up to this many median steps counts as regular in ``estimate_transport``
+REGULAR_STEP = 1.5
 #: torque time constants tried, s (0 = no lag)
 LAG_GRID_S: tuple[float, ...] = tuple(0.0025 * i for i in range(13))
 
@@ -68,12 +70,15 @@ class Transport:
 
 
 def estimate_transport(u: np.ndarray, effort: np.ndarray, period_s: float, max_delay: int = 10,
-                       lags_s: Sequence[float] = LAG_GRID_S) -> Transport:
+                       lags_s: Sequence[float] = LAG_GRID_S, t_s: np.ndarray | None = None,
+                       long_step: float = REGULAR_STEP) -> Transport:
     """(shift, lag) of ``effort`` (n,) N m, as received with each sample, against the command
     ``u`` (n,) N m given at the same samples (the driven joint), by least squares over the grid:
     the shortest shift whose best lag fits about as well as the best of all (a lower bound of the
-    delay under noise; exact without).  NaN efforts are ignored.  Raises ValueError when fewer
-    than 50 samples remain."""
+    delay under noise; exact without).  NaN efforts are ignored.  ``t_s`` (n,), the sample
+    stamps: only samples whose last ``2 + max_delay`` steps are all within ``long_step`` x the
+    median step are compared, if at least 50 are (a shift in samples is a shift in time only
+    there; decision 0044).  Raises ValueError when fewer than 50 samples remain."""
     u = np.asarray(u, dtype=float).reshape(-1)
     e = np.asarray(effort, dtype=float).reshape(-1)
     if u.shape != e.shape:
@@ -83,6 +88,15 @@ def estimate_transport(u: np.ndarray, effort: np.ndarray, period_s: float, max_d
     k = k[np.isfinite(e[k])]
     if k.size < 50:
         raise ValueError(f"estimate_transport: {k.size} usable samples (need 50)")
+    if t_s is not None:
+        t = np.asarray(t_s, dtype=float).reshape(-1)
+        if t.shape != u.shape:
+            raise ValueError(f"estimate_transport: stamps {t.shape} and command {u.shape} differ")
+        steps = np.diff(t)
+        long = np.concatenate([[0], np.cumsum(steps > long_step * float(np.median(steps)))])
+        regular = k[long[k] == long[k - max_shift]]    # no long step among the last max_shift
+        if regular.size >= 50:
+            k = regular
     rms = np.empty((max_shift + 1, len(lags_s)))
     for j, lag in enumerate(lags_s):
         y = lag_response(u, float(lag), period_s)

@@ -84,6 +84,9 @@ class StartupConfig:
                                  min=0.0)
     window: int = setting(21, "Savitzky-Golay window of the fit (odd, samples)", min=7)
     band_hz: float = setting(12.0, "the fit's equations low-passed to this (0 = off)", unit="Hz", min=0.0)
+    long_step: float = setting(2.5, "the fit leaves out the equations near a sample step longer "
+                               "than this x the median (one missed sample is not; decision 0044)",
+                               min=1.0, min_exclusive=True)
     moving_rad_s: float = setting(0.3, "a joint's equation uses only samples faster than this",
                                   unit="rad/s", min=0.0)
     # defaults: the quick fit's prior (dp_model.params, the one source)
@@ -196,12 +199,12 @@ def hanging_modes_hz(params: BaseParams) -> tuple[float, float]:
 
 def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, prior: BaseParams,
                        config: StartupConfig, period_s: float,
-                       transport: tuple[np.ndarray, np.ndarray] | None = None,
+                       transport: tuple[np.ndarray, ...] | None = None,
                        restamp: int | None = None
                        ) -> tuple[dict[str, Any], BaseParams, dict[str, float]]:
     """The fit of an excitation record and its verdict: (record, parameters to use, NMPC
-    overrides).  ``transport``: (commands, efforts as received) of the driven joint per logged
-    sample, for the measurement delay (``measurement_delay_samples`` in the record).  Pure
+    overrides).  ``transport``: (commands, efforts as received[, stamps]) of the driven joint per
+    logged sample, for the measurement delay (``measurement_delay_samples`` in the record).  Pure
     (picklable arguments), so it can run in a child process."""
     from dp_sysid.quick_fit import fit_inverse_dynamics
 
@@ -212,7 +215,8 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
     m = None
     if transport is not None and c.compensate_delay:
         try:
-            tr = estimate_transport(transport[0], transport[1], period_s, c.max_delay_samples)
+            tr = estimate_transport(transport[0], transport[1], period_s, c.max_delay_samples,
+                                    t_s=transport[2] if len(transport) > 2 else None)
             rec.update(tr.as_record())
             m = tr.delay_samples
             bound = torque_bound(tr.rms_nm, c)
@@ -243,7 +247,7 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             rt, rq, ru, delays = _restamped(t_s, q, u, source, r) if r else (t_s, q, u, {})
             return fit_inverse_dynamics(rt, rq, ru, prior, prior_rel_sd=rel, prior_sd_floor=floor,
                                         window=c.window, moving_rad_s=c.moving_rad_s,
-                                        band_hz=c.band_hz, **delays)
+                                        band_hz=c.band_hz, long_step=c.long_step, **delays)
 
         if search:
             fits, errors = {}, {}
@@ -498,7 +502,8 @@ class StartupController(ControllerBase):
         if not c.compensate_delay:
             return
         try:
-            tr = estimate_transport(*self._transport(), self._period, c.max_delay_samples)
+            u, e, t_s = self._transport()
+            tr = estimate_transport(u, e, self._period, c.max_delay_samples, t_s=t_s)
         except ValueError:
             return
         if restamp_delay(self._log_t, tr.delay_samples, c) > 0:
@@ -506,10 +511,10 @@ class StartupController(ControllerBase):
             self._probe_index = len(self._log_t)
             self._excite_s = c.excitation_s + c.delay_probe_s
 
-    def _transport(self) -> tuple[np.ndarray, np.ndarray]:
-        """(commands, efforts as received) of the driven joint per logged sample."""
+    def _transport(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(commands, efforts as received, stamps) of the driven joint per logged sample."""
         u = np.array(self._log_u).reshape(-1, 2)[:, self.robot.active]
-        return u, np.array(self._log_eraw, dtype=float)
+        return u, np.array(self._log_eraw, dtype=float), np.array(self._log_t, dtype=float)
 
     def _record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """(t, q, torque, source) of the excitation: the measured efforts, without the last one

@@ -101,11 +101,12 @@ def _grid_mean(t: np.ndarray, held: np.ndarray, tu: np.ndarray, dt: float) -> np
 
 
 def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: int,
-               moving_rad_s: float) -> _Equations:
+               moving_rad_s: float, long_step: float = 2.5) -> _Equations:
     """Positions of sample k re-stamped to the time of sample k - ``delay`` (a delay counted in
     samples spans more time across a long step), put on a uniform grid of the median step
     (real sample steps jitter: 2.5 to 50 ms on the CloudPendulum); the command answering sample
-    k acts from sample k + 1 on, whatever the step between them."""
+    k acts from sample k + 1 on, whatever the step between them.  Equations near a step longer
+    than ``long_step`` grid steps are left out."""
     from scipy.interpolate import CubicSpline
     from scipy.signal import savgol_filter
 
@@ -116,8 +117,10 @@ def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: 
     held = np.vstack([np.zeros((1, 2)), u[:-1]])
     uu = _grid_mean(t, held, tu, dt)
     # Equations next to a long step are left out: what the record says there is least certain.
+    # One missed sample is not long: the spline bridges 5 ms of a swing well below 10 Hz, and a
+    # loaded machine misses one in every 10-20 samples, which took 75-98 % of the equations away.
     clean = np.ones(len(tu), dtype=bool)
-    for k in np.flatnonzero(np.diff(t) > 1.5 * dt):
+    for k in np.flatnonzero(np.diff(t) > long_step * dt):
         clean &= ~((tu > t[k] - (window // 2 + 2) * dt) & (tu < t[k + 1] + (window // 2 + 2) * dt))
     qs = savgol_filter(qu, window, 4, axis=0)
     dq = savgol_filter(qu, window, 4, deriv=1, delta=dt, axis=0)
@@ -134,7 +137,8 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
                          delays: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 8),
                          lags: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 3.0),
                          window: int = 21, moving_rad_s: float = 0.3, sigma_tau_nm: float = 2e-3,
-                         band_hz: float = 12.0, delay_gain: float = 0.8) -> QuickFit:
+                         band_hz: float = 12.0, delay_gain: float = 0.8,
+                         long_step: float = 2.5) -> QuickFit:
     """Fit the 12 base parameters to one excitation record.
 
     t_s (n,) sample times (any spacing), q_rad (n, 2) measured positions (wrapped or not), u_nm
@@ -145,8 +149,10 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     grid both are a shift and only their sum is identified.  ``band_hz`` > 0: every regressor
     column and the torque are then low-passed to that band by the same zero-phase filter (the
     equation stays exact, being linear in the parameters; noise outside the excitation's band
-    leaves it).  The prior's SD of a parameter is ``prior_rel_sd`` x its value, at least
-    ``prior_sd_floor`` (default ``DEFAULT_PRIOR_SD_FLOOR``).  Raises ``ValueError`` naming the
+    leaves it).  Equations near a sample step longer than ``long_step`` x the median step are
+    left out (decision 0044: a single missed sample is kept).  The prior's SD of a parameter is
+    ``prior_rel_sd`` x its value, at least ``prior_sd_floor`` (default
+    ``DEFAULT_PRIOR_SD_FLOOR``).  Raises ``ValueError`` naming the
     field on bad input.
     """
     t = np.asarray(t_s, dtype=float)
@@ -160,6 +166,8 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
             raise ValueError(f"quick fit: {name} holds NaN or inf")
     if np.any(np.diff(t) <= 0.0):
         raise ValueError("quick fit: t_s must increase strictly")
+    if not long_step > 1.0:
+        raise ValueError(f"quick fit: long_step must be > 1 (median steps), got {long_step}")
     if window % 2 == 0 or window < 7:
         raise ValueError(f"quick fit: window must be odd and >= 7, got {window}")
     if len(t) < 3 * window + max(delays):
@@ -187,7 +195,7 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     # The delay: on the unfiltered equations, whose timing is sharpest.
     best: tuple[float, int, float, _Equations] | None = None
     for m in delays:
-        e = _equations(t, q, u, int(m), window, moving_rad_s)
+        e = _equations(t, q, u, int(m), window, moving_rad_s, long_step)
         for lag in lags:
             y, tau = rows(e, e.y1, e.y2, _delayed(e.u, 0.5 + lag))
             r = rms(y, tau, solve(y, tau, sigma_tau_nm))
@@ -196,7 +204,7 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     assert best is not None
     r_best, m, lag, e = best
     m0 = min(delays, key=abs)
-    e0 = e if m == m0 else _equations(t, q, u, int(m0), window, moving_rad_s)
+    e0 = e if m == m0 else _equations(t, q, u, int(m0), window, moving_rad_s, long_step)
     y, tau = rows(e0, e0.y1, e0.y2, _delayed(e0.u, 0.5 + min(lags)))
     if not r_best < delay_gain * rms(y, tau, solve(y, tau, sigma_tau_nm)):
         # Noise shifts the best delay at random: a delay must explain clearly more than none.

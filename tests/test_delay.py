@@ -72,6 +72,32 @@ def test_estimate_transport_under_noise_proves_a_lower_bound(delay: int, lag_s: 
 
 
 @pytest.mark.unit
+def test_estimate_transport_compares_only_where_a_shift_in_samples_is_one_in_time() -> None:
+    """One sample in 12 comes a slot late (a loaded machine).  Across such a step a shift in
+    samples spans another time, and what the effort shows there depends on where in its cycle
+    the cell was; here the four samples after each long step report the command two samples
+    further back (on a fake-client record beside two burners, the samples near long steps
+    favoured a shift one longer, and the others the true one clearly).  Told the stamps, the
+    estimate compares only the samples with no long step among their last 12 and finds no
+    delay; without them it takes the disturbed samples for one (decision 0044)."""
+    rng = np.random.default_rng(4)
+    n = 1200
+    steps = np.where(rng.random(n - 1) < 1.0 / 12.0, 2 * PERIOD, PERIOD)
+    t = np.concatenate([[0.0], np.cumsum(steps)])
+    u = 0.04 * (np.sin(2 * math.pi * 1.7 * t) + np.sin(2 * math.pi * 2.9 * t + 1.0))
+    e = _effort(u, 0, 0.0, 0.0)
+    for k in np.flatnonzero(steps > 1.5 * PERIOD) + 1:
+        e[k:k + 4] = _effort(u, 2, 0.0, 0.0)[k:k + 4]
+    assert estimate_transport(u, e, PERIOD).delay_samples == 1
+    told = estimate_transport(u, e, PERIOD, t_s=t)
+    assert told.delay_samples == 0 and told.rms_nm < 1e-12, told
+    even = np.arange(n) * PERIOD                    # regular stamps: the same as without them
+    assert estimate_transport(u, e, PERIOD, t_s=even) == estimate_transport(u, e, PERIOD)
+    with pytest.raises(ValueError, match="stamps"):
+        estimate_transport(u, e, PERIOD, t_s=t[:-1])
+
+
+@pytest.mark.unit
 def test_estimate_transport_rejects_bad_input() -> None:
     u = _excitation(100)
     with pytest.raises(ValueError, match="differ"):

@@ -591,3 +591,44 @@ def test_lockstep_and_composed_chain_hand_the_raw_positions_to_the_startup() -> 
         np.testing.assert_array_equal(np.array(ctrl._log_q), np.array(raw))
     finally:
         ctrl.close()
+
+
+def _excited_with_missed_samples(p: dp_model.BaseParams, active: int, missed: float, seed: int,
+                                 seconds: float = 2.0) -> tuple[np.ndarray, ...]:
+    """As ``_excited``, on a loaded machine: each 2.5-ms slot is missed with probability
+    ``missed`` (the sample comes one slot later, and the torque answering the sample before is
+    held over both), exact RK4 over each actual step."""
+    dt, rng = 0.0025, np.random.default_rng(seed)
+    slots = np.flatnonzero(rng.random(int(seconds / dt)) >= missed)
+    t = dt * slots
+    u = np.zeros((len(t), 2))
+    u[:, active] = 0.02 * (np.sin(2 * math.pi * 1.7 * t) + np.sin(2 * math.pi * 2.9 * t + 1.0))
+    x, q = np.zeros(4), [np.zeros(2)]
+    for k in range(1, len(t)):
+        # as in _excited: the command answering sample k - 2 acts over the step before sample k
+        held = u[k - 2] if k >= 2 else np.zeros(2)
+        x = np.asarray(dp_model.rollout(x, held[None, :], float(t[k] - t[k - 1]), p, substeps=5))[-1]
+        q.append(x[:2].copy())
+    return t, np.array(q), u
+
+
+@pytest.mark.unit
+def test_quick_fit_keeps_the_equations_beside_a_missed_sample() -> None:
+    """One slot in 14 missed (as beside two CPU-bound processes): the cubic spline bridges a 5-ms
+    step, so its equations stay in and the fit is as good as on an even record.  Leaving out
+    everything within 12 samples of every step over 1.5 periods (the rule before decision 0044)
+    kept under a third of them; a step of several periods is still left out."""
+    prior = dp_model.load_shipped()
+    true = prior.scaled(P1=0.9, P4=1.1, P5=0.92, P6=1.08)
+    t, q, u = _excited_with_missed_samples(true, 0, 0.07, seed=1)
+    assert (np.diff(t) > 0.004).sum() > 40
+    fit = fit_inverse_dynamics(t, q, u, prior)
+    np.testing.assert_allclose(fit.params.to_vector()[:6], true.to_vector()[:6], rtol=0.01)
+    old = fit_inverse_dynamics(t, q, u, prior, long_step=1.5)
+    assert sum(old.samples) < 0.33 * sum(fit.samples)
+    gap = np.concatenate([t[:400], t[404:]])          # a 12.5-ms gap: left out with its neighbours
+    gapped = fit_inverse_dynamics(gap, np.delete(q, range(400, 404), axis=0),
+                                  np.delete(u, range(400, 404), axis=0), prior)
+    assert sum(gapped.samples) < sum(fit.samples) - 20
+    with pytest.raises(ValueError, match="long_step"):
+        fit_inverse_dynamics(t, q, u, prior, long_step=1.0)
