@@ -29,7 +29,9 @@ each, 4-5 hours): run it on a quiet machine.  A quick check:
 the privilege (SCHED_FIFO 50 where permitted).  ``--json FILE`` writes every run's figures;
 ``--keep DIR`` keeps each run's folder (bag, report) to look into a failed run;
 ``--hardware-args ...`` (last) passes the rest to every ``dp-bringup hardware``, e.g.
-``--no-startup`` to tell the startup identification's part in a result (decision 0044).
+``--no-startup`` to tell the startup identification's part in a result (decision 0044);
+``--fake-client-json '{"period_s": 0.0005}'`` gives the fake cell a finer internal cycle
+(default: its 2.5-ms plant period).
 """
 
 from __future__ import annotations
@@ -113,6 +115,8 @@ def one_run(cfg: dict[str, Any], args: argparse.Namespace, k: int) -> dict[str, 
         domain = 101 + (os.getpid() + k) % 120
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         env.pop("DP_FAKE_CLIENT", None)
+        if args.fake_client_json:          # the fake cell's own options (SimPlantConfig fields)
+            env["DP_FAKE_CLIENT"] = args.fake_client_json
         env.pop("CLOUDPENDULUM_TOKEN", None)        # a dry run needs no token
         argv = [str(BIN / "dp-bringup"), "hardware", "--robot", cfg["robot"], "--fake-client",
                 "--duration", str(args.duration), "--rate", str(cfg["rate"]),
@@ -184,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hold", type=float, default=2.0, help="upright this long = a swing-up, s")
     p.add_argument("--json", default="", help="write every run's figures here")
     p.add_argument("--keep", default="", help="keep each run's folder (bag, report) under this folder")
+    p.add_argument("--fake-client-json", default="",
+                   help='the fake cell\'s options, e.g. \'{"period_s": 0.0005}\' (its internal cycle)')
     p.add_argument("--hardware-args", nargs=argparse.REMAINDER, default=[],
                    help="the rest of the line is passed to dp-bringup hardware (e.g. --no-startup)")
     a = p.parse_args(argv)
