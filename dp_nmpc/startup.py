@@ -40,6 +40,7 @@ identification (it is the cell's); ``forget`` starts over.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections import deque
@@ -351,8 +352,17 @@ def _restamped(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, delay
 
 
 def _warm_up_fit() -> None:
-    """Import the fit's modules in the worker process before the run (SciPy: about 0.5 s)."""
-    from dp_sysid import quick_fit  # noqa: F401
+    """One small fit in the worker process before the run: its first one imports SciPy's
+    spline, Savitzky-Golay and Butterworth modules, 0.8-0.9 s of CPU that delayed the first
+    swing-up beside a loaded loop (decision 0045)."""
+    from dp_model import load_shipped
+    from dp_sysid.quick_fit import fit_inverse_dynamics
+
+    t = 0.0025 * np.arange(240)
+    q = np.column_stack([0.4 * np.sin(2 * math.pi * 1.7 * t), 0.6 * np.sin(2 * math.pi * 2.9 * t)])
+    u = np.column_stack([0.02 * np.sin(2 * math.pi * 1.7 * t), np.zeros_like(t)])
+    with contextlib.suppress(ValueError):  # made-up motion: the fitted model may be unphysical
+        fit_inverse_dynamics(t, q, u, load_shipped())
 
 
 #: make(params, nmpc_overrides) -> the product controller for that model.
@@ -384,7 +394,9 @@ class StartupController(ControllerBase):
             from .commissioning import identification_pool
 
             self._procs = identification_pool()
-            self._procs.submit(_warm_up_fit)
+            # Waited for: the controller is built before the cell is booked (decision 0013), and
+            # a warm-up still running in the excitation took CPU from the loop beside burners.
+            self._procs.submit(_warm_up_fit).result()
 
         self.inner: Controller | None = None
         self.identification: dict[str, Any] | None = None

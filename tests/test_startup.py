@@ -632,3 +632,30 @@ def test_quick_fit_keeps_the_equations_beside_a_missed_sample() -> None:
     assert sum(gapped.samples) < sum(fit.samples) - 20
     with pytest.raises(ValueError, match="long_step"):
         fit_inverse_dynamics(t, q, u, prior, long_step=1.0)
+
+
+@pytest.mark.unit
+def test_the_fit_workers_warm_up_imports_what_the_fit_imports() -> None:
+    """In a fresh interpreter, after ``_warm_up_fit`` a real fit imports nothing more: its first
+    fit no longer pays SciPy's imports (0.8-0.9 s of CPU in the dry runs beside two burners,
+    after the excitation, while the loop brakes and waits)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from dp_nmpc.startup import _warm_up_fit\n"
+        "_warm_up_fit()\n"
+        "before = set(sys.modules)\n"
+        "sys.path.insert(0, 'tests')\n"
+        "from test_startup import _excited\n"
+        "import dp_model\n"
+        "from dp_sysid.quick_fit import fit_inverse_dynamics\n"
+        "p = dp_model.load_shipped()\n"
+        "t, q, u = _excited(p.scaled(P1=1.1), 0)\n"
+        "fit_inverse_dynamics(t, q, u, p)\n"
+        "new = sorted(m for m in set(sys.modules) - before if m.startswith('scipy'))\n"
+        "print(new)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
