@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -647,7 +648,7 @@ def test_the_fit_workers_warm_up_imports_what_the_fit_imports() -> None:
         "from dp_nmpc.startup import _warm_up_fit\n"
         "_warm_up_fit()\n"
         "before = set(sys.modules)\n"
-        "sys.path.insert(0, 'tests')\n"
+        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
         "from test_startup import _excited\n"
         "import dp_model\n"
         "from dp_sysid.quick_fit import fit_inverse_dynamics\n"
