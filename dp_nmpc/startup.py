@@ -88,6 +88,10 @@ class StartupConfig:
     long_step: float = setting(2.5, "the fit leaves out the equations near a sample step longer "
                                "than this x the median (one missed sample is not; decision 0044)",
                                min=1.0, min_exclusive=True)
+    transport_long_step: float = setting(1.5, "the delay is identified on the samples with no step "
+                                         "longer than this x the median among their last "
+                                         "2 + max_delay_samples (decision 0044)",
+                                         min=1.0, min_exclusive=True)
     moving_rad_s: float = setting(0.3, "a joint's equation uses only samples faster than this",
                                   unit="rad/s", min=0.0)
     # defaults: the quick fit's prior (dp_model.params, the one source)
@@ -217,7 +221,8 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
     if transport is not None and c.compensate_delay:
         try:
             tr = estimate_transport(transport[0], transport[1], period_s, c.max_delay_samples,
-                                    t_s=transport[2] if len(transport) > 2 else None)
+                                    t_s=transport[2] if len(transport) > 2 else None,
+                                    long_step=c.transport_long_step)
             rec.update(tr.as_record())
             m = tr.delay_samples
             bound = torque_bound(tr.rms_nm, c)
@@ -515,7 +520,8 @@ class StartupController(ControllerBase):
             return
         try:
             u, e, t_s = self._transport()
-            tr = estimate_transport(u, e, self._period, c.max_delay_samples, t_s=t_s)
+            tr = estimate_transport(u, e, self._period, c.max_delay_samples, t_s=t_s,
+                                    long_step=c.transport_long_step)
         except ValueError:
             return
         if restamp_delay(self._log_t, tr.delay_samples, c) > 0:
