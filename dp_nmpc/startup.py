@@ -56,7 +56,7 @@ from dp_model.robots import MAIN_TORQUE_LIMIT_NM, PLATFORM_TORQUE_LIMIT_NM, get_
 from dp_model.settings import check_settings, from_mapping, setting
 
 from .config import check_fields
-from .delay import LagCompensator, StatePredictor, estimate_transport
+from .delay import LagCompensator, StatePredictor, Transport, estimate_transport
 from .interface import Controller, ControllerBase, Diagnostics, Mode, RunRecord, Status
 
 
@@ -204,11 +204,11 @@ def hanging_modes_hz(params: BaseParams) -> tuple[float, float]:
 
 def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, prior: BaseParams,
                        config: StartupConfig, period_s: float,
-                       transport: tuple[np.ndarray, ...] | None = None,
+                       transport: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
                        restamp: int | None = None
                        ) -> tuple[dict[str, Any], BaseParams, dict[str, float]]:
     """The fit of an excitation record and its verdict: (record, parameters to use, NMPC
-    overrides).  ``transport``: (commands, efforts as received[, stamps]) of the driven joint per
+    overrides).  ``transport``: (commands, efforts as received, stamps) of the driven joint per
     logged sample, for the measurement delay (``measurement_delay_samples`` in the record).  Pure
     (picklable arguments), so it can run in a child process."""
     from dp_sysid.quick_fit import fit_inverse_dynamics
@@ -220,9 +220,7 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
     m = None
     if transport is not None and c.compensate_delay:
         try:
-            tr = estimate_transport(transport[0], transport[1], period_s, c.max_delay_samples,
-                                    t_s=transport[2] if len(transport) > 2 else None,
-                                    long_step=c.transport_long_step)
+            tr = _estimate_transport(transport, period_s, c)
             rec.update(tr.as_record())
             m = tr.delay_samples
             bound = torque_bound(tr.rms_nm, c)
@@ -354,6 +352,14 @@ def _restamped(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, delay
         n = len(t_s) - delay
         return t_s[:n], q[delay:], u[delay:], {"delays": (0,)}
     return t_s, q, u, {"delays": (int(delay),)}
+
+
+def _estimate_transport(transport: tuple[np.ndarray, np.ndarray, np.ndarray], period_s: float,
+                        config: StartupConfig) -> Transport:
+    """``estimate_transport`` of (commands, efforts, stamps), as the probe and the fit both use it."""
+    u, e, t_s = transport
+    return estimate_transport(u, e, period_s, config.max_delay_samples, t_s=t_s,
+                              long_step=config.transport_long_step)
 
 
 def _warm_up_fit() -> None:
@@ -519,9 +525,7 @@ class StartupController(ControllerBase):
         if not c.compensate_delay:
             return
         try:
-            u, e, t_s = self._transport()
-            tr = estimate_transport(u, e, self._period, c.max_delay_samples, t_s=t_s,
-                                    long_step=c.transport_long_step)
+            tr = _estimate_transport(self._transport(), self._period, c)
         except ValueError:
             return
         if restamp_delay(self._log_t, tr.delay_samples, c) > 0:

@@ -101,7 +101,7 @@ def _grid_mean(t: np.ndarray, held: np.ndarray, tu: np.ndarray, dt: float) -> np
 
 
 def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: int,
-               moving_rad_s: float, long_step: float = 2.5) -> _Equations:
+               moving_rad_s: float, long_step: float) -> _Equations:
     """Positions of sample k re-stamped to the time of sample k - ``delay`` (a delay counted in
     samples spans more time across a long step), put on a uniform grid of the median step
     (real sample steps jitter: 2.5 to 50 ms on the CloudPendulum); the command answering sample
@@ -152,8 +152,7 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     leaves it).  Equations near a sample step longer than ``long_step`` x the median step are
     left out (decision 0044: a single missed sample is kept).  The prior's SD of a parameter is
     ``prior_rel_sd`` x its value, at least ``prior_sd_floor`` (default
-    ``DEFAULT_PRIOR_SD_FLOOR``).  Raises ``ValueError`` naming the
-    field on bad input.
+    ``DEFAULT_PRIOR_SD_FLOOR``).  Raises ``ValueError`` naming the field on bad input.
     """
     t = np.asarray(t_s, dtype=float)
     q = np.unwrap(np.asarray(q_rad, dtype=float), axis=0)
