@@ -25,6 +25,10 @@ One control period of the plant, from sample k (time t_k, true state x_k) to sam
    ``velocity_lag_s`` earlier (linear interpolation of the true velocities at the sample times,
    any lag >= 0; the first sample's before t_0) + white noise,
    effort = torque applied over the period just finished, positions quantised and wrapped.
+   With ``reading_age_max_s`` A > 0 a reading is not taken at its stamp: positions and hardware
+   velocity show the true state a ~ U(0, A) earlier (one draw per sample, capped at the last
+   step; positions by cubic Hermite over it), as a cell that answers with its last internal
+   cycle's state does; the stamp stays t_k.
 5. Safety exceptions as the platform raises them: |hardware velocity| > ``velocity_limit_rad_s``
    or |measured effort| > ``torque_limit_nm`` ends the experiment: ``exception`` is set (reason,
    time, value) and the torque stays zero from then on (the pendulum keeps moving freely).
@@ -104,6 +108,10 @@ class SimPlantConfig:
                                         "docs/decisions/0023-measured-velocity-noise.md)", min=0.0)
     velocity_lag_s: float = setting(0.003, "lag of the hardware velocity behind the true one "
                                     "(any lag, interpolated)", unit="s", min=0.0)
+    reading_age_max_s: float = setting(0.0, "each sample's positions and hardware velocity show the "
+                                       "state a ~ U(0, this) before its stamp (the cell's last "
+                                       "internal cycle; capped at the last step); 0 = off",
+                                       unit="s", min=0.0)
     measurement_latency_steps: int = setting(0, "samples carry values this many periods old",
                                              unit="periods", min=0)
     command_latency_steps: int = setting(1, "the command answering sample k acts from period "
@@ -251,10 +259,12 @@ class SimPlant:
         self.events: list[dict[str, Any]] = []
         self.tau_applied = np.zeros(2)
         # New streams are appended: the first children do not depend on how many are spawned.
-        noise_seq, jitter_seq, torque_seq = np.random.SeedSequence(int(c.seed)).spawn(3)
+        noise_seq, jitter_seq, torque_seq, age_seq = np.random.SeedSequence(int(c.seed)).spawn(4)
         self._noise_rng = np.random.default_rng(noise_seq)
         self._jitter_rng = np.random.default_rng(jitter_seq)
         self._torque_rng = np.random.default_rng(torque_seq)
+        self._age_rng = np.random.default_rng(age_seq)
+        self._prev_x: tuple[float, np.ndarray] | None = None   # (t, true x) of the previous sample
         self._tau_lag = np.zeros(2)     # first-order torque lag state, N m
         self._commands: deque[np.ndarray] = deque([np.zeros(2)] * c.command_latency_steps)
         self._pending = list(self._disturbances)
@@ -307,6 +317,7 @@ class SimPlant:
         self.tau_applied = tau
         if self._hold_until is not None and self.t >= self._hold_until - _TIME_TOL_S:
             self.x = self._hold_release.copy()
+            self._prev_x = None          # no reading interpolates across the release
             self._hold_until = self._hold_release = None
             self._event({"kind": "disturbance", "type": f"{self._hold_kind}_released",
                          "state": self.x.tolist()})
@@ -375,39 +386,63 @@ class SimPlant:
         for d in self._due("state"):
             d.apply(self)
             self._disturbance_event(d)
+            self._prev_x = None          # no reading interpolates across the jump
 
-    def _lagged_velocity(self) -> np.ndarray:
-        """True velocity at ``t - velocity_lag_s`` (2,) rad/s, interpolated between sample times.
+    def _lagged_velocity(self, age_s: float = 0.0) -> np.ndarray:
+        """True velocity at ``t - velocity_lag_s - age_s`` (2,) rad/s, interpolated between sample
+        times.
 
         A difference-based hardware velocity lags the true one (cell-202 recordings: about 3 ms).
         """
-        lag = self.config.velocity_lag_s
+        c = self.config
+        lag = c.velocity_lag_s + age_s
         hist = self._true_dq
         hist.append((self.t, self.x[2:4].copy()))
-        if lag <= 0:
+        if c.velocity_lag_s + c.reading_age_max_s <= 0:
             while len(hist) > 1:
                 hist.popleft()
             return hist[0][1].copy()
+        t_keep = self.t - c.velocity_lag_s - c.reading_age_max_s
+        while len(hist) > 2 and hist[1][0] <= t_keep + _TIME_TOL_S:
+            hist.popleft()     # keep one sample at or before the oldest time a reading may want
         t_want = self.t - lag
-        while len(hist) > 2 and hist[1][0] <= t_want + _TIME_TOL_S:
-            hist.popleft()     # keep one sample at or before t - lag
         if len(hist) == 1 or t_want < hist[0][0]:
             return hist[0][1].copy()
-        # segment [t_a, t_b] containing t - lag (the newest one for lag <= one period)
-        (t_a, dq_a), (t_b, dq_b) = hist[0], hist[1]
+        i = 0                  # segment [t_a, t_b] containing t - lag
+        while i + 2 < len(hist) and hist[i + 1][0] <= t_want + _TIME_TOL_S:
+            i += 1
+        (t_a, dq_a), (t_b, dq_b) = hist[i], hist[i + 1]
         if t_b - t_a <= _TIME_TOL_S:
             return dq_b.copy()
         w = min((t_b - self.t + lag) / (t_b - t_a), 1.0)
         return (1.0 - w) * dq_b + w * dq_a
 
+    def _aged_positions(self, age_s: float) -> np.ndarray:
+        """True positions at ``t - age_s`` (2,) rad: cubic Hermite on the last step (age capped
+        at it)."""
+        if age_s <= 0.0 or self._prev_x is None:
+            return self.x[0:2].copy()
+        t_a, x_a = self._prev_x
+        h = self.t - t_a
+        if h <= _TIME_TOL_S:
+            return self.x[0:2].copy()
+        s = 1.0 - min(age_s, h) / h          # fraction of the step from t_a
+        h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+        h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+        return h00 * x_a[0:2] + h10 * h * x_a[2:4] + h01 * self.x[0:2] + h11 * h * self.x[2:4]
+
     def _take_sample(self, effort: np.ndarray) -> None:
         """Sample of the true state at ``t``; check the platform's safety limits."""
         c = self.config
-        dq = self._lagged_velocity()
+        age = 0.0
+        if c.reading_age_max_s > 0 and self._prev_x is not None:
+            age = min(c.reading_age_max_s * float(self._age_rng.random()), self.t - self._prev_x[0])
+        dq = self._lagged_velocity(age)
         if c.velocity_noise_rad_s > 0:
             dq += (c.velocity_noise_rad_s * np.array([1.0, c.elbow_noise_factor])
                    * self._noise_rng.standard_normal(2))
-        q = self.x[0:2].copy()
+        q = self._aged_positions(age)
+        self._prev_x = (self.t, self.x.copy())
         if c.wrap_positions:
             q = np.asarray(dp_model.wrap_angle(q), dtype=float)
         if c.quantisation_rad > 0:

@@ -231,3 +231,49 @@ def test_ten_ms_measurement_latency_shifts_by_exactly_four_samples():
     for k in range(4, len(a)):
         np.testing.assert_array_equal(b[k].q, a[k - 4].q)
         np.testing.assert_array_equal(b[k].dq, a[k - 4].dq)
+
+
+def run_q(plant: SimPlant, taus: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sample times (n+1,), true states (n+1, 4), measured positions and velocities (n+1, 2)."""
+    ts, xs, qs, dqs = [plant.t], [plant.x.copy()], [plant.measure().q], [plant.measure().dq]
+    for tau in taus:
+        s = plant.step(tau)
+        ts.append(plant.t)
+        xs.append(plant.x.copy())
+        qs.append(s.q)
+        dqs.append(s.dq)
+    return np.array(ts), np.array(xs), np.array(qs), np.array(dqs)
+
+
+@pytest.mark.parametrize("age_s", [0.0025, 0.001])
+def test_reading_age_shows_the_state_a_uniform_age_before_the_stamp(age_s: float):
+    """Positions and hardware velocity of a sample show the true state at one earlier time,
+    t - a (velocity: t - lag - a), with a ~ U(0, A); the stamp stays the sample time."""
+    lag = 0.003
+    plant = SimPlant(SimPlantConfig.ideal(reading_age_max_s=age_s, velocity_lag_s=lag, seed=5), P)
+    ts, xs, qs, dqs = run_q(plant, swing_commands(2000))
+    np.testing.assert_allclose(ts, H * np.arange(len(ts)), rtol=0, atol=1e-12)
+    j = 1                                     # the driven elbow moves fastest
+    fast = np.abs(xs[:, 2 + j]) > 2.0
+    fast[:2] = False
+    dev, v = xs[fast, j] - qs[fast, j], xs[fast, 2 + j]
+    acc = np.gradient(xs[:, 2 + j], ts)[fast]
+    a = dev / v
+    for _ in range(3):                        # q(t) - q(t - a) = v a - acc a^2 / 2
+        a = (dev + 0.5 * acc * a**2) / v
+    assert fast.sum() > 300
+    assert a.min() > -0.02 * age_s and a.max() < 1.02 * age_s
+    assert abs(a.mean() - age_s / 2) < 0.06 * age_s
+    assert abs(a.std() - age_s / np.sqrt(12)) < 0.1 * age_s / np.sqrt(12)
+    # the velocity of the same sample is the true one at t - lag - a
+    want = interp_true_velocity(ts, xs[:, 2:4], ts[fast] - lag - a)
+    assert np.max(np.abs(dqs[fast, j] - want[:, j])) < 2e-3 * np.max(np.abs(xs[:, 2 + j]))
+
+
+def test_reading_age_off_is_the_sample_itself_and_leaves_other_streams():
+    taus = swing_commands(200)
+    base = dict(velocity_noise_rad_s=0.05, torque_noise_nm=0.004, seed=4)
+    _, xs, qs, dq0 = run_q(SimPlant(SimPlantConfig.ideal(**base), P), taus)
+    np.testing.assert_array_equal(qs, xs[:, :2])
+    _, _, _, dq1 = run_q(SimPlant(SimPlantConfig.ideal(**base, reading_age_max_s=0.0), P), taus)
+    np.testing.assert_array_equal(dq0, dq1)

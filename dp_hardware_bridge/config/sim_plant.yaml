@@ -13,6 +13,7 @@ sim_plant:
     velocity_noise_rad_s: 0.05    # SD of white noise on the hardware velocity [rad/s]; range [0, inf]
     elbow_noise_factor: 1.0    # the elbow's velocity noise is this times velocity_noise_rad_s (cell 202's recordings: about 6, docs/decisions/0023-measured-velocity-noise.md); range [0, inf]
     velocity_lag_s: 0.003    # lag of the hardware velocity behind the true one (any lag, interpolated) [s]; range [0, inf]
+    reading_age_max_s: 0.0    # each sample's positions and hardware velocity show the state a ~ U(0, this) before its stamp (the cell's last internal cycle; capped at the last step); 0 = off [s]; range [0, inf]
     measurement_latency_steps: 0    # samples carry values this many periods old [periods]; range [0, inf]
     command_latency_steps: 1    # the command answering sample k acts from period k + this [periods]; range [0, inf]
     jitter_s: 0.0    # SD of the actual period [s]; range [0, inf]
