@@ -1,6 +1,7 @@
 """Why the acrobot's upright hold is lost under torque noise: an LQR hold with the true state.
 
-Usage: ``python benchmarks/acrobot_noise_hold.py [--seconds 10] [--seed 0] [--noise-sweep | --damping-sweep]``
+Usage: ``python benchmarks/acrobot_noise_hold.py [--seconds 10] [--seed 0] [--noise-sweep | --damping-sweep |
+--nmpc-hold [--nmpc JSON] [--seeds 6]]``
 
 A discrete LQR (the NMPC's stage weights Q, R) on the friction-free linearisation of the
 shipped cell-203 model at upright holds the acrobot with the *true* state (no estimator, no
@@ -14,13 +15,20 @@ kicked between samples). ``--damping-sweep``: the linearisation with extra visco
 passive shoulder (what its Coulomb friction is, near rest, to a small oscillation): each
 unstable mode's rate and controllability (PBH: |w' B| of its left eigenvector w), the b = 0
 LQR's closed-loop spectral radius, and the static gain that minimises the worst spectral
-radius over all b of the sweep. Decision records: docs/decisions/0027-settle-timeout.md,
-docs/decisions/0035-acrobot-shoulder-damping.md.
+radius over all b of the sweep. ``--nmpc-hold``: the shipped NMPC's own hold
+(the RTI ``dp-bringup sim`` builds, its reference clock in the upright hold, ``--nmpc``
+overrides) on the shipped SimPlant with the true state (velocity noise and lag off, the one
+period of command latency kept), from upright at rest over the torque-noise family's values:
+the share of samples inside the box over the last 80 % of each run (a platform exception ends
+a run; the rest counts as outside) and the exceptions. Decision records:
+docs/decisions/0027-settle-timeout.md, docs/decisions/0035-acrobot-shoulder-damping.md,
+docs/decisions/0046-acrobot-nmpc-hold-under-torque-noise.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -123,6 +131,46 @@ def hold(params: dp_model.BaseParams, K: np.ndarray, noise_nm: float, seconds: f
     return half.std(axis=0), float(np.abs(half[:, 0]).max()), float(inside.mean())
 
 
+def nmpc_hold(overrides: dict, seeds: int, seconds: float) -> int:
+    """Print the ``--nmpc-hold`` table (module docstring)."""
+    from dp_bringup.robustness import _box_error
+    from dp_hardware_bridge.lockstep import PerfectEstimator, run_lockstep
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.config import load_config
+    from dp_nmpc.rti import RtiController
+
+    params = dp_model.load_shipped()
+    cfg = load_config("acrobot", "compliant", **overrides)
+    n_ref = int(round(1.0 / cfg.node_dt_s)) + cfg.horizon + 1
+    X = np.tile(UPRIGHT[:, None], (1, n_ref))
+    U = np.zeros((2, n_ref - 1))
+    n = int(round(seconds / PERIOD_S))
+    print(f"acrobot NMPC hold, true state, from upright at rest; overrides {overrides or 'none'}; "
+          f"{seeds} seeds x {seconds:g} s")
+    print(f"{'noise mN m':>10s} {'in box':>7s} {'exceptions':>10s} {'SD q1, q2, dq1, dq2 (last seed)':>36s}")
+    shares = []
+    for sigma in np.linspace(0.0, 0.02, 21)[::2] if seeds else []:
+        inside, exc = [], 0
+        for seed in range(seeds):
+            pc = SimPlantConfig.from_yaml(robot="acrobot", seed=seed, torque_noise_nm=float(sigma),
+                                          initial_state=UPRIGHT.tolist(), velocity_noise_rad_s=0.0,
+                                          velocity_lag_s=0.0)
+            plant = SimPlant(pc, params)
+            ctrl = RtiController(params, X, U, cfg.node_dt_s, cfg)
+            ctrl.t0 = -1.0                         # the reference clock is in the upright hold
+            log = run_lockstep(plant, ctrl, seconds, PerfectEstimator())
+            ok = np.zeros(n, bool)
+            ok[:len(log.t)] = np.all(_box_error(log.x_true) < np.array(BOX), axis=1)
+            inside.append(ok[n // 5:].mean())
+            exc += plant.exception is not None
+            sd = np.std(log.x_true[len(log.t) // 5:] - UPRIGHT, axis=0)
+        shares.append(float(np.mean(inside)))
+        sd_text = np.array2string(sd, precision=3)
+        print(f"{sigma * 1e3:10.0f} {shares[-1]:7.3f} {exc:>6d} of {seeds} {sd_text:>30s}")
+    print(f"mean share over these values: {np.mean(shares):.3f}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -134,10 +182,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--damping-sweep", action="store_true",
                     help="controllability and stability of the upright against viscous damping on the "
                          "passive shoulder (decision 0035)")
+    ap.add_argument("--nmpc-hold", action="store_true",
+                    help="the shipped NMPC's hold with the true state over 0, 2, ..., 20 mN m")
+    ap.add_argument("--nmpc", type=json.loads, default={}, help="JSON object of NmpcConfig overrides")
+    ap.add_argument("--seeds", type=int, default=6, help="--nmpc-hold: runs per noise level")
     a = ap.parse_args(argv)
     P = dp_model.load_shipped()
     if a.damping_sweep:
         return damping_sweep(P)
+    if a.nmpc_hold:
+        return nmpc_hold(a.nmpc, a.seeds, a.seconds)
     K = lqr_gain(P)
     rng = np.random.default_rng(a.seed)
     print(f"acrobot LQR hold, true state, K = {np.round(K, 3).tolist()}")

@@ -8,6 +8,7 @@ For each robot (compliant, shipped cell-203 reference, default plant realism):
     closed-loop states; the ratio of mean times.
 
     .venv/bin/python benchmarks/nmpc_solve.py [--robots pendubot acrobot] [--baseline-every 40]
+        [--nmpc '{"horizon": 36}']
 
 The Python garbage collector is frozen and disabled during the timed loop (as the NMPC node
 does): collections are 7-10 ms pauses unrelated to the solver.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import json
 import time
 
 import casadi as ca
@@ -93,11 +95,13 @@ def main() -> None:
     ap.add_argument("--robots", nargs="+", default=["pendubot", "acrobot"])
     ap.add_argument("--baseline-every", type=int, default=40,
                     help="solve the IPOPT baseline at every k-th closed-loop state")
+    ap.add_argument("--nmpc", type=json.loads, default={},
+                    help="JSON object of NmpcConfig overrides over the robot file's")
     args = ap.parse_args()
     params = dp_model.load_shipped()
     for robot in args.robots:
         ref = load_shipped_reference(robot, "compliant", params)
-        cfg = load_config(robot, "compliant")
+        cfg = load_config(robot, "compliant", **args.nmpc)
         ctrl = RtiController(params, ref.X, ref.U, ref.dt, cfg)
         plant = SimPlant(SimPlantConfig.from_yaml(robot=robot), params)
         gc.collect()
