@@ -12,6 +12,7 @@ N m).  Prints successes, the box entered at all, and the seeds that failed.
 
     .venv/bin/python benchmarks/reading_age.py [--robots pendubot acrobot] [--ages-ms 0 2.5 5]
         [--seeds 20] [--jobs 2] [--plant '{"jitter_replay": "cell202"}']
+        [--estimator '{"kin_sigma_t_s": 0.001}']
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def trial(args: tuple[str, float, int, dict]) -> tuple[str, float, int, bool, bool, str]:
+def trial(args: tuple[str, float, int, dict, dict]) -> tuple[str, float, int, bool, bool, str]:
     """(robot, age, seed, success, entered the box, failure reasons) of one trial."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import dp_model
@@ -38,7 +39,7 @@ def trial(args: tuple[str, float, int, dict]) -> tuple[str, float, int, bool, bo
     from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
     from dp_model.robots import MAIN_TORQUE_LIMIT_NM, get_robot
 
-    robot, age_s, seed, plant_over = args
+    robot, age_s, seed, plant_over, est_over = args
     params = dp_model.load_shipped()
     cfg = SimPlantConfig.from_yaml(robot=robot, seed=seed, reading_age_max_s=age_s, **plant_over)
     plant = SimPlant(cfg, params)
@@ -46,7 +47,7 @@ def trial(args: tuple[str, float, int, dict]) -> tuple[str, float, int, bool, bo
     ctrl = rb.build_controller(spec, params)
     try:
         log = run_closed_loop(plant, ctrl, rb.steps_for(cfg, rb.DURATION_S) * cfg.period_s,
-                              VelocityEstimator(EstimatorConfig()))
+                              VelocityEstimator(EstimatorConfig(**est_over)))
     finally:
         ctrl.close()
     r = get_robot(robot)
@@ -68,12 +69,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--plant", type=json.loads, default={}, help="JSON object of SimPlantConfig overrides")
+    ap.add_argument("--estimator", type=json.loads, default={},
+                    help="JSON object of EstimatorConfig overrides")
     a = ap.parse_args(argv)
-    jobs = [(r, ms / 1e3, s, a.plant) for r in a.robots for ms in a.ages_ms for s in range(a.seeds)]
+    jobs = [(r, ms / 1e3, s, a.plant, a.estimator)
+            for r in a.robots for ms in a.ages_ms for s in range(a.seeds)]
     with mp.get_context("spawn").Pool(a.jobs) as pool:
         results = pool.map(trial, jobs, chunksize=1)
-    print(f"lock-step, shipped plant{' + ' + json.dumps(a.plant) if a.plant else ''}, {a.seeds} seeds; "
-          f"reading age ~ U(0, A)")
+    print(f"lock-step, shipped plant{' + ' + json.dumps(a.plant) if a.plant else ''}, estimator "
+          f"{json.dumps(a.estimator) if a.estimator else 'default'}, {a.seeds} seeds; reading age ~ U(0, A)")
     print(f"{'robot':>9s} {'A ms':>5s} {'success':>8s} {'entered':>8s}  failed seeds (reasons)")
     for r in a.robots:
         for ms in a.ages_ms:
