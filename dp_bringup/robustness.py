@@ -32,7 +32,9 @@ seven.  The RealAIGym criterion (box entered at any time) is recorded per trial 
 and 5, 15, 20 of the others (delay: 2, 4, 8 samples); 32 trials per robot.
 
 ``--monte-carlo N``: N trials per robot with every family drawn at once (``draw_combined``;
-its own seed, ``--mc-seed``, which nobody should tune on).
+its own seed, ``--mc-seed``, which nobody should tune on). ``--mc-reading-age-ms A`` adds to each
+a reading age (``SimPlantConfig.reading_age_max_s`` ~ U(0, A), decision 0048) from a stream of
+its own: the other draws stay the same.
 
 Outputs (``-o DIR``): ``report.txt`` (score table per robot), ``robustness.json`` (every
 trial), ``figure.png`` (success against value, one panel per family; the model family as two
@@ -86,6 +88,7 @@ KNOBS: dict[str, tuple[str, str]] = {
     "measurement_delay_steps": ("delay", "samples"),
     "velocity_lag_s": ("velocity_lag", "s"),
     "jitter_scale": ("jitter", "x"),
+    "reading_age_max_s": ("monte_carlo", "s"),   # only drawn with --mc-reading-age-ms (decision 0048)
 }
 
 
@@ -301,8 +304,12 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
 
 
 def make_specs(robots: list[str], families: list[str], quick: bool, seed: int, monte_carlo: int = 0,
-               mc_seed: int = 7, **controller: Any) -> list[TrialSpec]:
-    """Every trial of a run, in a fixed order (the results are sorted back into it)."""
+               mc_seed: int = 7, mc_reading_age_s: float = 0.0, **controller: Any) -> list[TrialSpec]:
+    """Every trial of a run, in a fixed order (the results are sorted back into it).
+
+    ``mc_reading_age_s`` > 0 gives each Monte Carlo plant a reading age ``reading_age_max_s`` ~
+    U(0, it) from a stream of its own, so the other draws stay those of the same seed without it.
+    """
     specs: list[TrialSpec] = []
     for r_i, robot in enumerate(robots):
         for f in families:
@@ -310,9 +317,12 @@ def make_specs(robots: list[str], families: list[str], quick: bool, seed: int, m
                 s = int(np.random.SeedSequence([seed, r_i, FAMILIES.index(f), v_i]).generate_state(1)[0])
                 specs.append(TrialSpec(len(specs), robot, f, {knob: value}, s, **controller))
         rng = np.random.default_rng(np.random.SeedSequence([mc_seed, r_i, 1000]))
+        age_rng = np.random.default_rng(np.random.SeedSequence([mc_seed, r_i, 2000]))
         for _ in range(monte_carlo):
             d = draw_combined(rng)
             s = int(rng.integers(2**31))
+            if mc_reading_age_s > 0:
+                d["reading_age_max_s"] = float(age_rng.uniform(0.0, mc_reading_age_s))
             specs.append(TrialSpec(len(specs), robot, "monte_carlo", d, s, **controller))
     return specs
 
@@ -459,13 +469,14 @@ def plot_results(results: list[dict[str, Any]], path: Path) -> Path | None:
 
 def run_robustness(robots: list[str], out_dir: Path, families: list[str] | None = None, quick: bool = False,
                    seed: int = 0, jobs: int = 1, scheduler: str = "", monte_carlo: int = 0, mc_seed: int = 7,
-                   quiet: bool = False, command: str = "", **controller: Any) -> dict[str, Any]:
+                   quiet: bool = False, command: str = "", mc_reading_age_s: float = 0.0,
+                   **controller: Any) -> dict[str, Any]:
     """The API behind ``dp-bringup robustness``: run, score, write the outputs, return the summary."""
     families = list(FAMILIES if families is None else families)
     bad = sorted(set(families) - set(FAMILIES))
     if bad:
         raise ValueError(f"unknown robustness family(ies) {bad} (known: {list(FAMILIES)})")
-    specs = make_specs(robots, families, quick, seed, monte_carlo, mc_seed, **controller)
+    specs = make_specs(robots, families, quick, seed, monte_carlo, mc_seed, mc_reading_age_s, **controller)
     where = f"Dask scheduler {scheduler}" if scheduler else f"{jobs} local process(es)"
     if not quiet:
         print(f"[robustness] {len(specs)} trials ({','.join(robots)}; {'quick' if quick else 'full'} grid, "
@@ -480,7 +491,8 @@ def run_robustness(robots: list[str], out_dir: Path, families: list[str] | None 
 
     doc = {"command": command, "commit": git_commit(), "machine": machine(),
            "grid": "quick" if quick else "full", "families": families, "seed": seed,
-           "monte_carlo": monte_carlo, "mc_seed": mc_seed, "duration_s": DURATION_S, "box": BOX,
+           "monte_carlo": monte_carlo, "mc_seed": mc_seed, "mc_reading_age_s": mc_reading_age_s,
+           "duration_s": DURATION_S, "box": BOX,
            "delay": "whole samples (SimPlant measurement_latency_steps)", "controller": dict(controller),
            "wall_s": wall, "scores": summary,
            "trials": [{k: v for k, v in r.items() if k != "traceback"} for r in results]}
@@ -508,6 +520,9 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--monte-carlo", type=int, default=0, metavar="N",
                    help="N combined-perturbation trials per robot (all families drawn at once)")
     p.add_argument("--mc-seed", type=int, default=7, help="seed of the Monte Carlo draws")
+    p.add_argument("--mc-reading-age-ms", type=float, default=0.0, metavar="A",
+                   help="give each Monte Carlo plant a reading age of U(0, a) with a ~ U(0, A) ms "
+                        "(decision 0048; 0: none, the draws as before)")
     p.add_argument("--seed", type=int, default=0, help="seed of the plants' noise")
     p.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="local processes")
     p.add_argument("--scheduler", default="", metavar="ADDRESS",
@@ -538,7 +553,8 @@ def robustness_main(a: argparse.Namespace, argv: list[str] | None = None) -> int
     cmd = " ".join(["dp-bringup", *map(shlex.quote, argv if argv is not None else sys.argv[1:])])
     try:
         res = run_robustness(robots, out, fams, a.quick, a.seed, a.jobs, a.scheduler, a.monte_carlo,
-                             a.mc_seed, a.quiet, cmd, params_file=a.params, recovery=a.recovery,
+                             a.mc_seed, a.quiet, cmd, a.mc_reading_age_ms / 1e3,
+                             params_file=a.params, recovery=a.recovery,
                              adapt=a.adapt,
                              startup=(json.loads(a.startup_overrides) or None) if a.startup is not False
                              else False,

@@ -124,6 +124,22 @@ def test_monte_carlo_draws_every_family_reproducibly():
 
 
 @pytest.mark.unit
+def test_monte_carlo_reading_age_is_added_without_moving_the_other_draws():
+    base = rb.make_specs(["acrobot", "pendubot"], [], False, 0, monte_carlo=20, mc_seed=3)
+    aged = rb.make_specs(["acrobot", "pendubot"], [], False, 0, monte_carlo=20, mc_seed=3,
+                         mc_reading_age_s=0.003)
+    ages = []
+    for b, a in zip(base, aged, strict=True):
+        rest = {k: v for k, v in a.perturbation.items() if k != "reading_age_max_s"}
+        assert rest == b.perturbation and a.seed == b.seed
+        ages.append(a.perturbation["reading_age_max_s"])
+        _, over = rb.plant_setup(a.perturbation, P)
+        assert over["reading_age_max_s"] == ages[-1]   # reaches the plant
+    assert 0.0 <= min(ages) and max(ages) <= 0.003 and len(set(ages)) == len(ages)
+    assert "reading_age_max_s" not in base[0].perturbation
+
+
+@pytest.mark.unit
 def test_scores_are_family_means_and_overall_their_mean():
     res = [{"robot": "acrobot", "family": f, "success": ok, "entered_box": True}
            for f, oks in (("model", [1, 0, 0, 0]), ("delay", [1, 1])) for ok in oks]
