@@ -149,7 +149,7 @@ def nmpc_hold(overrides: dict, seeds: int, seconds: float) -> int:
           f"{seeds} seeds x {seconds:g} s")
     print(f"{'noise mN m':>10s} {'in box':>7s} {'exceptions':>10s} {'SD q1, q2, dq1, dq2 (last seed)':>36s}")
     shares = []
-    for sigma in np.linspace(0.0, 0.02, 21)[::2] if seeds else []:
+    for sigma in np.linspace(0.0, 0.02, 21)[::2]:
         inside, exc = [], 0
         for seed in range(seeds):
             pc = SimPlantConfig.from_yaml(robot="acrobot", seed=seed, torque_noise_nm=float(sigma),
@@ -191,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.damping_sweep:
         return damping_sweep(P)
     if a.nmpc_hold:
+        if a.seeds < 1:
+            ap.error("--seeds must be at least 1")
         return nmpc_hold(a.nmpc, a.seeds, a.seconds)
     K = lqr_gain(P)
     rng = np.random.default_rng(a.seed)

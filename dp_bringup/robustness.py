@@ -159,6 +159,7 @@ class TrialSpec:
                                                    # (None: robot file; a dict: its overrides)
     recovery_overrides: dict[str, Any] = field(default_factory=dict)
     nmpc_overrides: dict[str, Any] = field(default_factory=dict)
+    estimator_overrides: dict[str, Any] = field(default_factory=dict)   # EstimatorConfig fields
 
     @property
     def name(self) -> str:
@@ -265,8 +266,8 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
     plant_params, over = plant_setup(spec.perturbation, dp_model.load_shipped())
     pcfg = SimPlantConfig.from_yaml(robot=spec.robot, seed=spec.seed, **over)
     plant = SimPlant(pcfg, plant_params)
-    est = VelocityEstimator(EstimatorConfig(params=spec.params_file) if spec.params_file
-                            else EstimatorConfig())
+    est_over = {**({"params": spec.params_file} if spec.params_file else {}), **spec.estimator_overrides}
+    est = VelocityEstimator(EstimatorConfig(**est_over))
     ctrl = build_controller(spec, ctrl_params)
     n = steps_for(pcfg, spec.duration_s)
     try:

@@ -418,15 +418,15 @@ class SimPlant:
         return (1.0 - w) * dq_b + w * dq_a
 
     def _aged_positions(self, age_s: float) -> np.ndarray:
-        """True positions at ``t - age_s`` (2,) rad: cubic Hermite on the last step (age capped
-        at it)."""
+        """True positions at ``t - age_s`` (2,) rad, ``age_s`` within the last step: cubic Hermite
+        on it."""
         if age_s <= 0.0 or self._prev_x is None:
             return self.x[0:2].copy()
         t_a, x_a = self._prev_x
         h = self.t - t_a
         if h <= _TIME_TOL_S:
             return self.x[0:2].copy()
-        s = 1.0 - min(age_s, h) / h          # fraction of the step from t_a
+        s = 1.0 - age_s / h                  # fraction of the step from t_a (_take_sample caps age)
         h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
         h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
         return h00 * x_a[0:2] + h10 * h * x_a[2:4] + h01 * self.x[0:2] + h11 * h * self.x[2:4]
