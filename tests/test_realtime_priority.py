@@ -9,6 +9,7 @@ from __future__ import annotations
 import gc
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -257,6 +258,13 @@ def test_timer_slack_is_per_thread_and_needs_no_privilege():
     setpriv = shutil.which("setpriv")
     if os.geteuid() != 0 or setpriv is None:
         pytest.skip("the unprivileged check needs root and setpriv to drop to uid nobody")
+    import stat
+
+    import dp_msgs_py
+    for d in (*Path(dp_msgs_py.__file__).resolve().parents, *Path(sys.prefix).resolve().parents):
+        if not os.stat(d).st_mode & stat.S_IXOTH:   # e.g. a clone under a mktemp -d folder
+            pytest.skip(f"uid nobody cannot reach the project through {d} (mode "
+                        f"{stat.S_IMODE(os.stat(d).st_mode):o}); the unprivileged check needs it")
     code = ("from dp_msgs_py.runtime import set_timer_slack, timer_slack_ns; import os; "
             "print(os.geteuid(), set_timer_slack(1e-6), timer_slack_ns())")
     out = subprocess.run([setpriv, "--reuid=65534", "--regid=65534", "--clear-groups",
