@@ -106,6 +106,10 @@ class EstimatorConfig:
                                      unit="rad", min=0.0, min_exclusive=True)
     kin_sigma_t_s: float = setting(0.0005, "kinematic: sample-time error, adds kin_sigma_t_s * |dq| "
                                    "to the position noise", unit="s", min=0.0)
+    kin_sigma_age_s: float = setting(0.0, "kinematic: SD of a reading's age, one per sample for both "
+                                     "joints (positions and hardware velocities show the state that "
+                                     "much earlier): correlated noise along the motion",
+                                     unit="s", min=0.0)
     kin_sigma_dq_hw_rad_s: float = setting(1.0, "kinematic: hardware velocity noise", unit="rad/s",
                                            min=0.0, min_exclusive=True)
     kin_hw_lag_s: float = setting(0.0015, "kinematic: hardware velocity lag (initial value when "
@@ -395,7 +399,7 @@ class VelocityEstimator:
                                    c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
                                    reset_rad=c.reset_innovation_rad, lag_rate=c.kin_lag_rate,
                                    sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s,
-                                   step_function=self._compiled.get("kinematic_step"))
+                                   sigma_age=c.kin_sigma_age_s, step_function=self._compiled.get("kinematic_step"))
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
         self._noise = NoiseMonitor(c.noise_window)
         self._gated = 0

@@ -1,12 +1,18 @@
 """Model-light Kalman filter of each joint's angle, velocity and acceleration (no ROS, no model).
 
-Per joint, state [q, dq, ddq] with white jerk of spectral density ``sigma_jerk**2``
+Per joint, state [q, dq, ddq, lag] with white jerk of spectral density ``sigma_jerk**2``
 (continuous-time; the exact discretisation over each *measured* step). Measurements: the
 unwrapped position, SD ``sigma_q`` plus ``sigma_t * |dq|`` (a sample-time error of
 ``sigma_t`` s shifts the position by dq * sigma_t), and the hardware velocity modelled as
 lagging by ``lag`` s: dq_hw = dq - lag * ddq, SD ``sigma_dq_hw``. The applied torque is not
 used, so a torque timing error cannot affect it; the lag is compensated with the acceleration
 the filter estimates from the positions and the hardware velocity themselves.
+
+A reading's age (the cell answers with its last internal cycle's state) is one per sample: it
+moves both joints' positions and hardware velocities along the motion together, by -a * [dq0,
+ddq0, dq1, ddq1]. ``sigma_age`` (SD of a, s) adds that as correlated measurement noise, so the
+two joints are one filter of 8 states. On the real recordings the implied ages of the two
+joints correlate 0.97-0.99 (docs/decisions/0050).
 
 A position innovation beyond ``gate`` standard deviations (a stale position behind a late
 stamp) is not used for that step (the hardware velocity still is); one beyond ``reset_rad``
@@ -36,84 +42,115 @@ INIT_SIGMA_ACC_RAD_S2 = 100.0   # SD of the acceleration at (re-)initialisation
 
 
 class KinematicBank:
-    """C kinematic filters on two joints. Settings are (C,) arrays (or scalars)."""
+    """C kinematic filters on two joints. Settings are (C,) arrays (or scalars).
+
+    Both joints are one filter of 8 states (``x`` (C, 2, 4): per joint [q, dq, ddq, lag]; ``P``
+    (C, 8, 8), index 4 * joint + state): their dynamics are independent, but a reading's age is
+    one per sample, so with ``sigma_age`` > 0 their measurement errors are correlated.
+    """
 
     def __init__(self, sigma_jerk, sigma_q, sigma_t, sigma_dq_hw, lag, gate: float = 8.0,
                  reset_rad: float = 0.5, lag_rate=0.0, sigma_lag0=0.0,
-                 max_lag_s: float = 0.01) -> None:
+                 max_lag_s: float = 0.01, sigma_age=0.0) -> None:
         arrs = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, dtype=float)) for v in
                                      (sigma_jerk, sigma_q, sigma_t, sigma_dq_hw, lag, lag_rate,
-                                      sigma_lag0)))
-        self.sj2, sq, self.st, sv, lag0, lr, sl0 = (a.copy() for a in arrs)
+                                      sigma_lag0, sigma_age)))
+        self.sj2, sq, self.st, sv, lag0, lr, sl0, sa = (a.copy() for a in arrs)
         self.sj2 = self.sj2**2
-        self.sq2, self.sv2, self.sl2 = sq**2, sv**2, lr**2
+        self.sq2, self.sv2, self.sl2, self.sa2 = sq**2, sv**2, lr**2, sa**2
         self.C = lag0.size
         self.gate, self.reset_rad = float(gate), float(reset_rad)
         self.max_lag_s = float(max_lag_s)
         # state per joint [q, dq, ddq, lag]: the lag is a constant (P = 0, lag_rate = 0) or a
         # random walk estimated from the data (sigma_lag0, lag_rate > 0)
         self.x = np.zeros((self.C, 2, 4))
-        self.P = np.zeros((self.C, 2, 4, 4))
+        self.P = np.zeros((self.C, 8, 8))
         self.x[:, :, 3] = lag0[:, None]
-        self.P[:, :, 3, 3] = (sl0**2)[:, None]
+        self.P[:, 3, 3] = self.P[:, 7, 7] = sl0**2
         self.sv_scale2 = np.ones(2)   # per joint: factor on sigma_dq_hw**2 (measured noise level)
         self.gated = np.zeros((self.C, 2), dtype=bool)   # last step: position not used
         self.resets = np.zeros((self.C, 2), dtype=bool)  # last step: re-initialised
 
     def init(self, q: np.ndarray, dq_hw: np.ndarray, mask: np.ndarray | None = None) -> None:
-        """(Re-)initialise from a sample: q (2,) rad, dq_hw (2,) rad/s; ``mask`` (C, 2) or all."""
+        """(Re-)initialise from a sample: q (2,) rad, dq_hw (2,) rad/s; ``mask`` (C, 2) or all.
+        A joint's lag estimate and its variance are kept; its covariance with the rest is not."""
         m = np.ones((self.C, 2), dtype=bool) if mask is None else mask
-        x0 = self.x.copy()                    # the lag estimate and its variance are kept
-        x0[:, :, 0] = q
-        x0[:, :, 1] = dq_hw
-        x0[:, :, 2] = 0.0
-        P0 = np.zeros((self.C, 2, 4, 4))
-        P0[:, :, 0, 0] = self.sq2[:, None]
-        P0[:, :, 1, 1] = self.sv2[:, None]
-        P0[:, :, 2, 2] = INIT_SIGMA_ACC_RAD_S2**2
-        P0[:, :, 3, 3] = self.P[:, :, 3, 3]
-        self.x[m] = x0[m]
-        self.P[m] = P0[m]
+        for j in range(2):
+            mj = m[:, j]
+            if not mj.any():
+                continue
+            i = 4 * j
+            lag_var = self.P[mj, i + 3, i + 3].copy()
+            self.x[mj, j, 0:3] = (q[j], dq_hw[j], 0.0)
+            self.P[mj, i:i + 4, :] = 0.0
+            self.P[mj, :, i:i + 4] = 0.0
+            self.P[mj, i, i] = self.sq2[mj]
+            self.P[mj, i + 1, i + 1] = self.sv2[mj]
+            self.P[mj, i + 2, i + 2] = INIT_SIGMA_ACC_RAD_S2**2
+            self.P[mj, i + 3, i + 3] = lag_var
 
     def step(self, dt: float, q: np.ndarray, dq_hw: np.ndarray) -> np.ndarray:
         """Predict over ``dt`` > 0 s and correct with q (2,) rad (continuous), dq_hw (2,) rad/s;
         returns the velocity estimates (C, 2) rad/s."""
-        F = np.array([[1.0, dt, 0.5 * dt * dt, 0.0], [0.0, 1.0, dt, 0.0], [0.0, 0.0, 1.0, 0.0],
-                      [0.0, 0.0, 0.0, 1.0]])
+        F1 = np.array([[1.0, dt, 0.5 * dt * dt, 0.0], [0.0, 1.0, dt, 0.0], [0.0, 0.0, 1.0, 0.0],
+                       [0.0, 0.0, 0.0, 1.0]])
         Qb = np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6, 0.0],
                        [dt**4 / 8, dt**3 / 3, dt**2 / 2, 0.0],
                        [dt**3 / 6, dt**2 / 2, dt, 0.0],
                        [0.0, 0.0, 0.0, 0.0]])
-        x = self.x @ F.T
-        P = F @ self.P @ F.T + self.sj2[:, None, None, None] * Qb
-        P[..., 3, 3] += self.sl2[:, None] * dt
-        R = np.zeros((self.C, 2, 2, 2))
-        R[..., 0, 0] = self.sq2[:, None] + (self.st[:, None] * x[:, :, 1]) ** 2
-        R[..., 1, 1] = self.sv2[:, None] * self.sv_scale2[None, :]
-        # h(x) = [q, dq - lag * ddq], linearised at the prediction
-        H = np.zeros((self.C, 2, 2, 4))
-        H[..., 0, 0] = 1.0
-        H[..., 1, 1] = 1.0
-        H[..., 1, 2] = -x[..., 3]
-        H[..., 1, 3] = -x[..., 2]
-        Ht = np.swapaxes(H, -1, -2)
-        z = np.stack([q, dq_hw], axis=-1)                       # (2 joints, 2)
-        zp = np.stack([x[..., 0], x[..., 1] - x[..., 3] * x[..., 2]], axis=-1)
+        F = np.zeros((8, 8))
+        F[:4, :4] = F[4:, 4:] = F1
+        Q = np.zeros((self.C, 8, 8))
+        Q[:, :4, :4] = Q[:, 4:, 4:] = self.sj2[:, None, None] * Qb
+        Q[:, 3, 3] = Q[:, 7, 7] = self.sl2 * dt
+        x = self.x.reshape(self.C, 8) @ F.T
+        P = F @ self.P @ F.T + Q
+        xj = x.reshape(self.C, 2, 4)
+        # h(x) = [q0, dq0 - lag0 * ddq0, q1, dq1 - lag1 * ddq1], linearised at the prediction
+        H = np.zeros((self.C, 4, 8))
+        R = np.zeros((self.C, 4, 4))
+        for j in range(2):
+            H[:, 2 * j, 4 * j] = 1.0
+            H[:, 2 * j + 1, 4 * j + 1] = 1.0
+            H[:, 2 * j + 1, 4 * j + 2] = -xj[:, j, 3]
+            H[:, 2 * j + 1, 4 * j + 3] = -xj[:, j, 2]
+            R[:, 2 * j, 2 * j] = self.sq2 + (self.st * xj[:, j, 1]) ** 2
+            R[:, 2 * j + 1, 2 * j + 1] = self.sv2 * self.sv_scale2[j]
+        # a reading a s old moves every value along the motion: d z / d a = -[dq0, ddq0, dq1, ddq1]
+        J = xj[:, :, 1:3].reshape(self.C, 4)
+        R += self.sa2[:, None, None] * J[:, :, None] * J[:, None, :]
+        z = np.array([q[0], dq_hw[0], q[1], dq_hw[1]])
+        zp = np.stack([xj[:, 0, 0], xj[:, 0, 1] - xj[:, 0, 3] * xj[:, 0, 2],
+                       xj[:, 1, 0], xj[:, 1, 1] - xj[:, 1, 3] * xj[:, 1, 2]], axis=-1)
         innov = z - zp
-        HPHt = H @ P @ Ht
+        PHt = P @ np.swapaxes(H, -1, -2)
+        HPHt = H @ PHt
         S = HPHt + R
-        self.gated = np.abs(innov[..., 0]) > self.gate * np.sqrt(S[..., 0, 0])
+        self.gated = np.abs(innov[:, 0::2]) > self.gate * np.sqrt(S[:, [0, 2], [0, 2]])
+        for j in range(2):            # a gated position leaves the correction
+            g = self.gated[:, j]
+            if g.any():
+                R[g, 2 * j, :] = 0.0
+                R[g, :, 2 * j] = 0.0
+                R[g, 2 * j, 2 * j] = _IGNORE_VAR
         if self.gated.any():
-            S[..., 0, 0] = np.where(self.gated, HPHt[..., 0, 0] + _IGNORE_VAR, S[..., 0, 0])
-        K = P @ Ht @ np.linalg.inv(S)
-        self.x = x + np.einsum("cjnm,cjm->cjn", K, innov)
-        self.P = P - K @ H @ P
-        out = (self.x[..., 3] < 0.0) | (self.x[..., 3] > self.max_lag_s)
-        if out.any():                     # kept in range, decoupled from the state there
-            self.x[..., 3] = np.clip(self.x[..., 3], 0.0, self.max_lag_s)
-            self.P[out, 3, :3] = 0.0
-            self.P[out, :3, 3] = 0.0
-        self.resets = np.abs(innov[..., 0]) > self.reset_rad
+            S = HPHt + R
+        K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)     # (C, 8, 4)
+        xn = x + np.einsum("cnm,cm->cn", K, innov)
+        IKH = np.eye(8) - K @ H       # Joseph form: the plain update lost P's definiteness here
+        P = IKH @ P @ np.swapaxes(IKH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
+        self.P = 0.5 * (P + np.swapaxes(P, -1, -2))
+        self.x = xn.reshape(self.C, 2, 4)
+        for j in range(2):
+            i = 4 * j + 3
+            out = (self.x[:, j, 3] < 0.0) | (self.x[:, j, 3] > self.max_lag_s)
+            if out.any():             # kept in range, decoupled from the state there
+                self.x[out, j, 3] = np.clip(self.x[out, j, 3], 0.0, self.max_lag_s)
+                v = self.P[out, i, i].copy()
+                self.P[out, i, :] = 0.0
+                self.P[out, :, i] = 0.0
+                self.P[out, i, i] = v
+        self.resets = np.abs(innov[:, 0::2]) > self.reset_rad
         if self.resets.any():
             self.init(q, dq_hw, self.resets)
         return self.x[:, :, 1]
@@ -122,50 +159,69 @@ class KinematicBank:
 @cache
 def filter_step_function() -> ca.Function:
     """``KinematicBank.step`` of one filter as a CasADi function: (x (8,) [q, dq, ddq, lag] per
-    joint, P (32,) each joint's 4x4 row-major, dt, z (4,) [q0, dq_hw0, q1, dq_hw1], s (6,)
-    [sigma_jerk**2, sigma_q**2, sigma_t, lag_rate**2, gate, max_lag], sv2 (2,) the hardware
-    velocity's variance per joint) -> (x+, P+, gated (2,), position innovation (2,))."""
-    x, P, dt = ca.SX.sym("x", 8), ca.SX.sym("P", 32), ca.SX.sym("dt")
-    z, s, sv2 = ca.SX.sym("z", 4), ca.SX.sym("s", 6), ca.SX.sym("sv2", 2)
-    sj2, sq2, st, sl2, gate, max_lag = (s[i] for i in range(6))
-    F = ca.SX([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
-    F[0, 1], F[0, 2], F[1, 2] = dt, 0.5 * dt * dt, dt
+    joint, P (64,) the 8x8 covariance row-major, dt, z (4,) [q0, dq_hw0, q1, dq_hw1], s (7,)
+    [sigma_jerk**2, sigma_q**2, sigma_t, lag_rate**2, gate, max_lag, sigma_age**2], sv2 (2,) the
+    hardware velocity's variance per joint) -> (x+, P+, gated (2,), position innovation (2,))."""
+    x, P, dt = ca.SX.sym("x", 8), ca.SX.sym("P", 64), ca.SX.sym("dt")
+    z, s, sv2 = ca.SX.sym("z", 4), ca.SX.sym("s", 7), ca.SX.sym("sv2", 2)
+    sj2, sq2, st, sl2, gate, max_lag, sa2 = (s[i] for i in range(7))
+    F = ca.SX.eye(8)
     Qb = ca.SX.zeros(4, 4)
     for (i, j), v in {(0, 0): dt**5 / 20, (0, 1): dt**4 / 8, (0, 2): dt**3 / 6, (1, 1): dt**3 / 3,
                       (1, 2): dt**2 / 2, (2, 2): dt}.items():
         Qb[i, j] = Qb[j, i] = v
-    xs, Ps, gated, innov_q = [], [], [], []
+    Q = ca.SX.zeros(8, 8)
+    for b in (0, 4):
+        F[b, b + 1], F[b, b + 2], F[b + 1, b + 2] = dt, 0.5 * dt * dt, dt
+        Q[b:b + 4, b:b + 4] = sj2 * Qb
+        Q[b + 3, b + 3] = sl2 * dt
+    xp = F @ x
+    Pp = F @ ca.reshape(P, 8, 8).T @ F.T + Q
+    H = ca.SX.zeros(4, 8)
+    R = ca.SX.zeros(4, 4)
+    zp, J = [], []
     for j in range(2):
-        xp = F @ x[4 * j:4 * j + 4]
-        Pp = F @ ca.reshape(P[16 * j:16 * j + 16], 4, 4).T @ F.T + sj2 * Qb
-        Pp[3, 3] += sl2 * dt
-        H = ca.SX.zeros(2, 4)
-        H[0, 0], H[1, 1], H[1, 2], H[1, 3] = 1, 1, -xp[3], -xp[2]
-        innov = ca.vertcat(z[2 * j] - xp[0], z[2 * j + 1] - (xp[1] - xp[3] * xp[2]))
-        HPHt = H @ Pp @ H.T
-        S = HPHt + ca.diag(ca.vertcat(sq2 + (st * xp[1]) ** 2, sv2[j]))
-        g = ca.fabs(innov[0]) > gate * ca.sqrt(S[0, 0])
-        S[0, 0] = ca.if_else(g, HPHt[0, 0] + _IGNORE_VAR, S[0, 0])
-        K = Pp @ H.T @ ca.inv(S)
-        xn = xp + K @ innov
-        Pn = Pp - K @ H @ Pp
-        out = ca.logic_or(xn[3] < 0, xn[3] > max_lag)      # kept in range, decoupled from the state
-        xn[3] = ca.fmin(ca.fmax(xn[3], 0), max_lag)
-        for i in range(3):
-            Pn[3, i] = ca.if_else(out, 0, Pn[3, i])
-            Pn[i, 3] = ca.if_else(out, 0, Pn[i, 3])
-        xs.append(xn)
-        Ps.append(ca.reshape(Pn.T, 16, 1))
+        b = 4 * j
+        H[2 * j, b], H[2 * j + 1, b + 1] = 1, 1
+        H[2 * j + 1, b + 2], H[2 * j + 1, b + 3] = -xp[b + 3], -xp[b + 2]
+        R[2 * j, 2 * j] = sq2 + (st * xp[b + 1]) ** 2
+        R[2 * j + 1, 2 * j + 1] = sv2[j]
+        zp += [xp[b], xp[b + 1] - xp[b + 3] * xp[b + 2]]
+        J += [xp[b + 1], xp[b + 2]]
+    Jv = ca.vertcat(*J)
+    R = R + sa2 * (Jv @ Jv.T)
+    innov = z - ca.vertcat(*zp)
+    HPHt = H @ Pp @ H.T
+    S = HPHt + R
+    gated = []
+    for j in range(2):
+        g = ca.fabs(innov[2 * j]) > gate * ca.sqrt(S[2 * j, 2 * j])
         gated.append(g)
-        innov_q.append(innov[0])
+        for k in range(4):
+            R[2 * j, k] = ca.if_else(g, 0, R[2 * j, k])
+            R[k, 2 * j] = ca.if_else(g, 0, R[k, 2 * j])
+        R[2 * j, 2 * j] = ca.if_else(g, _IGNORE_VAR, R[2 * j, 2 * j])
+    S = HPHt + R
+    K = ca.solve(S, H @ Pp).T
+    xn = xp + K @ innov
+    IKH = ca.SX.eye(8) - K @ H
+    Pn = IKH @ Pp @ IKH.T + K @ R @ K.T
+    Pn = 0.5 * (Pn + Pn.T)
+    for i in (3, 7):
+        out = ca.logic_or(xn[i] < 0, xn[i] > max_lag)   # kept in range, decoupled from the state
+        xn[i] = ca.fmin(ca.fmax(xn[i], 0), max_lag)
+        for k in range(8):
+            if k != i:
+                Pn[i, k] = ca.if_else(out, 0, Pn[i, k])
+                Pn[k, i] = ca.if_else(out, 0, Pn[k, i])
     return ca.Function("kinematic_step", [x, P, dt, z, s, sv2],
-                       [ca.vertcat(*xs), ca.vertcat(*Ps), ca.vertcat(*gated), ca.vertcat(*innov_q)],
+                       [xn, ca.reshape(Pn.T, 64, 1), ca.vertcat(*gated), innov[0::2]],
                        ["x", "P", "dt", "z", "s", "sv2"], ["x_next", "P_next", "gated", "innov_q"])
 
 
 class KinematicFilter(KinematicBank):
     """One kinematic filter (C = 1) whose step is ``filter_step_function``: the bank's
-    attributes (``x`` (1, 2, 4), ``P`` (1, 2, 4, 4), ``gated``, ``resets``, ``sv_scale2``) and
+    attributes (``x`` (1, 2, 4), ``P`` (1, 8, 8), ``gated``, ``resets``, ``sv_scale2``) and
     ``init``, with ``step`` on preallocated buffers.  Settings are scalars."""
 
     def __init__(self, *args, step_function: ca.Function | None = None, **kwargs) -> None:
@@ -175,7 +231,8 @@ class KinematicFilter(KinematicBank):
         if self.C != 1:
             raise ValueError(f"KinematicFilter: one filter, got {self.C} settings")
         self._fn = fn = BufferedFunction(step_function or filter_step_function())
-        fn.input("s")[...] = [self.sj2[0], self.sq2[0], self.st[0], self.sl2[0], self.gate, self.max_lag_s]
+        fn.input("s")[...] = [self.sj2[0], self.sq2[0], self.st[0], self.sl2[0], self.gate,
+                              self.max_lag_s, self.sa2[0]]
         self._x_in, self._P_in = fn.input("x"), fn.input("P")
         self._dt, self._z, self._sv2 = fn.input("dt"), fn.input("z"), fn.input("sv2")
         self._x_out, self._P_out = fn.output("x_next"), fn.output("P_next")
@@ -183,14 +240,14 @@ class KinematicFilter(KinematicBank):
 
     def step(self, dt: float, q: np.ndarray, dq_hw: np.ndarray) -> np.ndarray:
         self._x_in[...] = self.x.reshape(8)
-        self._P_in[...] = self.P.reshape(32)
+        self._P_in[...] = self.P.reshape(64)
         self._dt[0] = dt
         z = self._z
         z[0], z[1], z[2], z[3] = q[0], dq_hw[0], q[1], dq_hw[1]
         self._sv2[...] = self.sv2[0] * self.sv_scale2
         self._fn()
         self.x = self._x_out.reshape(1, 2, 4).copy()
-        self.P = self._P_out.reshape(1, 2, 4, 4).copy()
+        self.P = self._P_out.reshape(1, 8, 8).copy()
         self.gated = self._g.reshape(1, 2) > 0.5
         self.resets = np.abs(self._iq.reshape(1, 2)) > self.reset_rad
         if self.resets.any():

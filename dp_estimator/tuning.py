@@ -31,15 +31,17 @@ from .kinematic import KinematicBank, replay_bank
 from .noise import NoiseMonitor
 
 #: Candidates of the kinematic filter: (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s,
-#: kin_hw_lag_s, kin_sigma_lag0_s, kin_lag_rate); kin_sigma_dq_hw_rad_s stays 1 (only the
-#: noises' ratios matter). The lag is always estimated (a prior of 0.5-2 ms SD): fixed, the
-#: simulated swing-ups fail at true lags away from the assumed one.
+#: kin_hw_lag_s, kin_sigma_lag0_s, kin_lag_rate, kin_sigma_age_s); kin_sigma_dq_hw_rad_s stays 1
+#: (only the noises' ratios matter). The lag is always estimated (a prior of 0.5-2 ms SD): fixed,
+#: the simulated swing-ups fail at true lags away from the assumed one.
 LAG_PRIORS: tuple[tuple[float, float], ...] = ((0.002, 0.0003), (0.001, 0.0001), (0.0005, 0.00005))
-TUNING_GRID: tuple[tuple[float, float, float, float, float, float], ...] = tuple(
-    (*k, *lp) for k in itertools.product(
+#: SDs of a reading's age shared by both joints (decision 0050)
+AGE_SDS: tuple[float, ...] = (0.0, 0.0005, 0.001)
+TUNING_GRID: tuple[tuple[float, float, float, float, float, float, float], ...] = tuple(
+    (*k, *lp, sa) for k in itertools.product(
         (1500.0, 3000.0, 6000.0), (0.003, 0.005, 0.01), (0.0, 0.0005, 0.001, 0.002),
         (0.0015, 0.002, 0.0025, 0.003))
-    for lp in LAG_PRIORS)
+    for lp in LAG_PRIORS for sa in AGE_SDS)
 
 
 #: Candidates of the Kalman part's model error as white acceleration (shoulder, elbow), rad/s^2.
@@ -49,10 +51,10 @@ KALMAN_ACC_GRID: tuple[tuple[float, float], ...] = tuple(
 
 def candidate_config(candidate: Sequence[float], base: EstimatorConfig | None = None) -> EstimatorConfig:
     """``base`` (default ``EstimatorConfig()``) with one candidate's kinematic settings."""
-    sj, sq, st, lag, sl0, lr = candidate
+    sj, sq, st, lag, sl0, lr, sa = candidate
     return replace(base or EstimatorConfig(), kin_sigma_jerk=float(sj),
                    kin_sigma_q_rad=float(sq), kin_sigma_t_s=float(st), kin_hw_lag_s=float(lag),
-                   kin_sigma_lag0_s=float(sl0), kin_lag_rate=float(lr))
+                   kin_sigma_lag0_s=float(sl0), kin_lag_rate=float(lr), kin_sigma_age_s=float(sa))
 
 
 def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
@@ -67,7 +69,7 @@ def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
     bank = KinematicBank(g[:, 0], g[:, 1], g[:, 2], b.kin_sigma_dq_hw_rad_s, g[:, 3],
                          gate=b.gate_sigma, reset_rad=b.reset_innovation_rad,
                          lag_rate=g[:, 5], sigma_lag0=g[:, 4],
-                         max_lag_s=b.max_lag_s)
+                         max_lag_s=b.max_lag_s, sigma_age=g[:, 6])
     noise = NoiseMonitor(b.noise_window) if b.adapt_dq_hw_noise else None
     v = replay_bank(bank, t, q, dq_hw, b.gap_s, noise, b.dq_hw_noise_ref_rad_s)
     return v if dq_kalman is None else fuse(dq_kalman[None], v, b.fuse_speed_rad_s)
@@ -124,5 +126,5 @@ def leave_one_out(scores: Sequence[Scores]) -> list[int]:
     return [choose([s for j, s in enumerate(scores) if j != i]) for i in range(len(scores))]
 
 
-__all__ = ["KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "candidate_config", "choose", "grid_velocities",
+__all__ = ["AGE_SDS", "KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "candidate_config", "choose", "grid_velocities",
            "kalman_acc_scores", "leave_one_out"]

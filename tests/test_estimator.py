@@ -342,7 +342,7 @@ def test_kinematic_bank_row_equals_the_estimator():
     q = np.c_[np.sin(4 * t), 0.5 * np.cos(7 * t)] + rng.normal(0, 1e-3, (300, 2))
     dq = np.c_[4 * np.cos(4 * t), -3.5 * np.sin(7 * t)] + rng.normal(0, 0.1, (300, 2))
     cands = [TUNING_GRID[0], TUNING_GRID[77], TUNING_GRID[-1],
-             (*TUNING_GRID[77][:4], 0.0, 0.0)]                     # the last: lag fixed
+             (*TUNING_GRID[77][:4], 0.0, 0.0, 0.001)]               # the last: lag fixed
     base = EstimatorConfig(method="kinematic")
     v = grid_velocities(t, q, dq, cands, base)
     for i, c in enumerate(cands):
