@@ -539,8 +539,21 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--startup-overrides", default="{}", help="JSON object of StartupConfig fields")
     p.add_argument("--recovery-overrides", default="{}", help="JSON object of RecoveryConfig fields")
     p.add_argument("--nmpc", default="{}", help="JSON object of NmpcConfig fields")
+    p.add_argument("--estimator", default="{}", help="JSON object of EstimatorConfig fields")
     p.add_argument("-o", "--output", default="", help="output folder (default runs/robustness_<time>)")
     p.add_argument("--quiet", action="store_true")
+
+
+def _estimator_overrides(text: str) -> dict[str, Any]:
+    """--estimator's JSON, checked against EstimatorConfig before any trial runs."""
+    from dp_estimator import EstimatorConfig
+
+    try:
+        over = json.loads(text)
+        EstimatorConfig(**over)
+    except (TypeError, ValueError) as e:   # JSONDecodeError is a ValueError
+        raise ValueError(f"--estimator {text!r}: {e}") from None
+    return over
 
 
 def robustness_main(a: argparse.Namespace, argv: list[str] | None = None) -> int:
@@ -560,7 +573,8 @@ def robustness_main(a: argparse.Namespace, argv: list[str] | None = None) -> int
                              startup=(json.loads(a.startup_overrides) or None) if a.startup is not False
                              else False,
                              recovery_overrides=json.loads(a.recovery_overrides),
-                             nmpc_overrides=json.loads(a.nmpc))
+                             nmpc_overrides=json.loads(a.nmpc),
+                             estimator_overrides=_estimator_overrides(a.estimator))
     except ValueError as e:
         raise SystemExit(f"dp-bringup robustness: {e}") from None
     return 1 if any(res["scores"][r]["errors"] for r in robots) else 0

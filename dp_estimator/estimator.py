@@ -399,7 +399,8 @@ class VelocityEstimator:
                                    c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
                                    reset_rad=c.reset_innovation_rad, lag_rate=c.kin_lag_rate,
                                    sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s,
-                                   sigma_age=c.kin_sigma_age_s, step_function=self._compiled.get("kinematic_step"))
+                                   sigma_age=c.kin_sigma_age_s,
+                                   step_function=self._compiled.get("kinematic_step"))
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
         self._noise = NoiseMonitor(c.noise_window)
         self._gated = 0

@@ -126,5 +126,5 @@ def leave_one_out(scores: Sequence[Scores]) -> list[int]:
     return [choose([s for j, s in enumerate(scores) if j != i]) for i in range(len(scores))]
 
 
-__all__ = ["AGE_SDS", "KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "candidate_config", "choose", "grid_velocities",
-           "kalman_acc_scores", "leave_one_out"]
+__all__ = ["AGE_SDS", "KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "candidate_config", "choose",
+           "grid_velocities", "kalman_acc_scores", "leave_one_out"]
