@@ -13,7 +13,8 @@ estimator (``dp_estimator.tuning``: settings chosen on the *other* open-loop rec
 closed-loop runs are never used for tuning). dq_ref is the zero-phase derivative of the
 recorded positions (``dp_estimator.evaluation.reference_velocity``: 30-Hz Butterworth,
 ``filtfilt``). The leave-one-out search replays every open-loop recording with each of the
-``TUNING_GRID`` candidates at once (about a minute).
+``TUNING_GRID`` candidates at once (about a minute), after step 0: the SD of a reading's age by
+maximum likelihood of the kinematic filter's innovations (``tuning.age_sd_ml``, about 25 s).
 
 ``--sim-grid``: simulated instead of recorded: the robot's first swing-up against SimPlant
 (default realism, seed 0) for every true hardware-velocity lag of ``SIM_LAGS_S`` and every
@@ -46,15 +47,18 @@ from dp_estimator.tuning import (  # noqa: E402
     KALMAN_ACC_GRID,
     TUNING_GRID,
     Scores,
+    age_loglik,
+    age_sd_ml,
     candidate_config,
     choose,
     grid_velocities,
     kalman_acc_scores,
-    leave_one_out,
 )
 from dp_sysid.recordings import cell_dir  # noqa: E402
 
 DEFAULT_DATA = cell_dir(202)
+KINEMATIC_FIELDS = ("kin_sigma_jerk", "kin_sigma_q_rad", "kin_sigma_t_s", "kin_hw_lag_s",
+                    "kin_sigma_lag0_s", "kin_lag_rate", "kin_sigma_age_s")
 
 
 def _p95s(dq: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
@@ -160,33 +164,48 @@ def main(argv: list[str] | None = None) -> int:
     seed = EstimatorConfig(method="seed")
     recs = list(iter_recordings(a.data, closed_loop=True))
     open_loop = [(r, ref) for r, ref in recs if not r.closed_loop]
-    picks: dict[str, int] = {}
-    acc_picks: dict[str, tuple[float, float]] = {}
+    loo_cfg: dict[str, EstimatorConfig] = {}      # recording -> the settings it is scored with
     if not a.no_loo:
-        acc_scores = kalman_acc_scores(open_loop, base)
-        for (r, _), k in zip(open_loop, leave_one_out(acc_scores), strict=True):
-            acc_picks[r.name] = KALMAN_ACC_GRID[k]
-        acc_all = KALMAN_ACC_GRID[choose(acc_scores)]
-        print(f"Kalman acceleration noise (step 4) on all open-loop recordings: {acc_all} "
-              f"rad/s^2 (default {base.sigma_acc_rad_s2}); leave-one-out picks: "
-              f"{sorted(set(acc_picks.values()))}")
-        scores = []
-        for r, ref in open_loop:
-            dq_kal = (replay(VelocityEstimator(replace(base, method="kalman")), r)[1]
-                      if base.method == "fused" else None)
-            v = grid_velocities(r.t, r.q, r.dq, TUNING_GRID, base, dq_kal)
-            scores.append(Scores(r.name, np.array([velocity_p95(vc, ref) for vc in v]),
-                                 np.array([velocity_p95(vc, ref, fast_rad_s=FAST_RAD_S) for vc in v]),
-                                 *_p95s(r.dq, ref)))
-            print(f"  searched {r.name}", file=sys.stderr, flush=True)
-        for (r, _), k in zip(open_loop, leave_one_out(scores), strict=True):
-            picks[r.name] = k
-        k_all = choose(scores)
+        n_ol = len(open_loop)
+        ll = age_loglik([r for r, _ in open_loop], base)
+        age_all, ml_all = age_sd_ml(ll)
+        age_fold = [age_sd_ml(ll, rows=[j for j in range(n_ol) if j != i])[0] for i in range(n_ol)]
+        print(f"reading-age SD (step 0, maximum likelihood, all open-loop recordings): "
+              f"{age_all * 1e3:g} ms (ML candidate {ml_all}: kin_sigma_jerk, kin_sigma_q_rad, "
+              f"kin_sigma_age_s); leave-one-out: {[round(f * 1e3, 3) for f in age_fold]} ms; "
+              f"default {base.kin_sigma_age_s * 1e3:g} ms")
+        # steps 1-4 once per age SD a fold (or all recordings) measured
+        acc_scores: dict[float, list[Scores]] = {}
+        scores: dict[float, list[Scores]] = {}
+        for sa in sorted({age_all, *age_fold}):
+            tuned = replace(base, kin_sigma_age_s=sa)
+            acc_scores[sa] = kalman_acc_scores(open_loop, tuned)
+            scores[sa] = []
+            for r, ref in open_loop:
+                dq_kal = (replay(VelocityEstimator(replace(tuned, method="kalman")), r)[1]
+                          if base.method == "fused" else None)
+                v = grid_velocities(r.t, r.q, r.dq, TUNING_GRID, tuned, dq_kal)
+                scores[sa].append(Scores(r.name, np.array([velocity_p95(vc, ref) for vc in v]),
+                                         np.array([velocity_p95(vc, ref, fast_rad_s=FAST_RAD_S)
+                                                   for vc in v]), *_p95s(r.dq, ref)))
+                print(f"  searched {r.name} (age SD {sa * 1e3:g} ms)", file=sys.stderr, flush=True)
+
+        def chosen(sa: float, rows: list[int]) -> EstimatorConfig:
+            acc = KALMAN_ACC_GRID[choose([acc_scores[sa][j] for j in rows])]
+            k = choose([scores[sa][j] for j in rows])
+            return replace(candidate_config(TUNING_GRID[k], replace(base, kin_sigma_age_s=sa)),
+                           sigma_acc_rad_s2=acc)
+
+        for i, (r, _) in enumerate(open_loop):
+            loo_cfg[r.name] = chosen(age_fold[i], [j for j in range(n_ol) if j != i])
+        best = chosen(age_all, list(range(n_ol)))
         for r, _ in recs:
-            picks.setdefault(r.name, k_all)
-        print(f"choice on all open-loop recordings (scores the closed-loop runs): "
-              f"{TUNING_GRID[k_all]} (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s, "
-              "kin_hw_lag_s, kin_sigma_lag0_s, kin_lag_rate)")
+            loo_cfg.setdefault(r.name, best)
+        print("choice on all open-loop recordings (scores the closed-loop runs): kinematic "
+              + ", ".join(f"{f} {getattr(best, f)}" for f in KINEMATIC_FIELDS)
+              + f"; Kalman sigma_acc_rad_s2 {best.sigma_acc_rad_s2}")
+        if best != replace(EstimatorConfig(), params=base.params):
+            print("  NOTE: the shipped EstimatorConfig() is not this choice")
     print(f"default: {base.method} (model {base.params}); p95 in rad/s, pooled / fast "
           f"(|dq_ref| > {FAST_RAD_S:g} rad/s)")
     cols = ["raw hw", "spec", "default"] + ([] if a.no_loo else ["LOO"])
@@ -196,9 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         row = [_p95s(r.dq, ref), _p95s(replay(VelocityEstimator(seed), r)[1], ref),
                _p95s(replay(VelocityEstimator(base), r)[1], ref)]
         if not a.no_loo:
-            loo = replace(base, sigma_acc_rad_s2=acc_picks.get(r.name, acc_all))
-            row.append(_p95s(replay(VelocityEstimator(candidate_config(TUNING_GRID[picks[r.name]], loo)),
-                                    r)[1], ref))
+            row.append(_p95s(replay(VelocityEstimator(loo_cfg[r.name]), r)[1], ref))
         judged = row[-1]
         ok = all(judged[i] < min(row[0][i], row[1][i]) for i in range(2) if math.isfinite(row[0][i]))
         wins += ok

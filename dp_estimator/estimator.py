@@ -102,11 +102,11 @@ class EstimatorConfig:
     # -- kinematic (dp_estimator.kinematic; chosen by dp_estimator.tuning)
     kin_sigma_jerk: float = setting(3000.0, "kinematic: white jerk", unit="rad/s^3 per sqrt(Hz)",
                                     min=0.0, min_exclusive=True)
-    kin_sigma_q_rad: float = setting(0.01, "kinematic: position noise (quantisation, stale samples)",
+    kin_sigma_q_rad: float = setting(0.005, "kinematic: position noise (quantisation, stale samples)",
                                      unit="rad", min=0.0, min_exclusive=True)
-    kin_sigma_t_s: float = setting(0.0005, "kinematic: sample-time error, adds kin_sigma_t_s * |dq| "
+    kin_sigma_t_s: float = setting(0.0, "kinematic: sample-time error, adds kin_sigma_t_s * |dq| "
                                    "to the position noise", unit="s", min=0.0)
-    kin_sigma_age_s: float = setting(0.0, "kinematic: SD of a reading's age, one per sample for both "
+    kin_sigma_age_s: float = setting(0.001, "kinematic: SD of a reading's age, one per sample for both "
                                      "joints (positions and hardware velocities show the state that "
                                      "much earlier): correlated noise along the motion",
                                      unit="s", min=0.0)

@@ -2,6 +2,12 @@
 
 Procedure (``benchmarks/estimator_real.py`` runs it and prints the figures):
 
+0. The SD of a reading's age (``kin_sigma_age_s``, one per sample for both joints) is measured,
+   not searched: the maximum likelihood of the kinematic filter's innovations over
+   ``AGE_ML_GRID`` (age SD with the jerk and position noises free; no gate, so that no sample
+   leaves the likelihood) on all open-loop recordings (``age_sd_ml``). Steps 1-3 keep it fixed:
+   their loss, a p95 against a 30-Hz smooth of the same positions, cannot see the readings'
+   timing (decision 0050).
 1. Every candidate of ``TUNING_GRID`` (settings of the kinematic filter, ``method="kinematic"``)
    replays every open-loop recording; each
    gets the velocity error p95 against the zero-phase reference, pooled over samples and joints,
@@ -31,17 +37,15 @@ from .kinematic import KinematicBank, replay_bank
 from .noise import NoiseMonitor
 
 #: Candidates of the kinematic filter: (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s,
-#: kin_hw_lag_s, kin_sigma_lag0_s, kin_lag_rate, kin_sigma_age_s); kin_sigma_dq_hw_rad_s stays 1
-#: (only the noises' ratios matter). The lag is always estimated (a prior of 0.5-2 ms SD): fixed,
-#: the simulated swing-ups fail at true lags away from the assumed one.
+#: kin_hw_lag_s, kin_sigma_lag0_s, kin_lag_rate); kin_sigma_dq_hw_rad_s stays 1 (only the
+#: noises' ratios matter). The lag is always estimated (a prior of 0.5-2 ms SD): fixed, the
+#: simulated swing-ups fail at true lags away from the assumed one.
 LAG_PRIORS: tuple[tuple[float, float], ...] = ((0.002, 0.0003), (0.001, 0.0001), (0.0005, 0.00005))
-#: SDs of a reading's age shared by both joints (decision 0050)
-AGE_SDS: tuple[float, ...] = (0.0, 0.0005, 0.001)
-TUNING_GRID: tuple[tuple[float, float, float, float, float, float, float], ...] = tuple(
-    (*k, *lp, sa) for k in itertools.product(
+TUNING_GRID: tuple[tuple[float, float, float, float, float, float], ...] = tuple(
+    (*k, *lp) for k in itertools.product(
         (1500.0, 3000.0, 6000.0), (0.003, 0.005, 0.01), (0.0, 0.0005, 0.001, 0.002),
         (0.0015, 0.002, 0.0025, 0.003))
-    for lp in LAG_PRIORS for sa in AGE_SDS)
+    for lp in LAG_PRIORS)
 
 
 #: Candidates of the Kalman part's model error as white acceleration (shoulder, elbow), rad/s^2.
@@ -51,10 +55,10 @@ KALMAN_ACC_GRID: tuple[tuple[float, float], ...] = tuple(
 
 def candidate_config(candidate: Sequence[float], base: EstimatorConfig | None = None) -> EstimatorConfig:
     """``base`` (default ``EstimatorConfig()``) with one candidate's kinematic settings."""
-    sj, sq, st, lag, sl0, lr, sa = candidate
+    sj, sq, st, lag, sl0, lr = candidate
     return replace(base or EstimatorConfig(), kin_sigma_jerk=float(sj),
                    kin_sigma_q_rad=float(sq), kin_sigma_t_s=float(st), kin_hw_lag_s=float(lag),
-                   kin_sigma_lag0_s=float(sl0), kin_lag_rate=float(lr), kin_sigma_age_s=float(sa))
+                   kin_sigma_lag0_s=float(sl0), kin_lag_rate=float(lr))
 
 
 def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
@@ -69,10 +73,54 @@ def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
     bank = KinematicBank(g[:, 0], g[:, 1], g[:, 2], b.kin_sigma_dq_hw_rad_s, g[:, 3],
                          gate=b.gate_sigma, reset_rad=b.reset_innovation_rad,
                          lag_rate=g[:, 5], sigma_lag0=g[:, 4],
-                         max_lag_s=b.max_lag_s, sigma_age=g[:, 6])
+                         max_lag_s=b.max_lag_s, sigma_age=b.kin_sigma_age_s)
     noise = NoiseMonitor(b.noise_window) if b.adapt_dq_hw_noise else None
     v = replay_bank(bank, t, q, dq_hw, b.gap_s, noise, b.dq_hw_noise_ref_rad_s)
     return v if dq_kalman is None else fuse(dq_kalman[None], v, b.fuse_speed_rad_s)
+
+
+#: Step 0's candidates: (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_age_s).
+AGE_ML_GRID: tuple[tuple[float, float, float], ...] = tuple(itertools.product(
+    (375.0, 750.0, 1500.0, 3000.0, 6000.0), (0.0001, 0.0003, 0.001, 0.003, 0.01),
+    (0.0, 0.0005, 0.00075, 0.001, 0.00125, 0.0015, 0.002)))
+
+
+def age_loglik(recordings: Sequence[object], base: EstimatorConfig | None = None,
+               grid: Sequence[Sequence[float]] = AGE_ML_GRID) -> np.ndarray:
+    """(R, C) log likelihood of the kinematic filter's innovations, per recording (``Recording``:
+    t, q, dq) and ``grid`` candidate, the rest of the filter as ``base`` with its lag prior, no
+    gate and no reset; a gap re-initialises and starts anew."""
+    b = base or EstimatorConfig()
+    g = np.asarray(grid, dtype=float)
+    out = np.zeros((len(recordings), len(g)))
+    for i, rec in enumerate(recordings):
+        bank = KinematicBank(g[:, 0], g[:, 1], 0.0, b.kin_sigma_dq_hw_rad_s, b.kin_hw_lag_s,
+                             gate=np.inf, reset_rad=np.inf, lag_rate=b.kin_lag_rate,
+                             sigma_lag0=b.kin_sigma_lag0_s, max_lag_s=b.max_lag_s, sigma_age=g[:, 2])
+        bank.track_loglik = True
+        q = np.unwrap(np.asarray(rec.q, dtype=float), axis=0)
+        bank.init(q[0], rec.dq[0])
+        t_last = rec.t[0]
+        for k in range(1, len(rec.t)):
+            dt = rec.t[k] - t_last
+            if dt <= 0.0:
+                continue
+            t_last = rec.t[k]
+            if dt > b.gap_s:
+                bank.init(q[k], rec.dq[k])
+                continue
+            bank.step(dt, q[k], rec.dq[k])
+            out[i] += bank.loglik
+    return out
+
+
+def age_sd_ml(loglik: np.ndarray, grid: Sequence[Sequence[float]] = AGE_ML_GRID,
+              rows: Sequence[int] | None = None) -> tuple[float, tuple[float, ...]]:
+    """Step 0 from ``age_loglik``'s table (over ``rows``, default all): (the maximum-likelihood
+    age SD in s, the whole ML candidate of ``grid``)."""
+    total = loglik.sum(axis=0) if rows is None else loglik[list(rows)].sum(axis=0)
+    best = tuple(float(v) for v in grid[int(np.argmax(total))])
+    return best[2], best
 
 
 def kalman_acc_scores(recordings: Sequence[tuple[object, np.ndarray]],
@@ -126,5 +174,5 @@ def leave_one_out(scores: Sequence[Scores]) -> list[int]:
     return [choose([s for j, s in enumerate(scores) if j != i]) for i in range(len(scores))]
 
 
-__all__ = ["AGE_SDS", "KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "candidate_config", "choose",
-           "grid_velocities", "kalman_acc_scores", "leave_one_out"]
+__all__ = ["AGE_ML_GRID", "KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "age_loglik", "age_sd_ml",
+           "candidate_config", "choose", "grid_velocities", "kalman_acc_scores", "leave_one_out"]

@@ -298,14 +298,16 @@ def test_kinematic_compensates_the_hardware_lag():
     assert abs(dq[0] - a * t) < 0.1 * a * lag, dq
 
 
-def test_kinematic_filter_step_equals_the_bank_through_gates_resets_and_the_lag_clip():
+@pytest.mark.parametrize("sigma_age", [0.0, 0.001])
+def test_kinematic_filter_step_equals_the_bank_through_gates_resets_and_the_lag_clip(sigma_age):
     """The estimator's CasADi step and the tuning's NumPy bank, one filter, on a jittered record
     with a gated position, a reset and a lag estimate driven into its bound: the same gates,
-    resets and estimates (4e-13 measured)."""
+    resets and estimates (4e-13 measured), with and without the shared reading age."""
     from dp_estimator.kinematic import KinematicBank, KinematicFilter
 
     args = (300.0, 0.002, 0.0005, 0.05, 0.003)
-    kw = dict(gate=8.0, reset_rad=0.5, lag_rate=1e-3, sigma_lag0=1e-3, max_lag_s=0.01)
+    kw = dict(gate=8.0, reset_rad=0.5, lag_rate=1e-3, sigma_lag0=1e-3, max_lag_s=0.01,
+              sigma_age=sigma_age)
     bank, filt = KinematicBank(*args, **kw), KinematicFilter(*args, **kw)
     rng = np.random.default_rng(0)
     n = 8000
@@ -324,10 +326,62 @@ def test_kinematic_filter_step_equals_the_bank_through_gates_resets_and_the_lag_
         gated += int(bank.gated.sum())
         resets += int(bank.resets.sum())
     assert gated >= 1 and resets >= 1
-    assert bank.x[0, 1, 3] == filt.x[0, 1, 3] == 0.01   # the lag held at its bound
+    np.testing.assert_allclose(filt.x, bank.x, rtol=0, atol=1e-9)
+    if sigma_age == 0.0:
+        assert bank.x[0, 1, 3] == filt.x[0, 1, 3] == 0.01   # the lag held at its bound
     np.testing.assert_allclose(filt.P, bank.P, rtol=1e-8, atol=1e-15)
     with pytest.raises(ValueError, match="one filter"):
         KinematicFilter([300.0, 400.0], *args[1:], **kw)
+
+
+def _aged_record(age_max_s: float, n: int = 4000, seed: int = 1):
+    """Two joints moving at up to 20 rad/s, both read at one age ~ U(0, age_max_s) per sample;
+    hardware velocity 3 ms behind, 0.05 rad/s noise. (t, q, dq_hw, true dq at the stamp)."""
+    rng = np.random.default_rng(seed)
+    t = 0.0025 * np.arange(n)
+
+    def q_of(s):
+        return np.c_[3 * np.sin(5 * s) + 0.3 * s, 2.5 * np.sin(8 * s + 1)]
+
+    def dq_of(s):
+        return np.c_[15 * np.cos(5 * s) + 0.3, 20 * np.cos(8 * s + 1)]
+
+    a = age_max_s * rng.random(n)
+    return t, q_of(t - a), dq_of(t - a - 0.003) + 0.05 * rng.standard_normal((n, 2)), dq_of(t)
+
+
+def test_a_shared_reading_age_beats_the_same_noise_per_joint():
+    """Both joints read at one random age per sample (the real recordings: the two joints'
+    implied ages correlate 0.97-0.99, decision 0050). Modelled as one age for both, the velocity
+    error p95 is 0.42 rad/s, per joint with the same SD 0.50, not at all 0.88 (measured); with no
+    age the shared model costs 6 % (0.096 against 0.091)."""
+    from dp_estimator.kinematic import KinematicBank, replay_bank
+
+    def p95s(age_max_s):
+        t, q, dq_hw, truth = _aged_record(age_max_s)
+        bank = KinematicBank(3000.0, 0.01, [0.0, 0.0007, 0.0], 1.0, 0.0015, lag_rate=5e-5,
+                             sigma_lag0=5e-4, sigma_age=[0.0, 0.0, 0.0007])
+        v = replay_bank(bank, t, q, dq_hw, 0.05)
+        return [float(np.percentile(np.abs(vi[200:] - truth[200:]), 95)) for vi in v]
+
+    none, per_joint, shared = p95s(0.0025)
+    assert shared < 0.9 * per_joint and shared < 0.55 * none, (none, per_joint, shared)
+    none0, _, shared0 = p95s(0.0)
+    assert shared0 < 1.1 * none0, (none0, shared0)
+
+
+@pytest.mark.parametrize("sigma_age", [0.0, 0.0007])
+def test_the_joints_are_coupled_only_through_the_reading_age(sigma_age):
+    """Without the age the 8-state filter is two independent 4-state ones (cross covariance
+    exactly 0), with it the joints' covariance is not."""
+    from dp_estimator.kinematic import KinematicBank, replay_bank
+
+    t, q, dq_hw, _ = _aged_record(0.0025, n=400)
+    bank = KinematicBank(3000.0, 0.01, 0.0, 1.0, 0.0015, lag_rate=5e-5, sigma_lag0=5e-4,
+                         sigma_age=sigma_age)
+    replay_bank(bank, t, q, dq_hw, 0.05)
+    cross = np.abs(bank.P[0, :4, 4:]).max()
+    assert (cross == 0.0) if sigma_age == 0.0 else (cross > 0.0), cross
 
 
 def test_kinematic_bank_row_equals_the_estimator():
@@ -342,7 +396,7 @@ def test_kinematic_bank_row_equals_the_estimator():
     q = np.c_[np.sin(4 * t), 0.5 * np.cos(7 * t)] + rng.normal(0, 1e-3, (300, 2))
     dq = np.c_[4 * np.cos(4 * t), -3.5 * np.sin(7 * t)] + rng.normal(0, 0.1, (300, 2))
     cands = [TUNING_GRID[0], TUNING_GRID[77], TUNING_GRID[-1],
-             (*TUNING_GRID[77][:4], 0.0, 0.0, 0.001)]               # the last: lag fixed
+             (*TUNING_GRID[77][:4], 0.0, 0.0)]                     # the last: lag fixed
     base = EstimatorConfig(method="kinematic")
     v = grid_velocities(t, q, dq, cands, base)
     for i, c in enumerate(cands):

@@ -208,3 +208,18 @@ def test_cli_rejects_unknown_families_and_robots(tmp_path):
         main(["robustness", "--robot", "acrobot", "--families", "model,nope", "-o", str(tmp_path)])
     with pytest.raises(SystemExit, match="unknown robot 'cartpole'"):
         main(["robustness", "--robot", "cartpole", "-o", str(tmp_path)])
+
+
+@pytest.mark.unit
+def test_cli_estimator_overrides_are_checked_and_reach_the_trial(tmp_path):
+    from dp_bringup.cli import main
+
+    with pytest.raises(SystemExit, match="--estimator.*kin_sigma_agex"):
+        main(["robustness", "--robot", "acrobot", "--families", "none", "--estimator",
+              '{"kin_sigma_agex": 0.001}', "-o", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--estimator"):
+        main(["robustness", "--robot", "acrobot", "--families", "none", "--estimator", "{oops",
+              "-o", str(tmp_path)])
+    specs = rb.make_specs(["pendubot"], [], False, 0, 1, 7,
+                          estimator_overrides={"kin_sigma_age_s": 0.0007})
+    assert specs[0].estimator_overrides == {"kin_sigma_age_s": 0.0007}

@@ -6,8 +6,9 @@ estimator:
     method: "fused"    # velocity estimator: fused (Kalman at low speed, kinematic at high speed), kinematic, kalman (EKF on dp_model) or seed (the spec's filter); one of fused, kinematic, kalman, seed
     fuse_speed_rad_s: [2.0, 5.0]    # fused: Kalman velocity below the first |dq|, kinematic above the second, linear between [rad/s]; range [0, inf]; length 2
     kin_sigma_jerk: 3000.0    # kinematic: white jerk [rad/s^3 per sqrt(Hz)]; range (0, inf]
-    kin_sigma_q_rad: 0.01    # kinematic: position noise (quantisation, stale samples) [rad]; range (0, inf]
-    kin_sigma_t_s: 0.0005    # kinematic: sample-time error, adds kin_sigma_t_s * |dq| to the position noise [s]; range [0, inf]
+    kin_sigma_q_rad: 0.005    # kinematic: position noise (quantisation, stale samples) [rad]; range (0, inf]
+    kin_sigma_t_s: 0.0    # kinematic: sample-time error, adds kin_sigma_t_s * |dq| to the position noise [s]; range [0, inf]
+    kin_sigma_age_s: 0.001    # kinematic: SD of a reading's age, one per sample for both joints (positions and hardware velocities show the state that much earlier): correlated noise along the motion [s]; range [0, inf]
     kin_sigma_dq_hw_rad_s: 1.0    # kinematic: hardware velocity noise [rad/s]; range (0, inf]
     kin_hw_lag_s: 0.0015    # kinematic: hardware velocity lag (initial value when estimated) [s]; range [0, inf]
     kin_sigma_lag0_s: 0.0005    # kinematic: > 0: the lag is a filter state, its initial SD [s]; range [0, inf]
