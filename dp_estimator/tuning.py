@@ -118,7 +118,10 @@ def age_sd_ml(loglik: np.ndarray, grid: Sequence[Sequence[float]] = AGE_ML_GRID,
               rows: Sequence[int] | None = None) -> tuple[float, tuple[float, ...]]:
     """Step 0 from ``age_loglik``'s table (over ``rows``, default all): (the maximum-likelihood
     age SD in s, the whole ML candidate of ``grid``)."""
-    total = loglik.sum(axis=0) if rows is None else loglik[list(rows)].sum(axis=0)
+    table = loglik if rows is None else loglik[list(rows)]
+    if table.shape[0] == 0:
+        raise ValueError("age_sd_ml: no recordings")
+    total = table.sum(axis=0)
     best = tuple(float(v) for v in grid[int(np.argmax(total))])
     return best[2], best
 

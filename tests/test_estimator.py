@@ -370,6 +370,27 @@ def test_a_shared_reading_age_beats_the_same_noise_per_joint():
     assert shared0 < 1.1 * none0, (none0, shared0)
 
 
+@pytest.mark.parametrize("age_max_s, expected_sd_s", [(0.0, 0.0), (0.0025, 0.00075)])
+def test_step_0_recovers_the_age_sd_a_record_was_made_with(age_max_s, expected_sd_s):
+    """The maximum likelihood of the innovations (``tuning.age_sd_ml``) on records read at ages
+    ~ U(0, A): no age for A = 0; for A = 2.5 ms (SD 0.72 ms) the grid's nearest value, 0.75 ms."""
+    import itertools
+    import types
+
+    from dp_estimator.tuning import age_loglik, age_sd_ml
+
+    grid = tuple(itertools.product((3000.0,), (0.0003, 0.003),
+                                   (0.0, 0.0005, 0.00075, 0.001, 0.0015)))
+    recs = []
+    for seed in (1, 2):
+        t, q, dq_hw, _ = _aged_record(age_max_s, 2000, seed)
+        recs.append(types.SimpleNamespace(t=t, q=q, dq=dq_hw))
+    sd, best = age_sd_ml(age_loglik(recs, grid=grid), grid)
+    assert sd == expected_sd_s, best
+    with pytest.raises(ValueError):
+        age_sd_ml(np.zeros((0, len(grid))), grid, rows=[])
+
+
 @pytest.mark.parametrize("sigma_age", [0.0, 0.0007])
 def test_the_joints_are_coupled_only_through_the_reading_age(sigma_age):
     """Without the age the 8-state filter is two independent 4-state ones (cross covariance

@@ -48,8 +48,8 @@ def test_acrobot_first_swing_up_at_every_lag_and_torque_timing(runs, lag_s, shif
     assert r["upright"], r
 
 
-@pytest.mark.xfail(strict=True, reason="issue 19 target not reached (measured): p95 0.106 / "
-                   "0.140 / 0.271 rad/s at true lags 0 / 3 / 6 ms against 0.055 / 0.112 / 0.222 "
+@pytest.mark.xfail(strict=True, reason="issue 19 target not reached (measured): p95 0.099 / "
+                   "0.125 / 0.279 rad/s at true lags 0 / 3 / 6 ms against 0.054 / 0.109 / 0.238 "
                    "with the true lag told")
 @pytest.mark.parametrize("lag_s", LAGS_S)
 def test_velocity_p95_close_to_the_estimator_told_the_true_lag(runs, lag_s):
