@@ -11,7 +11,7 @@ Methods, chosen by ``EstimatorConfig.method``:
     Both estimate the hardware-velocity lag online (``estimate_lag``, ``kin_sigma_lag0_s``).
 ``"kinematic"``
     ``dp_estimator.kinematic``: per joint [q, dq, ddq] with white jerk; position and lagged
-    hardware velocity as measurements, both joints' read at one random age per sample
+    hardware velocity as measurements, both joints read at one random age per sample
     (``kin_sigma_age_s``, decision 0050); no model, no torque. Its settings are chosen by
     leave-one-recording-out cross-validation on the open-loop recordings
     (``dp_estimator.tuning``, ``python benchmarks/estimator_real.py``).
