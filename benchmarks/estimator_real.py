@@ -44,6 +44,7 @@ from dp_estimator.evaluation import (  # noqa: E402
     velocity_p95,
 )
 from dp_estimator.tuning import (  # noqa: E402
+    CANDIDATE_FIELDS,
     KALMAN_ACC_GRID,
     TUNING_GRID,
     Scores,
@@ -57,8 +58,6 @@ from dp_estimator.tuning import (  # noqa: E402
 from dp_sysid.recordings import cell_dir  # noqa: E402
 
 DEFAULT_DATA = cell_dir(202)
-KINEMATIC_FIELDS = ("kin_sigma_jerk", "kin_sigma_q_rad", "kin_sigma_t_s", "kin_hw_lag_s",
-                    "kin_sigma_lag0_s", "kin_lag_rate", "kin_sigma_age_s")
 
 
 def _p95s(dq: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
@@ -202,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         for r, _ in recs:
             loo_cfg.setdefault(r.name, best)
         print("choice on all open-loop recordings (scores the closed-loop runs): kinematic "
-              + ", ".join(f"{f} {getattr(best, f)}" for f in KINEMATIC_FIELDS)
+              + ", ".join(f"{f} {getattr(best, f)}" for f in (*CANDIDATE_FIELDS, "kin_sigma_age_s"))
               + f"; Kalman sigma_acc_rad_s2 {best.sigma_acc_rad_s2}")
         if best != replace(EstimatorConfig(), params=base.params):
             print("  NOTE: the shipped EstimatorConfig() is not this choice")

@@ -70,7 +70,7 @@ class KinematicBank:
         self.sv_scale2 = np.ones(2)   # per joint: factor on sigma_dq_hw**2 (measured noise level)
         self.gated = np.zeros((self.C, 2), dtype=bool)   # last step: position not used
         self.resets = np.zeros((self.C, 2), dtype=bool)  # last step: re-initialised
-        self.track_loglik = False     # True: ``loglik`` (C,), the last innovation's log density
+        self.track_loglik = False     # True: ``loglik`` (C,) sums the innovations' log densities
         self.loglik = np.zeros(self.C)
 
     def init(self, q: np.ndarray, dq_hw: np.ndarray, mask: np.ndarray | None = None) -> None:
@@ -140,7 +140,7 @@ class KinematicBank:
         K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)     # (C, 8, 4)
         if self.track_loglik:
             quad = np.einsum("ci,ci->c", innov, np.linalg.solve(S, innov[..., None])[..., 0])
-            self.loglik = -0.5 * (np.linalg.slogdet(S)[1] + quad + 4.0 * np.log(2.0 * np.pi))
+            self.loglik += -0.5 * (np.linalg.slogdet(S)[1] + quad + 4.0 * np.log(2.0 * np.pi))
         xn = x + np.einsum("cnm,cm->cn", K, innov)
         IKH = np.eye(8) - K @ H       # Joseph form: the plain update lost P's definiteness here
         P = IKH @ P @ np.swapaxes(IKH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)

@@ -53,12 +53,15 @@ KALMAN_ACC_GRID: tuple[tuple[float, float], ...] = tuple(
     itertools.product((2.0, 3.0, 5.0, 10.0), (5.0, 10.0, 15.0, 30.0)))
 
 
+#: The ``EstimatorConfig`` fields of a ``TUNING_GRID`` candidate, in its order.
+CANDIDATE_FIELDS = ("kin_sigma_jerk", "kin_sigma_q_rad", "kin_sigma_t_s", "kin_hw_lag_s",
+                    "kin_sigma_lag0_s", "kin_lag_rate")
+
+
 def candidate_config(candidate: Sequence[float], base: EstimatorConfig | None = None) -> EstimatorConfig:
     """``base`` (default ``EstimatorConfig()``) with one candidate's kinematic settings."""
-    sj, sq, st, lag, sl0, lr = candidate
-    return replace(base or EstimatorConfig(), kin_sigma_jerk=float(sj),
-                   kin_sigma_q_rad=float(sq), kin_sigma_t_s=float(st), kin_hw_lag_s=float(lag),
-                   kin_sigma_lag0_s=float(sl0), kin_lag_rate=float(lr))
+    return replace(base or EstimatorConfig(),
+                   **{f: float(v) for f, v in zip(CANDIDATE_FIELDS, candidate, strict=True)})
 
 
 def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
@@ -98,19 +101,8 @@ def age_loglik(recordings: Sequence[object], base: EstimatorConfig | None = None
                              gate=np.inf, reset_rad=np.inf, lag_rate=b.kin_lag_rate,
                              sigma_lag0=b.kin_sigma_lag0_s, max_lag_s=b.max_lag_s, sigma_age=g[:, 2])
         bank.track_loglik = True
-        q = np.unwrap(np.asarray(rec.q, dtype=float), axis=0)
-        bank.init(q[0], rec.dq[0])
-        t_last = rec.t[0]
-        for k in range(1, len(rec.t)):
-            dt = rec.t[k] - t_last
-            if dt <= 0.0:
-                continue
-            t_last = rec.t[k]
-            if dt > b.gap_s:
-                bank.init(q[k], rec.dq[k])
-                continue
-            bank.step(dt, q[k], rec.dq[k])
-            out[i] += bank.loglik
+        replay_bank(bank, rec.t, rec.q, rec.dq, b.gap_s)
+        out[i] = bank.loglik
     return out
 
 
@@ -177,5 +169,6 @@ def leave_one_out(scores: Sequence[Scores]) -> list[int]:
     return [choose([s for j, s in enumerate(scores) if j != i]) for i in range(len(scores))]
 
 
-__all__ = ["AGE_ML_GRID", "KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "age_loglik", "age_sd_ml",
-           "candidate_config", "choose", "grid_velocities", "kalman_acc_scores", "leave_one_out"]
+__all__ = ["AGE_ML_GRID", "CANDIDATE_FIELDS", "KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "age_loglik",
+           "age_sd_ml", "candidate_config", "choose", "grid_velocities", "kalman_acc_scores",
+           "leave_one_out"]
