@@ -85,6 +85,15 @@ class StartupConfig:
                                  min=0.0)
     window: int = setting(21, "Savitzky-Golay window of the fit (odd, samples)", min=7)
     band_hz: float = setting(12.0, "the fit's equations low-passed to this (0 = off)", unit="Hz", min=0.0)
+    aged_band_hz: float = setting(5.0, "the fit's band where its readings' timing noise exceeds "
+                                  "aged_timing_sd_s: a reading age's noise is broadband, the "
+                                  "excitation's modes are below 3 Hz (0 = never; decision 0051)",
+                                  unit="Hz", min=0.0)
+    aged_timing_sd_s: float = setting(2.5e-4, "timing noise of the readings (from their offsets "
+                                      "off a smooth, dp_sysid.quick_fit.timing_noise_sd) beyond "
+                                      "which the fit takes aged_band_hz: exact stamps gave at most "
+                                      "0.08 ms, a reading age of the real cell's 0.8 ms "
+                                      "(decision 0051)", unit="s", min=0.0)
     long_step: float = setting(2.5, "the fit leaves out the equations near a sample step longer "
                                "than this x the median (one missed sample is not; decision 0044)",
                                min=1.0, min_exclusive=True)
@@ -246,18 +255,21 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             top = min(max(m, restamp) + extra, c.max_delay_samples)
             search = range(0 if restamp == 0 else restamp, top + 1)
 
-        def fit_at(r: int | None) -> Any:
+        def fit_at(r: int | None, aged: bool = True) -> Any:
             # re-stamped as the estimator was (or will be) told; else the fit searches a delay itself
             rt, rq, ru, delays = _restamped(t_s, q, u, source, r) if r else (t_s, q, u, {})
             return fit_inverse_dynamics(rt, rq, ru, prior, prior_rel_sd=rel, prior_sd_floor=floor,
                                         window=c.window, moving_rad_s=c.moving_rad_s,
-                                        band_hz=c.band_hz, long_step=c.long_step, **delays)
+                                        band_hz=c.band_hz, long_step=c.long_step,
+                                        aged_band_hz=c.aged_band_hz if aged else 0.0,
+                                        aged_timing_sd_s=c.aged_timing_sd_s, **delays)
 
         if search:
             fits, errors = {}, {}
             for r in search:
                 try:
-                    fits[r] = fit_at(r)
+                    # at band_hz: a re-stamp is a phase shift, seen best at the harmonics
+                    fits[r] = fit_at(r, aged=False)
                 except ValueError as e:          # that stamping gave an unphysical model
                     errors[r] = e
             rec["restamp_residuals_nm"] = {str(r): fits[r].residual_nm if r in fits else None
@@ -272,7 +284,7 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
                 ratio = fits[best].residual_nm / r0 if r0 > 0 else 1.0
                 best = best if ratio <= 0 or n * math.log(ratio**2) < -math.log(n) else default
             restamp = best
-            fit = fits[restamp]
+            fit = fit_at(restamp) if c.aged_band_hz > 0 else fits[restamp]
             if restamp > m:             # more than the transport proved: the stamps' verdict
                 rec["transport_delay_samples"] = m
                 rec["measurement_delay_samples"] = m = restamp
@@ -286,6 +298,8 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
         rec.update({"params": v, "latency_samples": fit.latency_samples, "residual_nm": fit.residual_nm,
                     "residual_prior_nm": fit.residual_prior_nm, "equations": list(fit.samples),
                     "max_inertia_gravity_change": change, "min_inertia_ratio": inertia,
+                    "fit_band_hz": fit.band_hz,
+                    "timing_sd_s": None if math.isnan(fit.timing_sd_s) else fit.timing_sd_s,
                     "delay_samples": fit.delay_samples})
         if change > c.max_change:
             rec["reason"] = f"rejected: a base parameter moved {change:.0%} (limit {c.max_change:.0%})"

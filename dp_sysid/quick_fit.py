@@ -44,6 +44,8 @@ class QuickFit:
     residual_prior_nm: float      # the same for the prior model at that delay, N m
     samples: tuple[int, int]      # equations used per joint (moving samples)
     cpu_s: float
+    band_hz: float = 0.0          # the low-pass the equations got (0: none)
+    timing_sd_s: float = math.nan  # the readings' timing noise (``timing_noise_sd``; NaN: not measured)
 
 
 def regressor(q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -100,6 +102,40 @@ def _grid_mean(t: np.ndarray, held: np.ndarray, tu: np.ndarray, dt: float) -> np
     return np.diff(a, axis=0) / dt
 
 
+def timing_noise_sd(t_s: np.ndarray, q_rad: np.ndarray, window: int = 21, fast_rad_s: float = 8.0,
+                    long_step: float = 2.5) -> tuple[float, int]:
+    """(SD s, samples) of the readings' timing errors that their positions imply.
+
+    A reading taken at another time than its stamp (a reading age, decision 0048; stamp jitter)
+    is off the smooth trajectory by velocity x that error, for both joints at once (decision
+    0050).  Per sample faster than ``fast_rad_s`` (both joints' speed) and away from steps
+    longer than ``long_step`` median steps: the error that best explains both joints' offsets
+    from a Savitzky-Golay smooth (``window`` samples, order 4); its SD from the median absolute
+    deviation.  (NaN, 0) with too few such samples.  Exact stamps give 0.002-0.08 ms on the
+    excitation, a reading age ~ U(0, 2.5 ms) 0.58-0.68 ms (its SD 0.72 ms).
+    """
+    from scipy.interpolate import CubicSpline
+    from scipy.signal import savgol_filter
+
+    t = np.asarray(t_s, dtype=float)
+    q = np.unwrap(np.asarray(q_rad, dtype=float), axis=0)
+    if len(t) < 3 * window:
+        return math.nan, 0
+    dt = float(np.median(np.diff(t)))
+    tu = t[0] + dt * np.arange(int(math.floor((t[-1] - t[0]) / dt + 1e-9)) + 1)
+    smooth = CubicSpline(tu, savgol_filter(CubicSpline(t, q, axis=0)(tu), window, 4, axis=0), axis=0)
+    off, vel = q - smooth(t), smooth(t, 1)
+    v2 = (vel**2).sum(axis=1)
+    use = v2 > fast_rad_s**2
+    use[:window] = use[len(t) - window:] = False
+    for k in np.flatnonzero(np.diff(t) > long_step * dt):
+        use &= ~((t > t[k] - window * dt) & (t < t[k + 1] + window * dt))
+    if use.sum() < 50:
+        return math.nan, int(use.sum())
+    err = (off * vel).sum(axis=1)[use] / v2[use]
+    return float(1.4826 * np.median(np.abs(err - np.median(err)))), int(use.sum())
+
+
 def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: int,
                moving_rad_s: float, long_step: float) -> _Equations:
     """Positions of sample k re-stamped to the time of sample k - ``delay`` (a delay counted in
@@ -138,7 +174,8 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
                          lags: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 3.0),
                          window: int = 21, moving_rad_s: float = 0.3, sigma_tau_nm: float = 2e-3,
                          band_hz: float = 12.0, delay_gain: float = 0.8,
-                         long_step: float = 2.5) -> QuickFit:
+                         long_step: float = 2.5, aged_band_hz: float = 0.0,
+                         aged_timing_sd_s: float = 2.5e-4) -> QuickFit:
     """Fit the 12 base parameters to one excitation record.
 
     t_s (n,) sample times (any spacing), q_rad (n, 2) measured positions (wrapped or not), u_nm
@@ -150,7 +187,9 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     column and the torque are then low-passed to that band by the same zero-phase filter (the
     equation stays exact, being linear in the parameters; noise outside the excitation's band
     leaves it).  Equations near a sample step longer than ``long_step`` x the median step are
-    left out (decision 0044: a single missed sample is kept).  The prior's SD of a parameter is
+    left out (decision 0044: a single missed sample is kept).  ``aged_band_hz`` > 0: where the
+    readings' timing noise at the delay found (``timing_noise_sd``) exceeds ``aged_timing_sd_s``,
+    the equations are low-passed to that band instead (decision 0051).  The prior's SD of a parameter is
     ``prior_rel_sd`` x its value, at least ``prior_sd_floor`` (default
     ``DEFAULT_PRIOR_SD_FLOOR``).  Raises ``ValueError`` naming the field on bad input.
     """
@@ -209,6 +248,11 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
         # Noise shifts the best delay at random: a delay must explain clearly more than none.
         m, lag, e = int(m0), float(min(lags)), e0
     y1, y2, ud = e.y1, e.y2, _delayed(e.u, 0.5 + lag)
+    timing_sd = math.nan
+    if aged_band_hz > 0.0:
+        timing_sd = timing_noise_sd(t[: len(t) - m], q[m:], window, long_step=long_step)[0]
+        if timing_sd > aged_timing_sd_s:
+            band_hz = aged_band_hz
     corr = 1.0
     if band_hz > 0.0:
         from scipy.signal import butter, filtfilt
@@ -235,7 +279,9 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     # A fitted parameter must stay physical; the prior's value where the data push it below zero.
     th = np.where(th > 0.0, th, np.maximum(th0, 0.0))
     return QuickFit(BaseParams.from_vector(th), 1.5 + m + lag, m, r, r0,
-                    (int(e.use[:, 0].sum()), int(e.use[:, 1].sum())), time.process_time() - cpu0)
+                    (int(e.use[:, 0].sum()), int(e.use[:, 1].sum())), time.process_time() - cpu0,
+                    float(band_hz), timing_sd)
 
 
-__all__ = ["DEFAULT_PRIOR_REL_SD", "DEFAULT_PRIOR_SD_FLOOR", "QuickFit", "fit_inverse_dynamics", "regressor"]
+__all__ = ["DEFAULT_PRIOR_REL_SD", "DEFAULT_PRIOR_SD_FLOOR", "QuickFit", "fit_inverse_dynamics", "regressor",
+           "timing_noise_sd"]

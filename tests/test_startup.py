@@ -12,7 +12,7 @@ import dp_model
 from dp_model.params import PARAM_NAMES
 from dp_nmpc.interface import Mode
 from dp_nmpc.startup import StartupConfig, hanging_modes_hz
-from dp_sysid.quick_fit import fit_inverse_dynamics, regressor
+from dp_sysid.quick_fit import fit_inverse_dynamics, regressor, timing_noise_sd
 
 
 @pytest.mark.unit
@@ -633,6 +633,106 @@ def test_quick_fit_keeps_the_equations_beside_a_missed_sample() -> None:
     assert sum(gapped.samples) < sum(fit.samples) - 20
     with pytest.raises(ValueError, match="long_step"):
         fit_inverse_dynamics(t, q, u, prior, long_step=1.0)
+
+
+def _excited_aged(p: dp_model.BaseParams, active: int, age_max_s: float, seed: int,
+                  seconds: float = 2.0) -> tuple[np.ndarray, ...]:
+    """As ``_excited``, each reading older than its stamp by an age ~ U(0, ``age_max_s``) shared
+    by both joints: positions by cubic Hermite over the step before, as ``SimPlant`` does."""
+    dt = 0.0025
+    n = int(seconds / dt)
+    t = dt * np.arange(n)
+    u = np.zeros((n, 2))
+    u[:, active] = 0.02 * (np.sin(2 * math.pi * 1.7 * t) + np.sin(2 * math.pi * 2.9 * t + 1.0))
+    x = np.asarray(dp_model.rollout(np.zeros(4), np.vstack([np.zeros((1, 2)), u[:-1]]), dt, p,
+                                    substeps=5))[:-1]
+    a = np.random.default_rng(seed).uniform(0.0, age_max_s, n)
+    a[0] = 0.0
+    s = (1.0 - a / dt)[:, None]
+    xa = np.vstack([x[:1], x[:-1]])
+    q = ((2 * s**3 - 3 * s**2 + 1) * xa[:, :2] + (s**3 - 2 * s**2 + s) * dt * xa[:, 2:]
+         + (3 * s**2 - 2 * s**3) * x[:, :2] + (s**3 - s**2) * dt * x[:, 2:])
+    return t, q, u, x
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("active", [0, 1])
+def test_quick_fit_under_a_reading_age_narrows_its_band(active: int) -> None:
+    """Readings up to 2.5 ms older than their stamps (SD 0.72 ms), P1 x 1.05: the timing noise
+    their positions imply is measured within 15 % (0.75-0.78 ms; exact readings 1e-6 ms), and
+    the fit takes the 5-Hz band. At 12 Hz it explained too little to be adopted (residual 0.42-0.57
+    x the prior's) and missed P1..P6 by 3.5-7.7 %; at 5 Hz 0.09-0.12 x and within 2.2 %
+    (decision 0051)."""
+    prior = dp_model.load_shipped()
+    true = prior.scaled(P1=1.05)
+    t, q, u, x = _excited_aged(true, active, 2.5e-3, seed=1)
+    sd, n = timing_noise_sd(t, q)
+    assert n > 300 and sd == pytest.approx(2.5e-3 / math.sqrt(12.0), rel=0.15)
+    assert timing_noise_sd(t, x[:, :2])[0] < 1e-5
+    wide = fit_inverse_dynamics(t, q, u, prior)
+    fit = fit_inverse_dynamics(t, q, u, prior, aged_band_hz=5.0)
+    assert (wide.band_hz, fit.band_hz) == (12.0, 5.0) and fit.timing_sd_s == sd
+    gate = StartupConfig().min_improvement
+
+    def err(f: object) -> float:
+        return float(np.abs(f.params.to_vector()[:6] / true.to_vector()[:6] - 1.0).max())
+
+    assert wide.residual_nm > gate * wide.residual_prior_nm and err(wide) > 0.03
+    assert fit.residual_nm < 0.5 * gate * fit.residual_prior_nm and err(fit) < 0.025
+    exact = fit_inverse_dynamics(t, x[:, :2], u, prior, aged_band_hz=5.0)
+    assert exact.band_hz == 12.0, "exact readings keep the wide band"
+
+
+@pytest.mark.data
+@pytest.mark.closed_loop
+def test_the_real_cells_readings_take_the_narrow_band() -> None:
+    """On the real closed-loop run (cell 202, 400 Hz) the positions imply a timing noise of 0.92
+    ms (1.01 ms in its first 2 s, an excitation's length): above ``aged_timing_sd_s``, so the real
+    cell's startup fit takes ``aged_band_hz``.  The threshold was set from simulated records
+    only (exact stamps at most 0.08 ms; decision 0051)."""
+    from conftest import need_cell202
+
+    from dp_estimator.evaluation import load_closed_loop_runs
+
+    runs = load_closed_loop_runs(need_cell202())
+    if not runs:
+        pytest.skip(f"no ctrlrun_*.npz in {need_cell202()}")
+    limit = StartupConfig().aged_timing_sd_s
+    for rec in runs:
+        k = int(np.searchsorted(rec.t, rec.t[0] + 2.0))
+        for t, q in ((rec.t, rec.q), (rec.t[:k], rec.q[:k])):
+            sd, n = timing_noise_sd(t, q)
+            assert n >= 50 and sd > 2.0 * limit, (rec.name, len(t), sd, n)
+
+
+@pytest.mark.closed_loop
+def test_startup_under_a_reading_age_adopts_a_cell_5_percent_off() -> None:
+    """The product's startup on a pendubot cell with P1 x 1.05 whose readings are up to 2.5 ms
+    old (``SimPlant.reading_age_max_s``): the record's timing noise is seen, the fit takes the
+    5-Hz band and is adopted, P1..P6 within 3 %.  With the 12-Hz band alone it kept the prior
+    (residual 0.39-0.59 x the prior's, seeds 0 and 1; decision 0051)."""
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    cell = nominal.scaled(P1=1.05)
+    idents = {}
+    for aged in (5.0, 0.0):
+        plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=0, reading_age_max_s=0.0025), cell)
+        ctrl = build_controller("pendubot", "compliant", nominal, startup={"aged_band_hz": aged})
+        try:
+            run_closed_loop(plant, ctrl, 3.2, VelocityEstimator(EstimatorConfig()))
+        finally:
+            ctrl.close()
+        idents[aged] = ctrl.identification
+    ident, wide = idents[5.0], idents[0.0]
+    assert ident["fit_band_hz"] == 5.0 and ident["timing_sd_s"] > 5e-4, ident
+    assert ident["adopt"], ident
+    fit = np.array([ident["params"][f"P{i}"] for i in range(1, 7)])
+    np.testing.assert_allclose(fit, [getattr(cell, f"P{i}") for i in range(1, 7)], rtol=0.03)
+    assert wide["fit_band_hz"] == 12.0 and not wide["adopt"], wide
 
 
 @pytest.mark.unit
