@@ -92,7 +92,7 @@ class StartupConfig:
     aged_timing_sd_s: float = setting(2.5e-4, "timing noise of the readings (from their offsets "
                                       "off a smooth, dp_sysid.quick_fit.timing_noise_sd) beyond "
                                       "which the fit takes aged_band_hz: exact stamps gave at most "
-                                      "0.08 ms, a reading age of the real cell's 0.8 ms "
+                                      "0.12 ms, the real closed-loop run 0.92 ms "
                                       "(decision 0051)", unit="s", min=0.0)
     long_step: float = setting(2.5, "the fit leaves out the equations near a sample step longer "
                                "than this x the median (one missed sample is not; decision 0044)",
@@ -255,14 +255,18 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             top = min(max(m, restamp) + extra, c.max_delay_samples)
             search = range(0 if restamp == 0 else restamp, top + 1)
 
-        def fit_at(r: int | None, aged: bool = True) -> Any:
+        def fit_at(r: int | None, aged: bool = True, like: Any = None) -> Any:
             # re-stamped as the estimator was (or will be) told; else the fit searches a delay itself
             rt, rq, ru, delays = _restamped(t_s, q, u, source, r) if r else (t_s, q, u, {})
+            if like is not None:        # the delay and lag that fit found: the search would again
+                delays = {"delays": (like.delay_samples,),
+                          "lags": (like.latency_samples - 1.5 - like.delay_samples,)}
             return fit_inverse_dynamics(rt, rq, ru, prior, prior_rel_sd=rel, prior_sd_floor=floor,
                                         window=c.window, moving_rad_s=c.moving_rad_s,
                                         band_hz=c.band_hz, long_step=c.long_step,
                                         aged_band_hz=c.aged_band_hz if aged else 0.0,
-                                        aged_timing_sd_s=c.aged_timing_sd_s, **delays)
+                                        aged_timing_sd_s=c.aged_timing_sd_s, measure_timing=True,
+                                        **delays)
 
         if search:
             fits, errors = {}, {}
@@ -284,7 +288,9 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
                 ratio = fits[best].residual_nm / r0 if r0 > 0 else 1.0
                 best = best if ratio <= 0 or n * math.log(ratio**2) < -math.log(n) else default
             restamp = best
-            fit = fit_at(restamp) if c.aged_band_hz > 0 else fits[restamp]
+            fit = fits[restamp]
+            if c.aged_band_hz > 0 and fit.timing_sd_s > c.aged_timing_sd_s:
+                fit = fit_at(restamp, like=fit)     # the record's timing is noisy: at aged_band_hz
             if restamp > m:             # more than the transport proved: the stamps' verdict
                 rec["transport_delay_samples"] = m
                 rec["measurement_delay_samples"] = m = restamp

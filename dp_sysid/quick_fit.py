@@ -111,8 +111,9 @@ def timing_noise_sd(t_s: np.ndarray, q_rad: np.ndarray, window: int = 21, fast_r
     0050).  Per sample faster than ``fast_rad_s`` (both joints' speed) and away from steps
     longer than ``long_step`` median steps: the error that best explains both joints' offsets
     from a Savitzky-Golay smooth (``window`` samples, order 4); its SD from the median absolute
-    deviation.  (NaN, 0) with too few such samples.  Exact stamps give 0.002-0.08 ms on the
-    excitation, a reading age ~ U(0, 2.5 ms) 0.58-0.68 ms (its SD 0.72 ms).
+    deviation.  (NaN, 0) with too few such samples.  On the startup's excitation, exact stamps
+    gave at most 0.02 ms (0.12 ms in the Monte Carlo), a reading age ~ U(0, 2.5 ms) 0.64-0.79 ms
+    (its SD 0.72 ms), the real closed-loop run 0.92 ms (decision 0051).
     """
     from scipy.interpolate import CubicSpline
     from scipy.signal import savgol_filter
@@ -175,7 +176,7 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
                          window: int = 21, moving_rad_s: float = 0.3, sigma_tau_nm: float = 2e-3,
                          band_hz: float = 12.0, delay_gain: float = 0.8,
                          long_step: float = 2.5, aged_band_hz: float = 0.0,
-                         aged_timing_sd_s: float = 2.5e-4) -> QuickFit:
+                         aged_timing_sd_s: float = 2.5e-4, measure_timing: bool = False) -> QuickFit:
     """Fit the 12 base parameters to one excitation record.
 
     t_s (n,) sample times (any spacing), q_rad (n, 2) measured positions (wrapped or not), u_nm
@@ -189,7 +190,8 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     leaves it).  Equations near a sample step longer than ``long_step`` x the median step are
     left out (decision 0044: a single missed sample is kept).  ``aged_band_hz`` > 0: where the
     readings' timing noise at the delay found (``timing_noise_sd``) exceeds ``aged_timing_sd_s``,
-    the equations are low-passed to that band instead (decision 0051).  The prior's SD of a parameter is
+    the equations are low-passed to that band instead (decision 0051); ``measure_timing``: that
+    timing noise is measured (``QuickFit.timing_sd_s``) even so.  The prior's SD of a parameter is
     ``prior_rel_sd`` x its value, at least ``prior_sd_floor`` (default
     ``DEFAULT_PRIOR_SD_FLOOR``).  Raises ``ValueError`` naming the field on bad input.
     """
@@ -249,9 +251,9 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
         m, lag, e = int(m0), float(min(lags)), e0
     y1, y2, ud = e.y1, e.y2, _delayed(e.u, 0.5 + lag)
     timing_sd = math.nan
-    if aged_band_hz > 0.0:
+    if aged_band_hz > 0.0 or measure_timing:
         timing_sd = timing_noise_sd(t[: len(t) - m], q[m:], window, long_step=long_step)[0]
-        if timing_sd > aged_timing_sd_s:
+        if aged_band_hz > 0.0 and timing_sd > aged_timing_sd_s:
             band_hz = aged_band_hz
     corr = 1.0
     if band_hz > 0.0:
