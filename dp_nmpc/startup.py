@@ -290,7 +290,10 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             restamp = best
             fit = fits[restamp]
             if c.aged_band_hz > 0 and fit.timing_sd_s > c.aged_timing_sd_s:
-                fit = fit_at(restamp, like=fit)     # the record's timing is noisy: at aged_band_hz
+                try:                    # the record's timing is noisy: at aged_band_hz
+                    fit = fit_at(restamp, like=fit)
+                except ValueError as e:          # unphysical there: the band_hz fit stands
+                    rec["aged_band_error"] = str(e)
             if restamp > m:             # more than the transport proved: the stamps' verdict
                 rec["transport_delay_samples"] = m
                 rec["measurement_delay_samples"] = m = restamp

@@ -119,7 +119,12 @@ def timing_noise_sd(t_s: np.ndarray, q_rad: np.ndarray, window: int = 21, fast_r
     from scipy.signal import savgol_filter
 
     t = np.asarray(t_s, dtype=float)
-    q = np.unwrap(np.asarray(q_rad, dtype=float), axis=0)
+    q = np.asarray(q_rad, dtype=float)
+    if t.ndim != 1 or q.shape != (len(t), 2):
+        raise ValueError(f"timing noise: t_s (n,) and q_rad (n, 2) expected, got {t.shape}, {q.shape}")
+    if not (np.isfinite(t).all() and np.isfinite(q).all()) or np.any(np.diff(t) <= 0.0):
+        raise ValueError("timing noise: t_s must increase strictly and t_s, q_rad be finite")
+    q = np.unwrap(q, axis=0)
     if len(t) < 3 * window:
         return math.nan, 0
     dt = float(np.median(np.diff(t)))
