@@ -276,6 +276,10 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
         settle = int(math.ceil(0.5 / (band_hz * e.dt)))
         e.use[:settle] = e.use[len(e.use) - settle:] = False
         corr = 0.5 / (band_hz * e.dt)        # grid samples per independent one after the filter
+    if not e.use.any():
+        raise ValueError(f"quick fit: no usable equations in {len(t)} samples (none faster than "
+                         f"moving_rad_s {moving_rad_s:g} rad/s away from the filters' edges and "
+                         f"long steps)")
     y, tau = rows(e, y1, y2, ud)
     th = solve(y, tau, sigma_tau_nm)
     # Weigh the data by what they leave unexplained (torque noise, unmodelled effects), counted

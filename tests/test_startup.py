@@ -681,6 +681,8 @@ def test_quick_fit_under_a_reading_age_narrows_its_band(active: int) -> None:
     assert fit.residual_nm < 0.5 * gate * fit.residual_prior_nm and err(fit) < 0.025
     exact = fit_inverse_dynamics(t, x[:, :2], u, prior, aged_band_hz=5.0)
     assert exact.band_hz == 12.0, "exact readings keep the wide band"
+    with pytest.raises(ValueError, match="no usable equations"):
+        fit_inverse_dynamics(t, np.zeros_like(q), u, prior)     # at rest: nothing to fit
     with pytest.raises(ValueError, match="q_rad"):
         timing_noise_sd(t, q[:, 0])
     with pytest.raises(ValueError, match="increase"):
