@@ -102,6 +102,21 @@ def _grid_mean(t: np.ndarray, held: np.ndarray, tu: np.ndarray, dt: float) -> np
     return np.diff(a, axis=0) / dt
 
 
+def _uniform_grid(t0: float, t1: float, dt: float) -> np.ndarray:
+    """t0, t0 + dt, ... up to t1 (to 1e-9 steps), s."""
+    return t0 + dt * np.arange(int(math.floor((t1 - t0) / dt + 1e-9)) + 1)
+
+
+def _away_from_long_steps(x: np.ndarray, t: np.ndarray, dt: float, long_step: float,
+                          margin_s: float) -> np.ndarray:
+    """Mask of the times ``x`` more than ``margin_s`` from every step of the stamps ``t`` longer
+    than ``long_step`` x ``dt``."""
+    keep = np.ones(len(x), dtype=bool)
+    for k in np.flatnonzero(np.diff(t) > long_step * dt):
+        keep &= ~((x > t[k] - margin_s) & (x < t[k + 1] + margin_s))
+    return keep
+
+
 def timing_noise_sd(t_s: np.ndarray, q_rad: np.ndarray, window: int = 21, fast_rad_s: float = 8.0,
                     long_step: float = 2.5) -> tuple[float, int]:
     """(SD s, samples) of the readings' timing errors that their positions imply.
@@ -128,14 +143,13 @@ def timing_noise_sd(t_s: np.ndarray, q_rad: np.ndarray, window: int = 21, fast_r
     if len(t) < 3 * window:
         return math.nan, 0
     dt = float(np.median(np.diff(t)))
-    tu = t[0] + dt * np.arange(int(math.floor((t[-1] - t[0]) / dt + 1e-9)) + 1)
+    tu = _uniform_grid(t[0], t[-1], dt)
     smooth = CubicSpline(tu, savgol_filter(CubicSpline(t, q, axis=0)(tu), window, 4, axis=0), axis=0)
     off, vel = q - smooth(t), smooth(t, 1)
     v2 = (vel**2).sum(axis=1)
     use = v2 > fast_rad_s**2
     use[:window] = use[len(t) - window:] = False
-    for k in np.flatnonzero(np.diff(t) > long_step * dt):
-        use &= ~((t > t[k] - window * dt) & (t < t[k + 1] + window * dt))
+    use &= _away_from_long_steps(t, t, dt, long_step, window * dt)
     if use.sum() < 50:
         return math.nan, int(use.sum())
     err = (off * vel).sum(axis=1)[use] / v2[use]
@@ -154,16 +168,14 @@ def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: 
 
     ts, qd = t[: len(t) - delay], q[delay:]
     dt = float(np.median(np.diff(t)))
-    tu = ts[0] + dt * np.arange(int(math.floor((ts[-1] - ts[0]) / dt + 1e-9)) + 1)
+    tu = _uniform_grid(ts[0], ts[-1], dt)
     qu = CubicSpline(ts, qd, axis=0)(tu)      # linear interpolation would put kinks into ddq
     held = np.vstack([np.zeros((1, 2)), u[:-1]])
     uu = _grid_mean(t, held, tu, dt)
     # Equations next to a long step are left out: what the record says there is least certain.
     # One missed sample is not long: the spline bridges 5 ms of a swing well below 10 Hz, and a
     # loaded machine misses one in every 10-20 samples, which took 75-98 % of the equations away.
-    clean = np.ones(len(tu), dtype=bool)
-    for k in np.flatnonzero(np.diff(t) > long_step * dt):
-        clean &= ~((tu > t[k] - (window // 2 + 2) * dt) & (tu < t[k + 1] + (window // 2 + 2) * dt))
+    clean = _away_from_long_steps(tu, t, dt, long_step, (window // 2 + 2) * dt)
     qs = savgol_filter(qu, window, 4, axis=0)
     dq = savgol_filter(qu, window, 4, deriv=1, delta=dt, axis=0)
     ddq = savgol_filter(qu, window, 4, deriv=2, delta=dt, axis=0)
