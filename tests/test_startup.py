@@ -45,16 +45,23 @@ def test_hanging_modes_agree_with_the_linearised_dynamics() -> None:
     np.testing.assert_allclose(hanging_modes_hz(p), w, rtol=1e-6)
 
 
-def _excited(p: dp_model.BaseParams, active: int, seconds: float = 2.0) -> tuple[np.ndarray, ...]:
-    """An exact RK4 record of a two-sine torque on the ``active`` joint (command acts one sample late)."""
+def _excited_states(p: dp_model.BaseParams, active: int, seconds: float = 2.0) -> tuple[np.ndarray, ...]:
+    """(t, states (n, 4), u): an exact RK4 record of a two-sine torque on the ``active`` joint
+    (command acts one sample late)."""
     dt = 0.0025
     n = int(seconds / dt)
     t = dt * np.arange(n)
     u = np.zeros((n, 2))
     u[:, active] = 0.02 * (np.sin(2 * math.pi * 1.7 * t) + np.sin(2 * math.pi * 2.9 * t + 1.0))
     applied = np.vstack([np.zeros((1, 2)), u[:-1]])
-    x = dp_model.rollout(np.zeros(4), applied, dt, p, substeps=5)
-    return t, x[:-1, :2], u
+    x = np.asarray(dp_model.rollout(np.zeros(4), applied, dt, p, substeps=5))
+    return t, x[:-1], u
+
+
+def _excited(p: dp_model.BaseParams, active: int, seconds: float = 2.0) -> tuple[np.ndarray, ...]:
+    """As ``_excited_states``, positions only."""
+    t, x, u = _excited_states(p, active, seconds)
+    return t, x[:, :2], u
 
 
 @pytest.mark.unit
@@ -639,13 +646,8 @@ def _excited_aged(p: dp_model.BaseParams, active: int, age_max_s: float, seed: i
                   seconds: float = 2.0) -> tuple[np.ndarray, ...]:
     """As ``_excited``, each reading older than its stamp by an age ~ U(0, ``age_max_s``) shared
     by both joints: positions by cubic Hermite over the step before, as ``SimPlant`` does."""
-    dt = 0.0025
-    n = int(seconds / dt)
-    t = dt * np.arange(n)
-    u = np.zeros((n, 2))
-    u[:, active] = 0.02 * (np.sin(2 * math.pi * 1.7 * t) + np.sin(2 * math.pi * 2.9 * t + 1.0))
-    x = np.asarray(dp_model.rollout(np.zeros(4), np.vstack([np.zeros((1, 2)), u[:-1]]), dt, p,
-                                    substeps=5))[:-1]
+    t, x, u = _excited_states(p, active, seconds)
+    dt, n = t[1] - t[0], len(t)
     a = np.random.default_rng(seed).uniform(0.0, age_max_s, n)
     a[0] = 0.0
     s = (1.0 - a / dt)[:, None]
