@@ -56,8 +56,10 @@ class NmpcConfig:
     R: list[float] = setting([0.05, 0.1], "torque weight diagonal (shoulder, elbow; spec)",
                              min=0.0, length=2)
     terminal_cost_hold: str = setting("lqr", "lqr: DARE cost-to-go at upright once the horizon "
-                                      "ends in the reference's hold; lqr_always; diagonal: Qf "
-                                      "always", choices=("lqr", "lqr_always", "diagonal"))
+                                      "ends in the reference's hold; lqr_always; tvlqr: a "
+                                      "time-varying LQR's cost-to-go along the reference where the "
+                                      "horizon ends; diagonal: Qf always",
+                                      choices=("lqr", "lqr_always", "tvlqr", "diagonal"))
     slack_Z: float = setting(1e5, "quadratic slack weight (spec)", min=0.0)
     slack_z: float = setting(1e3, "linear slack weight (spec)", min=0.0)
     soft_rows: int = setting(6, "node velocities kept as soft rows (2N = all)", min=0)

@@ -28,7 +28,7 @@ from .codegen import compiled
 from .condensing import QpLayout, build_feedback_setup, build_preparation, qp_structure
 from .config import NmpcConfig, load_config
 from .interface import ControllerBase, Diagnostics, Mode, Status
-from .terminal import hold_start_index, upright_lqr_cost
+from .terminal import hold_start_index, tracking_lqr_costs, upright_lqr_cost
 
 #: The terminal weight (4 x 4, column-major) inside the preparation's weight vector ``w``:
 #: [Q (4), W_terminal (16), R (nu), Z, z, vmax, dt] (``condensing.build_preparation``).
@@ -117,13 +117,19 @@ class RtiController(ControllerBase):
         Qf_diag = np.diag(np.asarray(config.Qf, dtype=float))
         self._w_track = np.concatenate([config.Q, Qf_diag.ravel(order="F"), R_a, tail])
         self.hold_start = hold_start_index(X_ref)
-        if config.terminal_cost_hold in ("lqr", "lqr_always"):
+        self._P_track: np.ndarray | None = None    # (n + N + 2, 16) terminal weights ("tvlqr")
+        if config.terminal_cost_hold in ("lqr", "lqr_always", "tvlqr"):
             P = upright_lqr_cost(params, self.active, np.asarray(config.Q, dtype=float), R_a, dt,
                                  self.node_substeps)
             self._w_hold = np.concatenate([config.Q, P.ravel(order="F"), R_a, tail])
+            if config.terminal_cost_hold == "tvlqr":
+                Ps = tracking_lqr_costs(params, self.active, np.asarray(config.Q, dtype=float), R_a,
+                                        dt, self.node_substeps, X_ref, U_ref, P, self.hold_start)
+                flat = Ps.transpose(0, 2, 1).reshape(n, 16)      # column-major per node
+                self._P_track = np.concatenate([flat, np.repeat(flat[-1:], N + 2, axis=0)])
         else:
             self._w_hold = self._w_track.copy()
-        if config.terminal_cost_hold == "lqr_always":
+        if config.terminal_cost_hold in ("lqr_always", "tvlqr"):
             self._w_track = self._w_hold
         self._weights[...] = self._w_track
         self._hold_weights = False
@@ -233,13 +239,18 @@ class RtiController(ControllerBase):
         N = self.N
         f = max(tau, 0.0) / self.dt
         i = self._node_of(tau)
-        if self.config.reference_timing == "floor":
-            self._set_terminal_weight(i + N >= self.hold_start)
+        floor = self.config.reference_timing == "floor"
+        fr = 0.0 if floor else min(max(f - i, 0.0), 1.0)
+        if self._P_track is not None:      # the cost-to-go where the horizon ends (decision 0052)
+            w = self._weights[_W_TERMINAL]
+            np.multiply(self._P_track[i + N + 1] - self._P_track[i + N], fr, out=w)
+            w += self._P_track[i + N]
+        else:
+            self._set_terminal_weight((i if floor else f) + N >= self.hold_start)
+        if floor:
             out_x[...] = self._Xpad[:, i:i + N + 1]
             out_u[...] = self._Upad[:, i:i + N]
             return
-        self._set_terminal_weight(f + N >= self.hold_start)
-        fr = min(max(f - i, 0.0), 1.0)
         np.multiply(self._Xdiff[:, i:i + N + 1], fr, out=out_x)
         out_x += self._Xpad[:, i:i + N + 1]
         np.multiply(self._Udiff[:, i:i + N], fr, out=out_u)
@@ -249,10 +260,11 @@ class RtiController(ControllerBase):
         """The OCP data for a horizon starting ``tau`` s after t0, as the next preparation
         would use it: (x_ref (4, N+1), u_ref (nu, N), terminal weight (4, 4)). Copies."""
         xr, ur = np.empty_like(self._xref), np.empty_like(self._uref)
-        saved = self._hold_weights
+        saved, w_saved = self._hold_weights, self._weights.copy()
         self._window_at(tau, xr, ur)
         W = self._weights[_W_TERMINAL].reshape((4, 4), order="F").copy()
-        self._set_terminal_weight(saved)
+        self._hold_weights = saved
+        self._weights[...] = w_saved
         return xr, ur, W
 
     def _set_terminal_weight(self, hold: bool) -> None:

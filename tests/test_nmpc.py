@@ -224,3 +224,80 @@ def test_step_counts_follow_the_model_stiffness_and_keep_the_hold_alive(monkeypa
     assert plant.exception is None and u[0] == 0.0
     assert abs(_wrap(plant.x[0] - np.pi)) < 0.05 and abs(_wrap(plant.x[1])) < 0.05, plant.x
     assert np.std(commands[-400:]) > 0.0                  # a live feedback, not a frozen command
+
+
+def _fd_node_map(p: dp_model.BaseParams, x: np.ndarray, u: np.ndarray, dt: float, sub: int,
+                 h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of ``sub`` RK4 steps by central differences of dp_model.rk4_step (numeric)."""
+    def f(xx, uu):
+        for _ in range(sub):
+            xx = np.asarray(dp_model.rk4_step(xx, uu, dt / sub, p), dtype=float).ravel()
+        return xx
+    A = np.column_stack([(f(x + h * e, u) - f(x - h * e, u)) / (2 * h) for e in np.eye(4)])
+    B = np.column_stack([(f(x, u + h * e) - f(x, u - h * e)) / (2 * h) for e in np.eye(2)])
+    return A, B
+
+
+@pytest.mark.unit
+def test_tracking_lqr_cost_to_go_equals_the_batch_optimum_and_the_upright_fixed_point():
+    """The time-varying Riccati recursion's x0' P_0 x0 is the optimal cost of the finite-horizon
+    LQR solved as one least-squares problem on finite-difference linearisations; on a reference
+    resting upright every node keeps the upright DARE solution."""
+    from dp_nmpc.terminal import tracking_lqr_costs, upright_lqr_cost
+    from dp_reference.reference_file import load_shipped_reference
+
+    Q, R, dt, sub, active = np.array([120.0, 50.0, 2.0, 2.0]), np.array([0.05]), 0.02, 8, [1]
+    Pu = upright_lqr_cost(P, active, Q, R, dt, sub)
+    Xu, Uu = _upright_reference(12)
+    Ps = tracking_lqr_costs(P, active, Q, R, dt, sub, Xu, Uu, Pu, 11)
+    assert np.allclose(Ps, Pu, rtol=1e-6, atol=1e-6 * np.abs(Pu).max())
+
+    ref = load_shipped_reference("acrobot", "compliant", P)
+    k0, end = 40, 52                                    # a fast part of the swing-up, 12 nodes
+    X, U = ref.X[:, k0:end + 1], ref.U[:, k0:end]
+    Ps = tracking_lqr_costs(P, active, Q, R, dt, sub, X, U, Pu, end - k0)
+    assert np.allclose(Ps[-1], Pu)
+    pc = P.scaled(cf1=0.0, cf2=0.0)                     # the recursion's model has no Coulomb term
+    lin = [_fd_node_map(pc, X[:, k], U[:, k], dt, sub) for k in range(end - k0)]
+    n = end - k0
+    x0 = np.array([0.05, -0.1, 0.5, -1.0])
+    # x_k = Phi_k x0 + sum_j G_kj u_j; minimise sum_k<n x'Qx + u'Ru + x_n' Pu x_n
+    Phi, G = [np.eye(4)], [np.zeros((4, n))]
+    for k, (A, B) in enumerate(lin):
+        g = A @ G[-1]
+        g[:, k] += B[:, active[0]]
+        Phi.append(A @ Phi[-1])
+        G.append(g)
+    H = np.diag(np.full(n, R[0])) + sum(G[k].T @ np.diag(Q) @ G[k] for k in range(n)) + G[n].T @ Pu @ G[n]
+    c = sum(G[k].T @ np.diag(Q) @ Phi[k] @ x0 for k in range(n)) + G[n].T @ Pu @ Phi[n] @ x0
+    u = -np.linalg.solve(H, c)
+    xs = [Phi[k] @ x0 + G[k] @ u for k in range(n + 1)]
+    batch = sum(xs[k] @ np.diag(Q) @ xs[k] for k in range(n)) + R[0] * u @ u + xs[n] @ Pu @ xs[n]
+    assert x0 @ Ps[0] @ x0 == pytest.approx(batch, rel=1e-4)
+    assert not np.allclose(Ps[0], Pu, rtol=0.5)         # the swing's cost-to-go is not the hold's
+
+
+@pytest.mark.unit
+def test_tvlqr_terminal_weight_follows_the_horizon_end():
+    """terminal_cost_hold 'tvlqr': each window's terminal weight is the cost-to-go at the node
+    where the horizon ends (the upright LQR's once it ends in the hold); reading a window leaves
+    the prepared weights as they were."""
+    from dp_nmpc.terminal import tracking_lqr_costs, upright_lqr_cost
+    from dp_reference.reference_file import load_shipped_reference
+
+    ref = load_shipped_reference("acrobot", "compliant", P)
+    cfg = load_config("acrobot", "compliant", terminal_cost_hold="tvlqr", codegen=False)
+    c = RtiController(P, ref.X, ref.U, ref.dt, cfg)
+    R = np.asarray(cfg.R)[c.active]
+    Pu = upright_lqr_cost(P, c.active, np.asarray(cfg.Q), R, ref.dt, c.node_substeps)
+    Ps = tracking_lqr_costs(P, c.active, np.asarray(cfg.Q), R, ref.dt, c.node_substeps, ref.X, ref.U,
+                            Pu, c.hold_start)
+    before = c._weights.copy()
+    for node in (0, 37, c.hold_start - c.N - 1):
+        _, _, W = c.horizon_reference(node * ref.dt)
+        assert np.allclose(W, Ps[node + c.N])
+    _, _, W = c.horizon_reference(10.25 * ref.dt)                 # between nodes: interpolated
+    assert np.allclose(W, 0.75 * Ps[10 + c.N] + 0.25 * Ps[11 + c.N])
+    _, _, W = c.horizon_reference(c.hold_start * ref.dt)
+    assert np.allclose(W, Pu)
+    assert np.array_equal(c._weights, before)

@@ -9,7 +9,9 @@ nmpc:
   # Multiple shooting keeps the linearisation on the previous iterate near the unstable upright;
   # a softer Coulomb kink for the Gauss-Newton step (plant 0.05) (decision 0004).
   model_coulomb_eps_rad_s: 0.1
-  terminal_cost_hold: lqr_always
+  # The terminal weight is the cost-to-go of a time-varying LQR along the reference where the
+  # horizon ends (upright: the LQR's); the upright LQR's alone misprices the swing (decision 0052).
+  terminal_cost_hold: tvlqr
   shooting: multiple
 # Recovery state machine (dp_nmpc/recovery.py, RecoveryConfig; SI units).
 recovery:
