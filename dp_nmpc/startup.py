@@ -220,7 +220,7 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
     overrides).  ``transport``: (commands, efforts as received, stamps) of the driven joint per
     logged sample, for the measurement delay (``measurement_delay_samples`` in the record).  Pure
     (picklable arguments), so it can run in a child process."""
-    from dp_sysid.quick_fit import fit_inverse_dynamics
+    from dp_sysid.quick_fit import fit_inverse_dynamics, narrows_band
 
     c = config
     cpu0 = time.thread_time()
@@ -289,7 +289,7 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
                 best = best if ratio <= 0 or n * math.log(ratio**2) < -math.log(n) else default
             restamp = best
             fit = fits[restamp]
-            if c.aged_band_hz > 0 and fit.timing_sd_s > c.aged_timing_sd_s:
+            if narrows_band(fit.timing_sd_s, c.aged_band_hz, c.aged_timing_sd_s):
                 try:                    # the record's timing is noisy: at aged_band_hz
                     fit = fit_at(restamp, like=fit)
                 except ValueError as e:          # unphysical there: the band_hz fit stands

@@ -156,6 +156,12 @@ def timing_noise_sd(t_s: np.ndarray, q_rad: np.ndarray, window: int = 21, fast_r
     return float(1.4826 * np.median(np.abs(err - np.median(err)))), int(use.sum())
 
 
+def narrows_band(timing_sd_s: float, aged_band_hz: float, aged_timing_sd_s: float) -> bool:
+    """Whether a record whose readings show ``timing_sd_s`` of timing noise is fitted at
+    ``aged_band_hz`` instead of its band (decision 0051; a NaN noise, not measured: no)."""
+    return aged_band_hz > 0.0 and timing_sd_s > aged_timing_sd_s
+
+
 def _equations(t: np.ndarray, q: np.ndarray, u: np.ndarray, delay: int, window: int,
                moving_rad_s: float, long_step: float) -> _Equations:
     """Positions of sample k re-stamped to the time of sample k - ``delay`` (a delay counted in
@@ -270,7 +276,7 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
     timing_sd = math.nan
     if aged_band_hz > 0.0 or measure_timing:
         timing_sd = timing_noise_sd(t[: len(t) - m], q[m:], window, long_step=long_step)[0]
-        if aged_band_hz > 0.0 and timing_sd > aged_timing_sd_s:
+        if narrows_band(timing_sd, aged_band_hz, aged_timing_sd_s):
             band_hz = aged_band_hz
     corr = 1.0
     if band_hz > 0.0:
@@ -306,5 +312,5 @@ def fit_inverse_dynamics(t_s: np.ndarray, q_rad: np.ndarray, u_nm: np.ndarray, p
                     float(band_hz), timing_sd)
 
 
-__all__ = ["DEFAULT_PRIOR_REL_SD", "DEFAULT_PRIOR_SD_FLOOR", "QuickFit", "fit_inverse_dynamics", "regressor",
-           "timing_noise_sd"]
+__all__ = ["DEFAULT_PRIOR_REL_SD", "DEFAULT_PRIOR_SD_FLOOR", "QuickFit", "fit_inverse_dynamics",
+           "narrows_band", "regressor", "timing_noise_sd"]
