@@ -119,14 +119,15 @@ class RtiController(ControllerBase):
         self.hold_start = hold_start_index(X_ref)
         self._P_track: np.ndarray | None = None    # (n + N + 2, 16) terminal weights ("tvlqr")
         if config.terminal_cost_hold in ("lqr", "lqr_always", "tvlqr"):
-            P = upright_lqr_cost(params, self.active, np.asarray(config.Q, dtype=float), R_a, dt,
-                                 self.node_substeps)
+            Q = np.asarray(config.Q, dtype=float)
+            P = upright_lqr_cost(params, self.active, Q, R_a, dt, self.node_substeps)
             self._w_hold = np.concatenate([config.Q, P.ravel(order="F"), R_a, tail])
             if config.terminal_cost_hold == "tvlqr":
-                Ps = tracking_lqr_costs(params, self.active, np.asarray(config.Q, dtype=float), R_a,
-                                        dt, self.node_substeps, X_ref, U_ref, P, self.hold_start)
+                Ps = tracking_lqr_costs(params, self.active, Q, R_a, dt, self.node_substeps, X_ref,
+                                        U_ref, P, self.hold_start)
                 flat = Ps.transpose(0, 2, 1).reshape(n, 16)      # column-major per node
                 self._P_track = np.concatenate([flat, np.repeat(flat[-1:], N + 2, axis=0)])
+                self._P_diff = np.diff(self._P_track, axis=0)    # as _Xdiff (interpolation)
         else:
             self._w_hold = self._w_track.copy()
         if config.terminal_cost_hold in ("lqr_always", "tvlqr"):
@@ -243,7 +244,7 @@ class RtiController(ControllerBase):
         fr = 0.0 if floor else min(max(f - i, 0.0), 1.0)
         if self._P_track is not None:      # the cost-to-go where the horizon ends (decision 0052)
             w = self._weights[_W_TERMINAL]
-            np.multiply(self._P_track[i + N + 1] - self._P_track[i + N], fr, out=w)
+            np.multiply(self._P_diff[i + N], fr, out=w)
             w += self._P_track[i + N]
         else:
             self._set_terminal_weight((i if floor else f) + N >= self.hold_start)
