@@ -36,7 +36,6 @@ class QpLayout:
     N: int
     nu: int
     m: int
-    short_first: bool = False     # node 0 lasts w[-2] s, not dt: two more weights (decision 0053)
 
     @property
     def n_du(self) -> int:
@@ -56,12 +55,7 @@ class QpLayout:
 
     @property
     def n_weights(self) -> int:
-        # Q diag, Qf (4x4, column-major), R diag, Z, z, dq_max, dt [, h0, W01]
-        return 4 + 16 + self.nu + 4 + 2 * int(self.short_first)
-
-    @property
-    def dt_index(self) -> int:
-        return 4 + 16 + self.nu + 3
+        return 4 + 16 + self.nu + 4   # Q diag, Qf (4x4, column-major), R diag, Z, z, dq_max, dt
 
 
 def _selection(active: list[int]) -> ca.DM:
@@ -92,8 +86,7 @@ def build_stage_linearisation(active: list[int], substeps: int, eps: float = EPS
 
 
 def build_preparation(N: int, active: list[int], substeps: int = 8, eps: float = EPS_RAD_S,
-                      single_shooting: bool = True, m: int = 6,
-                      short_first: bool = False) -> tuple[ca.Function, QpLayout]:
+                      single_shooting: bool = True, m: int = 6) -> tuple[ca.Function, QpLayout]:
     """``prep(xbar, ubar, xref, uref, p, w) -> (H, g0, F, Gv, Vc, CV, Phi, Gam, c, xbar_sim)``.
 
     xbar (4, N+1), ubar (nu, N), xref (4, N+1), uref (nu, N), p (12,), w (weights).
@@ -104,14 +97,9 @@ def build_preparation(N: int, active: list[int], substeps: int = 8, eps: float =
 
     The stage function is generated once and mapped over the nodes, so the C code holds one
     copy of the (substepped) integrator and its Jacobians, plus the O(N^2) condensing.
-
-    ``short_first``: node 0 lasts h0 = w[-2] seconds and the other N - 1 nodes dt each (a
-    multi-rate horizon: the first torque is planned as held for one control period). The
-    weights of node 1's state and of u_0 are scaled by h0 / dt, as a Riemann sum of the cost,
-    and W01 = w[-1] prices (u_0 - u_1)^2 / 2 (large: u_0 moves with u_1, the uniform grid's plan).
     """
     nu = len(active)
-    L = QpLayout(N, nu, m, short_first)
+    L = QpLayout(N, nu, m)
     stage = build_stage_linearisation(active, substeps, eps)
     xbar = ca.SX.sym("xbar", NX, N + 1)
     ubar = ca.SX.sym("ubar", nu, N)
@@ -139,11 +127,6 @@ def build_preparation(N: int, active: list[int], substeps: int = 8, eps: float =
         Gam.append([A_[k] @ Gam[k][j] for j in range(k)] + [B_[k]])
 
     Qk = [None] + [Q] * (N - 1) + [Qf]
-    Rk = [R] * N
-    if short_first:
-        ratio = w[L.dt_index + 1] / w[L.dt_index]
-        Qk[1] = Qk[1] * ratio if N > 1 else Qk[1]
-        Rk[0] = R * ratio
     e = []
     for k in range(N + 1):
         dk = xbar[:, k] - xref[:, k]
@@ -164,12 +147,7 @@ def build_preparation(N: int, active: list[int], substeps: int = 8, eps: float =
     gu = backward(y, 0)
     Psi = [None] + [Qk[k] @ Phi[k] for k in range(1, N + 1)]
     Fu = backward(Psi, 0)
-    g0_ = [gu[i] + Rk[i] @ eu[i] for i in range(N)]
-    if short_first:
-        W01 = w[L.dt_index + 2] * ca.SX.eye(nu)
-        g0_[0] = g0_[0] + W01 @ (ubar[:, 0] - ubar[:, 1])
-        g0_[1] = g0_[1] - W01 @ (ubar[:, 0] - ubar[:, 1])
-    g0 = ca.vertcat(*g0_)
+    g0 = ca.vertcat(*[gu[i] + R @ eu[i] for i in range(N)])
     F = ca.vertcat(*[Fu[i] for i in range(N)])
 
     # Hessian, column block by column block (lower triangle, then mirrored).
@@ -183,12 +161,7 @@ def build_preparation(N: int, active: list[int], substeps: int = 8, eps: float =
             Huu[i][j] = col[i]
             if i != j:
                 Huu[j][i] = col[i].T
-        Huu[j][j] = Huu[j][j] + Rk[j]
-    if short_first:
-        Huu[0][0] = Huu[0][0] + W01
-        Huu[1][1] = Huu[1][1] + W01
-        Huu[0][1] = Huu[0][1] - W01
-        Huu[1][0] = Huu[1][0] - W01
+        Huu[j][j] = Huu[j][j] + R
     H = ca.blockcat(Huu)
 
     # Node velocities dq_k, k = 1..N: Vc + CV d + Gv du.
@@ -212,19 +185,18 @@ def build_preparation(N: int, active: list[int], substeps: int = 8, eps: float =
          ca.densify(ca.vertcat(*c[1:]))])
     mx = {n: ca.MX.sym(n, *sym.shape) for n, sym in
           (("xbar", xbar), ("ubar", ubar), ("xref", xref), ("uref", uref), ("p", p), ("w", w))}
-    h = mx["w"][L.dt_index]
-    hs = ca.repmat(h, 1, N)
-    if short_first:
-        hs = ca.horzcat(mx["w"][L.dt_index + 1], ca.repmat(h, 1, N - 1))
+    h = mx["w"][L.n_weights - 1]
     if single_shooting:
         # Re-simulate the nonlinear model from xbar_0 with ubar: no gaps (r_k = 0), so the
         # QP is the exact Gauss-Newton step of the single-shooting problem; robust to the
         # poor 20 ms linearisation of the friction kink that makes gapped iterates oscillate.
         acc = stage.mapaccum("rti_stage_acc", N, [0], [0])
-        f_all, A_all, B_all = acc(mx["xbar"][:, 0], mx["ubar"], ca.repmat(mx["p"], 1, N), hs)
+        f_all, A_all, B_all = acc(mx["xbar"][:, 0], mx["ubar"], ca.repmat(mx["p"], 1, N),
+                                  ca.repmat(h, 1, N))
         xbar_used = ca.horzcat(mx["xbar"][:, 0], f_all)
     else:
-        f_all, A_all, B_all = stage.map(N)(mx["xbar"][:, :N], mx["ubar"], ca.repmat(mx["p"], 1, N), hs)
+        f_all, A_all, B_all = stage.map(N)(mx["xbar"][:, :N], mx["ubar"], ca.repmat(mx["p"], 1, N),
+                                           ca.repmat(h, 1, N))
         xbar_used = mx["xbar"]
     outs = condense(f_all, A_all, B_all, xbar_used, mx["ubar"], mx["xref"], mx["uref"], mx["w"])
     prep = ca.Function("rti_prep", list(mx.values()), [*outs, xbar_used], list(mx.keys()),

@@ -40,14 +40,6 @@ class NmpcConfig:
     horizon: int = setting(18, "N_MPC nodes (spec)", min=2)
     node_dt_s: float = setting(0.02, "prediction grid, = reference grid (spec)", unit="s",
                                min=0.0, min_exclusive=True)
-    first_node_dt_s: float = setting(0.0, "0: N nodes of node_dt_s; else a first node this long "
-                                     "before the N nodes (the first torque is planned as held "
-                                     "for one period, decision 0053)", unit="s", min=0.0)
-    first_node_free: str = setting("hold", "where u_0 of the short first node is planned freely: "
-                                   "hold (the horizon starts in the reference's hold), always",
-                                   choices=("hold", "always"))
-    first_node_tie: float = setting(1e4, "elsewhere (u_0 - u_1)^2 / 2 costs this", unit="1/(N m)^2",
-                                    min=0.0)
     reference_timing: str = setting("interpolate", "reference at the update time, or the spec's "
                                     "floor(t / dt) node", choices=("interpolate", "floor"))
     model_coulomb_eps_rad_s: float = setting(0.05, "Coulomb smoothing of the prediction model "
@@ -96,9 +88,6 @@ class NmpcConfig:
 
     def __post_init__(self) -> None:
         check_settings(self)
-        if self.first_node_dt_s >= self.node_dt_s:
-            raise ValueError(f"first_node_dt_s {self.first_node_dt_s} s must be shorter than "
-                             f"node_dt_s {self.node_dt_s} s (0 = no short first node)")
 
     @property
     def active_joints(self) -> list[int]:

@@ -61,11 +61,7 @@ class RtiController(ControllerBase):
             raise ValueError("reference contains non-finite values")
         self.config = config
         self.params = params
-        # A short first node (decision 0053) adds one QP node before the horizon's N.
-        self._h0 = float(config.first_node_dt_s)
-        self._o = 1 if self._h0 > 0.0 else 0
-        self.Nc = config.horizon                  # nodes on the reference's dt grid
-        N = self.Nc + self._o
+        N = config.horizon
         self.N = N
         self.active = config.active_joints
         nu = len(self.active)
@@ -82,12 +78,12 @@ class RtiController(ControllerBase):
         self.predict_substeps = stable_rk4_substeps(config.control_period_s, params,
                                                     z_max=RK4_STABLE_Z_MAX)
         prep, layout = build_preparation(N, self.active, self.node_substeps, eps,
-                                         config.shooting == "single", m, bool(self._o))
+                                         config.shooting == "single", m)
         fb = build_feedback_setup(N, self.active, eps, m, self.latency_substeps)
         self.layout: QpLayout = layout
         if config.codegen:
-            tag = (f"rti_N{N}{'f' if self._o else ''}_s{self.node_substeps}_"
-                   f"l{self.latency_substeps}_m{m}_{'_'.join(map(str, self.active))}")
+            tag = (f"rti_N{N}_s{self.node_substeps}_l{self.latency_substeps}_m{m}_"
+                   f"{'_'.join(map(str, self.active))}")
             prep, fb = compiled([prep, fb], list(config.codegen_flags), name=tag)
         Hs, As, self._H_const, self._A_const = qp_structure(layout, config.slack_Z)
         opts: dict[str, Any] = {"error_on_fail": False}
@@ -118,8 +114,6 @@ class RtiController(ControllerBase):
                       else np.full(nu, 1e20))
         R_a = np.asarray(config.R, dtype=float)[self.active]
         tail = [config.slack_Z, config.slack_z, config.velocity_max_rad_s, dt]
-        if self._o:
-            tail += [self._h0, 0.0]      # W01 is set per window (_window_at)
         Qf_diag = np.diag(np.asarray(config.Qf, dtype=float))
         self._w_track = np.concatenate([config.Q, Qf_diag.ravel(order="F"), R_a, tail])
         self.hold_start = hold_start_index(X_ref)
@@ -242,18 +236,8 @@ class RtiController(ControllerBase):
         return min(int(math.floor(max(tau, 0.0) / self.dt + 1e-9)), self.n_ref - 1)
 
     def _window_at(self, tau: float, out_x: np.ndarray, out_u: np.ndarray) -> None:
-        """Reference nodes for a horizon starting ``tau`` s after t0 (floor or interpolated).
-
-        With a short first node, node 0 is the reference at ``tau`` and nodes 1.. the dt-grid
-        window starting at ``tau + first_node_dt_s``."""
-        if self._o:
-            f0 = max(tau, 0.0) / self.dt
-            i0 = self._node_of(tau)
-            fr0 = 0.0 if self.config.reference_timing == "floor" else min(max(f0 - i0, 0.0), 1.0)
-            out_x[:, 0] = self._Xpad[:, i0] + fr0 * self._Xdiff[:, i0]
-            out_u[:, 0] = self._Upad[:, i0] + fr0 * self._Udiff[:, i0]
-            tau, out_x, out_u = tau + self._h0, out_x[:, 1:], out_u[:, 1:]
-        N = self.Nc
+        """Reference nodes for a horizon starting ``tau`` s after t0 (floor or interpolated)."""
+        N = self.N
         f = max(tau, 0.0) / self.dt
         i = self._node_of(tau)
         floor = self.config.reference_timing == "floor"
@@ -264,9 +248,6 @@ class RtiController(ControllerBase):
             w += self._P_track[i + N]
         else:
             self._set_terminal_weight((i if floor else f) + N >= self.hold_start)
-        if self._o:   # u_0 is free only once the horizon starts in the hold (decision 0053)
-            free = self.config.first_node_free == "always" or f >= self.hold_start
-            self._weights[-1] = 0.0 if free else self.config.first_node_tie
         if floor:
             out_x[...] = self._Xpad[:, i:i + N + 1]
             out_u[...] = self._Upad[:, i:i + N]
@@ -306,7 +287,7 @@ class RtiController(ControllerBase):
         the tail following the reference), so a 400 Hz update on a 20 ms grid warm-starts
         from a time-consistent guess.  In ``floor`` timing it moves by whole nodes only.
         """
-        N, o = self.Nc, self._o
+        N = self.N
         if self.config.reference_timing == "floor":
             s = self._node_of(tau) - self._node_of(self._tau_prep)
         else:
@@ -319,27 +300,21 @@ class RtiController(ControllerBase):
         if s >= N:
             self._init_iterate(tau)
             return
-        # The dt-grid nodes are xbar[:, o:]; a short node 0 takes the old node 1, the state one
-        # period on (exact for the regular update, which advances by first_node_dt_s).
-        xb, ub, xr, ur = self._xbar[:, o:], self._ubar[:, o:], self._xref[:, o:], self._uref[:, o:]
-        if o:
-            x1, u1 = self._xbar[:, 1].copy(), self._ubar[:, 1].copy()
-        old_tail_x = xr[:, N].copy()
-        old_tail_u = ur[:, N - 1].copy()
+        old_tail_x = self._xref[:, N].copy()
+        old_tail_u = self._uref[:, N - 1].copy()
         j = int(math.floor(s))
         fr = s - j
         if j:
-            xb[:, :N + 1 - j] = xb[:, j:].copy()
-            ub[:, :N - j] = ub[:, j:].copy()
+            self._xbar[:, :N + 1 - j] = self._xbar[:, j:].copy()
+            self._ubar[:, :N - j] = self._ubar[:, j:].copy()
         self._window_at(tau, self._xref, self._uref)
         if j:
-            xb[:, N + 1 - j:] = xr[:, N + 1 - j:]
-            ub[:, N - j:] = ur[:, N - j:]
-        if o:
-            self._xbar[:, 0], self._ubar[:, 0] = x1, u1
+            self._xbar[:, N + 1 - j:] = self._xref[:, N + 1 - j:]
+            self._ubar[:, N - j:] = self._uref[:, N - j:]
         if fr > 0:
-            last_x = xb[:, N] + (xr[:, N] - old_tail_x if not j else 0.0)
-            last_u = ub[:, N - 1] + (ur[:, N - 1] - old_tail_u if not j else 0.0)
+            xb, ub = self._xbar, self._ubar
+            last_x = xb[:, N] + (self._xref[:, N] - old_tail_x if not j else 0.0)
+            last_u = ub[:, N - 1] + (self._uref[:, N - 1] - old_tail_u if not j else 0.0)
             xb[:, :N] += fr * (xb[:, 1:] - xb[:, :N])
             ub[:, :N - 1] += fr * (ub[:, 1:] - ub[:, :N - 1])
             xb[:, N] = last_x
