@@ -13,8 +13,10 @@ estimator (``dp_estimator.tuning``: settings chosen on the *other* open-loop rec
 closed-loop runs are never used for tuning). dq_ref is the zero-phase derivative of the
 recorded positions (``dp_estimator.evaluation.reference_velocity``: 30-Hz Butterworth,
 ``filtfilt``). The leave-one-out search replays every open-loop recording with each of the
-``TUNING_GRID`` candidates at once (about a minute), after step 0: the SD of a reading's age by
-maximum likelihood of the kinematic filter's innovations (``tuning.age_sd_ml``, about 25 s).
+kinematic candidates (``tuning.search_grid``) fused with the Kalman part at each acceleration
+noise of ``KALMAN_ACC_GRID`` (searched jointly; about 6 minutes), after step 0: the SD of a
+reading's age by maximum likelihood of the kinematic filter's innovations (``tuning.age_sd_ml``,
+about 25 s).
 
 ``--sim-grid``: simulated instead of recorded: the robot's first swing-up against SimPlant
 (default realism, seed 0) for every true hardware-velocity lag of ``SIM_LAGS_S`` and every
@@ -46,14 +48,13 @@ from dp_estimator.evaluation import (  # noqa: E402
 from dp_estimator.tuning import (  # noqa: E402
     CANDIDATE_FIELDS,
     KALMAN_ACC_GRID,
-    TUNING_GRID,
     Scores,
     age_loglik,
     age_sd_ml,
     candidate_config,
     choose,
     grid_velocities,
-    kalman_acc_scores,
+    search_grid,
 )
 from dp_sysid.recordings import cell_dir  # noqa: E402
 
@@ -136,7 +137,7 @@ def sim_grid_main(robot: str) -> int:
     print(f"upright after the first swing-up in {ok} of {len(rows)}")
     print("velocity error p95 (rad/s), assumed (fixed) lag against true lag; last row: default")
     print(f"{'assumed':>9s} " + " ".join(f"{lag * 1e3:5.1f}ms" for lag in SIM_LAGS_S))
-    fixed = dict(estimate_lag=False, kin_sigma_lag0_s=0.0, kin_lag_rate=0.0)
+    fixed = dict(estimate_lag=False, kin_sigma_lag0_s=0.0, kin_lag_rate=0.0, lag_source="filter")
     for assumed in SIM_LAGS_S:
         cfg = replace(EstimatorConfig(), hw_lag_s=assumed, kin_hw_lag_s=assumed, **fixed)
         cells = [sim_swing_up(robot, lag, 0, cfg)["p95"] for lag in SIM_LAGS_S]
@@ -173,27 +174,31 @@ def main(argv: list[str] | None = None) -> int:
               f"{age_all * 1e3:g} ms (ML candidate {ml_all}: kin_sigma_jerk, kin_sigma_q_rad, "
               f"kin_sigma_age_s); leave-one-out: {[round(f * 1e3, 3) for f in age_fold]} ms; "
               f"default {base.kin_sigma_age_s * 1e3:g} ms")
-        # steps 1-4 once per age SD a fold (or all recordings) measured
-        acc_scores: dict[float, list[Scores]] = {}
+        # steps 1-4 once per age SD a fold (or all recordings) measured, the kinematic settings
+        # and the Kalman part's acceleration noise searched jointly (each acceleration noise's
+        # Kalman velocities fused with every kinematic candidate): no order between the steps
+        grid = search_grid(base)
+        n_kin = len(grid)
         scores: dict[float, list[Scores]] = {}
         for sa in sorted({age_all, *age_fold}):
             tuned = replace(base, kin_sigma_age_s=sa)
-            acc_scores[sa] = kalman_acc_scores(open_loop, tuned)
             scores[sa] = []
             for r, ref in open_loop:
-                dq_kal = (replay(VelocityEstimator(replace(tuned, method="kalman")), r)[1]
-                          if base.method == "fused" else None)
-                v = grid_velocities(r.t, r.q, r.dq, TUNING_GRID, tuned, dq_kal)
-                scores[sa].append(Scores(r.name, np.array([velocity_p95(vc, ref) for vc in v]),
-                                         np.array([velocity_p95(vc, ref, fast_rad_s=FAST_RAD_S)
-                                                   for vc in v]), *_p95s(r.dq, ref)))
+                pooled, fast = [], []
+                for acc in KALMAN_ACC_GRID:
+                    dq_kal = (replay(VelocityEstimator(replace(tuned, method="kalman",
+                                                               sigma_acc_rad_s2=acc)), r)[1]
+                              if base.method == "fused" else None)
+                    v = grid_velocities(r.t, r.q, r.dq, grid, tuned, dq_kal)
+                    pooled += [velocity_p95(vc, ref) for vc in v]
+                    fast += [velocity_p95(vc, ref, fast_rad_s=FAST_RAD_S) for vc in v]
+                scores[sa].append(Scores(r.name, np.array(pooled), np.array(fast), *_p95s(r.dq, ref)))
                 print(f"  searched {r.name} (age SD {sa * 1e3:g} ms)", file=sys.stderr, flush=True)
 
         def chosen(sa: float, rows: list[int]) -> EstimatorConfig:
-            acc = KALMAN_ACC_GRID[choose([acc_scores[sa][j] for j in rows])]
             k = choose([scores[sa][j] for j in rows])
-            return replace(candidate_config(TUNING_GRID[k], replace(base, kin_sigma_age_s=sa)),
-                           sigma_acc_rad_s2=acc)
+            return replace(candidate_config(grid[k % n_kin], replace(base, kin_sigma_age_s=sa)),
+                           sigma_acc_rad_s2=KALMAN_ACC_GRID[k // n_kin])
 
         for i, (r, _) in enumerate(open_loop):
             loo_cfg[r.name] = chosen(age_fold[i], [j for j in range(n_ol) if j != i])

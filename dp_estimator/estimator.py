@@ -70,6 +70,7 @@ from dp_model import (
 from dp_model.settings import check_settings, setting, setting_of
 
 from .kinematic import KinematicFilter, filter_step_function
+from .lag_regression import LagRegression
 from .noise import NoiseMonitor, noise_scale
 
 METHODS = ("fused", "kinematic", "kalman", "seed")
@@ -113,12 +114,17 @@ class EstimatorConfig:
                                      unit="s", min=0.0)
     kin_sigma_dq_hw_rad_s: float = setting(1.0, "kinematic: hardware velocity noise", unit="rad/s",
                                            min=0.0, min_exclusive=True)
-    kin_hw_lag_s: float = setting(0.0015, "kinematic: hardware velocity lag (initial value when "
-                                  "estimated)", unit="s", min=0.0)
+    kin_hw_lag_s: float = setting(0.002, "kinematic: hardware velocity lag (initial value when "
+                                  "estimated; the regression's prior)", unit="s", min=0.0)
     kin_sigma_lag0_s: float = setting(0.0005, "kinematic: > 0: the lag is a filter state, its "
                                       "initial SD", unit="s", min=0.0)
     kin_lag_rate: float = setting(0.00005, "kinematic: random walk of the lag", unit="s/sqrt(s)",
                                   min=0.0)
+    lag_source: str = setting("regression", "filter: each filter estimates the lag as a state (the "
+                              "kin_* and kalman lag settings); regression: one slow regression of "
+                              "the hardware velocity on the positions' (dp_estimator.lag_regression, "
+                              "prior kin_hw_lag_s) gives both filters their lag (decision 0054)",
+                              choices=("filter", "regression"))
     # -- seed
     w_pos: float = setting(0.70, "seed: complementary weight of the position difference",
                            min=0.0, max=1.0, read_only=False)
@@ -394,12 +400,19 @@ class VelocityEstimator:
         self._fns: dict[int, BufferedFunction] = {}
         self._views: dict[int, tuple[Any, ...]] = {}
         c = self.config
-        self._compiled = compiled_steps(c.estimate_lag) if c.codegen and c.method != "seed" else {}
+        # With the regression, neither filter has a lag state: both get its estimate each step.
+        self._regress = c.lag_source == "regression"
+        self._lag_state = c.estimate_lag and not self._regress
+        self._lag_reg = (LagRegression(min(c.kin_hw_lag_s, c.max_lag_s), c.max_lag_s)
+                         if self._regress else None)
+        self._compiled = compiled_steps(self._lag_state) if c.codegen and c.method != "seed" else {}
         self._build_steps()
         self._bank = KinematicFilter(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
                                    c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
-                                   reset_rad=c.reset_innovation_rad, lag_rate=c.kin_lag_rate,
-                                   sigma_lag0=c.kin_sigma_lag0_s, max_lag_s=c.max_lag_s,
+                                   reset_rad=c.reset_innovation_rad,
+                                   lag_rate=0.0 if self._regress else c.kin_lag_rate,
+                                   sigma_lag0=0.0 if self._regress else c.kin_sigma_lag0_s,
+                                   max_lag_s=c.max_lag_s,
                                    sigma_age=c.kin_sigma_age_s,
                                    step_function=self._compiled.get("kinematic_step"))
         self._rn = np.array([c.sigma_q_rad] * 2 + [c.sigma_dq_hw_rad_s] * 2)
@@ -418,6 +431,10 @@ class VelocityEstimator:
         self._x = np.zeros(NX)          # estimate [q, dq]
         self._P = np.eye(NX)
         self._lag = self.config.hw_lag_s            # hardware-velocity lag estimate, s
+        if self._lag_reg is not None:
+            self._lag_reg = LagRegression(min(self.config.kin_hw_lag_s, self.config.max_lag_s),
+                                          self.config.max_lag_s)
+            self._lag = self._lag_reg.lag_s
         self._lag_var = self.config.sigma_lag0_s**2  # its variance (kept across re-initialisations)
         self._hist: deque[np.ndarray] = deque(maxlen=self.config.median_window)
         self._ema = np.zeros(2)
@@ -563,9 +580,15 @@ class VelocityEstimator:
                       float(qp[1]) + wrap_float(q1 - float(qrp[1]))])
         if dt > cfg.gap_s:
             self.counters.gaps += 1
+            if self._lag_reg is not None:     # a gap, not a filter's re-initialisation, restarts it
+                self._lag_reg.reset()
             self._init(t, qr, q, dqh)
             self.status = "gap"
             return self.estimate
+        if self._lag_reg is not None:
+            self._lag = lag = self._lag_reg.update(dt, q, dqh)
+            self._bank.x[0, 0, 3] = lag
+            self._bank.x[0, 1, 3] = lag
         if self._noise.add(dt, q, dqh) and cfg.adapt_dq_hw_noise:
             k = self.noise_scale
             self._bank.sv_scale2 = k**2
@@ -631,7 +654,7 @@ class VelocityEstimator:
         cfg = self.config
         n = max(1, math.ceil(dt / self._max_substep_s - 1e-9))
         fn, x_in, P_in, tau_in, h_in, z, rn, x_out, P_out, innov, nis = self._ekf_views(n)
-        if cfg.estimate_lag:         # the augmented state [q, dq, lag] and its covariance
+        if self._lag_state:          # the augmented state [q, dq, lag] and its covariance
             x_in[0:NX] = self._x
             x_in[NX] = self._lag
             P_in[:NX, :NX] = self._P
@@ -642,6 +665,8 @@ class VelocityEstimator:
         else:
             x_in[...] = self._x
             P_in[...] = self._P
+            if self._regress:
+                fn.input("lag")[0] = self._lag
         tau_in[...] = self._tau
         h_in[0] = dt / n
         z[0], z[1], z[2], z[3] = q[0], q[1], dqh[0], dqh[1]
@@ -662,7 +687,7 @@ class VelocityEstimator:
             fn()
         else:
             self._gated = 0
-        if cfg.estimate_lag:
+        if self._lag_state:
             self._x[...] = x_out[0:NX]
             self._P[...] = P_out[:NX, :NX]
             self._lag = float(x_out[NX])
@@ -703,8 +728,7 @@ class VelocityEstimator:
         """The EKF step of ``n`` substeps, its constant inputs set."""
         fn = self._fns.get(n)
         if fn is None:
-            cfg = self.config
-            f = _ekf_lag_function(n) if cfg.estimate_lag else _ekf_function(n)
+            f = _ekf_lag_function(n) if self._lag_state else _ekf_function(n)
             fn = self._fns[n] = BufferedFunction(self._compiled.get(f.name(), f))
             self._set_constants(fn)
             fn.input("p")[...] = self._p
@@ -715,7 +739,7 @@ class VelocityEstimator:
         when the lag is a state)."""
         c = self.config
         fn.input("qn")[...] = c.sigma_acc_rad_s2
-        if c.estimate_lag:
+        if self._lag_state:
             fn.input("lag_rate")[...] = c.sigma_lag_rate
         else:
             fn.input("lag")[...] = c.hw_lag_s

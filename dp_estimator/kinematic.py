@@ -262,13 +262,26 @@ class KinematicFilter(KinematicBank):
 
 def replay_bank(bank: KinematicBank, t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
                 gap_s: float, noise: NoiseMonitor | None = None,
-                noise_ref: Sequence[float] = (1.0, 1.0)) -> np.ndarray:
+                noise_ref: Sequence[float] = (1.0, 1.0),
+                lag_priors: np.ndarray | None = None) -> np.ndarray:
     """Velocity estimates (C, N, 2) of ``bank`` on a recording (t (N,) s, q (N, 2) rad unwrapped
     or not, dq_hw (N, 2) rad/s), with ``VelocityEstimator``'s handling of repeated samples
     (estimate unchanged) and gaps longer than ``gap_s`` (re-initialised); with ``noise``, its
-    widening of the hardware velocity's SD by the measured noise over ``noise_ref``."""
+    widening of the hardware velocity's SD by the measured noise over ``noise_ref``.
+
+    ``lag_priors`` (C,) s: each row's lag is set before every step by a ``LagRegression`` with
+    that prior (``lag_source="regression"``; the bank should then have no lag state)."""
+    from .lag_regression import LagRegression
+
     qc = np.unwrap(np.asarray(q, dtype=float), axis=0)
     out = np.empty((bank.C, t.size, 2))
+    regs: dict[float, LagRegression] = {}
+    rows: list[tuple[np.ndarray, LagRegression]] = []
+    if lag_priors is not None:
+        pri = np.broadcast_to(np.asarray(lag_priors, dtype=float), (bank.C,))
+        for v in np.unique(pri):
+            regs[float(v)] = LagRegression(min(float(v), bank.max_lag_s), bank.max_lag_s)
+            rows.append((np.flatnonzero(pri == v), regs[float(v)]))
     bank.init(qc[0], dq_hw[0])
     if noise is not None:
         noise.restart(qc[0], dq_hw[0])
@@ -281,9 +294,13 @@ def replay_bank(bank: KinematicBank, t: np.ndarray, q: np.ndarray, dq_hw: np.nda
             continue
         if dt > gap_s:
             bank.init(qc[k], dq_hw[k])
+            for reg in regs.values():
+                reg.reset()
             if noise is not None:
                 noise.restart(qc[k], dq_hw[k])
         else:
+            for idx, reg in rows:
+                bank.x[idx, :, 3] = reg.update(dt, qc[k], dq_hw[k])
             if noise is not None and noise.add(dt, qc[k], dq_hw[k]):
                 bank.sv_scale2 = noise_scale(noise.sigma, noise_ref) ** 2
             bank.step(dt, qc[k], dq_hw[k])

@@ -8,8 +8,8 @@ Procedure (``benchmarks/estimator_real.py`` runs it and prints the figures):
    leaves the likelihood) on all open-loop recordings (``age_sd_ml``). Steps 1-3 keep it fixed:
    their loss, a p95 against a 30-Hz smooth of the same positions, cannot see the readings'
    timing (decision 0050).
-1. Every candidate of ``TUNING_GRID`` (settings of the kinematic filter, ``method="kinematic"``)
-   replays every open-loop recording; each
+1. Every candidate of ``search_grid`` (``TUNING_GRID``: settings of the kinematic filter,
+   ``method="kinematic"``, with the estimator's lag source) replays every open-loop recording; each
    gets the velocity error p95 against the zero-phase reference, pooled over samples and joints,
    and the same over fast motion (|dq_ref| > 10 rad/s), see ``dp_estimator.evaluation``.
 2. A candidate's loss on a recording is log(p95 / raw p95) + log(fast p95 / raw fast p95) (the
@@ -58,6 +58,20 @@ CANDIDATE_FIELDS = ("kin_sigma_jerk", "kin_sigma_q_rad", "kin_sigma_t_s", "kin_h
                     "kin_sigma_lag0_s", "kin_lag_rate")
 
 
+def search_grid(base: EstimatorConfig | None = None) -> tuple[tuple[float, ...], ...]:
+    """The candidates steps 1-3 search for ``base``: ``TUNING_GRID``; with the regression's lag
+    (``lag_source="regression"``) the lag-prior fields have no effect, so only the candidates
+    with ``base``'s own (kin_sigma_lag0_s, kin_lag_rate) (a ValueError if there are none)."""
+    b = base or EstimatorConfig()
+    if b.lag_source == "filter":
+        return TUNING_GRID
+    grid = tuple(c for c in TUNING_GRID if (c[4], c[5]) == (b.kin_sigma_lag0_s, b.kin_lag_rate))
+    if not grid:
+        raise ValueError(f"search_grid: (kin_sigma_lag0_s, kin_lag_rate) = ({b.kin_sigma_lag0_s}, "
+                         f"{b.kin_lag_rate}) is none of LAG_PRIORS {LAG_PRIORS}")
+    return grid
+
+
 def candidate_config(candidate: Sequence[float], base: EstimatorConfig | None = None) -> EstimatorConfig:
     """``base`` (default ``EstimatorConfig()``) with one candidate's kinematic settings."""
     return replace(base or EstimatorConfig(),
@@ -73,12 +87,14 @@ def grid_velocities(t: np.ndarray, q: np.ndarray, dq_hw: np.ndarray,
     the Kalman filter's output on the same recording, the ``fused`` method's estimates."""
     b = base or EstimatorConfig()
     g = np.asarray(grid, dtype=float)
+    regress = b.lag_source == "regression"     # the lag from the regression, as the estimator
     bank = KinematicBank(g[:, 0], g[:, 1], g[:, 2], b.kin_sigma_dq_hw_rad_s, g[:, 3],
                          gate=b.gate_sigma, reset_rad=b.reset_innovation_rad,
-                         lag_rate=g[:, 5], sigma_lag0=g[:, 4],
+                         lag_rate=0.0 if regress else g[:, 5], sigma_lag0=0.0 if regress else g[:, 4],
                          max_lag_s=b.max_lag_s, sigma_age=b.kin_sigma_age_s)
     noise = NoiseMonitor(b.noise_window) if b.adapt_dq_hw_noise else None
-    v = replay_bank(bank, t, q, dq_hw, b.gap_s, noise, b.dq_hw_noise_ref_rad_s)
+    v = replay_bank(bank, t, q, dq_hw, b.gap_s, noise, b.dq_hw_noise_ref_rad_s,
+                    lag_priors=g[:, 3] if regress else None)
     return v if dq_kalman is None else fuse(dq_kalman[None], v, b.fuse_speed_rad_s)
 
 
@@ -171,4 +187,4 @@ def leave_one_out(scores: Sequence[Scores]) -> list[int]:
 
 __all__ = ["AGE_ML_GRID", "CANDIDATE_FIELDS", "KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "age_loglik",
            "age_sd_ml", "candidate_config", "choose", "grid_velocities", "kalman_acc_scores",
-           "leave_one_out"]
+           "leave_one_out", "search_grid"]

@@ -405,9 +405,10 @@ def test_the_joints_are_coupled_only_through_the_reading_age(sigma_age):
     assert (cross == 0.0) if sigma_age == 0.0 else (cross > 0.0), cross
 
 
-def test_kinematic_bank_row_equals_the_estimator():
+@pytest.mark.parametrize("lag_source", ["filter", "regression"])
+def test_kinematic_bank_row_equals_the_estimator(lag_source):
     """The tuning's batched NumPy filter (one row per candidate) gives the estimator's output
-    (``KinematicFilter``, the same step as one CasADi function) to 1e-9."""
+    (``KinematicFilter``, the same step as one CasADi function) to 1e-9, with either lag source."""
     from dp_estimator.tuning import TUNING_GRID, candidate_config, grid_velocities
 
     rng = np.random.default_rng(3)
@@ -418,7 +419,7 @@ def test_kinematic_bank_row_equals_the_estimator():
     dq = np.c_[4 * np.cos(4 * t), -3.5 * np.sin(7 * t)] + rng.normal(0, 0.1, (300, 2))
     cands = [TUNING_GRID[0], TUNING_GRID[77], TUNING_GRID[-1],
              (*TUNING_GRID[77][:4], 0.0, 0.0)]                     # the last: lag fixed
-    base = EstimatorConfig(method="kinematic")
+    base = EstimatorConfig(method="kinematic", lag_source=lag_source)
     v = grid_velocities(t, q, dq, cands, base)
     for i, c in enumerate(cands):
         est = VelocityEstimator(candidate_config(c, base))

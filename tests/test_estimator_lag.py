@@ -30,7 +30,7 @@ LAGS_S = (0.0, 0.003, 0.006)
 def _matched(lag_s: float) -> EstimatorConfig:
     """The default told the true lag (and not estimating it): the best-matching assumption."""
     return replace(EstimatorConfig(), hw_lag_s=lag_s, kin_hw_lag_s=lag_s, estimate_lag=False,
-                   kin_sigma_lag0_s=0.0, kin_lag_rate=0.0)
+                   kin_sigma_lag0_s=0.0, kin_lag_rate=0.0, lag_source="filter")
 
 
 @pytest.fixture(scope="module")
