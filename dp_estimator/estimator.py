@@ -114,7 +114,7 @@ class EstimatorConfig:
                                      unit="s", min=0.0)
     kin_sigma_dq_hw_rad_s: float = setting(1.0, "kinematic: hardware velocity noise", unit="rad/s",
                                            min=0.0, min_exclusive=True)
-    kin_hw_lag_s: float = setting(0.002, "kinematic: hardware velocity lag (initial value when "
+    kin_hw_lag_s: float = setting(0.0015, "kinematic: hardware velocity lag (initial value when "
                                   "estimated; the regression's prior)", unit="s", min=0.0)
     kin_sigma_lag0_s: float = setting(0.0005, "kinematic: > 0: the lag is a filter state, its "
                                       "initial SD", unit="s", min=0.0)

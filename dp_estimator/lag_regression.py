@@ -9,11 +9,11 @@ position velocity, y the filtered hardware velocity and a = dx/dt,
                                            x interpolated in its history),
 
 solved by least squares with exponential forgetting (``memory_s``) over both joints where
-|a| > ``min_acc_rad_s2``, and a prior L0 of fixed weight (``prior_samples`` samples at that
-acceleration) so that the estimate starts at L0; the memory runs only while there is motion,
-so a quiet spell keeps the last estimate. Linearising at
-L' rather than at 0 removes the first-order bias of a long lag. Samples whose interpolation
-would span a step longer than ``max_step_s`` (a stall) are left out. The acceleration a is the
+|a| > ``min_acc_rad_s2``, and a prior L0 of fixed weight (``prior_samples`` samples at
+``prior_acc_rad_s2``) that only sets the start: a few samples of a swing outweigh it. The memory
+runs only while there is motion, so a quiet spell keeps the last estimate. Linearising at
+L' rather than at 0 removes the first-order bias of a long lag. After a step longer than
+``max_step_s`` (a stall) samples are left out until the filters have forgotten it. The acceleration a is the
 central difference of y over +-``centre_s`` around a time ``centre_s`` back (the positions'
 differences carry a reading's age as noise proportional to the speed; as the regressor that
 noise would bias the estimate, as the residual it only averages out). The result is kept in
@@ -32,13 +32,14 @@ class LagRegression:
 
     def __init__(self, prior_s: float, max_lag_s: float, tau_s: float = 0.006, stages: int = 3,
                  memory_s: float = 4.0, min_acc_rad_s2: float = 50.0,
-                 prior_samples: float = 50.0, centre_s: float = 0.005,
+                 prior_samples: float = 3.0, prior_acc_rad_s2: float = 200.0,
+                 centre_s: float = 0.005,
                  max_step_s: float = 0.0075) -> None:
         if not (tau_s > 0 and stages >= 1 and memory_s > 0 and min_acc_rad_s2 > 0
-                and prior_samples > 0 and centre_s > 0 and max_step_s > 0
+                and prior_samples > 0 and prior_acc_rad_s2 > 0 and centre_s > 0 and max_step_s > 0
                 and 0 <= prior_s <= max_lag_s):
             raise ValueError("LagRegression: tau_s, stages, memory_s, min_acc_rad_s2, prior_samples, "
-                             "centre_s, max_step_s "
+                             "prior_acc_rad_s2, centre_s, max_step_s "
                              f"must be positive and 0 <= prior_s <= max_lag_s (got {prior_s}, "
                              f"{max_lag_s})")
         self.prior_s, self.max_lag_s = float(prior_s), float(max_lag_s)
@@ -46,7 +47,7 @@ class LagRegression:
         self.min_acc = float(min_acc_rad_s2)
         self.centre_s = float(centre_s)
         self.max_step_s = float(max_step_s)
-        self._w0 = float(prior_samples) * self.min_acc**2
+        self._w0 = float(prior_samples) * float(prior_acc_rad_s2) ** 2
         self.lag_s = self.prior_s
         self._sxy = 0.0
         self._sxx = 0.0
@@ -105,7 +106,9 @@ class LagRegression:
         if dt > self.max_step_s:
             self._t_long = self._t
         tc = self._t - c
-        if tc - lag0 - c <= self._t_long:     # no interpolation across a long step (a stall)
+        # Nothing from a long step (a stall) until the filters have forgotten it: the reading
+        # after a stall can be stale and the next one jump (positions behind a late stamp).
+        if tc - lag0 - c <= self._t_long + 10.0 * self.tau_s:
             return self.lag_s
         xa, ya = self._at(tc - lag0), self._at(tc)
         yl, yr = self._at(tc - c), self._hist[-1]

@@ -168,7 +168,8 @@ def test_prediction_substeps_follow_the_model_friction_stiffness():
     assert 0.0025 * lam > dp_model.RK4_STABILITY_LIMIT
 
     def rest_std(single_step: bool) -> np.ndarray:
-        e = VelocityEstimator(EstimatorConfig(method="kalman"), params=p204)
+        # the Kalman filter alone with its own lag state (the regression's lag is not the point)
+        e = VelocityEstimator(EstimatorConfig(method="kalman", lag_source="filter"), params=p204)
         assert e._max_substep_s * lam < dp_model.RK4_STABILITY_LIMIT
         if single_step:
             e._max_substep_s = 0.005                       # the configured bound alone

@@ -10,7 +10,7 @@ estimator:
     kin_sigma_t_s: 0.0    # kinematic: sample-time error, adds kin_sigma_t_s * |dq| to the position noise [s]; range [0, inf]
     kin_sigma_age_s: 0.001    # kinematic: SD of a reading's age, one per sample for both joints (positions and hardware velocities show the state that much earlier): correlated noise along the motion [s]; range [0, inf]
     kin_sigma_dq_hw_rad_s: 1.0    # kinematic: hardware velocity noise [rad/s]; range (0, inf]
-    kin_hw_lag_s: 0.002    # kinematic: hardware velocity lag (initial value when estimated; the regression's prior) [s]; range [0, inf]
+    kin_hw_lag_s: 0.0015    # kinematic: hardware velocity lag (initial value when estimated; the regression's prior) [s]; range [0, inf]
     kin_sigma_lag0_s: 0.0005    # kinematic: > 0: the lag is a filter state, its initial SD [s]; range [0, inf]
     kin_lag_rate: 5.0e-05    # kinematic: random walk of the lag [s/sqrt(s)]; range [0, inf]
     lag_source: "regression"    # filter: each filter estimates the lag as a state (the kin_* and kalman lag settings); regression: one slow regression of the hardware velocity on the positions' (dp_estimator.lag_regression, prior kin_hw_lag_s) gives both filters their lag (decision 0054); one of filter, regression
