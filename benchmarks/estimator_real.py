@@ -1,8 +1,9 @@
 """Velocity error p95 of raw hardware velocity, the spec's filter and the default estimator on
 the cell-202 recordings, with leave-one-recording-out tuning.
 
-Usage: ``python benchmarks/estimator_real.py [DATA_DIR] [--params cell203|PATH] [--no-loo]``
-       ``python benchmarks/estimator_real.py --sim-grid [--robot acrobot]``
+Usage: ``python benchmarks/estimator_real.py [DATA_DIR] [--params cell203|PATH] [--no-loo]
+       [--estimator JSON] [--joint]``
+       ``python benchmarks/estimator_real.py --sim-grid [--robot acrobot] [--estimator JSON]``
 
 Rows: every free swing and chirp (open loop) and every closed-loop run ``ctrlrun_*.npz`` of
 ``DATA_DIR`` (never copied into the repo). Columns: p95 of |dq - dq_ref| pooled over samples
@@ -13,10 +14,12 @@ estimator (``dp_estimator.tuning``: settings chosen on the *other* open-loop rec
 closed-loop runs are never used for tuning). dq_ref is the zero-phase derivative of the
 recorded positions (``dp_estimator.evaluation.reference_velocity``: 30-Hz Butterworth,
 ``filtfilt``). The leave-one-out search replays every open-loop recording with each of the
-kinematic candidates (``tuning.search_grid``) fused with the Kalman part at each acceleration
-noise of ``KALMAN_ACC_GRID`` (searched jointly; about 6 minutes), after step 0: the SD of a
-reading's age by maximum likelihood of the kinematic filter's innovations (``tuning.age_sd_ml``,
-about 25 s).
+kinematic candidates (``tuning.search_grid``) at once, then the Kalman part's acceleration
+noise (``--joint``: both together, each acceleration noise's Kalman output fused with every
+kinematic candidate; 16 times longer), after step 0: the SD of a reading's age by maximum
+likelihood of the kinematic filter's innovations (``tuning.age_sd_ml``, about 25 s).
+``--estimator JSON``: EstimatorConfig overrides of the default (for example the lag regression
+of decision 0054: ``--estimator '{"lag_source": "regression"}' --joint``, about 6 minutes).
 
 ``--sim-grid``: simulated instead of recorded: the robot's first swing-up against SimPlant
 (default realism, seed 0) for every true hardware-velocity lag of ``SIM_LAGS_S`` and every
@@ -28,6 +31,7 @@ the true velocity and the final error from upright.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from dataclasses import replace
@@ -54,6 +58,7 @@ from dp_estimator.tuning import (  # noqa: E402
     candidate_config,
     choose,
     grid_velocities,
+    kalman_acc_scores,
     search_grid,
 )
 from dp_sysid.recordings import cell_dir  # noqa: E402
@@ -123,13 +128,13 @@ def sim_swing_up(robot: str, lag_s: float, shift: int = 0, config: EstimatorConf
             "upright": log.exception is None and e1 < 0.05 and e2 < 0.05}
 
 
-def sim_grid_main(robot: str) -> int:
+def sim_grid_main(robot: str, config: EstimatorConfig | None = None) -> int:
     print(f"{robot}: first swing-up, default estimator, true lag x torque timing")
     print(f"{'lag ms':>7s} {'shift':>5s} {'p95 rad/s':>9s} {'final |e1|,|e2| rad':>20s}  upright")
     ok = 0
     rows = [(lag, sh) for lag in SIM_LAGS_S for sh in TORQUE_SHIFTS]
     for lag, sh in rows:
-        r = sim_swing_up(robot, lag, sh)
+        r = sim_swing_up(robot, lag, sh, config)
         ok += r["upright"]
         e1, e2 = r["final_error"]
         print(f"{lag * 1e3:7.1f} {sh:+5d} {r['p95']:9.3f} {e1:9.4f},{e2:9.4f}"
@@ -142,7 +147,7 @@ def sim_grid_main(robot: str) -> int:
         cfg = replace(EstimatorConfig(), hw_lag_s=assumed, kin_hw_lag_s=assumed, **fixed)
         cells = [sim_swing_up(robot, lag, 0, cfg)["p95"] for lag in SIM_LAGS_S]
         print(f"{assumed * 1e3:7.1f}ms " + " ".join(f"{c:7.3f}" for c in cells), flush=True)
-    cells = [sim_swing_up(robot, lag, 0)["p95"] for lag in SIM_LAGS_S]
+    cells = [sim_swing_up(robot, lag, 0, config)["p95"] for lag in SIM_LAGS_S]
     print(f"{'default':>9s} " + " ".join(f"{c:7.3f}" for c in cells))
     return 0
 
@@ -154,13 +159,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-loo", action="store_true", help="skip the leave-one-out search")
     ap.add_argument("--sim-grid", action="store_true", help="simulated lag x torque-timing grid")
     ap.add_argument("--robot", default="acrobot", help="robot of --sim-grid")
+    ap.add_argument("--estimator", type=json.loads, default={},
+                    help="JSON object of EstimatorConfig overrides for the default column (and "
+                         "the --sim-grid default row), e.g. '{\"lag_source\": \"regression\"}'")
+    ap.add_argument("--joint", action="store_true",
+                    help="search the kinematic settings and the Kalman acceleration noise jointly "
+                         "(16 x longer; decision 0054)")
     a = ap.parse_args(argv)
     if a.sim_grid:
-        return sim_grid_main(a.robot)
+        return sim_grid_main(a.robot, EstimatorConfig(**a.estimator))
     if not Path(a.data).is_dir():
         print(f"data folder not found: {a.data}")
         return 2
-    base = EstimatorConfig() if not a.params else replace(EstimatorConfig(), params=a.params)
+    base = replace(EstimatorConfig(**a.estimator), **({"params": a.params} if a.params else {}))
     seed = EstimatorConfig(method="seed")
     recs = list(iter_recordings(a.data, closed_loop=True))
     open_loop = [(r, ref) for r, ref in recs if not r.closed_loop]
@@ -174,18 +185,23 @@ def main(argv: list[str] | None = None) -> int:
               f"{age_all * 1e3:g} ms (ML candidate {ml_all}: kin_sigma_jerk, kin_sigma_q_rad, "
               f"kin_sigma_age_s); leave-one-out: {[round(f * 1e3, 3) for f in age_fold]} ms; "
               f"default {base.kin_sigma_age_s * 1e3:g} ms")
-        # steps 1-4 once per age SD a fold (or all recordings) measured, the kinematic settings
-        # and the Kalman part's acceleration noise searched jointly (each acceleration noise's
-        # Kalman velocities fused with every kinematic candidate): no order between the steps
+        # steps 1-4 once per age SD a fold (or all recordings) measured; --joint: the kinematic
+        # settings and the Kalman part's acceleration noise searched together (each acceleration
+        # noise's Kalman velocities fused with every kinematic candidate), for a base whose two
+        # steps have no fixed point (decision 0054)
         grid = search_grid(base)
         n_kin = len(grid)
+        accs = KALMAN_ACC_GRID if a.joint else (base.sigma_acc_rad_s2,)
+        acc_scores: dict[float, list[Scores]] = {}
         scores: dict[float, list[Scores]] = {}
         for sa in sorted({age_all, *age_fold}):
             tuned = replace(base, kin_sigma_age_s=sa)
+            if not a.joint:
+                acc_scores[sa] = kalman_acc_scores(open_loop, tuned)
             scores[sa] = []
             for r, ref in open_loop:
                 pooled, fast = [], []
-                for acc in KALMAN_ACC_GRID:
+                for acc in accs:
                     dq_kal = (replay(VelocityEstimator(replace(tuned, method="kalman",
                                                                sigma_acc_rad_s2=acc)), r)[1]
                               if base.method == "fused" else None)
@@ -197,8 +213,10 @@ def main(argv: list[str] | None = None) -> int:
 
         def chosen(sa: float, rows: list[int]) -> EstimatorConfig:
             k = choose([scores[sa][j] for j in rows])
+            acc = (KALMAN_ACC_GRID[k // n_kin] if a.joint
+                   else KALMAN_ACC_GRID[choose([acc_scores[sa][j] for j in rows])])
             return replace(candidate_config(grid[k % n_kin], replace(base, kin_sigma_age_s=sa)),
-                           sigma_acc_rad_s2=KALMAN_ACC_GRID[k // n_kin])
+                           sigma_acc_rad_s2=acc)
 
         for i, (r, _) in enumerate(open_loop):
             loo_cfg[r.name] = chosen(age_fold[i], [j for j in range(n_ol) if j != i])
@@ -208,8 +226,8 @@ def main(argv: list[str] | None = None) -> int:
         print("choice on all open-loop recordings (scores the closed-loop runs): kinematic "
               + ", ".join(f"{f} {getattr(best, f)}" for f in (*CANDIDATE_FIELDS, "kin_sigma_age_s"))
               + f"; Kalman sigma_acc_rad_s2 {best.sigma_acc_rad_s2}")
-        if best != replace(EstimatorConfig(), params=base.params):
-            print("  NOTE: the shipped EstimatorConfig() is not this choice")
+        if best != replace(EstimatorConfig(**a.estimator), params=base.params):
+            print("  NOTE: the shipped EstimatorConfig() (with --estimator) is not this choice")
     print(f"default: {base.method} (model {base.params}); p95 in rad/s, pooled / fast "
           f"(|dq_ref| > {FAST_RAD_S:g} rad/s)")
     cols = ["raw hw", "spec", "default"] + ([] if a.no_loo else ["LOO"])

@@ -8,7 +8,9 @@ Methods, chosen by ``EstimatorConfig.method``:
     ``fuse_speed_rad_s[1]``, linear in between. At rest and in slow motion the model's
     prediction is the better information (the hold needs it); in fast motion the stamp errors
     of the positions and the model's errors dominate and the measurement-driven filter wins.
-    Both estimate the hardware-velocity lag online (``estimate_lag``, ``kin_sigma_lag0_s``).
+    Both estimate the hardware-velocity lag online as a state (``estimate_lag``,
+    ``kin_sigma_lag0_s``); the option ``lag_source="regression"`` gives both the lag of one
+    regression on the positions instead (``dp_estimator.lag_regression``, decision 0054).
 ``"kinematic"``
     ``dp_estimator.kinematic``: per joint [q, dq, ddq] with white jerk; position and lagged
     hardware velocity as measurements, both joints read at one random age per sample
@@ -120,7 +122,7 @@ class EstimatorConfig:
                                       "initial SD", unit="s", min=0.0)
     kin_lag_rate: float = setting(0.00005, "kinematic: random walk of the lag", unit="s/sqrt(s)",
                                   min=0.0)
-    lag_source: str = setting("regression", "filter: each filter estimates the lag as a state (the "
+    lag_source: str = setting("filter", "filter: each filter estimates the lag as a state (the "
                               "kin_* and kalman lag settings); regression: one slow regression of "
                               "the hardware velocity on the positions' (dp_estimator.lag_regression, "
                               "prior kin_hw_lag_s) gives both filters their lag (decision 0054)",

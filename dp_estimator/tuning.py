@@ -38,8 +38,10 @@ from .noise import NoiseMonitor
 
 #: Candidates of the kinematic filter: (kin_sigma_jerk, kin_sigma_q_rad, kin_sigma_t_s,
 #: kin_hw_lag_s, kin_sigma_lag0_s, kin_lag_rate); kin_sigma_dq_hw_rad_s stays 1 (only the
-#: noises' ratios matter). The lag is always estimated (a prior of 0.5-2 ms SD): fixed, the
-#: simulated swing-ups fail at true lags away from the assumed one.
+#: noises' ratios matter). The lag is always estimated: fixed, the simulated swing-ups fail at
+#: true lags away from the assumed one. With ``lag_source="filter"`` as a state with a prior of
+#: 0.5-2 ms SD (``LAG_PRIORS``); with the regression kin_hw_lag_s is its prior and the
+#: ``LAG_PRIORS`` fields have no effect (``search_grid``).
 LAG_PRIORS: tuple[tuple[float, float], ...] = ((0.002, 0.0003), (0.001, 0.0001), (0.0005, 0.00005))
 TUNING_GRID: tuple[tuple[float, float, float, float, float, float], ...] = tuple(
     (*k, *lp) for k in itertools.product(

@@ -13,7 +13,7 @@ estimator:
     kin_hw_lag_s: 0.0015    # kinematic: hardware velocity lag (initial value when estimated; the regression's prior) [s]; range [0, inf]
     kin_sigma_lag0_s: 0.0005    # kinematic: > 0: the lag is a filter state, its initial SD [s]; range [0, inf]
     kin_lag_rate: 5.0e-05    # kinematic: random walk of the lag [s/sqrt(s)]; range [0, inf]
-    lag_source: "regression"    # filter: each filter estimates the lag as a state (the kin_* and kalman lag settings); regression: one slow regression of the hardware velocity on the positions' (dp_estimator.lag_regression, prior kin_hw_lag_s) gives both filters their lag (decision 0054); one of filter, regression
+    lag_source: "filter"    # filter: each filter estimates the lag as a state (the kin_* and kalman lag settings); regression: one slow regression of the hardware velocity on the positions' (dp_estimator.lag_regression, prior kin_hw_lag_s) gives both filters their lag (decision 0054); one of filter, regression
     w_pos: 0.7    # seed: complementary weight of the position difference; range [0, 1]; changeable at run time
     median_window: 3    # seed: median window [samples]; range [1, inf]
     ema_alpha: 0.55    # seed: EMA weight of the newest value; range (0, 1]; changeable at run time
