@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         print("choice on all open-loop recordings (scores the closed-loop runs): kinematic "
               + ", ".join(f"{f} {getattr(best, f)}" for f in (*CANDIDATE_FIELDS, "kin_sigma_age_s"))
               + f"; Kalman sigma_acc_rad_s2 {best.sigma_acc_rad_s2}")
-        if best != replace(EstimatorConfig(**a.estimator), params=base.params):
+        if best != base:
             print("  NOTE: the shipped EstimatorConfig() (with --estimator) is not this choice")
     print(f"default: {base.method} (model {base.params}); p95 in rad/s, pooled / fast "
           f"(|dq_ref| > {FAST_RAD_S:g} rad/s)")

@@ -405,8 +405,6 @@ class VelocityEstimator:
         # With the regression, neither filter has a lag state: both get its estimate each step.
         self._regress = c.lag_source == "regression"
         self._lag_state = c.estimate_lag and not self._regress
-        self._lag_reg = (LagRegression(min(c.kin_hw_lag_s, c.max_lag_s), c.max_lag_s)
-                         if self._regress else None)
         self._compiled = compiled_steps(self._lag_state) if c.codegen and c.method != "seed" else {}
         self._build_steps()
         self._bank = KinematicFilter(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
@@ -433,9 +431,9 @@ class VelocityEstimator:
         self._x = np.zeros(NX)          # estimate [q, dq]
         self._P = np.eye(NX)
         self._lag = self.config.hw_lag_s            # hardware-velocity lag estimate, s
+        self._lag_reg = (LagRegression(min(self.config.kin_hw_lag_s, self.config.max_lag_s),
+                                       self.config.max_lag_s) if self._regress else None)
         if self._lag_reg is not None:
-            self._lag_reg = LagRegression(min(self.config.kin_hw_lag_s, self.config.max_lag_s),
-                                          self.config.max_lag_s)
             self._lag = self._lag_reg.lag_s
         self._lag_var = self.config.sigma_lag0_s**2  # its variance (kept across re-initialisations)
         self._hist: deque[np.ndarray] = deque(maxlen=self.config.median_window)

@@ -275,13 +275,11 @@ def replay_bank(bank: KinematicBank, t: np.ndarray, q: np.ndarray, dq_hw: np.nda
 
     qc = np.unwrap(np.asarray(q, dtype=float), axis=0)
     out = np.empty((bank.C, t.size, 2))
-    regs: dict[float, LagRegression] = {}
-    rows: list[tuple[np.ndarray, LagRegression]] = []
+    rows: list[tuple[np.ndarray, LagRegression]] = []     # (bank rows, their regression)
     if lag_priors is not None:
         pri = np.broadcast_to(np.asarray(lag_priors, dtype=float), (bank.C,))
-        for v in np.unique(pri):
-            regs[float(v)] = LagRegression(min(float(v), bank.max_lag_s), bank.max_lag_s)
-            rows.append((np.flatnonzero(pri == v), regs[float(v)]))
+        rows = [(np.flatnonzero(pri == v), LagRegression(min(float(v), bank.max_lag_s), bank.max_lag_s))
+                for v in np.unique(pri)]
     bank.init(qc[0], dq_hw[0])
     if noise is not None:
         noise.restart(qc[0], dq_hw[0])
@@ -294,7 +292,7 @@ def replay_bank(bank: KinematicBank, t: np.ndarray, q: np.ndarray, dq_hw: np.nda
             continue
         if dt > gap_s:
             bank.init(qc[k], dq_hw[k])
-            for reg in regs.values():
+            for _, reg in rows:
                 reg.reset()
             if noise is not None:
                 noise.restart(qc[k], dq_hw[k])

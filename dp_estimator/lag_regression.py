@@ -3,7 +3,7 @@
 Both the hardware velocity and the position differences pass through the same causal low-pass
 (``stages`` first-order sections of ``tau_s`` each, on step midpoints), so the filter's own delay
 cancels and a reading's age, which moves both alike, cancels too. Then, with x the filtered
-position velocity, y the filtered hardware velocity and a = dx/dt,
+position velocity, y the filtered hardware velocity and a their acceleration (below),
 
     x(t - L') - y(t) = (L - L') a + e    (y(t) = x(t - L), linearised at the last estimate L',
                                            x interpolated in its history),
@@ -13,11 +13,11 @@ solved by least squares with exponential forgetting (``memory_s``) over both joi
 ``prior_acc_rad_s2``) that only sets the start: a few samples of a swing outweigh it. The memory
 runs only while there is motion, so a quiet spell keeps the last estimate. Linearising at
 L' rather than at 0 removes the first-order bias of a long lag. After a step longer than
-``max_step_s`` (a stall) samples are left out until the filters have forgotten it. The acceleration a is the
-central difference of y over +-``centre_s`` around a time ``centre_s`` back (the positions'
-differences carry a reading's age as noise proportional to the speed; as the regressor that
-noise would bias the estimate, as the residual it only averages out). The result is kept in
-[0, ``max_lag_s``]. Pure Python floats: a few microseconds per sample.
+``max_step_s`` (a stall) samples are left out until the filters have forgotten it. The
+acceleration a is the central difference of y over +-``centre_s`` around a time ``centre_s``
+back (the positions' differences carry a reading's age as noise proportional to the speed; as
+the regressor that noise would bias the estimate, as the residual it only averages out). The
+result is kept in [0, ``max_lag_s``]. Pure Python floats: about 14 us per sample.
 """
 
 from __future__ import annotations
