@@ -26,8 +26,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def trial(args: tuple[str, float, int, dict, dict]) -> tuple[str, float, int, bool, bool, str]:
-    """(robot, age, seed, success, entered the box, failure reasons) of one trial."""
+def trial(args: tuple[str, float, int, dict, dict]) -> tuple[str, float, int, bool, bool, str, bool]:
+    """(robot, age, seed, success, entered the box, failure reasons, held at the first swing-up)
+    of one trial."""
     from dp_bringup import robustness as rb
 
     robot, age_s, seed, perturb, est_over = args
@@ -36,7 +37,8 @@ def trial(args: tuple[str, float, int, dict, dict]) -> tuple[str, float, int, bo
     r = rb.run_trial(spec)
     if "error" in r:
         raise RuntimeError(f"{spec.name}: {r['error']}")
-    return robot, age_s, seed, r["success"], r["entered_box"], ",".join(r["failures"])
+    return (robot, age_s, seed, r["success"], r["entered_box"], ",".join(r["failures"]),
+            r["first_attempt"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,12 +58,14 @@ def main(argv: list[str] | None = None) -> int:
         results = pool.map(trial, jobs, chunksize=1)
     print(f"lock-step, shipped plant{' + ' + json.dumps(a.perturb) if a.perturb else ''}, estimator "
           f"{json.dumps(a.estimator) if a.estimator else 'default'}, {a.seeds} seeds; reading age ~ U(0, A)")
-    print(f"{'robot':>9s} {'A ms':>5s} {'success':>8s} {'entered':>8s}  failed seeds (reasons)")
+    print(f"{'robot':>9s} {'A ms':>5s} {'success':>8s} {'first':>8s} {'entered':>8s}  failed seeds "
+          "(reasons); first: held at the first swing-up, no retry")
     for r in a.robots:
         for ms in a.ages_ms:
             rows = [x for x in results if x[0] == r and x[1] == ms / 1e3]
             fails = " ".join(f"{x[2]}({x[5]})" for x in rows if not x[3])
             print(f"{r:>9s} {ms:5.1f} {sum(x[3] for x in rows):4d}/{len(rows):<3d} "
+                  f"{sum(x[6] for x in rows):4d}/{len(rows):<3d} "
                   f"{sum(x[4] for x in rows):4d}/{len(rows):<3d}  {fails}")
     return 0
 

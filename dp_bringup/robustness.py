@@ -229,6 +229,15 @@ def _box_error(x: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, np.abs(x[:, 2]), np.abs(x[:, 3])], axis=1)
 
 
+def swing_ups_begun(mode: np.ndarray) -> int:
+    """How many swing-ups a run's per-sample mode codes (``ClosedLoopLog.mode``) begin: a retry
+    after a lost attempt is a second one (a 10-s trial leaves the pendubot time for it)."""
+    from dp_nmpc.interface import Mode
+
+    m = np.asarray(mode) == Mode.SWING_UP.code
+    return int(m[:1].sum() + (m[1:] & ~m[:-1]).sum())
+
+
 #: the startup identification's verdict, kept with each trial
 STARTUP_FIELDS = ("adopt", "reason", "measurement_delay_samples", "restamp_samples", "torque_lag_s",
                   "measurement_delay_compensated_s", "min_inertia_ratio", "max_inertia_gravity_change",
@@ -282,6 +291,7 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
     max_main = float(np.abs(log.u[:, robot.active]).max()) if len(log.t) else 0.0
     passive_zero = bool(np.all(log.u[:, robot.passive] == 0.0))
     reached = plant.t >= spec.duration_s - 1e-9
+    swing_ups = swing_ups_begun(log.mode)
     failures = [name for name, ok in (
         ("final_state", in_box and reached), ("passive_torque", passive_zero),
         ("exception", plant.exception is None), ("torque_limit", max_main <= MAIN_TORQUE_LIMIT_NM + 1e-12))
@@ -290,7 +300,8 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
         **_spec_record(spec), "success": not failures, "failures": failures,
         "final_t_s": float(plant.t), "final_state": [float(v) for v in plant.x],
         "final_box_error": [float(v) for v in err_end],
-        "entered_box": bool(entered.any()),
+        "entered_box": bool(entered.any()), "swing_ups": swing_ups,
+        "first_attempt": not failures and swing_ups == 1,
         "first_in_box_s": float(log.t[int(np.argmax(entered))]) if entered.any() else None,
         "exception": plant.exception, "max_abs_u_main_nm": max_main,
         "max_abs_u_passive_nm": float(np.abs(log.u[:, robot.passive]).max()) if len(log.t) else 0.0,
@@ -375,7 +386,8 @@ def scores(results: list[dict[str, Any]], robot: str) -> dict[str, Any]:
     def share(rs: list[dict[str, Any]]) -> dict[str, Any]:
         ok = sum(bool(r["success"]) for r in rs)
         return {"score": ok / len(rs), "successes": ok, "trials": len(rs),
-                "entered_box": sum(bool(r.get("entered_box")) for r in rs) / len(rs)}
+                "entered_box": sum(bool(r.get("entered_box")) for r in rs) / len(rs),
+                "first_attempt": sum(bool(r.get("first_attempt")) for r in rs)}
 
     fam = {f: share(rs) for f in FAMILIES if (rs := [r for r in mine if r["family"] == f])}
     mc = [r for r in mine if r["family"] == "monte_carlo"]
@@ -396,6 +408,10 @@ def format_table(summary: dict[str, dict[str, Any]]) -> str:
     def cell(s: dict[str, Any] | None) -> str:
         return "-" if not s else f"{s['score']:.3f} ({s['successes']}/{s['trials']})"
 
+    def first(fam: dict[str, Any]) -> str:      # successes without a retry over a robot's grid
+        n = sum(v["first_attempt"] for v in fam.values())
+        return f"{n}/{sum(v['trials'] for v in fam.values())}" if fam else "-"
+
     for f in FAMILIES:
         if any(f in summary[r]["families"] for r in robots):
             lines.append(f"{FAMILY_TITLES[f]:<44}" + "".join(f"{cell(summary[r]['families'].get(f)):>{w}}"
@@ -408,9 +424,15 @@ def format_table(summary: dict[str, dict[str, Any]]) -> str:
         lines.append(f"{'RealAIGym criterion (box entered), mean':<44}" + "".join(
             f"{np.mean([v['entered_box'] for v in summary[r]['families'].values()]):>{w}.3f}"
             if summary[r]["families"] else f"{'-':>{w}}" for r in robots))
+    if any(summary[r]["families"] for r in robots):
+        lines.append(f"{'held at the first swing-up (no retry), trials':<44}"
+                     + "".join(f"{first(summary[r]['families']):>{w}}" for r in robots))
     if any(summary[r]["monte_carlo"] for r in robots):
         lines.append(f"{'combined-perturbation Monte Carlo':<44}"
                      + "".join(f"{cell(summary[r]['monte_carlo']):>{w}}" for r in robots))
+        lines.append(f"{'  of them held at the first swing-up':<44}" + "".join(
+            f"{summary[r]['monte_carlo']['first_attempt']:>{w}d}" if summary[r]["monte_carlo"]
+            else f"{'-':>{w}}" for r in robots))
     for r in robots:
         for e in summary[r]["errors"]:
             lines.append(f"error: {e}")
