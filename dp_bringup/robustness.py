@@ -240,8 +240,8 @@ def swing_ups_begun(mode: np.ndarray) -> int:
 
 #: the startup identification's verdict, kept with each trial
 STARTUP_FIELDS = ("adopt", "reason", "measurement_delay_samples", "restamp_samples", "torque_lag_s",
-                  "measurement_delay_compensated_s", "min_inertia_ratio", "max_inertia_gravity_change",
-                  "torque_lag_compensated_s", "fit_band_hz", "timing_sd_s")
+                  "measurement_delay_compensated_s", "stalls_predicted_samples", "min_inertia_ratio",
+                  "max_inertia_gravity_change", "torque_lag_compensated_s", "fit_band_hz", "timing_sd_s")
 
 
 def run_trial(spec: TrialSpec) -> dict[str, Any]:

@@ -131,14 +131,20 @@ class StatePredictor:
         self._step.input("p")[...] = params_vector(params)
         self._step.input("h")[...] = self.period_s / self.substeps
 
-    def predict(self, x: np.ndarray, taus: Sequence[np.ndarray]) -> np.ndarray:
-        """Roll ``x`` (4,) forward one period per torque (2,) N m of ``taus``, oldest first."""
-        xs, tau_in = self._step.input("x"), self._step.input("tau")
+    def predict(self, x: np.ndarray, taus: Sequence[np.ndarray],
+                steps_s: Sequence[float] | None = None) -> np.ndarray:
+        """Roll ``x`` (4,) forward one period per torque (2,) N m of ``taus``, oldest first; with
+        ``steps_s``, over those step lengths s instead (a long step in periods' worth of RK4)."""
+        xs, tau_in, h_in = self._step.input("x"), self._step.input("tau"), self._step.input("h")
         xs[...] = x
-        for tau in taus:
+        for i, tau in enumerate(taus):
             tau_in[...] = tau
-            self._step()
-            xs[...] = self._step.output("x_next")
+            dt = self.period_s if steps_s is None else float(steps_s[i])
+            n = max(1, math.ceil(dt / self.period_s - 1e-9))
+            h_in[...] = dt / (n * self.substeps)
+            for _ in range(n):
+                self._step()
+                xs[...] = self._step.output("x_next")
         out = xs.copy()
         if not np.isfinite(out).all():
             return np.asarray(x, dtype=float).copy()     # a diverged prediction: the measurement

@@ -160,6 +160,9 @@ class StartupConfig:
     min_delay_samples: int = setting(3, "the shortest identified delay predicted away, samples: "
                                      "1-2 the loop tolerates, and predicting them cost the "
                                      "organizer benchmark's cell 204 (decision 0026)", min=1)
+    predict_stalls: bool = setting(True, "a state re-stamped by a shorter delay is rolled forward "
+                                   "too where a stall made it older than min_delay_samples "
+                                   "periods (decision 0055)")
     torque_headroom_sd: float = setting(
         4.0, "the driven joint's torque bound keeps this many SDs of the identified torque noise "
         "(the command -> effort residual) below the platform's limit: the platform raises on the "
@@ -464,7 +467,9 @@ class StartupController(ControllerBase):
         self._predictor: Any = None              # StatePredictor once a measurement delay is known
         self._lag: Any = None                    # LagCompensator once a torque lag is known
         self._delay = 0
+        self._stalls_only = False                # the predictor rolls only states a stall made old
         self._sent: deque[np.ndarray] = deque(maxlen=self.config.max_delay_samples + 2)
+        self._sent_t: deque[float] = deque(maxlen=self.config.max_delay_samples + 2)  # their stamps
         self._effort: np.ndarray | None = None   # the newest observe_torque value
         self._q_meas: tuple[float, np.ndarray] | None = None   # the newest observe_position value
         self._amp = self.config.amplitude_nm
@@ -480,6 +485,7 @@ class StartupController(ControllerBase):
     def reset(self) -> None:
         """Back to the state before the first update; an identification is kept (it is the cell's)."""
         self._sent.clear()
+        self._sent_t.clear()
         if self._lag is not None:
             self._lag.reset()
         if self.inner is not None:
@@ -642,22 +648,29 @@ class StartupController(ControllerBase):
             applied = self._lag.sent(u)       # the predictor rolls the torque the motor gives
         if self.inner is None or self._predictor is not None:    # no history kept without a use
             self._sent.append(np.array(u, dtype=float).reshape(2) if applied is None else applied)
+            self._sent_t.append(float(t))
         return u, d
 
-    def _now(self, x: np.ndarray) -> np.ndarray:
-        """The state of now: ``x`` rolled over the identified measurement delay with the
-        torques of those periods (the commands answering samples k-m-1 .. k-2)."""
+    def _now(self, t: float, x: np.ndarray) -> np.ndarray:
+        """The state of now (the sample stamped ``t``): ``x``, the state at the stamp of the
+        sample m = the identified delay before, rolled over those m steps (their stamps) with
+        the torques acting then (the commands answering samples k-m-1 .. k-2)."""
         m = self._delay
         if self._predictor is None or x.shape != (4,) or not np.isfinite(x).all():
             return x
+        known = len(self._sent_t) >= m
+        if self._stalls_only and (not known or float(t) - self._sent_t[-m]
+                                  <= (self.config.min_delay_samples - 0.5) * self._period):
+            return x                 # no stall: as old as the loop tolerates (decision 0026)
+        steps = np.diff(list(self._sent_t)[-m:] + [float(t)]) if known else np.full(m, self._period)
         sent = list(self._sent)[-(m + 1):-1] if len(self._sent) > 1 else []
         taus = [np.zeros(2)] * (m - len(sent)) + sent
-        return self._predictor.predict(x, taus)
+        return self._predictor.predict(x, taus, steps)
 
     def _feedback(self, t: float, x: np.ndarray) -> tuple[np.ndarray, Diagnostics]:
         x = np.asarray(x, dtype=float).reshape(-1)
         if self.inner is not None:
-            return self.inner.feedback(t, self._now(x))
+            return self.inner.feedback(t, self._now(t, x))
         if x.shape != (4,) or not np.isfinite(x).all():
             return np.zeros(2), Diagnostics(Status.NAN_STATE, Mode.IDENTIFY, qp_iterations=0)
         if self._t0 is None:
@@ -691,9 +704,14 @@ class StartupController(ControllerBase):
         self.identification = rec
         self.inner = inner
         m = int(rec.get("measurement_delay_samples", 0) or 0)
+        restamp = int(rec.get("restamp_samples", 0) or 0)       # the estimate's own delay
         if self.config.compensate_delay and m >= max(1, self.config.min_delay_samples):
             self._predictor, self._delay = StatePredictor(params, self._period), m
             rec["measurement_delay_compensated_s"] = m * self._period
+        elif self.config.compensate_delay and self.config.predict_stalls and restamp >= 1:
+            self._predictor, self._delay = StatePredictor(params, self._period), restamp
+            self._stalls_only = True
+            rec["stalls_predicted_samples"] = restamp
         lag = float(rec.get("torque_lag_s", 0.0) or 0.0)
         if self.config.lag_horizon_s > 0 and lag > 0:
             bound = float(rec.get("torque_bound_nm", MAIN_TORQUE_LIMIT_NM))
@@ -701,7 +719,7 @@ class StartupController(ControllerBase):
             for u_old in self._sent:           # the excitation's and the brake's torque still acting
                 self._lag.sent(u_old)
             rec["torque_lag_compensated_s"] = lag
-        u, d = self.inner.feedback(t, self._now(x))
+        u, d = self.inner.feedback(t, self._now(t, x))
         d.adopted_params = params.values()
         d.adaptation = rec
         if "restamp_samples" in rec:

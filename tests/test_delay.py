@@ -128,6 +128,53 @@ def test_state_predictor_matches_the_plant() -> None:
     assert np.isnan(bad[2])                       # nothing invented for a bad state
 
 
+@pytest.mark.unit
+def test_state_predictor_over_a_long_step_matches_the_plant_held_through_it() -> None:
+    """One 50-ms step (a stall: the platform holds the command) predicted in periods' worth of
+    RK4 lands where the plant, stepped 20 periods under that torque, does; and equals the
+    predictor rolled one period at a time."""
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+
+    p = dp_model.load_shipped()
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=0), p)
+    u = np.array([0.04, 0.0])
+    plant.x = np.array([0.4, -0.3, 2.0, -1.0])
+    plant.step(u)                                    # the command latency: u acts from here on
+    x0 = plant.x.copy()
+    for _ in range(20):
+        plant.step(u)
+        np.testing.assert_allclose(plant.tau_applied, u)
+    pred = StatePredictor(p, PERIOD)
+    one = pred.predict(x0, [u], [20 * PERIOD])
+    np.testing.assert_allclose(one, plant.x, atol=1e-4)
+    np.testing.assert_allclose(one, pred.predict(x0, [u] * 20), atol=1e-9)
+    assert np.abs(one - x0).max() > 0.05                      # it did move
+    np.testing.assert_allclose(pred.predict(x0, [u, u], [PERIOD, PERIOD]), pred.predict(x0, [u, u]),
+                               atol=1e-12)                  # even steps: as before
+
+
+@pytest.mark.unit
+def test_a_short_delay_is_predicted_only_across_a_stall() -> None:
+    """A state re-stamped by 1 sample is used as it is while it is one period old (the loop
+    tolerates that, decision 0026), and rolled over the stall's 50 ms when a stall made it that
+    old (decision 0055), with the torque the platform held."""
+    from dp_nmpc.factory import build_controller
+
+    p = dp_model.load_shipped()
+    ctrl = build_controller("pendubot", "compliant", p)
+    try:
+        ctrl._predictor, ctrl._delay, ctrl._stalls_only = StatePredictor(p, PERIOD), 1, True
+        u_old, u_held = np.array([0.01, 0.0]), np.array([0.03, 0.0])
+        ctrl._sent.extend([u_old, u_held])                  # answers to samples k-2, k-1
+        x = np.array([math.pi - 0.2, 0.1, 1.0, -0.5])
+        ctrl._sent_t.extend([1.0 - PERIOD, 1.0])            # stamps of samples k-2, k-1
+        np.testing.assert_array_equal(ctrl._now(1.0 + PERIOD, x), x)
+        np.testing.assert_allclose(ctrl._now(1.05, x),
+                                   StatePredictor(p, PERIOD).predict(x, [u_old], [0.05]), atol=1e-12)
+    finally:
+        ctrl.close()
+
+
 @pytest.mark.closed_loop
 def test_pendubot_swings_up_under_a_15ms_measurement_delay() -> None:
     """6 samples of measurement delay: the startup identifies them from the excitation and the
@@ -208,6 +255,7 @@ def test_the_estimator_is_told_a_delay_under_jitter_and_the_swing_up_holds(robot
     finally:
         ctrl.close()
     assert ctrl.identification["restamp_samples"] == 2 and est.measurement_delay_samples == 2
+    assert ctrl.identification["stalls_predicted_samples"] == 2        # decision 0055
     e1, e2 = log.final_error()
     assert log.exception is None and e1 < 0.05 and e2 < 0.05, (e1, e2)
 
