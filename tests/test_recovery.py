@@ -182,17 +182,20 @@ def test_speed_cap_keeps_a_stalled_pendubot_swing_up_off_the_velocity_limit():
     whose replayed sample steps stall for 40-50 ms while the swing-up drives the shoulder at
     27 rad/s with full torque: without the cap the held command pumps the passive elbow past the
     platform's 50 rad/s; with it the run stays below the supervisor's 40 rad/s soft limit.  The
-    startup identifies the cell as it did before decision 0044 (every jittered step a gap), and
-    the estimator has its settings before decision 0050: that model and those estimates drove
-    this swing-up into the stall, and that scenario is what the cap is tested on."""
+    startup identifies the cell as it did before decision 0044 (every jittered step a gap) and
+    uses the state across a stall as it did before decision 0055 (the state rolled forward there
+    keeps this run off the limit without the cap too), and the estimator has its settings before
+    decision 0050: that model and those estimates drove this swing-up into the stall, and that
+    scenario is what the cap is tested on."""
     from dataclasses import replace
 
     from dp_bringup import robustness as rb
 
-    before_0044 = {"long_step": 1.5, "transport_long_step": 1e9}
+    startup_before = {"long_step": 1.5, "transport_long_step": 1e9,  # decision 0044
+                      "predict_stalls": False}                        # decision 0055
     before_0050 = {"kin_sigma_q_rad": 0.01, "kin_sigma_t_s": 0.0005, "kin_sigma_age_s": 0.0}
     spec = replace(rb.make_specs(["pendubot", "acrobot"], [], False, 0, 38, 101)[37], duration_s=6.5,
-                   startup=before_0044, estimator_overrides=before_0050)
+                   startup=startup_before, estimator_overrides=before_0050)
     assert spec.robot == "pendubot" and spec.perturbation["jitter_scale"] > 0.8
     on = rb.run_trial(spec)
     off = rb.run_trial(replace(spec, recovery_overrides={"speed_cap_rad_s": 0.0}))
