@@ -229,15 +229,6 @@ def _box_error(x: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, np.abs(x[:, 2]), np.abs(x[:, 3])], axis=1)
 
 
-def swing_ups_begun(mode: np.ndarray) -> int:
-    """How many swing-ups a run's per-sample mode codes (``ClosedLoopLog.mode``) begin: a retry
-    after a lost attempt is a second one (a 10-s trial leaves the pendubot time for it)."""
-    from dp_nmpc.interface import Mode
-
-    m = np.asarray(mode) == Mode.SWING_UP.code
-    return int(m[:1].sum() + (m[1:] & ~m[:-1]).sum())
-
-
 #: the startup identification's verdict, kept with each trial
 STARTUP_FIELDS = ("adopt", "reason", "measurement_delay_samples", "restamp_samples", "torque_lag_s",
                   "measurement_delay_compensated_s", "stalls_predicted_samples", "min_inertia_ratio",
@@ -281,7 +272,8 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
     n = steps_for(pcfg, spec.duration_s)
     try:
         log = run_closed_loop(plant, ctrl, n * pcfg.period_s, est)
-        ident = next((a for a in ctrl.record().adaptations if a.get("kind") == "startup"), None)
+        record = ctrl.record()
+        ident = next((a for a in record.adaptations if a.get("kind") == "startup"), None)
     finally:
         ctrl.close()
     robot = get_robot(spec.robot)
@@ -291,7 +283,7 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
     max_main = float(np.abs(log.u[:, robot.active]).max()) if len(log.t) else 0.0
     passive_zero = bool(np.all(log.u[:, robot.passive] == 0.0))
     reached = plant.t >= spec.duration_s - 1e-9
-    swing_ups = swing_ups_begun(log.mode)
+    swing_ups = record.swing_ups      # a retry after a lost attempt is a second one
     failures = [name for name, ok in (
         ("final_state", in_box and reached), ("passive_torque", passive_zero),
         ("exception", plant.exception is None), ("torque_limit", max_main <= MAIN_TORQUE_LIMIT_NM + 1e-12))

@@ -148,17 +148,6 @@ def test_scores_are_family_means_and_overall_their_mean():
     assert s["overall"] == pytest.approx(0.625)
 
 
-@pytest.mark.unit
-def test_swing_ups_begun_counts_each_entry_into_swing_up():
-    from dp_nmpc.interface import Mode
-
-    I, S, H, B = (m.code for m in (Mode.IDENTIFY, Mode.SWING_UP, Mode.HOLD, Mode.BRAKE))
-    assert rb.swing_ups_begun(np.array([I, I, B, S, S, H, H])) == 1
-    assert rb.swing_ups_begun(np.array([S, S, H, B, B, S, H, B, S])) == 3   # two retries
-    assert rb.swing_ups_begun(np.array([I, B, B])) == 0
-    assert rb.swing_ups_begun(np.array([], dtype=int)) == 0
-
-
 @pytest.mark.robustness_grid
 @pytest.mark.closed_loop
 def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
