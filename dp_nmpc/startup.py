@@ -723,7 +723,7 @@ class StartupController(ControllerBase):
         d.adopted_params = params.values()
         d.adaptation = rec
         if "restamp_samples" in rec:
-            d.measurement_delay_samples = int(rec["restamp_samples"])
+            d.measurement_delay_samples = restamp
         return u, d
 
     def prepare(self) -> None:
