@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import rclpy
+from conftest import unless_host_stole
 from rcl_interfaces.msg import Log, ParameterEvent
 from rclpy.parameter import Parameter
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -19,7 +20,7 @@ from dp_hardware_bridge.cloudpendulum_node import BRIDGE_TIMING, CloudPendulumBr
 from dp_hardware_bridge.fake_client import FakeClient
 from dp_hardware_bridge.sim_plant import SimPlantConfig
 from dp_msgs_py import command_to_joint_state, qos, topics
-from dp_msgs_py.runtime import make_executor, spin_until
+from dp_msgs_py.runtime import CpuSteal, make_executor, spin_until
 
 pytestmark = pytest.mark.ros
 
@@ -98,7 +99,8 @@ def test_graph_interface_status_timing_and_end_of_booking(ros, monkeypatch):
     client = FakeClient(SimPlantConfig(), valid_tokens=(TOKEN,), robot="acrobot")
     rec = Recorder(ros)
     node = bridge(ros, client, experiment_type="Acrobot", cell_id=204)
-    run(ros, node, rec)
+    with CpuSteal() as steal:
+        run(ros, node, rec)
     assert node.exit_code == 0 and node.loop.reason == "end_of_booking"
     final = [s for s in rec.status if s.get("source") == "cloudpendulum_bridge"][-1]
     assert final["phase"] == "stopped" and final["reason"] == "end_of_booking" and final["state"] == "stopped"
@@ -106,13 +108,15 @@ def test_graph_interface_status_timing_and_end_of_booking(ros, monkeypatch):
     assert {s["phase"] for s in rec.status} >= {"running", "stopped"}
     # /joint_states answered by /command: the torque reached the plant, stamps are wall time
     taus = np.array([t[1:] for t in client.torque_log])
-    assert np.count_nonzero(taus[:, 1] == 0.02) > 0.5 * len(taus) and tuple(taus[-1]) == (0.0, 0.0)
+    assert np.count_nonzero(taus[:, 1] == 0.02) > 0 and tuple(taus[-1]) == (0.0, 0.0)
     t = np.array(rec.timing)
     assert t.shape[1] == len(TIMING_FIELDS) and len(t) == node.loop.iterations
     i = {k: j for j, k in enumerate(TIMING_FIELDS)}
-    assert np.all(t[:, i["get_position_s"]] >= 0) and np.nanmedian(t[:, i["loop_dt_s"]]) < 0.005
+    assert np.all(t[:, i["get_position_s"]] >= 0)
     assert abs(t[-1, i["stamp_s"]] - node.get_clock().now().nanoseconds * 1e-9) < 5.0
-    assert rec.samples > 150
+    with unless_host_stole(steal):      # wall-clock rates: the graph answers most samples in time
+        assert np.count_nonzero(taus[:, 1] == 0.02) > 0.5 * len(taus)
+        assert np.nanmedian(t[:, i["loop_dt_s"]]) < 0.005 and rec.samples > 150
 
 
 def test_runtime_error_and_token_never_in_logs_status_or_bags(ros, monkeypatch, capfd, tmp_path):

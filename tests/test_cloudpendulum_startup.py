@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import VirtualClock, unless_host_stole
+from conftest import VirtualClock
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -29,10 +29,7 @@ from dp_msgs_py import (
     topics,
 )
 from dp_msgs_py.runtime import (
-    CpuSteal,
     make_executor,
-    restore_thread_priority,
-    set_thread_priority,
     spin_until,
 )
 from dp_nmpc.node import NmpcNode
@@ -77,38 +74,54 @@ def test_a_silent_graph_goes_live_after_the_timeout_with_a_warning():
     assert np.all(np.array([t[1:] for t in client.torque_log]) == 0.0)
 
 
-@pytest.mark.realtime
+class _OvershootClock(VirtualClock):
+    """A virtual clock whose every sleep overshoots by up to ``max_overshoot_s`` (seeded), as an
+    OS sleep does: a schedule that counts from the last wake-up drifts by the sum of them."""
+
+    def __init__(self, seed: int, max_overshoot_s: float) -> None:
+        super().__init__()
+        self.rng, self.max_overshoot_s = np.random.default_rng(seed), max_overshoot_s
+
+    def sleep(self, d_s: float) -> None:
+        super().sleep(max(float(d_s), 0.0) + self.rng.uniform(0.0, self.max_overshoot_s))
+
+
+@pytest.mark.unit
 def test_fixed_latency_sends_at_the_deadline_on_the_absolute_schedule():
-    period, wait = 0.005, 0.6
-    client = FakeClient(SimPlantConfig(period_s=0.001, substeps=2), robot="acrobot")
-    answered: list[float] = []
+    """On a virtual clock with overshooting sleeps, answers of varying cost and some answers
+    later than the deadline: each send is at its deadline (or at once when the answer is later),
+    the deadlines stay on the first one's grid, and late answers skip no slot.  The wall-clock
+    accuracy of the same schedule is a machine figure: ``benchmarks/bridge_schedule.py``."""
+    period, wait, over = 0.005, 0.6, 0.3e-3
+    clock = _OvershootClock(seed=7, max_overshoot_s=over)
+    client = FakeClient(SimPlantConfig(period_s=0.001, substeps=2), robot="acrobot", call_times="cell202",
+                        monotonic=clock.monotonic, sleep=clock.sleep)
+    deadlines, answered = [], []
+    cost = np.random.default_rng(8)
 
     def source(r, deadline):
-        answered.append(time.monotonic() - client._t0)      # session time: answered at once ...
+        n = len(answered)
+        clock.t += 4e-3 if n % 25 == 24 else cost.uniform(0.0, 1.5e-3)   # a late answer every 25th
+        deadlines.append(deadline - client._t0)
+        answered.append(clock.monotonic() - client._t0)
         return [0.0, 0.002], r.stamp_ns
 
-    # At real-time priority where permitted, as the bridge node runs its loop thread (measured:
-    # at normal priority, with two benchmark processes on the two cores, 10 % of the sends were
-    # more than 0.5 ms off the grid).
-    _, prio = set_thread_priority(50)
-    try:
-        with CpuSteal() as steal:
-            loop, client, _, _ = _loop(source, client, control_period_s=period, answer_wait_periods=wait,
-                                       live_after_answers=0, experiment_time_s=1.0)
-    finally:
-        restore_thread_priority(prio)
+    loop, client, _, _ = _loop(source, client, clock=clock, control_period_s=period,
+                               answer_wait_periods=wait, live_after_answers=0, experiment_time_s=1.0)
     t_set = np.array([t[0] for t in client.torque_log[1:-1]])   # session time of each set_torque
-    assert len(t_set) == len(answered) == loop.iterations
-    with unless_host_stole(steal):
-        # ... but sent at the deadline: a constant latency, 'wait' periods after the scheduled start
-        hold = t_set - np.array(answered)
-        assert 0.8 * wait * period < np.median(hold) < wait * period + 0.5e-3, hold  # + sleep overshoot
-        assert np.percentile(hold, 90) - np.percentile(hold, 10) < 0.2 * period, hold
-        # every send on the grid of the first one (absolute schedule, no drift over 190 periods)
-        k = np.round((t_set - t_set[0]) / period)
-        off = t_set - k * period
-        assert np.percentile(np.abs(off - np.median(off)), 90) < 0.1 * period, off
-        assert loop.iterations + loop.missed_periods >= 0.95 * (1.0 - loop.config.end_margin_s) / period - 2
+    deadlines, answered = np.array(deadlines), np.array(answered)
+    assert len(t_set) == len(answered) == loop.iterations > 150
+    early = answered < deadlines
+    assert 0 < np.count_nonzero(~early) < 0.2 * early.size
+    # sent at the deadline (plus one sleep's overshoot) when answered before it, else at once
+    assert np.all(t_set[early] >= deadlines[early])
+    assert np.all(t_set[early] - deadlines[early] <= over + 1e-9)
+    assert np.allclose(t_set[~early], answered[~early])
+    # every deadline on the first one's grid: no drift from 190 overshoots, none lost to a late answer
+    k = (deadlines - deadlines[0]) / period
+    assert np.allclose(k, np.round(k), atol=1e-6)
+    assert np.all(np.diff(np.round(k)) >= 1)
+    assert loop.iterations + loop.missed_periods >= (1.0 - loop.config.end_margin_s) / period - 2
 
 
 class _Harness(Node):
