@@ -74,6 +74,14 @@ class NmpcConfig:
                                           length=(0, 2))
     latency_compensation_s: float = setting(CONTROL_PERIOD_S, "predict the state this far ahead "
                                             "(command latency)", unit="s", min=0.0)
+    stall_hedge_s: float = setting(0.0, "in a burst of platform stalls, send the plan's torque "
+                                   "averaged over a hold this long (as a held torque moves the "
+                                   "position), not its first: the torque may be held through the "
+                                   "next stall (decision 0056; 0: off)", unit="s", min=0.0)
+    stall_gap_s: float = setting(0.02, "a sample step longer than this is a stall and starts a "
+                                 "burst", unit="s", min=0.0, min_exclusive=True)
+    stall_burst_s: float = setting(0.4, "a burst lasts this long after its last stall", unit="s",
+                                   min=0.0)
     hold_dither_nm: float = setting(0.0, "square-wave dither on the driven joint in the hold",
                                     unit="N m", min=0.0)
     hold_dither_hz: float = setting(50.0, "dither frequency", unit="Hz", min=0.0, min_exclusive=True)

@@ -106,6 +106,14 @@ class RtiController(ControllerBase):
         self._Udiff = np.diff(self._Upad, axis=1)
         self.X_ref, self.U_ref, self.dt = X_ref, U_ref, dt
 
+        # Stall hedge: node weights of a torque held stall_hedge_s, int_0^H 2 (H - s) ds per node.
+        H = config.stall_hedge_s
+        edges = np.minimum(np.arange(N + 1) * dt, H)
+        w = (H - edges[:-1]) ** 2 - (H - edges[1:]) ** 2
+        self._hedge_w = w[:max(1, int(np.count_nonzero(w > 0)))] / w.sum() if H > 0 else np.ones(1)
+        self._stall_until = -math.inf
+        self.stall_hedged_updates = 0
+
         self._ub_full = np.asarray(config.torque_upper(), dtype=float)
         ub = self._ub_full[self.active]
         self._ubu, self._lbu = ub, -ub
@@ -226,6 +234,7 @@ class RtiController(ControllerBase):
         self._initialised = False
         self._last_ok = False
         self._last_t = 0.0
+        self._t_prev: float | None = None    # the last update's stamp (stall detection)
 
     def reference_index(self, t: float) -> int:
         """floor((t - t0) / dt), clipped to the last node (the hold)."""
@@ -402,6 +411,11 @@ class RtiController(ControllerBase):
                 if not lo - 1e-9 <= ua <= hi + 1e-9:
                     ok = False
                 u[j] = min(max(ua, lo), hi)
+        if self._t_prev is not None and t - self._t_prev > self.config.stall_gap_s:
+            self._stall_until = t + self.config.stall_burst_s
+        self._t_prev = t
+        if ok and t <= self._stall_until and self._hedge_w.size > 1:
+            self._hedge(du, u)
         status = Status.OK
         if not ok:
             u[:] = 0.0
@@ -427,6 +441,19 @@ class RtiController(ControllerBase):
         return u, Diagnostics(status, Mode.HOLD if in_hold else Mode.SWING_UP, i,
                               float(self._qp_cost[0]), -1, late_prep)
 
+    def _hedge(self, du: np.ndarray, u: np.ndarray) -> None:
+        """In a stall burst: ``u`` (in place) the plan's torque averaged over a hold of
+        ``stall_hedge_s``, within the bounds and the slew limit around the previous command.
+        A stall holds the sent torque 40-75 ms; the plan's first torque is meant for one period."""
+        k, nu = self._hedge_w.size, self.nu
+        avg = (self._ubar[:, :k] + du[:k * nu].reshape((k, nu)).T) @ self._hedge_w
+        for c, j in enumerate(self.active):
+            prev = float(self.u_prev[j])
+            lo = max(float(self._lbu[c]), prev - float(self._slew[c]))
+            hi = min(float(self._ubu[c]), prev + float(self._slew[c]))
+            u[j] = min(max(float(avg[c]), lo), hi) if lo <= hi else u[j]
+        self.stall_hedged_updates += 1
+
     def prepare(self) -> None:
         """Iterate update, shift to the expected next update time, linearise + condense."""
         N, nu = self.N, self.nu
@@ -449,6 +476,12 @@ class RtiController(ControllerBase):
         pr()
         self._xbar[:, 0] = pr.output("x_next")
         self._run_preparation()
+
+    def planned_torques(self) -> np.ndarray:
+        """(nu, N) driven-joint torques (N m) of the plan the last ``feedback`` solved, node by
+        node (before the next ``prepare``)."""
+        nu = self.nu
+        return self._ubar + self._qp_x[:self.N * nu].reshape((self.N, nu)).T
 
     def predicted_trajectory(self) -> np.ndarray:
         """The current iterate xbar (4, N+1) (node 0 = linearisation state)."""

@@ -301,3 +301,52 @@ def test_tvlqr_terminal_weight_follows_the_horizon_end():
     _, _, W = c.horizon_reference(c.hold_start * ref.dt)
     assert np.allclose(W, Pu)
     assert np.array_equal(c._weights, before)
+
+
+@pytest.mark.unit
+def test_in_a_stall_burst_the_command_is_the_plan_averaged_over_a_held_torque():
+    """Decision 0056.  Side by side with the hedge off, on the same states along the pendubot's
+    swing-up: the same command until a sample step longer than ``stall_gap_s``; then, for
+    ``stall_burst_s``, the plan's torques weighted as a torque held ``stall_hedge_s`` moves the
+    position (the integral of 2 (H - s) over each node, here by quadrature); then the first again."""
+    from dataclasses import replace
+
+    from dp_reference.reference_file import load_shipped_reference
+
+    ref = load_shipped_reference("pendubot", "compliant")
+    cfg = load_config("pendubot")
+    on = RtiController(P, ref.X, ref.U, ref.dt, cfg)
+    off = RtiController(P, ref.X, ref.U, ref.dt, replace(cfg, stall_hedge_s=0.0))
+    H, dt = cfg.stall_hedge_s, ref.dt
+    s = np.linspace(0.0, H, 30001)
+    w = np.array([np.trapezoid(np.where((s >= k * dt) & (s <= (k + 1) * dt), 2 * (H - s), 0.0), s)
+                  for k in range(2)])
+    w /= w.sum()
+    assert dt < H < 2 * dt and abs(w[0] - 8 / 9) < 1e-3        # 30 ms over 20-ms nodes
+    slew = cfg.slew_rate_nm_s[0] * cfg.control_period_s
+    j = 0                                                     # pendubot: shoulder driven
+    ts = list(np.arange(0, 100) * 0.0025)                     # regular steps ...
+    ts += [ts[-1] + cfg.stall_gap_s - 1e-9]                   # ... one as long as the gap: no stall
+    ts += [ts[-1] + 0.05]                                     # a 50-ms stall
+    ts += list(ts[-1] + np.arange(1, 200) * 0.0025)           # 0.5 s of regular steps
+    i_stall, prev = 101, 0.0
+    for i, t in enumerate(ts):
+        x = ref.X[:, min(int(t / dt), ref.X.shape[1] - 1)]
+        u_on, _ = on.feedback(t, x)
+        u_off, _ = off.feedback(t, x)
+        if i < i_stall:
+            np.testing.assert_array_equal(u_on, u_off)
+            assert on.stall_hedged_updates == 0
+        plan = on.planned_torques()
+        if i == i_stall:
+            avg = float(plan[0, :2] @ w)
+            expect = min(max(avg, prev - slew, -cfg.main_torque_limit_nm),
+                         min(prev + slew, cfg.main_torque_limit_nm))
+            assert abs(u_on[j] - expect) < 1e-7 and abs(u_on[j] - plan[0, 0]) > 1e-5   # quadrature
+            np.testing.assert_allclose(off.planned_torques()[0, 0], u_off[j], atol=1e-12)
+        if t > ts[i_stall] + cfg.stall_burst_s + 1e-9:
+            assert abs(u_on[j] - plan[0, 0]) < 1e-12               # the burst is over
+        prev = float(u_on[j])
+        on.prepare()
+        off.prepare()
+    assert on.stall_hedged_updates == int(round(cfg.stall_burst_s / 0.0025)) + 1

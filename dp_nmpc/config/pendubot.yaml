@@ -9,6 +9,9 @@ nmpc:
   # then stable.  LQR cost-to-go as terminal weight once the horizon ends in the upright hold.
   model_coulomb_eps_rad_s: 0.5
   rk4_substeps: 2
+  # In a burst of platform stalls (a step > 20 ms in the last 0.4 s) send the plan's torque
+  # averaged over a 30-ms hold: the platform may hold it through the next stall (decision 0056).
+  stall_hedge_s: 0.03
   # No dither in the upright hold (the default hold_dither_nm 0): with the identification before
   # the swing-up it costs more final-state successes than it gains (decision 0011, update).
 # Recovery state machine (dp_nmpc/recovery.py, RecoveryConfig; SI units).
