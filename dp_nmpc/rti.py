@@ -111,7 +111,7 @@ class RtiController(ControllerBase):
         edges = np.minimum(np.arange(N + 1) * dt, H)
         w = (H - edges[:-1]) ** 2 - (H - edges[1:]) ** 2
         self._hedge_w = w[:max(1, int(np.count_nonzero(w > 0)))] / w.sum() if H > 0 else np.ones(1)
-        self._stall_until = -math.inf
+        self._burst = (math.inf, -math.inf)     # (first stall, end) of the last burst, stamps s
         self.stall_hedged_updates = 0
 
         self._ub_full = np.asarray(config.torque_upper(), dtype=float)
@@ -411,10 +411,12 @@ class RtiController(ControllerBase):
                 if not lo - 1e-9 <= ua <= hi + 1e-9:
                     ok = False
                 u[j] = min(max(ua, lo), hi)
+        # A burst outlives reset() (it is the platform's, not the plan's): an interval of stamps.
         if self._t_prev is not None and t - self._t_prev > self.config.stall_gap_s:
-            self._stall_until = t + self.config.stall_burst_s
+            start = self._burst[0] if self._burst[0] <= t <= self._burst[1] else t
+            self._burst = (start, t + self.config.stall_burst_s)
         self._t_prev = t
-        if ok and t <= self._stall_until and self._hedge_w.size > 1:
+        if ok and self._burst[0] <= t <= self._burst[1] and self._hedge_w.size > 1:
             self._hedge(du, u)
         status = Status.OK
         if not ok:

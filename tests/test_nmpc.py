@@ -349,4 +349,10 @@ def test_in_a_stall_burst_the_command_is_the_plan_averaged_over_a_held_torque():
         prev = float(u_on[j])
         on.prepare()
         off.prepare()
-    assert on.stall_hedged_updates == int(round(cfg.stall_burst_s / 0.0025)) + 1
+    n = int(round(cfg.stall_burst_s / 0.0025)) + 1
+    assert on.stall_hedged_updates == n
+    on.reset()                                    # a new swing-up from its clock's start, as in a test:
+    on.feedback(ts[i_stall] + 0.1, ref.X[:, 0])   # inside the burst: hedged (it is the platform's) ...
+    on.reset()
+    on.feedback(0.0, ref.X[:, 0])                 # ... before its first stall: not
+    assert on.stall_hedged_updates == n + 1

@@ -34,13 +34,13 @@ ROBOTS = ["pendubot", "acrobot"]
 
 
 @functools.cache
-def _rti(robot: str):
-    return build_controller(robot, params=P, recovery=False)
+def _rti(robot: str, **nmpc):
+    return build_controller(robot, params=P, recovery=False, nmpc=nmpc)
 
 
-def _controller(robot: str, **kw) -> RecoveringController:
+def _controller(robot: str, nmpc: dict | None = None, **kw) -> RecoveringController:
     """The shipped recovery config of ``robot`` (dp_nmpc/config/<robot>.yaml) + overrides."""
-    return RecoveringController(_rti(robot), robot, load_recovery_config(robot, **kw))
+    return RecoveringController(_rti(robot, **(nmpc or {})), robot, load_recovery_config(robot, **kw))
 
 
 def _wrapped_error(x: np.ndarray) -> tuple[float, float]:
@@ -148,9 +148,12 @@ def test_hold_lost_and_settle_to_swing_up():
 def test_speed_cap_never_drives_the_main_joint_faster_beyond_it(robot):
     """Beyond ``speed_cap_rad_s`` the RTI's command is cut to 0 where it would speed the main
     joint up; against the motion, and below the cap, it passes unchanged."""
-    capped = _controller(robot, track_pos_tol_rad=100.0, track_vel_tol_rad_s=1e3, velocity_guard_rad_s=45.0)
-    free = _controller(robot, track_pos_tol_rad=100.0, track_vel_tol_rad_s=1e3, velocity_guard_rad_s=45.0,
-                       speed_cap_rad_s=0.0)
+    # The jump from 0 to mid-swing would be a stall to the pendubot's hedge (decision 0056).
+    no_hedge = {"stall_hedge_s": 0.0}
+    capped = _controller(robot, no_hedge, track_pos_tol_rad=100.0, track_vel_tol_rad_s=1e3,
+                         velocity_guard_rad_s=45.0)
+    free = _controller(robot, no_hedge, track_pos_tol_rad=100.0, track_vel_tol_rad_s=1e3,
+                       velocity_guard_rad_s=45.0, speed_cap_rad_s=0.0)
     assert capped.config.speed_cap_rad_s == 25.0          # the shipped robot files set it
     a = capped.robot.active
 
@@ -184,7 +187,8 @@ def test_speed_cap_keeps_a_stalled_pendubot_swing_up_off_the_velocity_limit():
     platform's 50 rad/s; with it the run stays below the supervisor's 40 rad/s soft limit.  The
     startup identifies the cell as it did before decision 0044 (every jittered step a gap) and
     uses the state across a stall as it did before decision 0055 (the state rolled forward there
-    keeps this run off the limit without the cap too), and the estimator has its settings before
+    keeps this run off the limit without the cap too), sends the plan's first torque in the
+    stall burst as before decision 0056 (the hedge does too), and the estimator has its settings before
     decision 0050: that model and those estimates drove this swing-up into the stall, and that
     scenario is what the cap is tested on."""
     from dataclasses import replace
@@ -195,7 +199,8 @@ def test_speed_cap_keeps_a_stalled_pendubot_swing_up_off_the_velocity_limit():
                       "predict_stalls": False}                        # decision 0055
     before_0050 = {"kin_sigma_q_rad": 0.01, "kin_sigma_t_s": 0.0005, "kin_sigma_age_s": 0.0}
     spec = replace(rb.make_specs(["pendubot", "acrobot"], [], False, 0, 38, 101)[37], duration_s=6.5,
-                   startup=startup_before, estimator_overrides=before_0050)
+                   startup=startup_before, estimator_overrides=before_0050,
+                   nmpc_overrides={"stall_hedge_s": 0.0})             # decision 0056, as 0055
     assert spec.robot == "pendubot" and spec.perturbation["jitter_scale"] > 0.8
     on = rb.run_trial(spec)
     off = rb.run_trial(replace(spec, recovery_overrides={"speed_cap_rad_s": 0.0}))
