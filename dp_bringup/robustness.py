@@ -293,6 +293,7 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
         "final_t_s": float(plant.t), "final_state": [float(v) for v in plant.x],
         "final_box_error": [float(v) for v in err_end],
         "entered_box": bool(entered.any()), "swing_ups": swing_ups,
+        "stall_hedged_updates": record.stall_hedged_updates,
         "first_attempt": not failures and swing_ups == 1,
         "first_in_box_s": float(log.t[int(np.argmax(entered))]) if entered.any() else None,
         "exception": plant.exception, "max_abs_u_main_nm": max_main,

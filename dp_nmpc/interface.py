@@ -89,11 +89,12 @@ class RunRecord:
     adaptations: list[dict[str, Any]] = field(default_factory=list)
     switches: list[dict[str, Any]] = field(default_factory=list)
     candidates: list[dict[str, Any]] = field(default_factory=list)
+    stall_hedged_updates: int = 0     # commands hedged in stall bursts (decision 0056; the NMPC in charge)
 
     def as_dict(self) -> dict[str, Any]:
         return {"swing_ups": self.swing_ups, "transitions": self.transitions,
                 "adaptations": self.adaptations, "switches": self.switches,
-                "candidates": self.candidates}
+                "candidates": self.candidates, "stall_hedged_updates": self.stall_hedged_updates}
 
 
 @runtime_checkable

@@ -327,7 +327,8 @@ class RecoveringController(ControllerBase):
             self.rti.prepare()
 
     def record(self) -> RunRecord:
-        return RunRecord(swing_ups=self.swing_ups, transitions=list(self.transitions))
+        return RunRecord(swing_ups=self.swing_ups, transitions=list(self.transitions),
+                         stall_hedged_updates=int(getattr(self.rti, "stall_hedged_updates", 0)))
 
 
 def load_recovery_config(robot: str, path: str | None = None, **overrides: Any) -> RecoveryConfig:

@@ -27,7 +27,7 @@ from dp_model.robots import get_robot
 from .codegen import compiled
 from .condensing import QpLayout, build_feedback_setup, build_preparation, qp_structure
 from .config import NmpcConfig, load_config
-from .interface import ControllerBase, Diagnostics, Mode, Status
+from .interface import ControllerBase, Diagnostics, Mode, RunRecord, Status
 from .terminal import hold_start_index, tracking_lqr_costs, upright_lqr_cost
 
 #: The terminal weight (4 x 4, column-major) inside the preparation's weight vector ``w``:
@@ -478,6 +478,9 @@ class RtiController(ControllerBase):
         pr()
         self._xbar[:, 0] = pr.output("x_next")
         self._run_preparation()
+
+    def record(self) -> RunRecord:
+        return RunRecord(stall_hedged_updates=self.stall_hedged_updates)
 
     def planned_torques(self) -> np.ndarray:
         """(nu, N) driven-joint torques (N m) of the plan the last ``feedback`` solved, node by

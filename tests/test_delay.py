@@ -256,6 +256,8 @@ def test_the_estimator_is_told_a_delay_under_jitter_and_the_swing_up_holds(robot
         ctrl.close()
     assert ctrl.identification["restamp_samples"] == 2 and est.measurement_delay_samples == 2
     assert ctrl.identification["stalls_predicted_samples"] == 2        # decision 0055
+    hedged = ctrl.record().stall_hedged_updates                          # decision 0056: the pendubot's
+    assert (hedged > 0) == (robot == "pendubot"), hedged
     e1, e2 = log.final_error()
     assert log.exception is None and e1 < 0.05 and e2 < 0.05, (e1, e2)
 
