@@ -417,7 +417,7 @@ class RtiController(ControllerBase):
             self._burst = (start, t + self.config.stall_burst_s)
         self._t_prev = t
         if ok and self._burst[0] <= t <= self._burst[1] and self._hedge_w.size > 1:
-            self._hedge(du, u)
+            self._hedge(u)
         status = Status.OK
         if not ok:
             u[:] = 0.0
@@ -443,12 +443,11 @@ class RtiController(ControllerBase):
         return u, Diagnostics(status, Mode.HOLD if in_hold else Mode.SWING_UP, i,
                               float(self._qp_cost[0]), -1, late_prep)
 
-    def _hedge(self, du: np.ndarray, u: np.ndarray) -> None:
+    def _hedge(self, u: np.ndarray) -> None:
         """In a stall burst: ``u`` (in place) the plan's torque averaged over a hold of
         ``stall_hedge_s``, within the bounds and the slew limit around the previous command.
         A stall holds the sent torque 40-75 ms; the plan's first torque is meant for one period."""
-        k, nu = self._hedge_w.size, self.nu
-        avg = (self._ubar[:, :k] + du[:k * nu].reshape((k, nu)).T) @ self._hedge_w
+        avg = self.planned_torques()[:, :self._hedge_w.size] @ self._hedge_w
         for c, j in enumerate(self.active):
             prev = float(self.u_prev[j])
             lo = max(float(self._lbu[c]), prev - float(self._slew[c]))
