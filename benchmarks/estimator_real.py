@@ -13,11 +13,15 @@ recorded one, ``dq_f_hist``), the shipped default ``EstimatorConfig()`` and the 
 estimator (``dp_estimator.tuning``: settings chosen on the *other* open-loop recordings; the
 closed-loop runs are never used for tuning). dq_ref is the zero-phase derivative of the
 recorded positions (``dp_estimator.evaluation.reference_velocity``: 30-Hz Butterworth,
-``filtfilt``). The leave-one-out search replays every open-loop recording with each of the
-kinematic candidates (``tuning.search_grid``) at once, then the Kalman part's acceleration
-noise (``--joint``: both together, each acceleration noise's Kalman output fused with every
-kinematic candidate; 16 times longer), after step 0: the SD of a reading's age by maximum
-likelihood of the kinematic filter's innovations (``tuning.age_sd_ml``, about 25 s).
+``filtfilt``). Under each row: the judged (LOO) estimator's p95 over the raw one's, with a
+90 % moving-block bootstrap interval (0.25-s blocks, ``evaluation.p95_ratio_interval``): a
+ratio whose interval spans 1 is a ranking the p95's sampling noise could flip; and the same over
+the open-loop recordings' samples together. The leave-one-out search replays every open-loop
+recording with each of the kinematic candidates (``tuning.search_grid``) at once, then the
+Kalman part's acceleration noise (``--joint``: both together, each acceleration noise's Kalman
+output fused with every kinematic candidate; 16 times longer), after step 0: the SD of a
+reading's age by maximum likelihood of the kinematic filter's innovations (``tuning.age_sd_ml``,
+about 25 s).
 ``--estimator JSON``: EstimatorConfig overrides of the default (for example the lag regression
 of decision 0054: ``--estimator '{"lag_source": "regression"}' --joint``, about 6 minutes).
 
@@ -46,6 +50,7 @@ from dp_estimator import EstimatorConfig, VelocityEstimator  # noqa: E402
 from dp_estimator.evaluation import (  # noqa: E402
     FAST_RAD_S,
     iter_recordings,
+    p95_ratio_interval,
     replay,
     velocity_p95,
 )
@@ -233,11 +238,14 @@ def main(argv: list[str] | None = None) -> int:
     cols = ["raw hw", "spec", "default"] + ([] if a.no_loo else ["LOO"])
     print(f"{'recording':58s} {'n':>5s} " + " ".join(f"{c:>13s}" for c in cols) + "  wins")
     wins = 0
+    sure = {"pooled": [0, 0, 0], "fast": [0, 0, 0]}     # interval below 1 / across 1 / above 1
+    together: tuple[list, list, list, list] = ([], [], [], [])   # open loop: t, judged, raw, ref
     for r, ref in recs:
+        dq_judged = replay(VelocityEstimator(loo_cfg[r.name] if not a.no_loo else base), r)[1]
         row = [_p95s(r.dq, ref), _p95s(replay(VelocityEstimator(seed), r)[1], ref),
                _p95s(replay(VelocityEstimator(base), r)[1], ref)]
         if not a.no_loo:
-            row.append(_p95s(replay(VelocityEstimator(loo_cfg[r.name]), r)[1], ref))
+            row.append(_p95s(dq_judged, ref))
         judged = row[-1]
         ok = all(judged[i] < min(row[0][i], row[1][i]) for i in range(2) if math.isfinite(row[0][i]))
         wins += ok
@@ -246,8 +254,30 @@ def main(argv: list[str] | None = None) -> int:
         if r.dq_recorded is not None:
             print(f"{'  (recorded spec filter, dq_f_hist)':58s} {'':5s} {'':13s} "
                   + "/".join(_f(x) for x in _p95s(r.dq_recorded, ref)))
+        if not r.closed_loop:      # trimmed as the p95 trims, on one time axis
+            t0 = together[0][-1][-1] + 1.0 if together[0] else 0.0
+            for acc, v in zip(together, (r.t - r.t[0] + t0, dq_judged, r.dq, ref), strict=True):
+                acc.append(v[10:-10])
+        # the ranking against raw, with the p95's own sampling noise (block bootstrap)
+        parts = []
+        for label, fast in (("pooled", None), ("fast", FAST_RAD_S)):
+            ratio, lo, hi = p95_ratio_interval(dq_judged, r.dq, ref, r.t, fast_rad_s=fast)
+            if math.isfinite(ratio):
+                sure[label][0 if hi < 1.0 else 2 if lo > 1.0 else 1] += 1
+                parts.append(f"{label} {ratio:.3f} [{lo:.3f}, {hi:.3f}]")
+        print(f"{'  judged / raw p95, 90 % block-bootstrap interval:':58s} {'':5s} " + "  ".join(parts))
     print(f"{'LOO' if not a.no_loo else 'default'} below raw and spec filter (pooled and fast) on "
           f"{wins} of {len(recs)} recordings")
+    t_all, judged_all, raw_all, ref_all = (np.concatenate(v) for v in together)
+    parts = []
+    for label, fast in (("pooled", None), ("fast", FAST_RAD_S)):
+        ratio, lo, hi = p95_ratio_interval(judged_all, raw_all, ref_all, t_all, fast_rad_s=fast, skip=0)
+        parts.append(f"{label} {ratio:.3f} [{lo:.3f}, {hi:.3f}]")
+    print(f"  the {len(together[0])} open-loop recordings' samples together, judged / raw p95: "
+          + "  ".join(parts))
+    for label, (below, across, above) in sure.items():
+        print(f"  {label} p95 against raw (90 % interval of the ratio, 0.25-s blocks): wholly below 1 "
+              f"on {below}, across 1 on {across}, wholly above 1 on {above}")
     return 0
 
 

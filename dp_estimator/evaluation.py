@@ -15,6 +15,7 @@ runs ``ctrlrun_*.npz`` (``load_closed_loop``; layout in the data README).
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -125,6 +126,51 @@ def velocity_p95(dq: np.ndarray, dq_ref: np.ndarray, skip: int = 10,
         if e.size == 0:
             return float("nan")
     return float(np.percentile(e, 95))
+
+
+def p95_ratio_interval(dq_a: np.ndarray, dq_b: np.ndarray, dq_ref: np.ndarray, t: np.ndarray,
+                       fast_rad_s: float | None = None, skip: int = 10, block_s: float = 0.25,
+                       n_boot: int = 1000, level: float = 0.90, seed: int = 0
+                       ) -> tuple[float, float, float]:
+    """p95 of estimate a's error over p95 of b's (as ``velocity_p95``), with a moving-block
+    bootstrap interval at ``level``: (ratio, low, high); NaN where there is no sample.
+
+    Both errors are resampled together in blocks of ``block_s`` s (the errors are correlated
+    over a swing), so the interval says whether a row's ranking is more than the p95's own
+    sampling noise. Same seed, same interval.
+    """
+    t = np.asarray(t, dtype=float)
+    ref = np.asarray(dq_ref, dtype=float)
+    if not (ref.shape == np.shape(dq_a) == np.shape(dq_b) and ref.ndim == 2
+            and t.shape == ref.shape[:1]):
+        raise ValueError(f"p95_ratio_interval: dq_a {np.shape(dq_a)}, dq_b {np.shape(dq_b)}, "
+                         f"dq_ref {ref.shape} must be (N, J) and t {t.shape} (N,)")
+    if not (block_s > 0 and n_boot >= 1 and 0 < level < 1):
+        raise ValueError("p95_ratio_interval: block_s and n_boot must be positive and level in (0, 1)")
+    keep = slice(skip, ref.shape[0] - skip)
+    r = ref[keep]
+    ea = np.abs(np.asarray(dq_a, dtype=float)[keep] - r)
+    eb = np.abs(np.asarray(dq_b, dtype=float)[keep] - r)
+    mask = np.ones(r.shape, dtype=bool) if fast_rad_s is None else np.abs(r) > fast_rad_s
+    n = r.shape[0]
+    if n < 2 or not mask.any():
+        return math.nan, math.nan, math.nan
+
+    def ratio(idx: np.ndarray) -> float:
+        m = mask[idx]
+        if m.sum() < 2:
+            return math.nan
+        return float(np.percentile(ea[idx][m], 95) / max(np.percentile(eb[idx][m], 95), 1e-12))
+
+    step = float(np.median(np.diff(t)))
+    length = int(min(n, max(1, round(block_s / step)))) if step > 0 else n
+    rng = np.random.default_rng(seed)
+    starts = rng.integers(0, n - length + 1, size=(n_boot, -(-n // length)))
+    boots = np.array([ratio((s[:, None] + np.arange(length)).ravel()[:n]) for s in starts])
+    boots = boots[np.isfinite(boots)]
+    lo, hi = (np.percentile(boots, [50 * (1 - level), 50 * (1 + level)]) if boots.size
+              else (math.nan, math.nan))
+    return ratio(np.arange(n)), float(lo), float(hi)
 
 
 def iter_recordings(folder: str | Path, closed_loop: bool = False
