@@ -37,8 +37,10 @@ a reading age (``SimPlantConfig.reading_age_max_s`` ~ U(0, A), decision 0048) fr
 its own: the other draws stay the same.
 
 Outputs (``-o DIR``): ``report.txt`` (score table per robot), ``robustness.json`` (every
-trial), ``figure.png`` (success against value, one panel per family; the model family as two
-panels: P1..P6 and friction).  Same seed, same table.
+trial; ``first_swing_up``: its start and end, what followed it and why, and the platform
+stalls within it, for telling why a first attempt was lost), ``figure.png`` (success against
+value, one panel per family; the model family as two panels: P1..P6 and friction).  Same seed,
+same table.
 """
 
 from __future__ import annotations
@@ -229,6 +231,31 @@ def _box_error(x: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, np.abs(x[:, 2]), np.abs(x[:, 3])], axis=1)
 
 
+#: a sample step this long is a platform stall (the NMPC's ``stall_gap_s`` default), s
+STALL_STEP_S = 0.02
+_MODE_NAMES = {0: "SWING_UP", 1: "HOLD", 2: "BRAKE", 3: "IDENTIFY"}
+
+
+def first_swing_up(t: np.ndarray, mode: np.ndarray, transitions: list[dict[str, Any]] = ()
+                   ) -> dict[str, Any] | None:
+    """The first swing-up of a run from its per-sample times ``t`` (n,) s and mode codes (n,):
+    start and end (s), what followed (``HOLD``, ``BRAKE`` = lost, or ``END`` of the run), the
+    recovery's reason for leaving it (its first transition from SWING_UP, "" if none) and how
+    many sample steps within it were platform stalls (> ``STALL_STEP_S``); None without one."""
+    t, mode = np.asarray(t, dtype=float), np.asarray(mode)
+    on = np.flatnonzero(mode == 0)
+    if on.size == 0:
+        return None
+    i0 = int(on[0])
+    after = np.flatnonzero(mode[i0:] != 0)
+    i1 = i0 + int(after[0]) if after.size else t.size - 1
+    ended = _MODE_NAMES.get(int(mode[i1]), str(int(mode[i1]))) if after.size else "END"
+    steps = np.diff(t[i0:i1 + 1])
+    reason = next((str(tr.get("reason", "")) for tr in transitions if tr.get("from") == "SWING_UP"), "")
+    return {"start_s": float(t[i0]), "end_s": float(t[i1]), "ended": ended, "reason": reason,
+            "stalls": int((steps > STALL_STEP_S).sum())}
+
+
 #: the startup identification's verdict, kept with each trial
 STARTUP_FIELDS = ("adopt", "reason", "measurement_delay_samples", "restamp_samples", "torque_lag_s",
                   "measurement_delay_compensated_s", "stalls_predicted_samples", "min_inertia_ratio",
@@ -295,6 +322,7 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
         "entered_box": bool(entered.any()), "swing_ups": swing_ups,
         "stall_hedged_updates": record.stall_hedged_updates,
         "first_attempt": not failures and swing_ups == 1,
+        "first_swing_up": first_swing_up(log.t, log.mode, record.transitions),
         "first_in_box_s": float(log.t[int(np.argmax(entered))]) if entered.any() else None,
         "exception": plant.exception, "max_abs_u_main_nm": max_main,
         "max_abs_u_passive_nm": float(np.abs(log.u[:, robot.passive]).max()) if len(log.t) else 0.0,
@@ -380,7 +408,9 @@ def scores(results: list[dict[str, Any]], robot: str) -> dict[str, Any]:
         ok = sum(bool(r["success"]) for r in rs)
         return {"score": ok / len(rs), "successes": ok, "trials": len(rs),
                 "entered_box": sum(bool(r.get("entered_box")) for r in rs) / len(rs),
-                "first_attempt": sum(bool(r.get("first_attempt")) for r in rs)}
+                "first_attempt": sum(bool(r.get("first_attempt")) for r in rs),
+                "first_lost_with_stalls": sum(not r.get("first_attempt") and bool(
+                    (r.get("first_swing_up") or {}).get("stalls")) for r in rs)}
 
     fam = {f: share(rs) for f in FAMILIES if (rs := [r for r in mine if r["family"] == f])}
     mc = [r for r in mine if r["family"] == "monte_carlo"]
@@ -425,6 +455,9 @@ def format_table(summary: dict[str, dict[str, Any]]) -> str:
                      + "".join(f"{cell(summary[r]['monte_carlo']):>{w}}" for r in robots))
         lines.append(f"{'  of them held at the first swing-up':<44}" + "".join(
             f"{summary[r]['monte_carlo']['first_attempt']:>{w}d}" if summary[r]["monte_carlo"]
+            else f"{'-':>{w}}" for r in robots))
+        lines.append(f"{'  not held there, a stall in the first one':<44}" + "".join(
+            f"{summary[r]['monte_carlo']['first_lost_with_stalls']:>{w}d}" if summary[r]["monte_carlo"]
             else f"{'-':>{w}}" for r in robots))
     for r in robots:
         for e in summary[r]["errors"]:

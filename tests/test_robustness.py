@@ -140,6 +140,31 @@ def test_monte_carlo_reading_age_is_added_without_moving_the_other_draws():
 
 
 @pytest.mark.unit
+def test_first_swing_up_timeline_and_its_stalls():
+    t = np.concatenate([np.arange(0.0, 1.0, 0.0025), [1.05, 1.0525, 1.1025], 1.105 + np.arange(400) * 0.0025])
+    mode = np.full(t.size, 3)
+    mode[100:] = 2
+    mode[200:] = 0                     # first swing-up from t[200] = 0.5 s
+    mode[700:] = 2                     # lost (a brake) at t[700]; then a second one and a hold
+    mode[750:] = 0
+    mode[790:] = 1
+    tr = [{"t": 0.0, "from": None, "to": "BRAKE", "reason": "start"},
+          {"t": 0.5, "from": "BRAKE", "to": "SWING_UP", "reason": "settled"},
+          {"t": float(t[700]), "from": "SWING_UP", "to": "BRAKE", "reason": "tracking lost"},
+          {"t": float(t[790]), "from": "SWING_UP", "to": "HOLD", "reason": "reached"}]
+    fs = rb.first_swing_up(t, mode, tr)
+    assert fs == {"start_s": 0.5, "end_s": float(t[700]), "ended": "BRAKE", "reason": "tracking lost",
+                  "stalls": 2}
+    assert rb.first_swing_up(t, np.full(t.size, 3)) is None
+    mode[700:] = 0                     # never left: it ends with the run, stalls counted to the end
+    assert rb.first_swing_up(t, mode)["ended"] == "END"
+    res = [{"robot": "pendubot", "family": "monte_carlo", "success": s_, "first_attempt": f,
+            "entered_box": True, "first_swing_up": {"stalls": n}, "name": "x"}
+           for s_, f, n in ((True, True, 3), (True, False, 2), (False, False, 0), (False, False, 1))]
+    assert rb.scores(res, "pendubot")["monte_carlo"]["first_lost_with_stalls"] == 2
+
+
+@pytest.mark.unit
 def test_scores_are_family_means_and_overall_their_mean():
     res = [{"robot": "acrobot", "family": f, "success": ok, "entered_box": True}
            for f, oks in (("model", [1, 0, 0, 0]), ("delay", [1, 1])) for ok in oks]
@@ -175,6 +200,9 @@ def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
     for r in doc["trials"]:        # a success with a retry is a success, not a first attempt
         assert r["first_attempt"] == (r["success"] and r["swing_ups"] == 1), r["name"]
         assert r["swing_ups"] >= 1 or not r["entered_box"], r["name"]
+        fs = r["first_swing_up"]       # a first attempt is a first swing-up that ended in the hold
+        assert fs is not None and fs["start_s"] < fs["end_s"] <= r["final_t_s"], r["name"]
+        assert not r["first_attempt"] or fs["ended"] == "HOLD", r["name"]
     for robot in ("acrobot", "pendubot"):
         s = doc["scores"][robot]
         assert s["overall"] == pytest.approx(np.mean([v["score"] for v in s["families"].values()]))
