@@ -53,6 +53,7 @@ import os
 import shlex
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -231,29 +232,31 @@ def _box_error(x: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, np.abs(x[:, 2]), np.abs(x[:, 3])], axis=1)
 
 
-#: a sample step this long is a platform stall (the NMPC's ``stall_gap_s`` default), s
-STALL_STEP_S = 0.02
-_MODE_NAMES = {0: "SWING_UP", 1: "HOLD", 2: "BRAKE", 3: "IDENTIFY"}
-
-
-def first_swing_up(t: np.ndarray, mode: np.ndarray, transitions: list[dict[str, Any]] = ()
-                   ) -> dict[str, Any] | None:
+def first_swing_up(t: np.ndarray, mode: np.ndarray, transitions: Sequence[dict[str, Any]] = (),
+                   stall_s: float | None = None) -> dict[str, Any] | None:
     """The first swing-up of a run from its per-sample times ``t`` (n,) s and mode codes (n,):
     start and end (s), what followed (``HOLD``, ``BRAKE`` = lost, or ``END`` of the run), the
     recovery's reason for leaving it (its first transition from SWING_UP, "" if none) and how
-    many sample steps within it were platform stalls (> ``STALL_STEP_S``); None without one."""
+    many sample steps within it were platform stalls (longer than ``stall_s``; default the
+    NMPC's ``stall_gap_s``); None without one."""
+    from dp_nmpc.config import NmpcConfig
+    from dp_nmpc.interface import Mode
+
+    names = {m.code: m.value for m in Mode}
+    gap = NmpcConfig().stall_gap_s if stall_s is None else float(stall_s)
     t, mode = np.asarray(t, dtype=float), np.asarray(mode)
-    on = np.flatnonzero(mode == 0)
+    on = np.flatnonzero(mode == Mode.SWING_UP.code)
     if on.size == 0:
         return None
     i0 = int(on[0])
-    after = np.flatnonzero(mode[i0:] != 0)
+    after = np.flatnonzero(mode[i0:] != Mode.SWING_UP.code)
     i1 = i0 + int(after[0]) if after.size else t.size - 1
-    ended = _MODE_NAMES.get(int(mode[i1]), str(int(mode[i1]))) if after.size else "END"
+    ended = names.get(int(mode[i1]), str(int(mode[i1]))) if after.size else "END"
     steps = np.diff(t[i0:i1 + 1])
-    reason = next((str(tr.get("reason", "")) for tr in transitions if tr.get("from") == "SWING_UP"), "")
+    reason = next((str(tr.get("reason", "")) for tr in transitions
+                   if tr.get("from") == Mode.SWING_UP.value), "")
     return {"start_s": float(t[i0]), "end_s": float(t[i1]), "ended": ended, "reason": reason,
-            "stalls": int((steps > STALL_STEP_S).sum())}
+            "stalls": int((steps > gap).sum())}
 
 
 #: the startup identification's verdict, kept with each trial
