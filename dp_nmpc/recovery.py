@@ -328,7 +328,7 @@ class RecoveringController(ControllerBase):
 
     def record(self) -> RunRecord:
         return RunRecord(swing_ups=self.swing_ups, transitions=list(self.transitions),
-                         stall_hedged_updates=int(getattr(self.rti, "stall_hedged_updates", 0)))
+                         stall_hedged_updates=self.rti.record().stall_hedged_updates)
 
 
 def load_recovery_config(robot: str, path: str | None = None, **overrides: Any) -> RecoveryConfig:
