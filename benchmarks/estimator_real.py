@@ -241,9 +241,11 @@ def main(argv: list[str] | None = None) -> int:
     sure = {"pooled": [0, 0, 0], "fast": [0, 0, 0]}     # interval below 1 / across 1 / above 1
     together: tuple[list, list, list, list] = ([], [], [], [])   # open loop: t, judged, raw, ref
     for r, ref in recs:
-        dq_judged = replay(VelocityEstimator(loo_cfg[r.name] if not a.no_loo else base), r)[1]
+        dq_base = replay(VelocityEstimator(base), r)[1]
+        cfg = base if a.no_loo else loo_cfg[r.name]
+        dq_judged = dq_base if cfg == base else replay(VelocityEstimator(cfg), r)[1]
         row = [_p95s(r.dq, ref), _p95s(replay(VelocityEstimator(seed), r)[1], ref),
-               _p95s(replay(VelocityEstimator(base), r)[1], ref)]
+               _p95s(dq_base, ref)]
         if not a.no_loo:
             row.append(_p95s(dq_judged, ref))
         judged = row[-1]
