@@ -49,6 +49,7 @@ sys.path.insert(0, str(ROOT))
 from dp_estimator import EstimatorConfig, VelocityEstimator  # noqa: E402
 from dp_estimator.evaluation import (  # noqa: E402
     FAST_RAD_S,
+    SKIP_SAMPLES,
     iter_recordings,
     p95_ratio_interval,
     replay,
@@ -259,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         if not r.closed_loop:      # trimmed as the p95 trims, on one time axis
             t0 = together[0][-1][-1] + 1.0 if together[0] else 0.0
             for acc, v in zip(together, (r.t - r.t[0] + t0, dq_judged, r.dq, ref), strict=True):
-                acc.append(v[10:-10])
+                acc.append(v[SKIP_SAMPLES:-SKIP_SAMPLES])
         # the ranking against raw, with the p95's own sampling noise (block bootstrap)
         parts = []
         for label, fast in (("pooled", None), ("fast", FAST_RAD_S)):

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.signal import butter, filtfilt
 
 FAST_RAD_S = 10.0   # "fast motion": |dq_ref| above this (per joint and sample)
+SKIP_SAMPLES = 10   # samples dropped at each end of a recording (the filters' start, filtfilt's edge)
 
 
 @dataclass(frozen=True)
@@ -115,7 +116,7 @@ def replay(estimator, rec: Recording) -> tuple[np.ndarray, np.ndarray, float]:
     return q_out, dq_out, (time.perf_counter() - t0) / n
 
 
-def velocity_p95(dq: np.ndarray, dq_ref: np.ndarray, skip: int = 10,
+def velocity_p95(dq: np.ndarray, dq_ref: np.ndarray, skip: int = SKIP_SAMPLES,
                  fast_rad_s: float | None = None) -> float:
     """p95 of |dq - dq_ref| pooled over samples and joints, rad/s (first/last ``skip`` dropped);
     with ``fast_rad_s`` only where |dq_ref| exceeds it (NaN if nowhere)."""
@@ -129,7 +130,7 @@ def velocity_p95(dq: np.ndarray, dq_ref: np.ndarray, skip: int = 10,
 
 
 def p95_ratio_interval(dq_a: np.ndarray, dq_b: np.ndarray, dq_ref: np.ndarray, t: np.ndarray,
-                       fast_rad_s: float | None = None, skip: int = 10, block_s: float = 0.25,
+                       fast_rad_s: float | None = None, skip: int = SKIP_SAMPLES, block_s: float = 0.25,
                        n_boot: int = 1000, level: float = 0.90, seed: int = 0
                        ) -> tuple[float, float, float]:
     """p95 of estimate a's error over p95 of b's (as ``velocity_p95``), with a moving-block

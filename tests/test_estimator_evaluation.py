@@ -40,7 +40,7 @@ def test_interval_covers_one_for_equal_estimators_and_excludes_it_for_a_clear_wi
     assert hi < 1.0 and ratio == pytest.approx(2.0 / 3.0, rel=0.1)
     # fewer samples (only the fast ones) give a wider interval
     _, lo_f, hi_f = p95_ratio_interval(a, b, ref, t, fast_rad_s=14.0, n_boot=300)
-    assert hi_f - lo_f > hi - lo or not np.isfinite(hi)
+    assert hi_f - lo_f > hi - lo
 
 
 def test_same_seed_same_interval_and_no_fast_motion_gives_nan():
