@@ -356,3 +356,75 @@ def test_in_a_stall_burst_the_command_is_the_plan_averaged_over_a_held_torque():
     on.reset()
     on.feedback(0.0, ref.X[:, 0])                 # ... before its first stall: not
     assert on.stall_hedged_updates == n + 1
+
+
+@pytest.mark.unit
+def test_phase_error_is_the_best_matching_reference_time():
+    """The clock governor's phase error: a state taken from the acrobot's reference at tau + d
+    gives d, as a brute-force search for the reference time nearest in the stage-weight metric
+    finds it (within a millisecond where the reference curves between nodes)."""
+    from dp_reference.reference_file import load_shipped_reference
+
+    ref = load_shipped_reference("acrobot", "compliant", P)
+    cfg = load_config("acrobot", "compliant", codegen=False)
+    c = RtiController(P, ref.X, ref.U, ref.dt, cfg)
+    Q = np.asarray(cfg.Q)
+    fine = np.arange(0.0, (c.hold_start - 1) * ref.dt, 1e-4)
+
+    def at(tau):
+        f = tau / ref.dt
+        i = int(f)
+        return ref.X[:, i] + (f - i) * (ref.X[:, i + 1] - ref.X[:, i])
+
+    grid = np.stack([at(s) for s in fine])
+    for tau in (0.3, 0.71, 1.05, 1.62):
+        for d in (-0.004, 0.003, 0.012):
+            x = at(tau + d)
+            near = np.abs(fine - tau) < 0.05
+            dist = (((grid[near] - x) ** 2) * Q).sum(axis=1)
+            best = fine[near][int(np.argmin(dist))] - tau
+            assert abs(c.phase_error(tau, x) - best) < 1e-3, (tau, d, c.phase_error(tau, x), best)
+            assert abs(best - d) < 1e-3
+    x = at(0.71)
+    x[:2] += 2 * np.pi                                        # another branch: the same phase
+    assert abs(c.phase_error(0.71, x)) < 1e-9
+    assert c.phase_error(c.hold_start * ref.dt + 0.1, ref.X[:, -1]) == 0.0   # at rest: none
+
+
+@pytest.mark.unit
+def test_the_reference_clock_follows_a_swing_that_runs_late():
+    """clock_gain_per_s > 0: fed the acrobot's own reference 40 ms late, the reference clock falls
+    back by those 40 ms within the swing-up, never faster than its rate bound allows; with the
+    gain 0 (the default) the clock is fixed."""
+    from dataclasses import replace
+
+    from dp_reference.reference_file import load_shipped_reference
+
+    ref = load_shipped_reference("acrobot", "compliant", P)
+    base = load_config("acrobot", "compliant")
+    lag, T = 0.04, base.control_period_s
+    for gain in (0.0, 5.0):
+        c = RtiController(P, ref.X, ref.U, ref.dt, replace(base, clock_gain_per_s=gain))
+        shifts = []
+        for k in range(int(1.5 / T)):
+            t = k * T
+            f = max(t - lag, 0.0) / ref.dt
+            i = int(f)
+            x = ref.X[:, i] + (f - i) * (ref.X[:, i + 1] - ref.X[:, i])
+            c.feedback(t, x)
+            c.prepare()
+            shifts.append(c.clock_shift_s)
+        steps = np.abs(np.diff(shifts))
+        if gain == 0.0:
+            assert c.clock_shift_s == 0.0 and c.t0 == 0.0
+            continue
+        lo, hi = base.clock_rate_range
+        assert steps.max() <= max(1 - lo, hi - 1) * T + 1e-12
+        assert abs(c.clock_shift_s - lag) < 0.005, c.clock_shift_s
+
+
+@pytest.mark.unit
+def test_clock_rate_range_must_bracket_real_time():
+    for bad in ([0.0, 1.5], [1.1, 1.5], [0.5, 0.9]):
+        with pytest.raises(ValueError, match="clock_rate_range"):
+            load_config("acrobot", "compliant", clock_rate_range=bad)
