@@ -82,15 +82,6 @@ class NmpcConfig:
                                  "burst", unit="s", min=0.0, min_exclusive=True)
     stall_burst_s: float = setting(0.4, "a burst lasts this long after its last stall", unit="s",
                                    min=0.0)
-    clock_gain_per_s: float = setting(0.0, "in the swing-up, the reference clock runs at 1 + gain "
-                                      "x (the reference time the state matches - the clock's), "
-                                      "so a swing that fell behind or ahead is tracked from its "
-                                      "own phase (0: off, a fixed clock)", unit="1/s", min=0.0)
-    clock_rate_range: list[float] = setting([0.5, 1.5], "bounds of the reference clock's rate "
-                                            "(min, max)", length=2)
-    clock_phase_window_s: float = setting(0.1, "largest phase error the clock answers (a "
-                                          "state further off the reference is not a phase "
-                                          "error)", unit="s", min=0.0)
     hold_dither_nm: float = setting(0.0, "square-wave dither on the driven joint in the hold",
                                     unit="N m", min=0.0)
     hold_dither_hz: float = setting(50.0, "dither frequency", unit="Hz", min=0.0, min_exclusive=True)
@@ -105,9 +96,6 @@ class NmpcConfig:
 
     def __post_init__(self) -> None:
         check_settings(self)
-        lo, hi = self.clock_rate_range
-        if not 0.0 < lo <= 1.0 <= hi:
-            raise ValueError(f"clock_rate_range {self.clock_rate_range}: need 0 < min <= 1 <= max")
 
     @property
     def active_joints(self) -> list[int]:

@@ -111,7 +111,6 @@ class RtiController(ControllerBase):
         edges = np.minimum(np.arange(N + 1) * dt, H)
         w = (H - edges[:-1]) ** 2 - (H - edges[1:]) ** 2
         self._hedge_w = w[:max(1, int(np.count_nonzero(w > 0)))] / w.sum() if H > 0 else np.ones(1)
-        self._clock_w = np.asarray(config.Q, dtype=float)   # the phase error's metric
         self._burst = (math.inf, -math.inf)     # (first stall, end) of the last burst, stamps s
         self.stall_hedged_updates = 0
 
@@ -224,7 +223,6 @@ class RtiController(ControllerBase):
     def reset(self) -> None:
         """Forget the start time and the iterate; the next ``step`` starts the reference clock."""
         self.t0: float | None = None
-        self.clock_shift_s = 0.0        # how far the clock governor delayed the reference (s)
         self.ref_index = 0
         self._tau_prep = math.nan   # reference time (s since t0) the current QP was prepared for
         self.u_prev = np.zeros(2)
@@ -469,8 +467,6 @@ class RtiController(ControllerBase):
         if self.consecutive_failures >= self.config.max_consecutive_failures:
             self._init_iterate(self._tau_prep)
             self.consecutive_failures = 0
-        if self.config.clock_gain_per_s > 0.0 and self.t0 is not None:
-            self._govern_clock()
         tau_next = self._last_t + self.config.control_period_s - (self.t0 or 0.0)
         self._advance(tau_next)
         # Linearise the first stage at the state expected at the next update.
@@ -481,36 +477,6 @@ class RtiController(ControllerBase):
         pr()
         self._xbar[:, 0] = pr.output("x_next")
         self._run_preparation()
-
-    def phase_error(self, tau: float, x: np.ndarray) -> float:
-        """Reference time (s) that ``x`` matches best, minus ``tau``, to first order along the
-        reference near ``tau`` in the stage weights' metric; 0 where the reference is at rest."""
-        f = max(tau, 0.0) / self.dt
-        i = self._node_of(tau)
-        fr = min(max(f - i, 0.0), 1.0)
-        xr = self._Xpad[:, i] + fr * self._Xdiff[:, i]
-        v = self._Xdiff[:, i] / self.dt                 # dX_ref/dtau on this node interval
-        d = x - xr
-        d[:2] = np.remainder(d[:2] + np.pi, 2 * np.pi) - np.pi
-        wv = self._clock_w * v
-        den = float(v @ wv)
-        if den < 1e-9:
-            return 0.0
-        return float(d @ wv) / den
-
-    def _govern_clock(self) -> None:
-        """Shift t0 so that the reference clock runs at 1 + gain x phase error in the swing-up."""
-        tau = self._last_t - self.t0
-        if self._node_of(tau) >= self.hold_start:
-            return
-        c = self.config
-        e = self.phase_error(tau, self._x0)
-        if abs(e) > c.clock_phase_window_s:
-            return
-        lo, hi = c.clock_rate_range
-        rate = min(max(1.0 + c.clock_gain_per_s * e, lo), hi)
-        self.t0 += (1.0 - rate) * c.control_period_s
-        self.clock_shift_s += (1.0 - rate) * c.control_period_s
 
     def record(self) -> RunRecord:
         return RunRecord(stall_hedged_updates=self.stall_hedged_updates)

@@ -12,9 +12,6 @@ nmpc:
   # The terminal weight is the cost-to-go of a time-varying LQR along the reference where the
   # horizon ends (upright: the LQR's); the upright LQR's alone misprices the swing (decision 0052).
   terminal_cost_hold: tvlqr
-  # The reference clock follows the swing's own phase (a state late or early on the reference
-  # is tracked from where it is on it, not pulled to the clock): decision 0059.
-  clock_gain_per_s: 3.0
   shooting: multiple
 # Recovery state machine (dp_nmpc/recovery.py, RecoveryConfig; SI units).
 recovery:
