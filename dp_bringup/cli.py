@@ -17,6 +17,8 @@ in-process, 400 Hz, duration = reference length + 1 s. Exit code 0 for a complet
 [--seed S] -o DIR``: organizer-style disturbance benchmark, see ``dp_bringup.benchmark``.
 ``dp-bringup robustness --robot R [--quick] [--monte-carlo N] [--jobs N | --scheduler ADDR] [-o DIR]``:
 RealAIGym-style robustness grid, see ``dp_bringup.robustness``.
+``dp-bringup robustness-diff --before RUN... --after RUN...``: the same trials before and after a
+change, gained and lost trial by trial, with a sign test, see ``dp_bringup.robustness_diff``.
 Disturbance presets: see ``dp_bringup.graph``.
 """
 
@@ -232,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     from .robustness import add_parser as _add_robustness_parser
 
     _add_robustness_parser(sub)
+    from .robustness_diff import add_parser as _add_diff_parser
+
+    _add_diff_parser(sub)
 
     from .replay import add_parser as _add_replay_parser
 
@@ -251,6 +256,10 @@ def main(argv: list[str] | None = None) -> int:
         from .robustness import robustness_main
 
         return robustness_main(a, argv)
+    if a.cmd == "robustness-diff":
+        from .robustness_diff import diff_main
+
+        return diff_main(a)
     opts, run_dir = options_from_args(a)
     print(f"[dp-bringup] {opts.robot} {opts.mode}, {'lock-step' if opts.lockstep else 'real-time'} "
           f"{opts.rate_hz:g} Hz, {_layout(opts)}, "
