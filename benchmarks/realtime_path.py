@@ -141,6 +141,10 @@ def one_run(cfg: dict[str, Any], args: argparse.Namespace, k: int) -> dict[str, 
         return out
 
 
+#: width of the time bins of ``worst_answer_times``, s
+WORST_BIN_S = 0.05
+
+
 def _fmt(v: float | None, spec: str = "{:.2f}") -> str:
     return "stale" if v is None else spec.format(v)
 
@@ -171,7 +175,21 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     s["not_fresh_pct"] = 100.0 * stale / n if n else math.nan
     sd = [v for v in col("period_sd_ms") if v is not None]
     s["period_sd_ms_median"] = float(np.median(sd)) if sd else None
+    s["worst_answer_times"] = worst_answer_times(tim)
     return s
+
+
+def worst_answer_times(timings: list[dict[str, Any]], bin_s: float = WORST_BIN_S,
+                       top: int = 4) -> list[tuple[float, int]]:
+    """Where the runs' worst answers fall: (bin centre, s since the first sample; runs with one of
+    their ``latency_worst`` in that bin), the ``top`` bins with most runs, in time order. A bin
+    most runs share is the control path's own doing at that moment of the run, not the scheduler."""
+    runs_in: dict[int, int] = {}
+    for t in timings:
+        for b in {round(w[0] / bin_s) for w in t.get("latency_worst") or []}:
+            runs_in[b] = runs_in.get(b, 0) + 1
+    best = sorted(runs_in.items(), key=lambda kv: (-kv[1], kv[0]))[:top]
+    return [(round(b * bin_s, 3), n) for b, n in sorted(best)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -221,6 +239,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{_fmt(s.get('period_sd_ms_median'), '{:.3f}')} | "
               f"{s['swing_ups_ok']} of {s['runs']}" + (f"  [{len(errs)} runs failed: {errs[0][-300:]}]"
                                                      if errs else ""), flush=True)
+        if s.get("worst_answer_times"):
+            print("  the runs' 5 worst answers by time (s since the first sample, +-25 ms): "
+                  + ", ".join(f"{b:.2f} s in {n} runs" for b, n in s["worst_answer_times"]),
+                  flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps({"runs": every, "summary": [
             {**c, **s} for c, s in rows]}, indent=1, default=str))

@@ -97,6 +97,9 @@ STOP_REASONS: dict[str, bool] = {
     "bad_sample": True, "start_failed": True,
 }
 
+#: how many of the worst answers ``timing_summary`` locates in time
+WORST_ANSWERS = 5
+
 #: Layout of /bridge/timing (Float64MultiArray, one message per loop iteration).
 TIMING_FIELDS: tuple[str, ...] = (
     "stamp_s", "loop_dt_s", "get_position_s", "get_velocity_s", "get_torque_s", "set_torque_s",
@@ -671,7 +674,8 @@ class BridgeLoop:
 
     def timing_summary(self) -> dict[str, Any]:
         """Answer latency (ms) percentiles (a sample not answered counts as infinitely late;
-        ``max`` is over the answered ones), iterations without a fresh answer, period SD (ms)."""
+        ``max`` is over the answered ones), where the worst answers fell (``latency_worst``:
+        [s since the first sample, ms]), iterations without a fresh answer, period SD (ms)."""
         lat = np.array(self.latencies_s, dtype=float)   # a copy: the loop may still append
         n = int(lat.size)
         wait = self.config.answer_wait_periods * self.config.control_period_s
@@ -692,6 +696,11 @@ class BridgeLoop:
         answered = ms[np.isfinite(ms)]
         out["latency_max_ms"] = float(answered.max()) if answered.size else None
         steps = np.array(self.sample_steps_s, dtype=float)
+        # Where the worst answers fell: [s since the first sample, ms], worst first.
+        t_s = np.concatenate([[0.0], np.cumsum(steps)])[:n] if steps.size == n - 1 else None
+        worst = np.argsort(-np.where(np.isfinite(ms), ms, -1.0))[:WORST_ANSWERS] if n else []
+        out["latency_worst"] = ([[round(float(t_s[i]), 4), round(float(ms[i]), 3)] for i in worst
+                                 if math.isfinite(ms[i])] if t_s is not None else [])
         out["period_mean_ms"] = float(steps.mean() * 1e3) if steps.size else None
         out["period_sd_ms"] = float(steps.std() * 1e3) if steps.size > 1 else None
         return out

@@ -287,6 +287,15 @@ def test_replayed_call_times_are_the_platforms():
     summary = loop.timing_summary()
     assert summary["platform_left_no_time"] == int(np.count_nonzero(tails >= 0.6 * PERIOD_S))
     assert summary["iterations"] == n and summary["not_fresh_with_time"] <= summary["not_fresh"]
+    # the worst answers, located at their samples' stamps (s since the first one), worst first
+    worst = summary["latency_worst"]
+    lat_ms = np.array(loop.latencies_s) * 1e3
+    stamps = np.array([r.stamp_ns for r in readings]) * 1e-9
+    assert len(worst) == 5 and worst[0][1] == pytest.approx(summary["latency_max_ms"], abs=1e-3)
+    assert [w[1] for w in worst] == sorted((w[1] for w in worst), reverse=True)
+    for t_s, v_ms in worst:
+        i = int(np.argmin(np.abs(stamps - stamps[0] - t_s)))
+        assert abs(stamps[i] - stamps[0] - t_s) < 1e-4 and lat_ms[i] == pytest.approx(v_ms, abs=1e-3)
 
 
 def _composed_node(ctx, client, **params):
@@ -521,3 +530,22 @@ def test_a_dead_publisher_process_falls_back_to_inline_publishing(ros, monkeypat
     assert node._pubproc is None and node.chain.answers == node.loop.iterations > 100
     assert js and node._publish_errors == 0
     assert client.torque_log[-1][1:] == (0.0, 0.0) and client.calls["stop_experiment"] == 1
+
+
+@pytest.mark.unit
+def test_the_benchmark_finds_the_moments_most_runs_answer_late_at():
+    """benchmarks/realtime_path.py: the runs' worst answers binned by time (+-25 ms), each run
+    counted once per bin; the bins most runs share come first, printed in time order."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from realtime_path import worst_answer_times
+
+    runs = [{"latency_worst": [[0.838, 9.0], [0.857, 8.0], [2.051, 7.0], [5.1, 4.0]]},
+            {"latency_worst": [[0.853, 9.0], [2.055, 6.0], [7.3, 5.0]]},
+            {"latency_worst": [[0.85, 3.0], [3.0, 2.0]]},
+            {"latency_worst": []}, {}]
+    assert worst_answer_times(runs) == [(0.85, 3), (2.05, 2), (3.0, 1), (5.1, 1)]
+    assert worst_answer_times(runs, top=1) == [(0.85, 3)]
+    assert worst_answer_times([]) == []
