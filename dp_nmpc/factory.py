@@ -103,6 +103,10 @@ def _startup(robot: str, mode: str, params: BaseParams,
                                 adaptation=adaptation, startup=False, swing_up_nodes=n_up)
 
     brake = functools.partial(brake_command, rec, get_robot(robot))     # no RTI built for braking
+    if st.executor in ("thread", "process"):
+        # Real time: the NMPC's compiled functions loaded now, before the booking, so that the
+        # rebuild after the fit (in a thread beside the loop) finds them (decision 0060).
+        RtiController(params, X, U, dt, base_cfg).close()
     return StartupController(make, params, robot, st, brake, base_cfg.control_period_s)
 
 

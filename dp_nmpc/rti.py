@@ -7,6 +7,7 @@ compiled call that linearises all stages and condenses).  ``step`` does both.
 
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,23 @@ from .condensing import QpLayout, build_feedback_setup, build_preparation, qp_st
 from .config import NmpcConfig, load_config
 from .interface import ControllerBase, Diagnostics, Mode, RunRecord, Status
 from .terminal import hold_start_index, tracking_lqr_costs, upright_lqr_cost
+
+
+@functools.lru_cache(maxsize=8)
+def _rti_functions(N: int, active: tuple[int, ...], node_substeps: int, latency_substeps: int,
+                   eps: float, single: bool, m: int, codegen: bool, flags: tuple[str, ...]
+                   ) -> tuple[ca.Function, ca.Function, QpLayout]:
+    """The preparation and feedback functions of one NMPC structure (the model's parameters are
+    their input), built and compiled once per process. A rebuild after an identification then
+    costs about 40 instead of 140 ms of CPU (decision 0060), in a thread beside the loop; each
+    controller calls them on its own buffers (``BufferedFunction``)."""
+    prep, layout = build_preparation(N, list(active), node_substeps, eps, single, m)
+    fb = build_feedback_setup(N, list(active), eps, m, latency_substeps)
+    if codegen:
+        tag = f"rti_N{N}_s{node_substeps}_l{latency_substeps}_m{m}_{'_'.join(map(str, active))}"
+        prep, fb = compiled([prep, fb], list(flags), name=tag)
+    return prep, fb, layout
+
 
 #: The terminal weight (4 x 4, column-major) inside the preparation's weight vector ``w``:
 #: [Q (4), W_terminal (16), R (nu), Z, z, vmax, dt] (``condensing.build_preparation``).
@@ -77,14 +95,10 @@ class RtiController(ControllerBase):
         # The next-update prediction (spec model, eps 0.05) only needs to stay stable.
         self.predict_substeps = stable_rk4_substeps(config.control_period_s, params,
                                                     z_max=RK4_STABLE_Z_MAX)
-        prep, layout = build_preparation(N, self.active, self.node_substeps, eps,
-                                         config.shooting == "single", m)
-        fb = build_feedback_setup(N, self.active, eps, m, self.latency_substeps)
+        prep, fb, layout = _rti_functions(N, tuple(self.active), self.node_substeps,
+                                          self.latency_substeps, eps, config.shooting == "single",
+                                          m, config.codegen, tuple(config.codegen_flags))
         self.layout: QpLayout = layout
-        if config.codegen:
-            tag = (f"rti_N{N}_s{self.node_substeps}_l{self.latency_substeps}_m{m}_"
-                   f"{'_'.join(map(str, self.active))}")
-            prep, fb = compiled([prep, fb], list(config.codegen_flags), name=tag)
         Hs, As, self._H_const, self._A_const = qp_structure(layout, config.slack_Z)
         opts: dict[str, Any] = {"error_on_fail": False}
         if config.qp_solver == "qpoases":

@@ -356,3 +356,37 @@ def test_in_a_stall_burst_the_command_is_the_plan_averaged_over_a_held_torque():
     on.reset()
     on.feedback(0.0, ref.X[:, 0])                 # ... before its first stall: not
     assert on.stall_hedged_updates == n + 1
+
+
+@pytest.mark.unit
+def test_controllers_of_one_structure_share_the_compiled_functions_not_the_buffers():
+    """A second controller of the same structure (another model: the rebuild after an
+    identification) reuses the compiled functions (decision 0060), but runs on its own buffers:
+    interleaved with the first, each gives the commands it gives alone."""
+    from dp_reference.reference_file import load_shipped_reference
+
+    ref = load_shipped_reference("pendubot", "compliant", P)
+    cfg = load_config("pendubot")
+    other = P.scaled(P1=1.02, P4=0.97)
+    a, b = RtiController(P, ref.X, ref.U, ref.dt, cfg), RtiController(other, ref.X, ref.U, ref.dt, cfg)
+    assert a._prep.fn is b._prep.fn and a._fb.fn is b._fb.fn
+    assert b.node_substeps == a.node_substeps
+    states = [ref.X[:, k] + 0.01 * np.array([1.0, -1.0, 5.0, -5.0]) for k in range(0, 60, 3)]
+
+    def alone(params):
+        c = RtiController(params, ref.X, ref.U, ref.dt, cfg)
+        out = []
+        for k, x in enumerate(states):
+            out.append(c.feedback(k * 0.0025, x)[0].copy())
+            c.prepare()
+        return np.array(out)
+
+    together_a, together_b = [], []
+    for k, x in enumerate(states):
+        together_a.append(a.feedback(k * 0.0025, x)[0].copy())
+        together_b.append(b.feedback(k * 0.0025, x)[0].copy())
+        a.prepare()
+        b.prepare()
+    np.testing.assert_array_equal(np.array(together_a), alone(P))
+    np.testing.assert_array_equal(np.array(together_b), alone(other))
+    assert np.abs(np.array(together_a) - np.array(together_b)).max() > 1e-6   # the models differ
