@@ -37,14 +37,45 @@ REGULAR_STEP = 1.5
 LAG_GRID_S: tuple[float, ...] = tuple(0.0025 * i for i in range(13))
 
 
+def lag_coefficients(tau_s: float, period_s: float) -> tuple[float, float]:
+    """(a, c) of ``lag_response``'s recursion for time constant ``tau_s`` > 0: per period
+    out = u + (y - u) c, then y = u + (y - u) a."""
+    a = math.exp(-period_s / tau_s)
+    return a, (tau_s / period_s) * (1.0 - a)
+
+
+class LagResponses:
+    """``lag_response`` of a command sequence for every lag of a grid, one sample at a time, with
+    the same arithmetic (so the same values bit for bit): the startup's delay probe then needs
+    no pass over the record in the loop (decision 0060)."""
+
+    def __init__(self, lags_s: Sequence[float], period_s: float) -> None:
+        self._coef = [lag_coefficients(float(t), period_s) if t > 0 else None for t in lags_s]
+        self._y = [0.0] * len(self._coef)
+        self._out: list[list[float]] = [[] for _ in self._coef]
+
+    def append(self, u: float) -> None:
+        for j, ac in enumerate(self._coef):
+            if ac is None:
+                self._out[j].append(u)
+                continue
+            a, c = ac
+            y = self._y[j]
+            self._out[j].append(u + (y - u) * c)
+            self._y[j] = u + (y - u) * a
+
+    def array(self) -> np.ndarray:
+        """(n lags, n samples) so far."""
+        return np.array(self._out, dtype=float).reshape(len(self._out), -1)
+
+
 def lag_response(u: np.ndarray, tau_s: float, period_s: float) -> np.ndarray:
     """The mean torque over each period of a first-order lag (time constant ``tau_s``) driven by
     the piecewise-constant command ``u`` (n,), from rest; ``tau_s`` 0: ``u`` itself."""
     u = np.asarray(u, dtype=float)
     if tau_s <= 0:
         return u.copy()
-    a = math.exp(-period_s / tau_s)
-    c = (tau_s / period_s) * (1.0 - a)
+    a, c = lag_coefficients(tau_s, period_s)
     y, out = 0.0, np.empty_like(u)
     for k, uk in enumerate(u):
         out[k] = uk + (y - uk) * c
@@ -71,14 +102,17 @@ class Transport:
 
 def estimate_transport(u: np.ndarray, effort: np.ndarray, period_s: float, max_delay: int = 10,
                        lags_s: Sequence[float] = LAG_GRID_S, t_s: np.ndarray | None = None,
-                       long_step: float = REGULAR_STEP) -> Transport:
+                       long_step: float = REGULAR_STEP, responses: np.ndarray | None = None
+                       ) -> Transport:
     """(shift, lag) of ``effort`` (n,) N m, as received with each sample, against the command
     ``u`` (n,) N m given at the same samples (the driven joint), by least squares over the grid:
     the shortest shift whose best lag fits about as well as the best of all (a lower bound of the
     delay under noise; exact without).  NaN efforts are ignored.  ``t_s`` (n,), the sample
     stamps: only samples whose last ``2 + max_delay`` steps are all within ``long_step`` x the
     median step are compared, if at least 50 are (a shift in samples is a shift in time only
-    there; decision 0044).  Raises ValueError when fewer than 50 samples remain."""
+    there; decision 0044).  ``responses`` (len(lags_s), n): ``lag_response`` of ``u`` for each
+    lag, if already computed (the startup keeps them as it logs).  Raises ValueError when fewer
+    than 50 samples remain."""
     u = np.asarray(u, dtype=float).reshape(-1)
     e = np.asarray(effort, dtype=float).reshape(-1)
     if u.shape != e.shape:
@@ -97,11 +131,16 @@ def estimate_transport(u: np.ndarray, effort: np.ndarray, period_s: float, max_d
         regular = k[long[k] == long[k - max_shift]]    # no long step among the last max_shift
         if regular.size >= 50:
             k = regular
+    if responses is not None and np.shape(responses) != (len(lags_s), u.size):
+        raise ValueError(f"estimate_transport: responses {np.shape(responses)}, expected "
+                         f"({len(lags_s)}, {u.size}) (one per lag and sample)")
     rms = np.empty((max_shift + 1, len(lags_s)))
+    shifts = np.arange(max_shift + 1)[:, None]
+    ek = e[k][None, :]
     for j, lag in enumerate(lags_s):
-        y = lag_response(u, float(lag), period_s)
-        for s in range(max_shift + 1):
-            rms[s, j] = float(np.sqrt(np.mean((e[k] - y[k - s]) ** 2)))
+        y = lag_response(u, float(lag), period_s) if responses is None else responses[j]
+        # all shifts at once; each row is reduced as the 1-D mean was, bit for bit (decision 0060)
+        rms[:, j] = np.sqrt(np.mean((ek - y[k[None, :] - shifts]) ** 2, axis=1))
     best = float(rms[NOMINAL_SHIFT:].min())       # a shift below the nominal is not physical
     # At the excitation's frequencies a lag of one period looks much like a delay of one sample,
     # and only the delay is predicted away: take the shortest shift that explains the record
@@ -194,5 +233,5 @@ class LagCompensator:
         return mean
 
 
-__all__ = ["LAG_GRID_S", "NOMINAL_SHIFT", "LagCompensator", "StatePredictor", "Transport",
+__all__ = ["LAG_GRID_S", "NOMINAL_SHIFT", "LagCompensator", "LagResponses", "StatePredictor", "Transport",
            "estimate_transport", "lag_response", "predictor_substeps"]

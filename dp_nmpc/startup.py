@@ -46,7 +46,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -56,7 +56,14 @@ from dp_model.robots import MAIN_TORQUE_LIMIT_NM, PLATFORM_TORQUE_LIMIT_NM, get_
 from dp_model.settings import check_settings, from_mapping, setting
 
 from .config import check_fields
-from .delay import LagCompensator, StatePredictor, Transport, estimate_transport
+from .delay import (
+    LAG_GRID_S,
+    LagCompensator,
+    LagResponses,
+    StatePredictor,
+    Transport,
+    estimate_transport,
+)
 from .interface import Controller, ControllerBase, Diagnostics, Mode, RunRecord, Status
 
 
@@ -381,11 +388,12 @@ def _restamped(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: str, delay
 
 
 def _estimate_transport(transport: tuple[np.ndarray, np.ndarray, np.ndarray], period_s: float,
-                        config: StartupConfig) -> Transport:
-    """``estimate_transport`` of (commands, efforts, stamps), as the probe and the fit both use it."""
+                        config: StartupConfig, responses: np.ndarray | None = None) -> Transport:
+    """``estimate_transport`` of (commands, efforts, stamps), as the probe and the fit both use it
+    (``responses``: the commands' lag responses, if kept as they were logged)."""
     u, e, t_s = transport
     return estimate_transport(u, e, period_s, config.max_delay_samples, t_s=t_s,
-                              long_step=config.transport_long_step)
+                              long_step=config.transport_long_step, responses=responses)
 
 
 def _warm_up_fit() -> None:
@@ -400,6 +408,17 @@ def _warm_up_fit() -> None:
     u = np.column_stack([0.02 * np.sin(2 * math.pi * 1.7 * t), np.zeros_like(t)])
     with contextlib.suppress(ValueError):  # made-up motion: the fitted model may be unphysical
         fit_inverse_dynamics(t, q, u, load_shipped())
+
+
+class _Logs(NamedTuple):
+    """The excitation's per-sample logs (lists the loop appends to) and the probe's index."""
+
+    t: list[float]
+    q: list[np.ndarray]
+    u: list[np.ndarray]
+    e: list[np.ndarray]
+    eraw: list[float]
+    probe_index: int
 
 
 #: make(params, nmpc_overrides) -> the product controller for that model.
@@ -438,6 +457,10 @@ class StartupController(ControllerBase):
         self.inner: Controller | None = None
         self.identification: dict[str, Any] | None = None
         self.forget()
+        if config.executor in ("thread", "process"):
+            # Its thread started now, before the booking: started at the excitation's end, it
+            # made late answers there beside burners (decision 0060).
+            self._worker_pool().submit(int).result()
 
     # ------------------------------------------------------------------ state
 
@@ -462,6 +485,7 @@ class StartupController(ControllerBase):
         self._log_t: list[float] = []
         self._log_q: list[np.ndarray] = []
         self._log_u: list[np.ndarray] = []
+        self._responses = LagResponses(LAG_GRID_S, self._period)   # the probe's, kept as logged
         self._log_e: list[np.ndarray] = []       # per logged sample: its command's effort (NaN: not yet)
         self._log_eraw: list[float] = []         # per logged sample: the driven joint's effort received
         self._predictor: Any = None              # StatePredictor once a measurement delay is known
@@ -554,7 +578,7 @@ class StartupController(ControllerBase):
         if not c.compensate_delay:
             return
         try:
-            tr = _estimate_transport(self._transport(), self._period, c)
+            tr = _estimate_transport(self._transport(), self._period, c, self._responses.array())
         except ValueError:
             return
         if restamp_delay(self._log_t, tr.delay_samples, c) > 0:
@@ -562,20 +586,27 @@ class StartupController(ControllerBase):
             self._probe_index = len(self._log_t)
             self._excite_s = c.excitation_s + c.delay_probe_s
 
-    def _transport(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(commands, efforts as received, stamps) of the driven joint per logged sample."""
-        u = np.array(self._log_u).reshape(-1, 2)[:, self.robot.active]
-        return u, np.array(self._log_eraw, dtype=float), np.array(self._log_t, dtype=float)
+    def _logs(self) -> _Logs:
+        return _Logs(self._log_t, self._log_q, self._log_u, self._log_e, self._log_eraw,
+                     self._probe_index)
 
-    def _record(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    def _transport(self, logs: _Logs | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(commands, efforts as received, stamps) of the driven joint per logged sample (of
+        ``logs``, default the current ones)."""
+        lg = logs or self._logs()
+        u = np.array(lg.u).reshape(-1, 2)[:, self.robot.active]
+        return u, np.array(lg.eraw, dtype=float), np.array(lg.t, dtype=float)
+
+    def _record(self, logs: _Logs | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
         """(t, q, torque, source) of the excitation: the measured efforts, without the last one
         or two samples whose effort is still to come, if every other sample got one; else the
         commands (an effort filed under the wrong sample would shift the fit's torque)."""
+        lg = logs or self._logs()
         # Before the probe the estimator filtered at the wrong stamps; if the velocity abort cut
         # the excitation short after it, the whole record is still worth more than its rest.
-        i = self._probe_index if len(self._log_t) >= 2 * self._probe_index else 0
-        t, q, u = np.array(self._log_t[i:]), np.array(self._log_q[i:]), np.array(self._log_u[i:])
-        e = np.array(self._log_e[i:]).reshape(-1, 2)
+        i = lg.probe_index if len(lg.t) >= 2 * lg.probe_index else 0
+        t, q, u = np.array(lg.t[i:]), np.array(lg.q[i:]), np.array(lg.u[i:])
+        e = np.array(lg.e[i:]).reshape(-1, 2)
         n = len(e)
         while n > max(len(e) - 2, 0) and not np.isfinite(e[n - 1]).all():
             n -= 1
@@ -584,10 +615,22 @@ class StartupController(ControllerBase):
         return t, q, u, "command"
 
     def _start_work(self, t: float) -> None:
-        t_s, q, u, source = self._record()
-        args = (t, t_s, q, u, source, self._transport())
+        logs = self._logs()            # the loop logs into new lists from here on
         self._log_t, self._log_q, self._log_u, self._log_e, self._log_eraw = [], [], [], [], []
         if self.config.executor in ("thread", "process"):
+            # The record's arrays are made in the worker: 0.7 ms of the loop's CPU (decision 0060).
+            self._future = self._worker_pool().submit(self._work_on, t, logs)
+        else:
+            self._result = self._work_on(t, logs)
+            self._ready_at = t + self.config.fit_compute_s
+
+    def _work_on(self, t: float, logs: _Logs) -> tuple[dict[str, Any], BaseParams, Controller]:
+        t_s, q, u, source = self._record(logs)
+        return self._work(t, t_s, q, u, source, self._transport(logs))
+
+    def _worker_pool(self) -> Any:
+        """The thread that fits (or waits on the fit's process) and rebuilds; kept for the run."""
+        if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
             from .commissioning import normal_priority
@@ -595,10 +638,7 @@ class StartupController(ControllerBase):
             # the loop thread may run under SCHED_FIFO: its worker must not inherit that
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="startup-fit",
                                             initializer=normal_priority)
-            self._future = self._pool.submit(self._work, *args)
-        else:
-            self._result = self._work(*args)
-            self._ready_at = t + self.config.fit_compute_s
+        return self._pool
 
     def _take(self, t: float) -> tuple[dict[str, Any], BaseParams, Controller] | None:
         """The finished work: inline after its modelled compute time, a thread once it is done."""
@@ -612,9 +652,6 @@ class StartupController(ControllerBase):
                 return rec, self.prior, self._make(self.prior, {})
             finally:
                 self._future = None
-                if self._pool is not None:
-                    self._pool.shutdown(wait=False)
-                    self._pool = None
         if self._ready_at is not None and t >= self._ready_at - 1e-12:
             return self._result
         return None
@@ -689,6 +726,8 @@ class StartupController(ControllerBase):
                 qm, self._q_meas = self._q_meas, None
                 self._log_q.append(qm[1] if qm is not None and qm[0] == float(t) else x[:2].copy())
                 self._log_u.append(u)
+                if not self._probed and self.config.delay_probe_s > 0:
+                    self._responses.append(float(u[self.robot.active]))
                 self._log_e.append(np.full(2, np.nan))
                 self._log_eraw.append(math.nan if e_now is None else float(e_now[self.robot.active]))
                 d = Diagnostics(Status.OK, Mode.IDENTIFY, qp_iterations=0)

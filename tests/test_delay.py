@@ -332,3 +332,51 @@ def test_acrobot_holds_under_a_20ms_torque_lag_only_when_it_is_compensated() -> 
         assert ctrl.identification["torque_lag_s"] == pytest.approx(0.02)
         assert ("torque_lag_compensated_s" in ctrl.identification) == (horizon > 0)
     assert upright == {0.01: True, 0.0: False}
+
+
+def _rms_by_loop(u, e, k, lags_s):
+    """The per-shift loop estimate_transport ran before decision 0060: the reference it must
+    equal bit for bit (the lock-step tables rest on the startup's exact arithmetic)."""
+    rms = np.empty((NOMINAL_SHIFT + 11, len(lags_s)))
+    for j, lag in enumerate(lags_s):
+        y = lag_response(u, float(lag), PERIOD)
+        for s in range(rms.shape[0]):
+            rms[s, j] = float(np.sqrt(np.mean((e[k] - y[k - s]) ** 2)))
+    return rms
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("seed", range(6))
+def test_kept_lag_responses_and_the_shift_matrix_give_the_loops_numbers_bit_for_bit(seed):
+    """LagResponses, fed one command at a time, equals lag_response for every lag; the
+    estimate from them, and from the vectorised shifts, equals the per-shift loop's exactly,
+    with missing efforts and a long step in the record."""
+    from dp_nmpc import delay
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(200, 900))
+    u = _excitation(n) + 0.01 * rng.standard_normal(n)
+    e = _effort(u, int(rng.integers(0, 4)), float(rng.choice(delay.LAG_GRID_S)), 1e-3, seed)
+    e[rng.random(n) < 0.03] = np.nan
+    t_s = np.arange(n) * PERIOD
+    t_s[n // 2:] += 0.02                              # a stall halfway
+    kept = delay.LagResponses(delay.LAG_GRID_S, PERIOD)
+    for v in u:
+        kept.append(float(v))
+    R = kept.array()
+    for j, lag in enumerate(delay.LAG_GRID_S):
+        np.testing.assert_array_equal(R[j], lag_response(u, lag, PERIOD))
+    got = estimate_transport(u, e, PERIOD, 10, t_s=t_s)
+    assert estimate_transport(u, e, PERIOD, 10, t_s=t_s, responses=R) == got
+    # the residuals the estimate reports are the loop's, to the last bit
+    k = np.arange(NOMINAL_SHIFT + 10, n)
+    k = k[np.isfinite(e[k])]
+    steps = np.diff(t_s)
+    long = np.concatenate([[0], np.cumsum(steps > delay.REGULAR_STEP * float(np.median(steps)))])
+    regular = k[long[k] == long[k - NOMINAL_SHIFT - 10]]
+    k = regular if regular.size >= 50 else k
+    loop = _rms_by_loop(u, e, k, delay.LAG_GRID_S)
+    assert got.rms_nm == loop[got.shift_samples].min()
+    assert got.rms_nominal_nm == loop[NOMINAL_SHIFT].min()
+    with pytest.raises(ValueError, match="responses"):
+        estimate_transport(u, e, PERIOD, 10, t_s=t_s, responses=R[:, :-1])
