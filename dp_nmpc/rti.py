@@ -38,7 +38,7 @@ def _rti_functions(N: int, active: tuple[int, ...], node_substeps: int, latency_
                    ) -> tuple[ca.Function, ca.Function, QpLayout]:
     """The preparation and feedback functions of one NMPC structure (the model's parameters are
     their input), built and compiled once per process. A rebuild after an identification then
-    costs about 40 instead of 140 ms of CPU (decision 0060), in a thread beside the loop; each
+    costs about 8 instead of 143 ms of CPU (decision 0060), in a thread beside the loop; each
     controller calls them on its own buffers (``BufferedFunction``)."""
     prep, layout = build_preparation(N, list(active), node_substeps, eps, single, m)
     fb = build_feedback_setup(N, list(active), eps, m, latency_substeps)
