@@ -55,6 +55,7 @@ import numpy as np
 
 from dp_bringup.bagdata import read_run
 from dp_bringup.benchmark import upright_mask
+from dp_hardware_bridge.cloudpendulum import WORST_ANSWERS
 
 BIN = Path(sys.executable).parent
 MODE_BRAKE = 2.0                 # /nmpc/diagnostics ``mode`` code of the recovery's brake
@@ -240,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{s['swing_ups_ok']} of {s['runs']}" + (f"  [{len(errs)} runs failed: {errs[0][-300:]}]"
                                                      if errs else ""), flush=True)
         if s.get("worst_answer_times"):
-            print("  the runs' 5 worst answers by time (s since the first sample, +-25 ms): "
+            print(f"  the runs' {WORST_ANSWERS} worst answers by time (s since the first sample, "
+                  f"+-{WORST_BIN_S / 2 * 1e3:.0f} ms): "
                   + ", ".join(f"{b:.2f} s in {n} runs" for b, n in s["worst_answer_times"]),
                   flush=True)
     if a.json:

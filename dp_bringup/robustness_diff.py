@@ -64,10 +64,11 @@ def compare(before: Sequence[str | Path], after: Sequence[str | Path]) -> list[d
     for fb, fa in zip(before, after, strict=True):
         tb, ta = load_trials(fb), load_trials(fa)
         by_a = {_key(t): t for t in ta}
-        if len(by_a) != len(ta) or len({_key(t) for t in tb}) != len(tb):
+        keys_b = {_key(t) for t in tb}
+        if len(by_a) != len(ta) or len(keys_b) != len(tb):
             raise ValueError(f"{fb} / {fa}: a trial appears twice")
-        if set(by_a) != {_key(t) for t in tb}:
-            odd = sorted({_key(t) for t in tb} ^ set(by_a))
+        if set(by_a) != keys_b:
+            odd = sorted(keys_b ^ set(by_a))
             raise ValueError(f"{fb} / {fa}: not the same trials ({len(odd)} in one run only, "
                              f"e.g. {odd[0][2]!r})")
         for t in tb:

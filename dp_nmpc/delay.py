@@ -135,12 +135,12 @@ def estimate_transport(u: np.ndarray, effort: np.ndarray, period_s: float, max_d
         raise ValueError(f"estimate_transport: responses {np.shape(responses)}, expected "
                          f"({len(lags_s)}, {u.size}) (one per lag and sample)")
     rms = np.empty((max_shift + 1, len(lags_s)))
-    shifts = np.arange(max_shift + 1)[:, None]
     ek = e[k][None, :]
+    shifted = k[None, :] - np.arange(max_shift + 1)[:, None]    # (shifts, samples) command indices
     for j, lag in enumerate(lags_s):
         y = lag_response(u, float(lag), period_s) if responses is None else responses[j]
         # all shifts at once; each row is reduced as the 1-D mean was, bit for bit (decision 0060)
-        rms[:, j] = np.sqrt(np.mean((ek - y[k[None, :] - shifts]) ** 2, axis=1))
+        rms[:, j] = np.sqrt(np.mean((ek - y[shifted]) ** 2, axis=1))
     best = float(rms[NOMINAL_SHIFT:].min())       # a shift below the nominal is not physical
     # At the excitation's frequencies a lag of one period looks much like a delay of one sample,
     # and only the delay is predicted away: take the shortest shift that explains the record
