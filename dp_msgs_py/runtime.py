@@ -11,6 +11,8 @@ context is still valid (so a torque-owning node can publish zero first).
 
 ``set_timer_slack`` shortens the calling thread's timer slack (no privilege needed): its sleeps
 end within about 10 us of their deadline instead of about 70 us.
+``set_sched_slice`` asks the kernel (Linux 6.12+ EEVDF) for a short time slice for the calling
+thread, so that it preempts CPU-bound work when it wakes (no privilege needed either).
 ``set_thread_priority`` gives the calling thread a real-time scheduling priority (the
 CloudPendulum bridge's loop thread; on a machine shared with CPU-heavy work a normal-priority
 200-400 Hz Python loop waits milliseconds for a core), ``restore_thread_priority`` undoes it.
@@ -265,6 +267,80 @@ def timer_slack_ns() -> int | None:
     except (OSError, AttributeError):
         return None
     return v if v >= 0 else None
+
+
+#: sched_setattr / sched_getattr syscall numbers per machine (the C library has no wrapper).
+_SCHED_ATTR_SYSCALLS = {"x86_64": (314, 315), "aarch64": (274, 275)}
+_SCHED_ATTR_SIZE = 48                               # SCHED_ATTR_SIZE_VER0: up to sched_period
+
+
+def _sched_attr_type() -> Any:
+    import ctypes
+
+    class SchedAttr(ctypes.Structure):              # struct sched_attr (linux/sched/types.h)
+        _fields_ = [("size", ctypes.c_uint32), ("sched_policy", ctypes.c_uint32),
+                    ("sched_flags", ctypes.c_uint64), ("sched_nice", ctypes.c_int32),
+                    ("sched_priority", ctypes.c_uint32), ("sched_runtime", ctypes.c_uint64),
+                    ("sched_deadline", ctypes.c_uint64), ("sched_period", ctypes.c_uint64)]
+    return SchedAttr
+
+
+def _sched_attr_call(set_attr: bool, attr: Any) -> str:
+    """sched_setattr / sched_getattr of the calling thread; "" on success, else the reason."""
+    import ctypes
+    import platform
+
+    nrs = _SCHED_ATTR_SYSCALLS.get(platform.machine())
+    if nrs is None or not sys.platform.startswith("linux"):
+        return f"no sched_setattr on {sys.platform} {platform.machine()}"
+    libc = ctypes.CDLL(None, use_errno=True)
+    args = (nrs[0], 0, ctypes.byref(attr), 0) if set_attr else (
+        nrs[1], 0, ctypes.byref(attr), _SCHED_ATTR_SIZE, 0)
+    if libc.syscall(*args) != 0:
+        return os.strerror(ctypes.get_errno())
+    return ""
+
+
+def sched_slice_ns() -> int | None:
+    """The calling thread's EEVDF slice in ns (``sched_getattr``'s ``sched_runtime`` of a
+    SCHED_OTHER thread; None where it cannot be read or the thread is not SCHED_OTHER)."""
+    try:
+        attr = _sched_attr_type()()
+        if _sched_attr_call(False, attr) or attr.sched_policy != os.SCHED_OTHER:
+            return None
+        return int(attr.sched_runtime)
+    except (OSError, AttributeError):
+        return None
+
+
+def set_sched_slice(slice_s: float) -> str:
+    """Ask the scheduler for a ``slice_s`` > 0 s time slice for the calling thread (Linux 6.12+
+    EEVDF: ``sched_setattr`` with SCHED_OTHER and ``sched_runtime``; the kernel clamps it to
+    0.1-100 ms); never raises.
+
+    A shorter slice gives the thread an earlier virtual deadline, so when it wakes it preempts
+    a CPU-bound task at once instead of waiting out that task's slice (2.8 ms on 2 cores).  It
+    needs no privilege and no nice change; the thread's share of the CPU is unchanged.  Only a
+    SCHED_OTHER thread is changed (its nice kept); a SCHED_FIFO one has no slice.  Kernels
+    before 6.12 accept the call and ignore the value.  Returns what was done, for the log.
+    """
+    import threading
+
+    if slice_s <= 0:
+        return "scheduler slice unchanged"
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            return "scheduler slice unchanged (not SCHED_OTHER)"
+        nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        attr = _sched_attr_type()(size=_SCHED_ATTR_SIZE, sched_policy=os.SCHED_OTHER,
+                                  sched_nice=nice, sched_runtime=max(1, int(round(slice_s * 1e9))))
+        why = _sched_attr_call(True, attr)
+    except (OSError, AttributeError) as e:
+        why = str(e)
+    if why:
+        return f"scheduler slice unchanged ({why})"
+    got = sched_slice_ns()
+    return f"scheduler slice {got} ns" if got is not None else "scheduler slice set (unread)"
 
 
 def restore_thread_priority(prev: Any) -> None:

@@ -274,3 +274,72 @@ def test_timer_slack_is_per_thread_and_needs_no_privilege():
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["65534", "timer", "slack", "1000", "ns", "1000"], out.stdout
 
+
+
+@pytest.mark.unit
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="sched_setattr is Linux's")
+def test_sched_slice_is_per_thread_keeps_nice_and_needs_no_privilege():
+    """``set_sched_slice`` sets the calling thread's EEVDF slice only (read back with
+    sched_getattr), keeps its nice value, leaves a SCHED_FIFO thread alone, and an unprivileged
+    user (uid nobody, no capabilities) may do it: it is not a privilege."""
+    import shutil
+    import subprocess
+    import threading
+
+    from dp_msgs_py.runtime import sched_slice_ns, set_sched_slice
+
+    before = sched_slice_ns()
+    if not before:
+        pytest.skip(f"this kernel reports no fair-task slice (sched_getattr gives {before!r}; "
+                    "custom slices came with Linux 6.12)")
+    seen: dict[str, object] = {}
+
+    def worker() -> None:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, 5)      # raising nice needs no privilege
+        seen["what"] = set_sched_slice(2e-4)
+        seen["slice"] = sched_slice_ns()
+        seen["nice"] = os.getpriority(os.PRIO_PROCESS, tid)
+        seen["clamped"] = set_sched_slice(1e-6)     # the kernel's floor: 0.1 ms
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == {"what": "scheduler slice 200000 ns", "slice": 200000, "nice": 5,
+                    "clamped": "scheduler slice 100000 ns"}
+    assert sched_slice_ns() == before                  # this thread's own slice is untouched
+    assert set_sched_slice(0.0) == "scheduler slice unchanged"
+
+    def fifo() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        except OSError:
+            seen["fifo"] = "not permitted"
+            return
+        seen["fifo"] = set_sched_slice(2e-4)
+        seen["policy"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=fifo)
+    t.start()
+    t.join()
+    if seen["fifo"] != "not permitted":
+        assert seen["fifo"] == "scheduler slice unchanged (not SCHED_OTHER)"
+        assert seen["policy"] == os.SCHED_FIFO
+    setpriv = shutil.which("setpriv")
+    if os.geteuid() != 0 or setpriv is None:
+        pytest.skip("the unprivileged check needs root and setpriv to drop to uid nobody")
+    import stat
+
+    import dp_msgs_py
+    for d in (*Path(dp_msgs_py.__file__).resolve().parents, *Path(sys.prefix).resolve().parents):
+        if not os.stat(d).st_mode & stat.S_IXOTH:
+            pytest.skip(f"uid nobody cannot reach the project through {d} (mode "
+                        f"{stat.S_IMODE(os.stat(d).st_mode):o}); the unprivileged check needs it")
+    code = ("from dp_msgs_py.runtime import set_sched_slice, sched_slice_ns; import os; "
+            "print(os.geteuid(), set_sched_slice(3e-4), sched_slice_ns())")
+    out = subprocess.run([setpriv, "--reuid=65534", "--regid=65534", "--clear-groups",
+                          "--inh-caps=-all", "--bounding-set=-all", sys.executable, "-c", code],
+                         capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["65534", "scheduler", "slice", "300000", "ns", "300000"], out.stdout
