@@ -20,8 +20,7 @@ it is older than ``command_timeout_periods`` control periods relative to the cur
 The loop runs in its own thread (network requests never block the executor, executor callbacks
 never delay a request), at ``realtime_priority`` (SCHED_FIFO if permitted, else nice -10, else
 normal, logged; as ros2_control's controller manager does), with a ``timer_slack_s`` timer slack
-(its sleeps end on time) and a ``sched_slice_s`` scheduler slice (it preempts CPU-bound work
-when it wakes; neither needs a privilege): see ``cloudpendulum.BridgeLoop``.
+(its sleeps end on time; no privilege needed): see ``cloudpendulum.BridgeLoop``.
 Before booking, the node waits up to ``wait_for_graph_s`` until every topic of
 ``require_subscribers`` has a subscriber and every one of ``require_publishers`` a publisher (so
 a slow controller start does not eat the booking).  The run ends (``done``, so ``run_nodes``
@@ -60,13 +59,7 @@ from dp_msgs_py.conversions import (
     json_default,
     time_to_ns,
 )
-from dp_msgs_py.runtime import (
-    declare_dataclass,
-    run_nodes,
-    set_sched_slice,
-    set_thread_priority,
-    set_timer_slack,
-)
+from dp_msgs_py.runtime import declare_dataclass, run_nodes, set_thread_priority, set_timer_slack
 
 from .cloudpendulum import (
     NODE_NAME,
@@ -118,10 +111,6 @@ class BridgeNodeConfig:
                                    "how late its sleeps and timed waits may end; the kernel's "
                                    "default 50 us made each 70 us late (decision 0043); 0 = "
                                    "the default", unit="s", min=0.0, max=0.001)
-    sched_slice_s: float = setting(1e-4, "the loop thread's scheduler time slice (Linux 6.12+ "
-                                   "EEVDF sched_setattr, no privilege): a short one lets it "
-                                   "preempt CPU-bound work when a sample is due (decision "
-                                   "0061); 0 = the kernel's default", unit="s", min=0.0, max=0.1)
 
     def __post_init__(self) -> None:
         check_settings(self)
@@ -270,8 +259,6 @@ class CloudPendulumBridgeNode(Node):
                       f"loop thread: {self.priority}")
         if self.node_config.timer_slack_s > 0:
             self._log("info", f"loop thread: {set_timer_slack(self.node_config.timer_slack_s)}")
-        if self.node_config.sched_slice_s > 0:
-            self._log("info", f"loop thread: {set_sched_slice(self.node_config.sched_slice_s)}")
         self.loop.run()
 
     def _on_live(self, r: Reading) -> None:

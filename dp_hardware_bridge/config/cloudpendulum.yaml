@@ -32,4 +32,3 @@ cloudpendulum_bridge:
     shutdown_timeout_s: 3.0    # how long on_shutdown waits for the loop to stop [s]; range [0, inf]
     realtime_priority: 50    # SCHED_FIFO priority of the loop and executor threads; 0 = normal; range [0, 99]
     timer_slack_s: 1.0e-06    # the loop thread's timer slack (prctl, no privilege): how late its sleeps and timed waits may end; the kernel's default 50 us made each 70 us late (decision 0043); 0 = the default [s]; range [0, 0.001]
-    sched_slice_s: 0.0001    # the loop thread's scheduler time slice (Linux 6.12+ EEVDF sched_setattr, no privilege): a short one lets it preempt CPU-bound work when a sample is due (decision 0061); 0 = the kernel's default [s]; range [0, 0.1]
