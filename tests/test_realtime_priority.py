@@ -231,13 +231,35 @@ def test_identification_workers_drop_the_real_time_priority_they_inherit():
     assert out["thread"][0] == os.SCHED_OTHER and out["thread"][1] >= 0
 
 
+def _as_nobody(code: str) -> str:
+    """stdout of ``python -c code`` as uid nobody with no capabilities (skips where that
+    cannot be done); fails on a non-zero exit."""
+    import shutil
+    import stat
+    import subprocess
+
+    import dp_msgs_py
+
+    setpriv = shutil.which("setpriv")
+    if os.geteuid() != 0 or setpriv is None:
+        pytest.skip("the unprivileged check needs root and setpriv to drop to uid nobody")
+    for d in (*Path(dp_msgs_py.__file__).resolve().parents, *Path(sys.prefix).resolve().parents):
+        if not os.stat(d).st_mode & stat.S_IXOTH:   # e.g. a clone under a mktemp -d folder
+            pytest.skip(f"uid nobody cannot reach the project through {d} (mode "
+                        f"{stat.S_IMODE(os.stat(d).st_mode):o}); the unprivileged check needs it")
+    out = subprocess.run([setpriv, "--reuid=65534", "--regid=65534", "--clear-groups",
+                          "--inh-caps=-all", "--bounding-set=-all", sys.executable, "-c", code],
+                         capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
 @pytest.mark.unit
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl timer slack is Linux's")
 def test_timer_slack_is_per_thread_and_needs_no_privilege():
     """``set_timer_slack`` sets the calling thread's slack only (read back with prctl), and an
     unprivileged user (uid nobody, no capabilities) may do it: it is not a privilege."""
-    import shutil
-    import subprocess
     import threading
 
     from dp_msgs_py.runtime import set_timer_slack, timer_slack_ns
@@ -255,24 +277,9 @@ def test_timer_slack_is_per_thread_and_needs_no_privilege():
     assert seen == {"what": "timer slack 2000 ns", "slack": 2000}
     assert timer_slack_ns() == before                  # this thread's own slack is untouched
     assert set_timer_slack(0.0) == "timer slack unchanged"
-    setpriv = shutil.which("setpriv")
-    if os.geteuid() != 0 or setpriv is None:
-        pytest.skip("the unprivileged check needs root and setpriv to drop to uid nobody")
-    import stat
-
-    import dp_msgs_py
-    for d in (*Path(dp_msgs_py.__file__).resolve().parents, *Path(sys.prefix).resolve().parents):
-        if not os.stat(d).st_mode & stat.S_IXOTH:   # e.g. a clone under a mktemp -d folder
-            pytest.skip(f"uid nobody cannot reach the project through {d} (mode "
-                        f"{stat.S_IMODE(os.stat(d).st_mode):o}); the unprivileged check needs it")
-    code = ("from dp_msgs_py.runtime import set_timer_slack, timer_slack_ns; import os; "
-            "print(os.geteuid(), set_timer_slack(1e-6), timer_slack_ns())")
-    out = subprocess.run([setpriv, "--reuid=65534", "--regid=65534", "--clear-groups",
-                          "--inh-caps=-all", "--bounding-set=-all", sys.executable, "-c", code],
-                         capture_output=True, text=True, timeout=60,
-                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["65534", "timer", "slack", "1000", "ns", "1000"], out.stdout
+    out = _as_nobody("from dp_msgs_py.runtime import set_timer_slack, timer_slack_ns; import os; "
+                     "print(os.geteuid(), set_timer_slack(1e-6), timer_slack_ns())")
+    assert out.split() == ["65534", "timer", "slack", "1000", "ns", "1000"], out
 
 
 
@@ -282,8 +289,6 @@ def test_sched_slice_is_per_thread_keeps_nice_and_needs_no_privilege():
     """``set_sched_slice`` sets the calling thread's EEVDF slice only (read back with
     sched_getattr), keeps its nice value, leaves a SCHED_FIFO thread alone, and an unprivileged
     user (uid nobody, no capabilities) may do it: it is not a privilege."""
-    import shutil
-    import subprocess
     import threading
 
     from dp_msgs_py.runtime import sched_slice_ns, set_sched_slice
@@ -325,21 +330,6 @@ def test_sched_slice_is_per_thread_keeps_nice_and_needs_no_privilege():
     if seen["fifo"] != "not permitted":
         assert seen["fifo"] == "scheduler slice unchanged (not SCHED_OTHER)"
         assert seen["policy"] == os.SCHED_FIFO
-    setpriv = shutil.which("setpriv")
-    if os.geteuid() != 0 or setpriv is None:
-        pytest.skip("the unprivileged check needs root and setpriv to drop to uid nobody")
-    import stat
-
-    import dp_msgs_py
-    for d in (*Path(dp_msgs_py.__file__).resolve().parents, *Path(sys.prefix).resolve().parents):
-        if not os.stat(d).st_mode & stat.S_IXOTH:
-            pytest.skip(f"uid nobody cannot reach the project through {d} (mode "
-                        f"{stat.S_IMODE(os.stat(d).st_mode):o}); the unprivileged check needs it")
-    code = ("from dp_msgs_py.runtime import set_sched_slice, sched_slice_ns; import os; "
-            "print(os.geteuid(), set_sched_slice(3e-4), sched_slice_ns())")
-    out = subprocess.run([setpriv, "--reuid=65534", "--regid=65534", "--clear-groups",
-                          "--inh-caps=-all", "--bounding-set=-all", sys.executable, "-c", code],
-                         capture_output=True, text=True, timeout=60,
-                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["65534", "scheduler", "slice", "300000", "ns", "300000"], out.stdout
+    out = _as_nobody("from dp_msgs_py.runtime import set_sched_slice, sched_slice_ns; import os; "
+                     "print(os.geteuid(), set_sched_slice(3e-4), sched_slice_ns())")
+    assert out.split() == ["65534", "scheduler", "slice", "300000", "ns", "300000"], out
