@@ -12,7 +12,8 @@ context is still valid (so a torque-owning node can publish zero first).
 ``set_timer_slack`` shortens the calling thread's timer slack (no privilege needed): its sleeps
 end within about 10 us of their deadline instead of about 70 us.
 ``set_sched_slice`` asks the kernel (Linux 6.12+ EEVDF) for a short time slice for the calling
-thread, so that it preempts CPU-bound work when it wakes (no privilege needed either).
+thread, so that it preempts CPU-bound work when it wakes (no privilege needed either; measured
+and not used by the bridge, decision 0061).
 ``set_thread_priority`` gives the calling thread a real-time scheduling priority (the
 CloudPendulum bridge's loop thread; on a machine shared with CPU-heavy work a normal-priority
 200-400 Hz Python loop waits milliseconds for a core), ``restore_thread_priority`` undoes it.
@@ -319,10 +320,13 @@ def set_sched_slice(slice_s: float) -> str:
     0.1-100 ms); never raises.
 
     A shorter slice gives the thread an earlier virtual deadline, so when it wakes it preempts
-    a CPU-bound task at once instead of waiting out that task's slice (2.8 ms on 2 cores).  It
-    needs no privilege and no nice change; the thread's share of the CPU is unchanged.  Only a
-    SCHED_OTHER thread is changed (its nice kept); a SCHED_FIFO one has no slice.  Kernels
-    before 6.12 accept the call and ignore the value.  Returns what was done, for the log.
+    a CPU-bound task at once instead of waiting out that task's slice (the kernel's base
+    slice, 1.4 ms on the 2-core machine).  It needs no privilege and no nice change; the
+    thread's share of the CPU is unchanged.  Only a SCHED_OTHER thread is changed (its nice
+    kept); a SCHED_FIFO one has no slice.  Kernels before 6.12 accept the call and ignore the
+    value.  Returns what was done, for the log.  A slice shorter than the thread's work per
+    wake-up costs more than it saves on a 4-ms tick, so the bridge keeps the kernel's
+    (decision 0061, ``benchmarks/sched_slice.py``).
     """
     import threading
 
