@@ -456,6 +456,8 @@ class StartupController(ControllerBase):
 
         self.inner: Controller | None = None
         self.identification: dict[str, Any] | None = None
+        self._pool: Any = None           # the worker thread, kept for the run (closed by close())
+        self._future: Any = None
         self.forget()
         if config.executor in ("thread", "process"):
             # Its thread started now, before the booking: started at the excitation's end, it
@@ -469,9 +471,13 @@ class StartupController(ControllerBase):
         return self.inner.hold_start if self.inner is not None else 0
 
     def forget(self) -> None:
-        """Drop the identification: the next update starts a new excitation."""
-        if getattr(self, "_pool", None) is not None:
-            self._pool.shutdown(wait=True)
+        """Drop the identification: the next update starts a new excitation. Work under way is
+        waited for and dropped; the worker thread is kept (``reset`` at the run's start comes
+        here, and a thread started at the excitation's end made late answers, decision 0060)."""
+        if self._future is not None:
+            from concurrent.futures import wait
+
+            wait([self._future])
         if self.inner is not None:
             self.inner.close()
         self.inner = None
@@ -480,8 +486,7 @@ class StartupController(ControllerBase):
         self._working = False
         self._ready_at: float | None = None
         self._result: tuple[dict[str, Any], BaseParams, Controller] | None = None
-        self._future: Any = None
-        self._pool: Any = None
+        self._future = None
         self._log_t: list[float] = []
         self._log_q: list[np.ndarray] = []
         self._log_u: list[np.ndarray] = []

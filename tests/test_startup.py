@@ -357,6 +357,7 @@ def test_realtime_executor_hands_over_when_the_fit_is_done(executor: str) -> Non
     passive torque stays exactly 0.  The loop waits on the work in wall time (a lock-step loop
     would run ahead of it), bounded at 60 s."""
     import os
+    import threading
     import time
 
     from dp_bringup.closed_loop import run_closed_loop
@@ -370,9 +371,15 @@ def test_realtime_executor_hands_over_when_the_fit_is_done(executor: str) -> Non
     est = VelocityEstimator(EstimatorConfig())
     worker_pid = (ctrl._procs.submit(os.getpid).result() if executor == "process"
                   else os.getpid())
+    workers = {t for t in threading.enumerate() if t.name.startswith("startup-fit")}
+    ctrl.reset()                     # as the composed chain's go_live does when the torque goes live
     try:
         run_closed_loop(plant, ctrl, 2.05, est)            # the excitation, and the work started
         assert ctrl.inner is None
+        # the worker thread started with the controller (before a booking) is the one at work:
+        # the run's reset did not replace it with one started at the excitation's end
+        assert len(workers) == 1 and workers == {
+            t for t in threading.enumerate() if t.name.startswith("startup-fit")}
         deadline, tau, passive = time.monotonic() + 60.0, np.zeros(2), []
         while ctrl.inner is None:
             assert time.monotonic() < deadline, "the startup fit never finished"
