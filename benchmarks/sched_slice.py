@@ -78,8 +78,8 @@ def main() -> int:
     print(f"{a.burners} burners, {a.repeats} x {a.seconds:g} s per setting; ms")
     print("work ms  slice                      | wake p99 | done p50 / p99 / p99.9 / max | done > 1 ms")
     for (s, w), rs in runs.items():
-        v = np.concatenate(rs)
-        wake, done = v.reshape(-1, 2, n)[:, 0].ravel(), v.reshape(-1, 2, n)[:, 1].ravel()
+        v = np.concatenate(rs).reshape(-1, 2, n)            # runs x (wake, done) x iterations
+        wake, done = v[:, 0].ravel(), v[:, 1].ravel()
         q = np.percentile(done, [50, 99, 99.9])
         print(f"{w * 1e3:7.2f}  {what[(s, w)]:<26} | {np.percentile(wake, 99):8.3f} | "
               f"{q[0]:.3f} / {q[1]:.3f} / {q[2]:.3f} / {done.max():.2f} | "

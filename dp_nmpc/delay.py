@@ -209,8 +209,7 @@ class LagCompensator:
                              f"{horizon_s} s and bound {bound_nm} N m must all be > 0")
         self.lag_s, self.period_s, self.horizon_s = float(lag_s), float(period_s), float(horizon_s)
         self.bound_nm = float(bound_nm)
-        self._a = math.exp(-period_s / lag_s)
-        self._c = (lag_s / period_s) * (1.0 - self._a)      # mean over a period (lag_response)
+        self._a, self._c = lag_coefficients(lag_s, period_s)   # c: mean over a period (lag_response)
         self._b = math.exp(-horizon_s / lag_s)
         self.y = np.zeros(2)                                 # the lag's output now, N m
 
