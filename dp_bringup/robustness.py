@@ -34,7 +34,10 @@ and 5, 15, 20 of the others (delay: 2, 4, 8 samples); 32 trials per robot.
 ``--monte-carlo N``: N trials per robot with every family drawn at once (``draw_combined``;
 its own seed, ``--mc-seed``, which nobody should tune on). ``--mc-reading-age-ms A`` adds to each
 a reading age (``SimPlantConfig.reading_age_max_s`` ~ U(0, A), decision 0048) from a stream of
-its own: the other draws stay the same.
+its own: the other draws stay the same. ``--mc-nominal FAMILIES`` leaves the listed families out
+of every draw (the plant's defaults, as in the grid), the other draws and the noise seeds as
+they were: an ablation, to tell which families cost the lost trials (``dp-bringup
+robustness-diff --ablation`` pairs it with the full draws).
 
 Outputs (``-o DIR``): ``report.txt`` (score table per robot), ``robustness.json`` (every
 trial; ``first_swing_up``: its start and end, what followed it and why, and the platform
@@ -339,13 +342,27 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
 # ---------------------------------------------------------------- trials and runners
 
 
+def nominal_knobs(families: Sequence[str]) -> set[str]:
+    """The perturbation knobs (``draw_combined`` keys) of these families; ValueError on an
+    unknown family."""
+    bad = sorted(set(families) - set(FAMILIES))
+    if bad:
+        raise ValueError(f"unknown family(ies) {bad} to leave nominal (known: {list(FAMILIES)})")
+    knobs = {k for k, (f, _) in KNOBS.items() if f in families}
+    return knobs | ({"jitter_start"} if "jitter" in families else set())
+
+
 def make_specs(robots: list[str], families: list[str], quick: bool, seed: int, monte_carlo: int = 0,
-               mc_seed: int = 7, mc_reading_age_s: float = 0.0, **controller: Any) -> list[TrialSpec]:
+               mc_seed: int = 7, mc_reading_age_s: float = 0.0, mc_nominal: Sequence[str] = (),
+               **controller: Any) -> list[TrialSpec]:
     """Every trial of a run, in a fixed order (the results are sorted back into it).
 
     ``mc_reading_age_s`` > 0 gives each Monte Carlo plant a reading age ``reading_age_max_s`` ~
     U(0, it) from a stream of its own, so the other draws stay those of the same seed without it.
+    ``mc_nominal`` (family names) drops those families' knobs from each Monte Carlo draw after
+    it is drawn, so everything else stays that seed's.
     """
+    drop = nominal_knobs(mc_nominal)
     specs: list[TrialSpec] = []
     for r_i, robot in enumerate(robots):
         for f in families:
@@ -359,6 +376,7 @@ def make_specs(robots: list[str], families: list[str], quick: bool, seed: int, m
             s = int(rng.integers(2**31))
             if mc_reading_age_s > 0:
                 d["reading_age_max_s"] = float(age_rng.uniform(0.0, mc_reading_age_s))
+            d = {k: v for k, v in d.items() if k not in drop}
             specs.append(TrialSpec(len(specs), robot, "monte_carlo", d, s, **controller))
     return specs
 
@@ -522,13 +540,17 @@ def plot_results(results: list[dict[str, Any]], path: Path) -> Path | None:
 def run_robustness(robots: list[str], out_dir: Path, families: list[str] | None = None, quick: bool = False,
                    seed: int = 0, jobs: int = 1, scheduler: str = "", monte_carlo: int = 0, mc_seed: int = 7,
                    quiet: bool = False, command: str = "", mc_reading_age_s: float = 0.0,
-                   **controller: Any) -> dict[str, Any]:
+                   mc_nominal: Sequence[str] = (), **controller: Any) -> dict[str, Any]:
     """The API behind ``dp-bringup robustness``: run, score, write the outputs, return the summary."""
     families = list(FAMILIES if families is None else families)
     bad = sorted(set(families) - set(FAMILIES))
     if bad:
         raise ValueError(f"unknown robustness family(ies) {bad} (known: {list(FAMILIES)})")
-    specs = make_specs(robots, families, quick, seed, monte_carlo, mc_seed, mc_reading_age_s, **controller)
+    if mc_nominal and monte_carlo <= 0:
+        raise ValueError(f"families left nominal ({','.join(mc_nominal)}) apply to Monte Carlo "
+                         "draws: give --monte-carlo N")
+    specs = make_specs(robots, families, quick, seed, monte_carlo, mc_seed, mc_reading_age_s,
+                       tuple(mc_nominal), **controller)
     where = f"Dask scheduler {scheduler}" if scheduler else f"{jobs} local process(es)"
     if not quiet:
         print(f"[robustness] {len(specs)} trials ({','.join(robots)}; {'quick' if quick else 'full'} grid, "
@@ -544,11 +566,15 @@ def run_robustness(robots: list[str], out_dir: Path, families: list[str] | None 
     doc = {"command": command, "commit": git_commit(), "machine": machine(),
            "grid": "quick" if quick else "full", "families": families, "seed": seed,
            "monte_carlo": monte_carlo, "mc_seed": mc_seed, "mc_reading_age_s": mc_reading_age_s,
+           "mc_nominal": list(mc_nominal),
            "duration_s": DURATION_S, "box": BOX,
            "delay": "whole samples (SimPlant measurement_latency_steps)", "controller": dict(controller),
            "wall_s": wall, "scores": summary,
            "trials": [{k: v for k, v in r.items() if k != "traceback"} for r in results]}
     (out_dir / "robustness.json").write_text(json.dumps(doc, indent=1, default=float))
+    if mc_nominal:
+        table += ("\nMonte Carlo draws with these families left nominal (an ablation): "
+                  + ", ".join(mc_nominal))
     report = table + (f"\n\ncommand: {command}\ncommit {git_commit()}; {describe_machine()}\n"
                       f"wall time: {wall:.0f} s ({where})\n")
     (out_dir / "report.txt").write_text(report)
@@ -575,6 +601,10 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--mc-reading-age-ms", type=float, default=0.0, metavar="A",
                    help="give each Monte Carlo plant a reading age of U(0, a) with a ~ U(0, A) ms "
                         "(decision 0048; 0: none, the draws as before)")
+    p.add_argument("--mc-nominal", default="", metavar="FAMILIES",
+                   help="comma-separated families left out of every Monte Carlo draw (plant "
+                        "defaults), the rest of each draw as drawn: an ablation (compare with "
+                        "robustness-diff --ablation)")
     p.add_argument("--seed", type=int, default=0, help="seed of the plants' noise")
     p.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="local processes")
     p.add_argument("--scheduler", default="", metavar="ADDRESS",
@@ -619,6 +649,7 @@ def robustness_main(a: argparse.Namespace, argv: list[str] | None = None) -> int
     try:
         res = run_robustness(robots, out, fams, a.quick, a.seed, a.jobs, a.scheduler, a.monte_carlo,
                              a.mc_seed, a.quiet, cmd, a.mc_reading_age_ms / 1e3,
+                             [f.strip() for f in a.mc_nominal.split(",") if f.strip()],
                              params_file=a.params, recovery=a.recovery,
                              adapt=a.adapt,
                              startup=(json.loads(a.startup_overrides) or None) if a.startup is not False
@@ -632,4 +663,4 @@ def robustness_main(a: argparse.Namespace, argv: list[str] | None = None) -> int
 
 
 __all__ = ["FAMILIES", "TrialSpec", "draw_combined", "family_grid", "format_table", "make_specs",
-           "plant_setup", "run_robustness", "run_trial", "run_trials", "scores", "steps_for"]
+           "nominal_knobs", "plant_setup", "run_robustness", "run_trial", "run_trials", "scores", "steps_for"]

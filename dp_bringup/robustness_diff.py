@@ -5,6 +5,10 @@ draws either way, so a count that moves by a few of 200 says little (decisions 0
 This pairs each trial of the runs *before* with the same trial *after* (same robot, family,
 name, seed and perturbation), counts the draws gained and lost, and gives the exact two-sided
 sign test of the flips: the chance of a split at least this uneven if each flip were a coin.
+With ``ablation`` the runs *after* are the same Monte Carlo draws with some families left
+nominal (``dp-bringup robustness --mc-nominal``): trials pair by robot, family, index and
+seed, and each perturbation after must be the one before with knobs removed, none changed.
+Then "gained" counts the trials those families had lost.
 Pure library (no rclpy); ``main`` is the command.
 """
 
@@ -50,21 +54,32 @@ def sign_test_p(gained: int, lost: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
-def _key(t: dict[str, Any]) -> tuple[str, str, str, int]:
+def _key(t: dict[str, Any], ablation: bool = False) -> tuple[str, str, str, int]:
+    if ablation:
+        return (str(t["robot"]), str(t["family"]), str(t.get("index")), int(t["seed"]))
     return (str(t["robot"]), str(t["family"]), str(t["name"]), int(t["seed"]))
 
 
-def compare(before: Sequence[str | Path], after: Sequence[str | Path]) -> list[dict[str, Any]]:
+def _ablated(before: dict[str, Any], after: dict[str, Any]) -> bool:
+    """``after`` is ``before`` with knobs removed and none added or changed."""
+    return all(k in before and before[k] == v for k, v in after.items())
+
+
+def compare(before: Sequence[str | Path], after: Sequence[str | Path], ablation: bool = False
+            ) -> list[dict[str, Any]]:
     """Rows per (robot, family, metric) over the pairs ``before[i]`` / ``after[i]``: trials,
     before and after counts, gained, lost, sign-test p. Raises ValueError (naming the files and
-    the trial) where a pair's trials differ."""
+    the trial) where a pair's trials differ (``ablation``: where a perturbation after is not the
+    one before with knobs removed)."""
     if len(before) != len(after) or not before:
         raise ValueError(f"{len(before)} runs before and {len(after)} after: give them in pairs")
     counts: dict[tuple[str, str, str], dict[str, int]] = {}
     for fb, fa in zip(before, after, strict=True):
         tb, ta = load_trials(fb), load_trials(fa)
-        by_a = {_key(t): t for t in ta}
-        keys_b = {_key(t) for t in tb}
+        if ablation and any("index" not in t for t in (*tb, *ta)):
+            raise ValueError(f"{fb} / {fa}: --ablation pairs trials by their 'index', and a trial has none")
+        by_a = {_key(t, ablation): t for t in ta}
+        keys_b = {_key(t, ablation) for t in tb}
         if len(by_a) != len(ta) or len(keys_b) != len(tb):
             raise ValueError(f"{fb} / {fa}: a trial appears twice")
         if set(by_a) != keys_b:
@@ -72,8 +87,12 @@ def compare(before: Sequence[str | Path], after: Sequence[str | Path]) -> list[d
             raise ValueError(f"{fb} / {fa}: not the same trials ({len(odd)} in one run only, "
                              f"e.g. {odd[0][2]!r})")
         for t in tb:
-            u = by_a[_key(t)]
-            if t["perturbation"] != u["perturbation"]:
+            u = by_a[_key(t, ablation)]
+            if ablation and not _ablated(t["perturbation"], u["perturbation"]):
+                raise ValueError(f"{fb} / {fa}: trial {t['index']} ({t['robot']}) after is not the "
+                                 f"draw before with knobs left out: {t['perturbation']} against "
+                                 f"{u['perturbation']}")
+            if not ablation and t["perturbation"] != u["perturbation"]:
                 raise ValueError(f"{fb} / {fa}: trial {t['name']} ({t['robot']}) has other "
                                  f"perturbations: {t['perturbation']} against {u['perturbation']}")
             for m in METRICS:
@@ -107,12 +126,15 @@ def add_parser(sub: Any) -> None:
                    help="robustness run folders (or robustness.json files) before the change")
     p.add_argument("--after", nargs="+", required=True, metavar="RUN",
                    help="the same runs after it, in the same order")
+    p.add_argument("--ablation", action="store_true",
+                   help="the runs after are the same Monte Carlo draws with families left nominal "
+                        "(robustness --mc-nominal): pair by index and seed")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
 
 
 def diff_main(a: argparse.Namespace) -> int:
     try:
-        rows = compare(a.before, a.after)
+        rows = compare(a.before, a.after, a.ablation)
     except ValueError as e:
         raise SystemExit(f"dp-bringup robustness-diff: {e}") from None
     print(json.dumps(rows, indent=1) if a.json else format_rows(rows))

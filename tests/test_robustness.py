@@ -255,3 +255,26 @@ def test_cli_estimator_overrides_are_checked_and_reach_the_trial(tmp_path):
     specs = rb.make_specs(["pendubot"], [], False, 0, 1, 7,
                           estimator_overrides={"kin_sigma_age_s": 0.0007})
     assert specs[0].estimator_overrides == {"kin_sigma_age_s": 0.0007}
+
+
+@pytest.mark.unit
+def test_monte_carlo_ablation_leaves_families_out_and_keeps_the_rest_of_each_draw():
+    from dp_bringup.cli import main
+
+    base = rb.make_specs(["acrobot", "pendubot"], [], False, 0, monte_carlo=10, mc_seed=3)
+    abl = rb.make_specs(["acrobot", "pendubot"], [], False, 0, monte_carlo=10, mc_seed=3,
+                        mc_nominal=("jitter", "model"))
+    gone = {*rb.BASE_PARAMS, "friction", "jitter_scale", "jitter_start"}
+    assert rb.nominal_knobs(("jitter", "model")) == gone
+    assert rb.nominal_knobs(("delay",)) == {"measurement_delay_steps"}
+    for b, a in zip(base, abl, strict=True):
+        assert (a.index, a.robot, a.family, a.seed) == (b.index, b.robot, b.family, b.seed)
+        assert a.perturbation == {k: v for k, v in b.perturbation.items() if k not in gone}
+        plant, over = rb.plant_setup(a.perturbation, P)
+        assert plant == P and "jitter_replay" not in over       # the plant's defaults
+        assert over["velocity_lag_s"] == b.perturbation["velocity_lag_s"]
+    with pytest.raises(ValueError, match=r"unknown family.*'jiter'"):
+        rb.make_specs(["acrobot"], [], False, 0, monte_carlo=1, mc_nominal=("jiter",))
+    with pytest.raises(SystemExit, match="give --monte-carlo N"):
+        main(["robustness", "--robot", "acrobot", "--families", "delay", "--quick",
+              "--mc-nominal", "jitter", "-o", "/nonexistent/never-written"])

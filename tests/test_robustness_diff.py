@@ -90,3 +90,29 @@ def test_the_command_prints_the_rows_and_exits_clearly_on_bad_input(tmp_path, ca
     assert first["p"] == pytest.approx(0.25)
     with pytest.raises(SystemExit, match="robustness-diff: .*no such file"):
         cli_main(["robustness-diff", "--before", b, "--after", str(tmp_path / "nope")])
+
+
+def test_ablation_pairs_by_index_and_seed_and_checks_knobs_were_only_removed(tmp_path):
+    def t(i: int, first: bool, pert: dict) -> dict:
+        return {"index": i, "robot": "pendubot", "family": "monte_carlo", "seed": 7 + i,
+                "name": f"pendubot/monte_carlo/{pert}", "perturbation": pert, "success": first,
+                "first_attempt": first}
+    full = [{"P1": 1.1, "jitter_scale": 0.9}, {"P1": 0.95, "jitter_scale": 1.2},
+            {"P1": 1.0, "jitter_scale": 0.1}]
+    b = _run(tmp_path, "full", [t(i, ok, p) for i, (ok, p) in
+                                enumerate(zip((True, False, False), full, strict=True))])
+    a = _run(tmp_path, "nojit", [t(i, ok, {"P1": p["P1"]}) for i, (ok, p) in
+                                 enumerate(zip((True, True, False), full, strict=True))])
+    with pytest.raises(ValueError, match="not the same trials"):     # names differ: not paired
+        compare([b], [a])
+    (r,) = [r for r in compare([b], [a], ablation=True) if r["metric"] == "first_attempt"]
+    assert (r["trials"], r["before"], r["after"], r["gained"], r["lost"]) == (3, 1, 2, 1, 0)
+    changed = _run(tmp_path, "changed", [t(0, True, {"P1": 1.2}), t(1, True, {"P1": 0.95}),
+                                         t(2, False, {"P1": 1.0})])
+    with pytest.raises(ValueError, match=r"trial 0 \(pendubot\) after is not the draw before"):
+        compare([b], [changed], ablation=True)
+    added = _run(tmp_path, "added", [t(0, True, {"P1": 1.1, "friction": 2.0}), t(1, True, {"P1": 0.95}),
+                                     t(2, False, {"P1": 1.0})])
+    with pytest.raises(ValueError, match="knobs left out"):
+        compare([b], [added], ablation=True)
+    assert cli_main(["robustness-diff", "--before", b, "--after", a, "--ablation"]) == 0
