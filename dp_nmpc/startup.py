@@ -261,9 +261,12 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             # the stamps' own jitter can (decision 0032).  The transport's delay is the least the
             # record proves, and a torque lag hides up to a sample of it: more are tried too
             # (decision 0034).
+            # A probe's delay (mid-excitation, fewer samples) may exceed the whole record's: with
+            # little torque noise an off-grid torque lag can make it a sample or two long, so the
+            # search starts at the smaller of the two (decision 0063).
             extra = c.restamp_extra_jittered_samples if _jittered(t_s, c) else c.restamp_extra_samples
             top = min(max(m, restamp) + extra, c.max_delay_samples)
-            search = range(0 if restamp == 0 else restamp, top + 1)
+            search = range(0 if restamp == 0 else min(restamp, m), top + 1)
 
         def fit_at(r: int | None, aged: bool = True, like: Any = None) -> Any:
             # re-stamped as the estimator was (or will be) told; else the fit searches a delay itself

@@ -516,6 +516,44 @@ def test_a_delay_the_torque_lag_hides_is_found_by_the_restamp_search() -> None:
 
 
 @pytest.mark.closed_loop
+def test_a_probe_delay_too_long_does_not_hide_the_true_one_from_the_search() -> None:
+    """A Monte Carlo draw without torque noise (diagnosis seed 3, pendubot trial 1, ablated by
+    ``--mc-nominal torque_noise``): values 1 sample late, a 3.6-ms torque lag off the transport's
+    2.5-ms grid. Mid-excitation the probe proves 2 samples; the whole record proves 1. The
+    re-stamp search started at the probe's 2, and all of 2..4 left a biased fit (P 22 % low,
+    residual 0.4-0.7 x the prior's: the prior kept). It starts at the smaller delay now, and
+    re-stamped by 1 the fit is within 1 % (decision 0063)."""
+    from dp_bringup import robustness as rb
+    from dp_bringup.closed_loop import run_closed_loop
+    from dp_estimator import EstimatorConfig, VelocityEstimator
+    from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
+    from dp_nmpc.factory import build_controller
+
+    nominal = dp_model.load_shipped()
+    draw = {"P1": 0.9585, "P2": 1.0442, "P3": 1.0127, "P4": 0.9765, "P5": 0.9863, "P6": 0.9958,
+            "friction": 1.4644, "velocity_noise_rad_s": 0.084, "torque_time_constant_s": 0.00364,
+            "measurement_delay_steps": 1, "velocity_lag_s": 0.0038, "jitter_scale": 0.9642,
+            "jitter_start": 2619}
+    cell, over = rb.plant_setup(draw, nominal)
+    plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=2046626563, **over), cell)
+    ctrl = build_controller("pendubot", "compliant", nominal)
+    try:
+        run_closed_loop(plant, ctrl, 3.2, VelocityEstimator(EstimatorConfig()))
+    finally:
+        ctrl.close()
+    ident = ctrl.identification
+    assert ctrl._probe_delay == 2, ctrl._probe_delay     # the case: the probe proved too much
+    res = ident["restamp_residuals_nm"]
+    assert set(res) == {"1", "2", "3", "4"}, res
+    assert res["1"] < 0.1 * min(res[k] for k in ("2", "3", "4")), res
+    assert ident["restamp_samples"] == 1 and ident["measurement_delay_samples"] == 1, ident
+    assert ident["adopt"], ident
+    fit = np.array([ident["params"][f"P{i}"] for i in range(1, 7)])
+    true = np.array([getattr(cell, f"P{i}") for i in range(1, 7)])
+    np.testing.assert_allclose(fit, true, rtol=0.01)
+
+
+@pytest.mark.closed_loop
 def test_acrobot_excitation_brakes_at_the_guard_and_fits_the_whole_record() -> None:
     """Acrobot, P6 x 1.1: the elbow sticks, the amplitude grows, and breaking free it overshoots
     the 25 rad/s guard (at about 0.7 s on every cell).  The excitation brakes, halves its
