@@ -342,12 +342,17 @@ def _run_trial(spec: TrialSpec, t_wall: float) -> dict[str, Any]:
 # ---------------------------------------------------------------- trials and runners
 
 
+def _check_families(families: Sequence[str], what: str) -> None:
+    """ValueError naming the names of ``families`` that are not in FAMILIES (``what`` they are)."""
+    bad = sorted(set(families) - set(FAMILIES))
+    if bad:
+        raise ValueError(f"unknown {what} {bad} (known: {list(FAMILIES)})")
+
+
 def nominal_knobs(families: Sequence[str]) -> set[str]:
     """The perturbation knobs (``draw_combined`` keys) of these families; ValueError on an
     unknown family."""
-    bad = sorted(set(families) - set(FAMILIES))
-    if bad:
-        raise ValueError(f"unknown family(ies) {bad} to leave nominal (known: {list(FAMILIES)})")
+    _check_families(families, "family(ies) to leave nominal")
     knobs = {k for k, (f, _) in KNOBS.items() if f in families}
     return knobs | ({"jitter_start"} if "jitter" in families else set())
 
@@ -543,9 +548,7 @@ def run_robustness(robots: list[str], out_dir: Path, families: list[str] | None 
                    mc_nominal: Sequence[str] = (), **controller: Any) -> dict[str, Any]:
     """The API behind ``dp-bringup robustness``: run, score, write the outputs, return the summary."""
     families = list(FAMILIES if families is None else families)
-    bad = sorted(set(families) - set(FAMILIES))
-    if bad:
-        raise ValueError(f"unknown robustness family(ies) {bad} (known: {list(FAMILIES)})")
+    _check_families(families, "robustness family(ies)")
     if mc_nominal and monte_carlo <= 0:
         raise ValueError(f"families left nominal ({','.join(mc_nominal)}) apply to Monte Carlo "
                          "draws: give --monte-carlo N")

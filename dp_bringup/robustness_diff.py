@@ -56,7 +56,7 @@ def sign_test_p(gained: int, lost: int) -> float:
 
 def _key(t: dict[str, Any], ablation: bool = False) -> tuple[str, str, str, int]:
     if ablation:
-        return (str(t["robot"]), str(t["family"]), str(t.get("index")), int(t["seed"]))
+        return (str(t["robot"]), str(t["family"]), str(t["index"]), int(t["seed"]))
     return (str(t["robot"]), str(t["family"]), str(t["name"]), int(t["seed"]))
 
 

@@ -266,7 +266,7 @@ def fit_startup_record(t_s: np.ndarray, q: np.ndarray, u: np.ndarray, source: st
             # search starts at the smaller of the two (decision 0063).
             extra = c.restamp_extra_jittered_samples if _jittered(t_s, c) else c.restamp_extra_samples
             top = min(max(m, restamp) + extra, c.max_delay_samples)
-            search = range(0 if restamp == 0 else min(restamp, m), top + 1)
+            search = range(min(restamp, m), top + 1)
 
         def fit_at(r: int | None, aged: bool = True, like: Any = None) -> Any:
             # re-stamped as the estimator was (or will be) told; else the fit searches a delay itself
