@@ -58,6 +58,7 @@ from dp_estimator.evaluation import (  # noqa: E402
 from dp_estimator.tuning import (  # noqa: E402
     CANDIDATE_FIELDS,
     KALMAN_ACC_GRID,
+    KALMAN_SCHEDULE_GRID,
     Scores,
     age_loglik,
     age_sd_ml,
@@ -65,6 +66,7 @@ from dp_estimator.tuning import (  # noqa: E402
     choose,
     grid_velocities,
     kalman_acc_scores,
+    kalman_schedule_scores,
     search_grid,
 )
 from dp_sysid.recordings import cell_dir  # noqa: E402
@@ -146,11 +148,12 @@ def sim_grid_main(robot: str, config: EstimatorConfig | None = None) -> int:
         print(f"{lag * 1e3:7.1f} {sh:+5d} {r['p95']:9.3f} {e1:9.4f},{e2:9.4f}"
               f"  {'yes' if r['upright'] else 'NO ' + str(r['exception'] or '')}", flush=True)
     print(f"upright after the first swing-up in {ok} of {len(rows)}")
-    print("velocity error p95 (rad/s), assumed (fixed) lag against true lag; last row: default")
+    print("velocity error p95 (rad/s), the same estimator with an assumed (fixed) lag against the "
+          "true lag; last row: as configured")
     print(f"{'assumed':>9s} " + " ".join(f"{lag * 1e3:5.1f}ms" for lag in SIM_LAGS_S))
     fixed = dict(estimate_lag=False, kin_sigma_lag0_s=0.0, kin_lag_rate=0.0, lag_source="filter")
     for assumed in SIM_LAGS_S:
-        cfg = replace(EstimatorConfig(), hw_lag_s=assumed, kin_hw_lag_s=assumed, **fixed)
+        cfg = replace(config or EstimatorConfig(), hw_lag_s=assumed, kin_hw_lag_s=assumed, **fixed)
         cells = [sim_swing_up(robot, lag, 0, cfg)["p95"] for lag in SIM_LAGS_S]
         print(f"{assumed * 1e3:7.1f}ms " + " ".join(f"{c:7.3f}" for c in cells), flush=True)
     cells = [sim_swing_up(robot, lag, 0, config)["p95"] for lag in SIM_LAGS_S]
@@ -191,17 +194,29 @@ def main(argv: list[str] | None = None) -> int:
               f"{age_all * 1e3:g} ms (ML candidate {ml_all}: kin_sigma_jerk, kin_sigma_q_rad, "
               f"kin_sigma_age_s); leave-one-out: {[round(f * 1e3, 3) for f in age_fold]} ms; "
               f"default {base.kin_sigma_age_s * 1e3:g} ms")
+        kalman_only = base.method == "kalman"
+
+        def aged_config(sa: float) -> EstimatorConfig:
+            """base with step 0's age SD: the kinematic filter's, and the Kalman filter's where
+            it reads an age at all (sigma_age_s 0: the fused estimator as before decision 0064)."""
+            return replace(base, kin_sigma_age_s=sa, sigma_age_s=sa if base.sigma_age_s > 0 else 0.0)
         # steps 1-4 once per age SD a fold (or all recordings) measured; --joint: the kinematic
         # settings and the Kalman part's acceleration noise searched together (each acceleration
         # noise's Kalman velocities fused with every kinematic candidate), for a base whose two
-        # steps have no fixed point (decision 0054)
+        # steps have no fixed point (decision 0054); method "kalman": its own white acceleration
+        # and speed schedule (KALMAN_SCHEDULE_GRID), the kinematic filter unused
         grid = search_grid(base)
         n_kin = len(grid)
         accs = KALMAN_ACC_GRID if a.joint else (base.sigma_acc_rad_s2,)
         acc_scores: dict[float, list[Scores]] = {}
         scores: dict[float, list[Scores]] = {}
         for sa in sorted({age_all, *age_fold}):
-            tuned = replace(base, kin_sigma_age_s=sa)
+            tuned = aged_config(sa)
+            if kalman_only:
+                scores[sa] = kalman_schedule_scores(open_loop, tuned)
+                print(f"  searched the Kalman schedule (age SD {sa * 1e3:g} ms)", file=sys.stderr,
+                      flush=True)
+                continue
             if not a.joint:
                 acc_scores[sa] = kalman_acc_scores(open_loop, tuned)
             scores[sa] = []
@@ -219,19 +234,24 @@ def main(argv: list[str] | None = None) -> int:
 
         def chosen(sa: float, rows: list[int]) -> EstimatorConfig:
             k = choose([scores[sa][j] for j in rows])
+            aged = aged_config(sa)
+            if kalman_only:
+                acc, factor = KALMAN_SCHEDULE_GRID[k]
+                return replace(aged, sigma_acc_rad_s2=acc, sigma_acc_fast_factor=factor)
             acc = (KALMAN_ACC_GRID[k // n_kin] if a.joint
                    else KALMAN_ACC_GRID[choose([acc_scores[sa][j] for j in rows])])
-            return replace(candidate_config(grid[k % n_kin], replace(base, kin_sigma_age_s=sa)),
-                           sigma_acc_rad_s2=acc)
+            return replace(candidate_config(grid[k % n_kin], aged), sigma_acc_rad_s2=acc)
 
         for i, (r, _) in enumerate(open_loop):
             loo_cfg[r.name] = chosen(age_fold[i], [j for j in range(n_ol) if j != i])
         best = chosen(age_all, list(range(n_ol)))
         for r, _ in recs:
             loo_cfg.setdefault(r.name, best)
-        print("choice on all open-loop recordings (scores the closed-loop runs): kinematic "
-              + ", ".join(f"{f} {getattr(best, f)}" for f in (*CANDIDATE_FIELDS, "kin_sigma_age_s"))
-              + f"; Kalman sigma_acc_rad_s2 {best.sigma_acc_rad_s2}")
+        print("choice on all open-loop recordings (scores the closed-loop runs): "
+              + ("" if kalman_only else "kinematic " + ", ".join(
+                  f"{f} {getattr(best, f)}" for f in (*CANDIDATE_FIELDS, "kin_sigma_age_s")) + "; ")
+              + f"Kalman sigma_acc_rad_s2 {best.sigma_acc_rad_s2}, sigma_acc_fast_factor "
+              f"{best.sigma_acc_fast_factor:g}, sigma_age_s {best.sigma_age_s:g}")
         if best != base:
             print("  NOTE: the shipped EstimatorConfig() (with --estimator) is not this choice")
     print(f"default: {base.method} (model {base.params}); p95 in rad/s, pooled / fast "

@@ -2,27 +2,32 @@
 
 Methods, chosen by ``EstimatorConfig.method``:
 
-``"fused"`` (default)
-    Both filters below side by side: per joint the Kalman velocity where the kinematic
-    filter's |dq| is below ``fuse_speed_rad_s[0]``, the kinematic one above
-    ``fuse_speed_rad_s[1]``, linear in between. At rest and in slow motion the model's
-    prediction is the better information (the hold needs it); in fast motion the stamp errors
-    of the positions and the model's errors dominate and the measurement-driven filter wins.
-    Both estimate the hardware-velocity lag online as a state (``estimate_lag``,
-    ``kin_sigma_lag0_s``); the option ``lag_source="regression"`` gives both the lag of one
-    regression on the positions instead (``dp_estimator.lag_regression``, decision 0054).
+``"kalman"`` (default)
+    An extended Kalman filter on the ``dp_model`` dynamics. Prediction: RK4 of the base-parameter
+    model over the *measured* step with the applied torque (``dp_model.multi_step_function``),
+    plus white-acceleration process noise, ``sigma_acc_rad_s2`` at rest growing to
+    ``sigma_acc_fast_factor`` times that above ``fuse_speed_rad_s[1]`` (the model's error grows
+    with speed); correction: the unwrapped position and the hardware velocity, the latter
+    modelled as lagging the true velocity by ``hw_lag_s`` (dq_hw = dq - hw_lag_s * ddq), a
+    constant or (``estimate_lag``) a fifth filter state. Both are read at one random age per
+    sample (``sigma_age_s``): correlated noise along the motion, -a * [dq, ddq] (decision 0064;
+    without it the filter took the positions' timing noise for motion and was the worst of the
+    filters on the real recordings). Its settings are chosen by leave-one-recording-out
+    cross-validation on the open-loop recordings (``dp_estimator.tuning``).
+``"fused"``
+    The Kalman filter above and the kinematic one below side by side: per joint the Kalman
+    velocity where the kinematic filter's |dq| is below ``fuse_speed_rad_s[0]``, the kinematic
+    one above ``fuse_speed_rad_s[1]``, linear in between (the default until decision 0064; as it
+    was: ``sigma_acc_fast_factor`` 1, ``sigma_age_s`` 0). Both estimate the hardware-velocity
+    lag online as a state (``estimate_lag``, ``kin_sigma_lag0_s``); the option
+    ``lag_source="regression"`` gives both the lag of one regression on the positions instead
+    (``dp_estimator.lag_regression``, decision 0054).
 ``"kinematic"``
     ``dp_estimator.kinematic``: per joint [q, dq, ddq] with white jerk; position and lagged
     hardware velocity as measurements, both joints read at one random age per sample
     (``kin_sigma_age_s``, decision 0050); no model, no torque. Its settings are chosen by
     leave-one-recording-out cross-validation on the open-loop recordings
     (``dp_estimator.tuning``, ``python benchmarks/estimator_real.py``).
-``"kalman"``
-    An extended Kalman filter on the ``dp_model`` dynamics. Prediction: RK4 of the base-parameter
-    model over the *measured* step with the applied torque (``dp_model.multi_step_function``),
-    plus white-acceleration process noise; correction: the unwrapped position and the hardware
-    velocity, the latter modelled as lagging the true velocity by ``hw_lag_s``
-    (dq_hw = dq - hw_lag_s * ddq), a constant or (``estimate_lag``) a fifth filter state.
 ``"seed"``
     The spec's filter: wrapped position difference over the measured step fused with the
     hardware velocity (complementary weight ``w_pos``), a ``median_window``-sample median, then
@@ -77,7 +82,7 @@ from .noise import NoiseMonitor, noise_scale
 
 METHODS = ("fused", "kinematic", "kalman", "seed")
 #: Inputs of the compiled EKF steps (``ekf_lag_*`` has ``lag_rate`` in place of ``lag``).
-_EKF_IN = ["x", "P", "tau", "h", "z", "qn", "rn", "lag", "p"]
+_EKF_IN = ["x", "P", "tau", "h", "z", "qn", "rn", "lag", "p", "sa"]
 _IGNORE_SD = 1.0e3   # measurement SD that removes a component from a correction
 _MAX_DELAY = 16      # samples of measurement delay the estimator can re-stamp
 #: EKF steps of up to this many substeps (a sample step up to 8 x 2.59 ms on cell 203) are
@@ -96,13 +101,14 @@ class EstimatorConfig:
     on the next update; the others fix the filter's structure.
     """
 
-    method: str = setting("fused", "velocity estimator: fused (Kalman at low speed, kinematic at "
-                          "high speed), kinematic, kalman (EKF on dp_model) or seed (the spec's "
+    method: str = setting("kalman", "velocity estimator: kalman (EKF on dp_model), fused (Kalman at "
+                          "low speed, kinematic at high speed), kinematic or seed (the spec's "
                           "filter)", choices=METHODS)
     # -- fused
     fuse_speed_rad_s: tuple[float, float] = setting(
         (2.0, 5.0), "fused: Kalman velocity below the first |dq|, kinematic above the second, "
-        "linear between", unit="rad/s", min=0.0, length=2)
+        "linear between; kalman: the speeds of sigma_acc_fast_factor's schedule", unit="rad/s",
+        min=0.0, length=2)
     # -- kinematic (dp_estimator.kinematic; chosen by dp_estimator.tuning)
     kin_sigma_jerk: float = setting(3000.0, "kinematic: white jerk", unit="rad/s^3 per sqrt(Hz)",
                                     min=0.0, min_exclusive=True)
@@ -138,10 +144,19 @@ class EstimatorConfig:
     sigma_acc_rad_s2: tuple[float, float] = setting(
         (5.0, 10.0), "kalman: model error as white acceleration (shoulder, elbow)",
         unit="rad/s^2", min=0.0, min_exclusive=True, length=2, read_only=False)
+    sigma_acc_fast_factor: float = setting(
+        4.0, "kalman: the white acceleration is sigma_acc_rad_s2 times this where the joint's |dq| "
+        "is above fuse_speed_rad_s[1], linear in |dq| from 1 below fuse_speed_rad_s[0] (the "
+        "model's error grows with speed; 1: constant)", min=0.0, min_exclusive=True,
+        read_only=False)
     sigma_q_rad: float = setting(0.002, "kalman: position measurement noise SD", unit="rad",
                                  min=0.0, min_exclusive=True, read_only=False)
     sigma_t_s: float = setting(0.0, "kalman: sample-time error, adds sigma_t_s * |dq| to the "
                                "position SD", unit="s", min=0.0)
+    sigma_age_s: float = setting(0.001, "kalman: SD of a reading's age, one per sample for both "
+                                 "joints: correlated noise along the motion (step 0 of "
+                                 "dp_estimator.tuning measures it, as kin_sigma_age_s)", unit="s",
+                                 min=0.0, read_only=False)
     sigma_dq_hw_rad_s: float = setting(1.2, "kalman: hardware velocity measurement noise SD",
                                        unit="rad/s", min=0.0, min_exclusive=True, read_only=False)
     hw_lag_s: float = setting(0.003, "kalman: lag of the hardware velocity behind the true one "
@@ -211,7 +226,10 @@ def _rk4_step_jacobian() -> ca.Function:
 @cache
 def _ekf_correction() -> ca.Function:
     """Propagate P with the prediction's Jacobian F over dt and correct with z:
-    (x_pred, F, P, tau, dt, z, qn, rn, lag, p) -> (x+, P+, innovation, normalised innovation)."""
+    (x_pred, F, P, tau, dt, z, qn, rn, lag, p, sa) -> (x+, P+, innovation, normalised innovation).
+
+    ``sa``: SD (s) of a reading's age, one per sample for both joints: it moves the measurement
+    by -a * [dq, ddq], added to R as that correlated noise (as the kinematic filter does)."""
     x_pred = ca.SX.sym("x_pred", NX)
     F = ca.SX.sym("F", NX, NX)
     P = ca.SX.sym("P", NX, NX)
@@ -222,6 +240,7 @@ def _ekf_correction() -> ca.Function:
     rn = ca.SX.sym("rn", NX)
     lag = ca.SX.sym("lag")
     p = ca.SX.sym("p", 12)
+    sa = ca.SX.sym("sa")
     Q = ca.SX.zeros(NX, NX)
     for j in range(2):           # continuous white acceleration on joint j, integrated over dt
         s2 = qn[j] ** 2
@@ -233,24 +252,27 @@ def _ekf_correction() -> ca.Function:
     zs = ca.vertcat(xs[0:2], xs[2:4] - lag * xdot_function()(xs, tau, p)[2:4])
     meas = ca.Function("meas", [xs, tau, lag, p], [zs, ca.jacobian(zs, xs)])
     z_pred, H = meas(x_pred, tau, lag, p)
-    S = H @ P_pred @ H.T + ca.diag(rn**2)
+    g = ca.vertcat(x_pred[2:4], xdot_function()(x_pred, tau, p)[2:4])   # d z / d t
+    R = ca.diag(rn**2) + sa**2 * (g @ g.T)
+    S = H @ P_pred @ H.T + R
     K = ca.solve(S, H @ P_pred).T
     innov = z - z_pred
     x_post = x_pred + K @ innov
     IKH = ca.SX.eye(NX) - K @ H
-    P_post = IKH @ P_pred @ IKH.T + K @ ca.diag(rn**2) @ K.T
+    P_post = IKH @ P_pred @ IKH.T + K @ R @ K.T
     P_post = 0.5 * (P_post + P_post.T)
     nis = innov / ca.sqrt(ca.diag(S))   # normalised innovation per component
-    return ca.Function("ekf_correction", [x_pred, F, P, tau, dt, z, qn, rn, lag, p],
+    return ca.Function("ekf_correction", [x_pred, F, P, tau, dt, z, qn, rn, lag, p, sa],
                        [x_post, P_post, innov, nis])
 
 
 @cache
 def _ekf_function(substeps: int) -> ca.Function:
-    """One EKF step: (x, P, tau, h, z, qn, rn, lag, p) -> (x+, P+, innovation, normalised innovation).
+    """One EKF step: (x, P, tau, h, z, qn, rn, lag, p, sa) -> (x+, P+, innovation, normalised innovation).
 
     x (4,), P (4, 4), tau (2,) N m, h substep s (``substeps`` RK4 steps of h), z = [q, dq_hw],
-    qn (2,) acceleration noise SD rad/s^2, rn (4,) measurement noise SD, lag s, p (12,).
+    qn (2,) acceleration noise SD rad/s^2, rn (4,) measurement noise SD, lag s, p (12,), sa the
+    reading age's SD s (``_ekf_correction``).
 
     The prediction's Jacobian is the product of the substeps' Jacobians (the chain rule, so the
     same F as differentiating the composed map), chained at run time: building it costs about
@@ -268,9 +290,10 @@ def _ekf_function(substeps: int) -> ca.Function:
     rn = ca.MX.sym("rn", NX)
     lag = ca.MX.sym("lag")
     p = ca.MX.sym("p", 12)
+    sa = ca.MX.sym("sa")
     xk, F = _chained_prediction(x, tau, h, p, substeps)
-    out = _ekf_correction()(xk, F, P, tau, substeps * h, z, qn, rn, lag, p)
-    return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p], out, _EKF_IN,
+    out = _ekf_correction()(xk, F, P, tau, substeps * h, z, qn, rn, lag, p, sa)
+    return ca.Function(f"ekf_{substeps}", [x, P, tau, h, z, qn, rn, lag, p, sa], out, _EKF_IN,
                        ["x_post", "P_post", "innov", "nis"])
 
 
@@ -287,7 +310,7 @@ def _chained_prediction(x: ca.MX, tau: ca.MX, h: ca.MX, p: ca.MX, substeps: int)
 @cache
 def _ekf_lag_function(substeps: int) -> ca.Function:
     """The EKF step with the hardware-velocity lag as a fifth state (random walk):
-    (xa (5,), Pa (5, 5), tau, h, z, qn, rn, sl, p) -> (xa+, Pa+, innovation, normalised innovation).
+    (xa (5,), Pa (5, 5), tau, h, z, qn, rn, sl, p, sa) -> (xa+, Pa+, innovation, normalised innovation).
 
     Same prediction as ``_ekf_function`` on the first four states (the lag is constant plus
     white noise of SD ``sl`` s per sqrt(s)); measurement z = [q, dq - lag * ddq], linearised in
@@ -303,6 +326,7 @@ def _ekf_lag_function(substeps: int) -> ca.Function:
     rn = ca.MX.sym("rn", NX)
     sl = ca.MX.sym("sl")
     p = ca.MX.sym("p", 12)
+    sa = ca.MX.sym("sa")
     xk, F = _chained_prediction(xa[0:NX], tau, h, p, substeps)
     dt = substeps * h
     Fa = ca.diagcat(F, ca.MX(1))
@@ -319,10 +343,11 @@ def _ekf_lag_function(substeps: int) -> ca.Function:
     xs = ca.SX.sym("xs", na)
     ts = ca.SX.sym("ts", 2)
     ps = ca.SX.sym("ps", 12)
-    zs = ca.vertcat(xs[0:2], xs[2:4] - xs[NX] * xdot_function()(xs[0:NX], ts, ps)[2:4])
-    meas = ca.Function("meas_lag", [xs, ts, ps], [zs, ca.jacobian(zs, xs)])
-    z_pred, H = meas(x_pred, tau, p)
-    R = ca.diag(rn**2)
+    acc = xdot_function()(xs[0:NX], ts, ps)[2:4]
+    zs = ca.vertcat(xs[0:2], xs[2:4] - xs[NX] * acc)
+    meas = ca.Function("meas_lag", [xs, ts, ps], [zs, ca.jacobian(zs, xs), ca.vertcat(xs[2:4], acc)])
+    z_pred, H, g = meas(x_pred, tau, p)
+    R = ca.diag(rn**2) + sa**2 * (g @ g.T)   # the reading's age (``_ekf_correction``)
     S = H @ P_pred @ H.T + R
     K = ca.solve(S, H @ P_pred).T
     innov = z - z_pred
@@ -331,8 +356,8 @@ def _ekf_lag_function(substeps: int) -> ca.Function:
     P_post = IKH @ P_pred @ IKH.T + K @ R @ K.T
     P_post = 0.5 * (P_post + P_post.T)
     nis = innov / ca.sqrt(ca.diag(S))
-    return ca.Function(f"ekf_lag_{substeps}", [xa, Pa, tau, h, z, qn, rn, sl, p],
-                       [x_post, P_post, innov, nis], [*_EKF_IN[:7], "lag_rate", "p"],
+    return ca.Function(f"ekf_lag_{substeps}", [xa, Pa, tau, h, z, qn, rn, sl, p, sa],
+                       [x_post, P_post, innov, nis], [*_EKF_IN[:7], "lag_rate", "p", "sa"],
                        ["x_post", "P_post", "innov", "nis"])
 
 
@@ -406,6 +431,7 @@ class VelocityEstimator:
         self._regress = c.lag_source == "regression"
         self._lag_state = c.estimate_lag and not self._regress
         self._compiled = compiled_steps(self._lag_state) if c.codegen and c.method != "seed" else {}
+        self._acc_sched = c.sigma_acc_fast_factor != 1.0
         self._build_steps()
         self._bank = KinematicFilter(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
                                    c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
@@ -451,6 +477,7 @@ class VelocityEstimator:
         if config.measurement_delay_samples != self.config.measurement_delay_samples:
             self._restamp_last(config.measurement_delay_samples)
         self.config = c = config
+        self._acc_sched = c.sigma_acc_fast_factor != 1.0
         self._rn = np.array([c.sigma_q_rad] * 2 + list(c.sigma_dq_hw_rad_s * self.noise_scale))
         for f in self._fns.values():
             self._set_constants(f)
@@ -671,6 +698,13 @@ class VelocityEstimator:
         h_in[0] = dt / n
         z[0], z[1], z[2], z[3] = q[0], q[1], dqh[0], dqh[1]
         rn[...] = self._rn
+        if self._acc_sched:           # the model's error as white acceleration, by speed
+            s0, s1 = cfg.fuse_speed_rad_s
+            k1 = cfg.sigma_acc_fast_factor - 1.0
+            qn = fn.input("qn")
+            for j in range(2):
+                w = min(max((abs(float(self._x[2 + j])) - s0) / (s1 - s0), 0.0), 1.0)
+                qn[j] = (1.0 + w * k1) * cfg.sigma_acc_rad_s2[j]
         if cfg.sigma_t_s > 0.0:      # a stamp error of sigma_t_s moves the position by dq * sigma_t_s
             rn[0:2] = np.sqrt(self._rn[0:2] ** 2 + (cfg.sigma_t_s * self._x[2:4]) ** 2)
         fn()
@@ -739,6 +773,7 @@ class VelocityEstimator:
         when the lag is a state)."""
         c = self.config
         fn.input("qn")[...] = c.sigma_acc_rad_s2
+        fn.input("sa")[...] = c.sigma_age_s
         if self._lag_state:
             fn.input("lag_rate")[...] = c.sigma_lag_rate
         else:

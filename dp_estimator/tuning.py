@@ -21,6 +21,11 @@ Procedure (``benchmarks/estimator_real.py`` runs it and prints the figures):
    the shipped default of ``EstimatorConfig``.
 4. The Kalman part's white acceleration (``sigma_acc_rad_s2``) by the same steps 1-3 over
    ``KALMAN_ACC_GRID``, the fused estimator replayed as shipped (``kalman_acc_scores``).
+
+For ``method="kalman"`` (the kinematic filter is not used) steps 1-3 choose the Kalman filter's
+white acceleration and its growth with speed, (``sigma_acc_rad_s2``, ``sigma_acc_fast_factor``)
+over ``KALMAN_SCHEDULE_GRID`` (``kalman_schedule_scores``), with step 0's reading age as its
+``sigma_age_s`` too: one age per reading, whichever filter reads it.
 """
 
 from __future__ import annotations
@@ -53,6 +58,11 @@ TUNING_GRID: tuple[tuple[float, float, float, float, float, float], ...] = tuple
 #: Candidates of the Kalman part's model error as white acceleration (shoulder, elbow), rad/s^2.
 KALMAN_ACC_GRID: tuple[tuple[float, float], ...] = tuple(
     itertools.product((2.0, 3.0, 5.0, 10.0), (5.0, 10.0, 15.0, 30.0)))
+
+
+#: Candidates of ``method="kalman"``: (sigma_acc_rad_s2, sigma_acc_fast_factor).
+KALMAN_SCHEDULE_GRID: tuple[tuple[tuple[float, float], float], ...] = tuple(itertools.product(
+    ((2.0, 5.0), (5.0, 10.0), (10.0, 30.0)), (1.0, 2.0, 4.0, 8.0, 16.0)))
 
 
 #: The ``EstimatorConfig`` fields of a ``TUNING_GRID`` candidate, in its order.
@@ -157,6 +167,29 @@ def kalman_acc_scores(recordings: Sequence[tuple[object, np.ndarray]],
     return out
 
 
+def kalman_schedule_scores(recordings: Sequence[tuple[object, np.ndarray]],
+                           base: EstimatorConfig | None = None,
+                           grid: Sequence[tuple[tuple[float, float], float]] = KALMAN_SCHEDULE_GRID
+                           ) -> list[Scores]:
+    """``Scores`` of ``base`` with ``method="kalman"`` and each ``grid`` candidate
+    (sigma_acc_rad_s2, sigma_acc_fast_factor) on each (recording, reference velocity) pair."""
+    from .estimator import VelocityEstimator
+    from .evaluation import FAST_RAD_S, replay, velocity_p95
+
+    b = replace(base or EstimatorConfig(), method="kalman")
+    out = []
+    for rec, ref in recordings:
+        pooled, fast = [], []
+        for acc, factor in grid:
+            cfg = replace(b, sigma_acc_rad_s2=tuple(acc), sigma_acc_fast_factor=float(factor))
+            dq = replay(VelocityEstimator(cfg), rec)[1]
+            pooled.append(velocity_p95(dq, ref))
+            fast.append(velocity_p95(dq, ref, fast_rad_s=FAST_RAD_S))
+        out.append(Scores(rec.name, np.array(pooled), np.array(fast), velocity_p95(rec.dq, ref),
+                          velocity_p95(rec.dq, ref, fast_rad_s=FAST_RAD_S)))
+    return out
+
+
 @dataclass(frozen=True)
 class Scores:
     """p95 of one recording: per candidate (C,) pooled and fast, and the raw hardware velocity's."""
@@ -187,6 +220,6 @@ def leave_one_out(scores: Sequence[Scores]) -> list[int]:
     return [choose([s for j, s in enumerate(scores) if j != i]) for i in range(len(scores))]
 
 
-__all__ = ["AGE_ML_GRID", "CANDIDATE_FIELDS", "KALMAN_ACC_GRID", "TUNING_GRID", "Scores", "age_loglik",
-           "age_sd_ml", "candidate_config", "choose", "grid_velocities", "kalman_acc_scores",
-           "leave_one_out", "search_grid"]
+__all__ = ["AGE_ML_GRID", "CANDIDATE_FIELDS", "KALMAN_ACC_GRID", "KALMAN_SCHEDULE_GRID", "TUNING_GRID",
+           "Scores", "age_loglik", "age_sd_ml", "candidate_config", "choose", "grid_velocities",
+           "kalman_acc_scores", "kalman_schedule_scores", "leave_one_out", "search_grid"]

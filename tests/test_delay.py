@@ -176,10 +176,10 @@ def test_a_short_delay_is_predicted_only_across_a_stall() -> None:
 
 
 @pytest.mark.closed_loop
-def test_pendubot_swings_up_under_a_15ms_measurement_delay() -> None:
-    """6 samples of measurement delay: the startup identifies them from the excitation and the
-    state predictor makes the first swing-up hold; without the predictor it does not (the
-    grid's delay family measures the rest)."""
+def test_pendubot_swings_up_under_a_20ms_measurement_delay() -> None:
+    """8 samples of measurement delay, the top of the grid's delay family: the startup identifies
+    them from the excitation and the state predictor makes the first swing-up hold; without the
+    predictor it does not (at 6 samples, since decision 0064's estimator, it does)."""
     from dp_bringup.closed_loop import run_closed_loop
     from dp_estimator import EstimatorConfig, VelocityEstimator
     from dp_hardware_bridge.sim_plant import SimPlant, SimPlantConfig
@@ -188,7 +188,7 @@ def test_pendubot_swings_up_under_a_15ms_measurement_delay() -> None:
     nominal = dp_model.load_shipped()
     upright = {}
     for compensate in (True, False):
-        plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=4, measurement_latency_steps=6),
+        plant = SimPlant(SimPlantConfig.from_yaml(robot="pendubot", seed=4, measurement_latency_steps=8),
                          nominal)
         ctrl = build_controller("pendubot", "compliant", nominal,
                                 startup={"compensate_delay": compensate})
@@ -201,8 +201,8 @@ def test_pendubot_swings_up_under_a_15ms_measurement_delay() -> None:
         assert np.all(log.u[:, 1] == 0.0)
         if compensate:
             ident = ctrl.identification
-            assert ident["measurement_delay_samples"] == 6
-            assert ident["measurement_delay_compensated_s"] == pytest.approx(6 * PERIOD)
+            assert ident["measurement_delay_samples"] == 8
+            assert ident["measurement_delay_compensated_s"] == pytest.approx(8 * PERIOD)
     assert upright == {True: True, False: False}
 
 
@@ -307,10 +307,11 @@ def test_lag_compensator_clips_keeps_zeros_and_rejects_bad_settings() -> None:
 
 
 @pytest.mark.closed_loop
-def test_acrobot_holds_under_a_20ms_torque_lag_only_when_it_is_compensated() -> None:
+def test_acrobot_holds_under_a_20ms_torque_lag_it_identifies() -> None:
     """A motor whose torque follows the command with a 20-ms time constant: the startup
     identifies the lag from the excitation and the compensator keeps the hold (the full grid's
-    torque-response family: 15/21 without, 21/21 with; decision 0033)."""
+    torque-response family: 15/21 without, 21/21 with; decision 0033). Since decision 0064's
+    estimator this plant holds without the compensator too (also at 25 ms)."""
     from dp_bringup.closed_loop import run_closed_loop
     from dp_bringup.robustness import BOX, _box_error
     from dp_estimator import EstimatorConfig, VelocityEstimator
@@ -331,7 +332,7 @@ def test_acrobot_holds_under_a_20ms_torque_lag_only_when_it_is_compensated() -> 
         assert np.all(log.u[:, 0] == 0.0) and np.abs(log.u[:, 1]).max() <= 0.13
         assert ctrl.identification["torque_lag_s"] == pytest.approx(0.02)
         assert ("torque_lag_compensated_s" in ctrl.identification) == (horizon > 0)
-    assert upright == {0.01: True, 0.0: False}
+    assert upright == {0.01: True, 0.0: True}
 
 
 def _rms_by_loop(u, e, k, lags_s):

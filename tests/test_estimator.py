@@ -29,9 +29,10 @@ def spinning():
     return np.arange(n) * dt, x, tau
 
 
-def test_default_is_fused():
-    assert EstimatorConfig().method == "fused"
-    assert VelocityEstimator().config.method == "fused"
+def test_default_is_the_kalman_filter_with_one_reading_age_for_both_filters():
+    c = EstimatorConfig()
+    assert c.method == "kalman" and VelocityEstimator().config.method == "kalman"
+    assert c.sigma_age_s == c.kin_sigma_age_s > 0.0    # one sensor, one age (decision 0064)
     with pytest.raises(ValueError):
         EstimatorConfig(method="magic")
 
@@ -184,11 +185,12 @@ def test_prediction_substeps_follow_the_model_friction_stiffness():
     assert VelocityEstimator(EstimatorConfig(method="kalman"))._max_substep_s > 0.0025
 
 
-@pytest.mark.parametrize("substeps", [1, 3, 12])
-def test_chained_prediction_jacobian_equals_the_differentiated_composed_map(substeps):
+@pytest.mark.parametrize(("substeps", "age_sd"), [(1, 0.0), (3, 0.0), (12, 0.0), (3, 0.001)])
+def test_chained_prediction_jacobian_equals_the_differentiated_composed_map(substeps, age_sd):
     """The EKF step chains the substeps' Jacobians at run time; an independent computation,
     CasADi's Jacobian of the expanded ``substeps``-step RK4 map, gives the same prediction and
-    covariance (the same Q(dt) and correction written out here)."""
+    covariance (the same Q(dt) and correction written out here). A reading age of SD ``age_sd``
+    adds age_sd^2 g g^T to R, g = [dq, ddq] at the prediction (the measurement's rate)."""
     import casadi as ca
 
     from dp_estimator.estimator import _ekf_function
@@ -202,7 +204,8 @@ def test_chained_prediction_jacobian_equals_the_differentiated_composed_map(subs
     tau, h, qn = np.array([0.04, 0.0]), 0.001, np.array([10.0, 30.0])
     z = x + rng.normal(0, 0.01, 4)
     rn, lag = np.array([0.002, 0.002, 1.2, 1.2]), 0.003
-    x_post, P_post, innov, _ = (np.array(v) for v in _ekf_function(substeps)(x, P, tau, h, z, qn, rn, lag, p))
+    step = _ekf_function(substeps)
+    x_post, P_post, innov, _ = (np.array(v) for v in step(x, P, tau, h, z, qn, rn, lag, p, age_sd))
 
     xs = ca.SX.sym("x", 4)
     m = multi_step_function(substeps)(xs, tau, h, p)
@@ -218,12 +221,15 @@ def test_chained_prediction_jacobian_equals_the_differentiated_composed_map(subs
     zs = ca.vertcat(xs[0:2], xs[2:4] - lag * xdot_function()(xs, tau, p)[2:4])
     z_pred = np.array(ca.Function("h", [xs], [zs])(x_pred)).ravel()
     H = np.array(ca.Function("H", [xs], [ca.jacobian(zs, xs)])(x_pred))
-    S = H @ Pp @ H.T + np.diag(rn**2)
+    acc = np.array(xdot_function()(x_pred, tau, p)).ravel()[2:4]
+    g = np.concatenate([x_pred[2:4], acc])
+    R = np.diag(rn**2) + age_sd**2 * np.outer(g, g)
+    S = H @ Pp @ H.T + R
     K = np.linalg.solve(S, H @ Pp).T
     np.testing.assert_allclose(innov.ravel(), z - z_pred, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(x_post.ravel(), x_pred + K @ (z - z_pred), rtol=1e-9, atol=1e-12)
     IKH = np.eye(4) - K @ H
-    P_ref = IKH @ Pp @ IKH.T + K @ np.diag(rn**2) @ K.T
+    P_ref = IKH @ Pp @ IKH.T + K @ R @ K.T
     np.testing.assert_allclose(P_post, 0.5 * (P_ref + P_ref.T), rtol=1e-8, atol=1e-14)
 
 
@@ -492,3 +498,44 @@ def test_set_measurement_delay_switches_without_a_lost_step_and_rejects_bad_valu
     b.update(0.0, [0.0, 0.0], [0.0, 0.0])
     b.set_config(EstimatorConfig(measurement_delay_samples=3))   # changeable at run time
     assert b.measurement_delay_samples == 3
+
+
+def test_the_lag_state_filter_with_a_known_lag_is_the_plain_filter_reading_age_and_all():
+    """With the lag's variance and random walk zero, the lag-state EKF step is the plain step at
+    that lag: the reading age's correlated noise enters both the same way."""
+    from dp_estimator.estimator import _ekf_function, _ekf_lag_function
+
+    p = load_shipped("cell203").to_vector()
+    x = np.array([0.3, -1.2, 8.0, -14.0])
+    P = np.diag([1e-5, 2e-5, 0.3, 0.5])
+    tau, h, qn = np.array([0.05, 0.0]), 0.0025, np.array([20.0, 40.0])
+    z = np.array([0.32, -1.23, 7.5, -13.0])
+    rn, lag, age = np.array([0.002, 0.002, 1.2, 1.2]), 0.002, 0.001
+    plain = [np.array(v) for v in _ekf_function(2)(x, P, tau, h, z, qn, rn, lag, p, age)]
+    Pa = np.zeros((5, 5))
+    Pa[:4, :4] = P
+    aug = [np.array(v) for v in _ekf_lag_function(2)(np.append(x, lag), Pa, tau, h, z, qn, rn, 0.0, p, age)]
+    np.testing.assert_allclose(aug[0].ravel()[:4], plain[0].ravel(), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(aug[1][:4, :4], plain[1], rtol=1e-8, atol=1e-14)
+    without = np.array(_ekf_function(2)(x, P, tau, h, z, qn, rn, lag, p, 0.0)[0]).ravel()
+    assert np.abs(without - plain[0].ravel()).max() > 1e-3     # the age does move the estimate
+
+
+def test_the_model_error_schedule_acts_only_above_the_slow_speed():
+    """``sigma_acc_fast_factor``: the same estimates as a constant white acceleration while both
+    joints are below ``fuse_speed_rad_s[0]``, others once a joint is fast."""
+    dt, n = 0.0025, 400
+    p = load_shipped()
+    for q0, v0, same in ((0.1, 0.3, True), (0.3, 20.0, False)):
+        x = rollout([q0, -0.05, v0, 0.0], np.zeros((n - 1, 2)), dt, p, substeps=2)
+        if same:
+            assert np.abs(x[:, 2:]).max() < 1.5      # the slow case stays below 2 rad/s
+        out = []
+        for factor in (1.0, 4.0):
+            est = VelocityEstimator(EstimatorConfig(sigma_acc_fast_factor=factor))
+            r = np.random.default_rng(11)
+            out.append(np.array([est.update(k * dt, x[k, :2] + r.normal(0, 1e-3, 2),
+                                            x[k, 2:] + r.normal(0, 0.1, 2), np.zeros(2))[1]
+                                 for k in range(n)]))
+        diff = np.abs(out[0] - out[1]).max()
+        assert (diff == 0.0) if same else (diff > 1e-3), (v0, diff)

@@ -96,7 +96,7 @@ def test_estimator_refused_changes_leave_value_and_behaviour(ros, graph):
         r = g.set(name, value)
         assert not r.successful and why in r.reason, (name, r.reason)
         assert g.get(name) == before
-    assert est.config.method == "fused" and est.config.gate_sigma == 8.0
+    assert est.config.method == "kalman" and est.config.gate_sigma == 8.0
     assert est.config.sigma_acc_rad_s2 == EstimatorConfig().sigma_acc_rad_s2
     assert g.node._torque_source == "effort"
 

@@ -197,7 +197,8 @@ def test_speed_cap_keeps_a_stalled_pendubot_swing_up_off_the_velocity_limit():
 
     startup_before = {"long_step": 1.5, "transport_long_step": 1e9,  # decision 0044
                       "predict_stalls": False}                        # decision 0055
-    before_0050 = {"kin_sigma_q_rad": 0.01, "kin_sigma_t_s": 0.0005, "kin_sigma_age_s": 0.0}
+    before_0050 = {"kin_sigma_q_rad": 0.01, "kin_sigma_t_s": 0.0005, "kin_sigma_age_s": 0.0,
+                   "method": "fused", "sigma_acc_fast_factor": 1.0, "sigma_age_s": 0.0}  # 0064
     spec = replace(rb.make_specs(["pendubot", "acrobot"], [], False, 0, 38, 101)[37], duration_s=6.5,
                    startup=startup_before, estimator_overrides=before_0050,
                    nmpc_overrides={"stall_hedge_s": 0.0})             # decision 0056, as 0055

@@ -201,7 +201,10 @@ def test_quick_grid_both_robots_jobs_2_table_and_determinism(tmp_path):
         assert r["first_attempt"] == (r["success"] and r["swing_ups"] == 1), r["name"]
         assert r["swing_ups"] >= 1 or not r["entered_box"], r["name"]
         fs = r["first_swing_up"]       # a first attempt is a first swing-up that ended in the hold
-        assert fs is not None and fs["start_s"] < fs["end_s"] <= r["final_t_s"], r["name"]
+        if fs is None:                 # only a platform exception before it leaves none
+            assert r["exception"] and r["swing_ups"] == 0 and not r["success"], r["name"]
+            continue
+        assert fs["start_s"] < fs["end_s"] <= r["final_t_s"], r["name"]
         assert not r["first_attempt"] or fs["ended"] == "HOLD", r["name"]
     for robot in ("acrobot", "pendubot"):
         s = doc["scores"][robot]

@@ -3,7 +3,7 @@
 estimator:
   ros__parameters:
     # ---- dp_estimator.estimator.EstimatorConfig
-    method: "fused"    # velocity estimator: fused (Kalman at low speed, kinematic at high speed), kinematic, kalman (EKF on dp_model) or seed (the spec's filter); one of fused, kinematic, kalman, seed
+    method: "kalman"    # velocity estimator: kalman (EKF on dp_model), fused (Kalman at low speed, kinematic at high speed), kinematic or seed (the spec's filter); one of fused, kinematic, kalman, seed
     fuse_speed_rad_s: [2.0, 5.0]    # fused: Kalman velocity below the first |dq|, kinematic above the second, linear between [rad/s]; range [0, inf]; length 2
     kin_sigma_jerk: 3000.0    # kinematic: white jerk [rad/s^3 per sqrt(Hz)]; range (0, inf]
     kin_sigma_q_rad: 0.005    # kinematic: position noise (quantisation, stale samples) [rad]; range (0, inf]
@@ -19,8 +19,10 @@ estimator:
     ema_alpha: 0.55    # seed: EMA weight of the newest value; range (0, 1]; changeable at run time
     params: "cell203"    # kalman: model, a shipped parameter set name or a YAML path
     sigma_acc_rad_s2: [5.0, 10.0]    # kalman: model error as white acceleration (shoulder, elbow) [rad/s^2]; range (0, inf]; length 2; changeable at run time
+    sigma_acc_fast_factor: 4.0    # kalman: the white acceleration is sigma_acc_rad_s2 times this where the joint's |dq| is above fuse_speed_rad_s[1], linear in |dq| from 1 below fuse_speed_rad_s[0] (the model's error grows with speed; 1: constant); range (0, inf]; changeable at run time
     sigma_q_rad: 0.002    # kalman: position measurement noise SD [rad]; range (0, inf]; changeable at run time
     sigma_t_s: 0.0    # kalman: sample-time error, adds sigma_t_s * |dq| to the position SD [s]; range [0, inf]
+    sigma_age_s: 0.001    # kalman: SD of a reading's age, one per sample for both joints: correlated noise along the motion (step 0 of dp_estimator.tuning measures it, as kin_sigma_age_s) [s]; range [0, inf]; changeable at run time
     sigma_dq_hw_rad_s: 1.2    # kalman: hardware velocity measurement noise SD [rad/s]; range (0, inf]; changeable at run time
     hw_lag_s: 0.003    # kalman: lag of the hardware velocity behind the true one (the initial value when estimate_lag) [s]; range [0, inf]
     estimate_lag: true    # kalman: hw_lag_s as a filter state (random walk), not a constant
