@@ -4,7 +4,7 @@ estimator:
   ros__parameters:
     # ---- dp_estimator.estimator.EstimatorConfig
     method: "kalman"    # velocity estimator: kalman (EKF on dp_model), fused (Kalman at low speed, kinematic at high speed), kinematic or seed (the spec's filter); one of fused, kinematic, kalman, seed
-    fuse_speed_rad_s: [2.0, 5.0]    # fused: Kalman velocity below the first |dq|, kinematic above the second, linear between [rad/s]; range [0, inf]; length 2
+    fuse_speed_rad_s: [2.0, 5.0]    # fused: Kalman velocity below the first |dq|, kinematic above the second, linear between; kalman: the speeds of sigma_acc_fast_factor's schedule [rad/s]; range [0, inf]; length 2
     kin_sigma_jerk: 3000.0    # kinematic: white jerk [rad/s^3 per sqrt(Hz)]; range (0, inf]
     kin_sigma_q_rad: 0.005    # kinematic: position noise (quantisation, stale samples) [rad]; range (0, inf]
     kin_sigma_t_s: 0.0    # kinematic: sample-time error, adds kin_sigma_t_s * |dq| to the position noise [s]; range [0, inf]
