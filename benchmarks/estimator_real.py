@@ -21,9 +21,13 @@ recording with each of the kinematic candidates (``tuning.search_grid``) at once
 Kalman part's acceleration noise (``--joint``: both together, each acceleration noise's Kalman
 output fused with every kinematic candidate; 16 times longer), after step 0: the SD of a
 reading's age by maximum likelihood of the kinematic filter's innovations (``tuning.age_sd_ml``,
-about 25 s).
+about 25 s). For ``method: kalman`` (the default, decision 0064) the search is over the Kalman
+filter's (``sigma_acc_rad_s2``, ``sigma_acc_fast_factor``) instead (``tuning.KALMAN_SCHEDULE_GRID``),
+with step 0's age SD as its ``sigma_age_s``; the kinematic filter is not used.
 ``--estimator JSON``: EstimatorConfig overrides of the default (for example the lag regression
-of decision 0054: ``--estimator '{"lag_source": "regression"}' --joint``, about 6 minutes).
+of decision 0054 on the fused estimator it was measured with: ``--estimator '{"method": "fused",
+"sigma_acc_fast_factor": 1, "sigma_age_s": 0, "lag_source": "regression"}' --joint``, about 6
+minutes).
 
 ``--sim-grid``: simulated instead of recorded: the robot's first swing-up against SimPlant
 (default realism, seed 0) for every true hardware-velocity lag of ``SIM_LAGS_S`` and every
