@@ -431,7 +431,6 @@ class VelocityEstimator:
         self._regress = c.lag_source == "regression"
         self._lag_state = c.estimate_lag and not self._regress
         self._compiled = compiled_steps(self._lag_state) if c.codegen and c.method != "seed" else {}
-        self._acc_sched = c.sigma_acc_fast_factor != 1.0
         self._build_steps()
         self._bank = KinematicFilter(c.kin_sigma_jerk, c.kin_sigma_q_rad, c.kin_sigma_t_s,
                                    c.kin_sigma_dq_hw_rad_s, c.kin_hw_lag_s, gate=c.gate_sigma,
@@ -477,7 +476,6 @@ class VelocityEstimator:
         if config.measurement_delay_samples != self.config.measurement_delay_samples:
             self._restamp_last(config.measurement_delay_samples)
         self.config = c = config
-        self._acc_sched = c.sigma_acc_fast_factor != 1.0
         self._rn = np.array([c.sigma_q_rad] * 2 + list(c.sigma_dq_hw_rad_s * self.noise_scale))
         for f in self._fns.values():
             self._set_constants(f)
@@ -698,7 +696,7 @@ class VelocityEstimator:
         h_in[0] = dt / n
         z[0], z[1], z[2], z[3] = q[0], q[1], dqh[0], dqh[1]
         rn[...] = self._rn
-        if self._acc_sched:           # the model's error as white acceleration, by speed
+        if cfg.sigma_acc_fast_factor != 1.0:     # the model's error as white acceleration, by speed
             s0, s1 = cfg.fuse_speed_rad_s
             k1 = cfg.sigma_acc_fast_factor - 1.0
             qn = fn.input("qn")

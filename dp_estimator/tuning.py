@@ -146,25 +146,32 @@ def age_sd_ml(loglik: np.ndarray, grid: Sequence[Sequence[float]] = AGE_ML_GRID,
     return best[2], best
 
 
-def kalman_acc_scores(recordings: Sequence[tuple[object, np.ndarray]],
-                      base: EstimatorConfig | None = None,
-                      grid: Sequence[tuple[float, float]] = KALMAN_ACC_GRID) -> list[Scores]:
-    """Step 4: ``Scores`` of ``base`` (the fused estimator) with each ``grid`` acceleration noise
-    on each (recording, reference velocity) pair (about 2 s per candidate and recording)."""
+def replay_scores(recordings: Sequence[tuple[object, np.ndarray]],
+                  configs: Sequence[EstimatorConfig]) -> list[Scores]:
+    """``Scores`` of each of ``configs`` (one candidate each, replayed by the estimator itself) on
+    each (recording, reference velocity) pair."""
     from .estimator import VelocityEstimator
     from .evaluation import FAST_RAD_S, replay, velocity_p95
 
-    b = base or EstimatorConfig()
     out = []
     for rec, ref in recordings:
         pooled, fast = [], []
-        for acc in grid:
-            dq = replay(VelocityEstimator(replace(b, sigma_acc_rad_s2=tuple(acc))), rec)[1]
+        for cfg in configs:
+            dq = replay(VelocityEstimator(cfg), rec)[1]
             pooled.append(velocity_p95(dq, ref))
             fast.append(velocity_p95(dq, ref, fast_rad_s=FAST_RAD_S))
         out.append(Scores(rec.name, np.array(pooled), np.array(fast), velocity_p95(rec.dq, ref),
                           velocity_p95(rec.dq, ref, fast_rad_s=FAST_RAD_S)))
     return out
+
+
+def kalman_acc_scores(recordings: Sequence[tuple[object, np.ndarray]],
+                      base: EstimatorConfig | None = None,
+                      grid: Sequence[tuple[float, float]] = KALMAN_ACC_GRID) -> list[Scores]:
+    """Step 4: ``Scores`` of ``base`` (the fused estimator) with each ``grid`` acceleration noise
+    on each (recording, reference velocity) pair (about 2 s per candidate and recording)."""
+    b = base or EstimatorConfig()
+    return replay_scores(recordings, [replace(b, sigma_acc_rad_s2=tuple(acc)) for acc in grid])
 
 
 def kalman_schedule_scores(recordings: Sequence[tuple[object, np.ndarray]],
@@ -173,21 +180,10 @@ def kalman_schedule_scores(recordings: Sequence[tuple[object, np.ndarray]],
                            ) -> list[Scores]:
     """``Scores`` of ``base`` with ``method="kalman"`` and each ``grid`` candidate
     (sigma_acc_rad_s2, sigma_acc_fast_factor) on each (recording, reference velocity) pair."""
-    from .estimator import VelocityEstimator
-    from .evaluation import FAST_RAD_S, replay, velocity_p95
-
     b = replace(base or EstimatorConfig(), method="kalman")
-    out = []
-    for rec, ref in recordings:
-        pooled, fast = [], []
-        for acc, factor in grid:
-            cfg = replace(b, sigma_acc_rad_s2=tuple(acc), sigma_acc_fast_factor=float(factor))
-            dq = replay(VelocityEstimator(cfg), rec)[1]
-            pooled.append(velocity_p95(dq, ref))
-            fast.append(velocity_p95(dq, ref, fast_rad_s=FAST_RAD_S))
-        out.append(Scores(rec.name, np.array(pooled), np.array(fast), velocity_p95(rec.dq, ref),
-                          velocity_p95(rec.dq, ref, fast_rad_s=FAST_RAD_S)))
-    return out
+    return replay_scores(recordings, [replace(b, sigma_acc_rad_s2=tuple(acc),
+                                              sigma_acc_fast_factor=float(factor))
+                                      for acc, factor in grid])
 
 
 @dataclass(frozen=True)
@@ -222,4 +218,5 @@ def leave_one_out(scores: Sequence[Scores]) -> list[int]:
 
 __all__ = ["AGE_ML_GRID", "CANDIDATE_FIELDS", "KALMAN_ACC_GRID", "KALMAN_SCHEDULE_GRID", "TUNING_GRID",
            "Scores", "age_loglik", "age_sd_ml", "candidate_config", "choose", "grid_velocities",
-           "kalman_acc_scores", "kalman_schedule_scores", "leave_one_out", "search_grid"]
+           "kalman_acc_scores", "kalman_schedule_scores", "leave_one_out", "replay_scores",
+           "search_grid"]
